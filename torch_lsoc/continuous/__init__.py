@@ -1,0 +1,29 @@
+"""Continuous-time LSOC: control-affine SDEs, path-integral estimation, composition, team MPC.
+
+Shapes (see DESIGN.md): ``F`` tasks, ``K`` rollouts, ``T`` steps, ``N`` agents, ``B`` any batch,
+``nx``/``nu`` state and control dimensions.
+"""
+
+from .closed_loop import TeamTrajectory, path_cost, run_team
+from .composition import compose_estimate
+from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
+from .dynamics import ControlAffineSDE, LinearSDE
+from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
+from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
+from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController
+from .noise import ControlNoise
+from .path_integral import PathIntegralEstimator, path_integral_estimate
+from .recording import RecordedDesirability, TeamRecording
+from .rollout import Rollouts, euler_maruyama_step, sample_rollouts
+from .team import TeamDynamics
+from .unicycle import Unicycle
+
+__all__ = [
+    "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
+    "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "LinearSDE", "PairDistanceCost",
+    "PathIntegralEstimator", "Policy", "PolicyStep", "QuadraticCost", "QuadraticFinalCost",
+    "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TeamDynamics",
+    "TeamRecording", "TeamTrajectory", "Unicycle", "compose_estimate", "effective_sample_size",
+    "euler_maruyama_step", "member_positions", "path_cost", "path_integral_estimate", "run_team",
+    "sample_rollouts",
+]

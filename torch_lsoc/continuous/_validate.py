@@ -1,0 +1,139 @@
+"""Boundary checks for the continuous-time package: each error names what was expected and what came.
+
+Inner code trusts its inputs; these run once per public call.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import Tensor
+
+
+class TensorHolder:
+    """A plain class whose floating tensors share one dtype and device; ``to`` returns a moved copy."""
+
+    def _floating_tensors(self):
+        for value in vars(self).values():
+            if isinstance(value, Tensor) and value.is_floating_point():
+                yield value
+            elif isinstance(value, TensorHolder):
+                yield from value._floating_tensors()
+            elif isinstance(value, (list, tuple)):
+                for item in value:
+                    if isinstance(item, TensorHolder):
+                        yield from item._floating_tensors()
+
+    @property
+    def dtype(self) -> torch.dtype | None:
+        return next((t.dtype for t in self._floating_tensors()), None)
+
+    @property
+    def device(self) -> torch.device | None:
+        return next((t.device for t in self._floating_tensors()), None)
+
+    def to(self, dtype: torch.dtype | None = None, device=None):
+        """A copy with every floating tensor cast to ``dtype`` and every tensor moved to ``device``."""
+        new = copy.copy(self)
+        for name, value in vars(self).items():
+            setattr(new, name, _moved(value, dtype, device))
+        return new
+
+
+def _moved(value, dtype, device):
+    if isinstance(value, Tensor):
+        return value.to(device=device, dtype=dtype if value.is_floating_point() else None)
+    if isinstance(value, TensorHolder):
+        return value.to(dtype, device)
+    if isinstance(value, (list, tuple)) and any(isinstance(v, TensorHolder) for v in value):
+        return type(value)(_moved(v, dtype, device) for v in value)
+    return value
+
+
+def as_float(name: str, value, dtype=None, device=None) -> Tensor:
+    """``value`` as a floating tensor: tensors keep their dtype/device unless told; numbers get ``dtype``."""
+    if isinstance(value, Tensor):
+        if not value.is_floating_point():
+            value = value.to(dtype or torch.get_default_dtype())
+        return value.to(dtype=dtype or value.dtype, device=device or value.device)
+    out = torch.as_tensor(value, dtype=dtype or torch.get_default_dtype(), device=device)
+    if not out.is_floating_point():
+        raise TypeError(f"{name} must be floating point, got {out.dtype}")
+    return out
+
+
+def check_dtype(name: str, tensor: Tensor) -> None:
+    if tensor.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{name} must be float32 or float64, got {tensor.dtype}")
+
+
+def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> None:
+    """Raise naming ``expected`` (ints, or None for any size) and the actual shape."""
+    ok = tensor.ndim == len(expected) and all(e is None or e == a for e, a in zip(expected, tensor.shape))
+    if not ok:
+        shown = tuple("*" if e is None else e for e in expected)
+        raise ValueError(f"{name} must have shape {shown}{what}, got {tuple(tensor.shape)}")
+
+
+def check_finite(name: str, tensor: Tensor) -> None:
+    bad = ~torch.isfinite(tensor)
+    if bool(bad.any()):
+        index = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"{name} must be finite, got {tensor[index].item()} at index {index}")
+
+
+def check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or int(value) != value or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_positive_float(name: str, value) -> float:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be finite and positive, got {value!r}")
+    return value
+
+
+def check_compatible(**objects) -> None:
+    """All named tensors/holders share one dtype and device (holders without tensors match anything)."""
+    seen: tuple[str, torch.dtype, torch.device] | None = None
+    for name, obj in objects.items():
+        if obj is None:
+            continue
+        dtype, device = obj.dtype, obj.device
+        if dtype is None:
+            continue
+        if seen is None:
+            seen = (name, dtype, device)
+            continue
+        if dtype != seen[1]:
+            raise TypeError(f"dtype mismatch: {seen[0]} is {seen[1]} but {name} is {dtype}")
+        if device != seen[2]:
+            raise TypeError(f"device mismatch: {seen[0]} is on {seen[2]} but {name} is on {device}")
+
+
+def noise_matrix(name: str, value, nu: int, dtype=None, device=None, allow_zero: bool = False) -> Tensor:
+    """A ``(nu,)`` per-channel or ``(nu, nu)`` noise gain as a ``(nu, nu)`` matrix, checked.
+
+    Per-channel values must be positive (non-negative with ``allow_zero``); a full matrix must be
+    non-singular (any matrix, with ``allow_zero``) and finite.
+    """
+    sigma = as_float(name, value, dtype, device)
+    if sigma.ndim == 0:
+        sigma = sigma.expand(nu)
+    if sigma.ndim == 1:
+        check_shape(name, sigma, (nu,), " (one value per control channel)")
+        check_finite(name, sigma)
+        low = sigma.min().item()
+        if low < 0 or (low == 0 and not allow_zero):
+            kind = "non-negative" if allow_zero else "positive"
+            raise ValueError(f"{name} must be {kind} on every control channel, got {sigma.tolist()}")
+        return torch.diag(sigma)
+    check_shape(name, sigma, (nu, nu))
+    check_finite(name, sigma)
+    if not allow_zero and torch.linalg.matrix_rank(sigma).item() < nu:
+        raise ValueError(f"{name} must be non-singular (positive noise on every channel), got {sigma.tolist()}")
+    return sigma

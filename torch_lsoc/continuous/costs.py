@@ -1,0 +1,129 @@
+"""State running costs ``q(x, t)``: ``(*B, nx) -> (*B,)``, shared by every task being composed.
+
+The paper's running costs (§IV-B) are sums of distance terms on member positions, each shifted
+by an offset (the initial distance ``d_max``): see :class:`GoalDistanceCost` and
+:class:`PairDistanceCost`. :class:`QuadraticCost` serves the linear-quadratic oracle.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._validate import TensorHolder, as_float, check_finite, check_shape
+
+
+def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: slice) -> Tensor:
+    """Positions of the members of a stacked state: ``(*B, M*nx_a) -> (*B, M, len(position_dims))``."""
+    return x.unflatten(-1, (n_members, nx_member))[..., position_dims]
+
+
+class _PositionCost(TensorHolder):
+    def __init__(self, n_members: int, nx_member: int, position_dims: tuple[int, int]):
+        self.n_members, self.nx_member = int(n_members), int(nx_member)
+        self.nx = self.n_members * self.nx_member
+        lo, hi = position_dims
+        if hi != lo + 1 or not 0 <= lo < hi < self.nx_member:
+            raise ValueError(f"position_dims must be two adjacent state indices below {self.nx_member}, got {position_dims}")
+        self.position_dims = slice(lo, hi + 1)
+
+    def _positions(self, x: Tensor) -> Tensor:
+        return member_positions(x, self.n_members, self.nx_member, self.position_dims)
+
+
+def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
+    out = as_float(name, value, like.dtype, like.device)
+    out = out.expand(n) if out.ndim == 0 else out
+    check_shape(name, out, (n,), " (one per term)")
+    check_finite(name, out)
+    return out
+
+
+class GoalDistanceCost(_PositionCost):
+    """``Σ_g weight_g · (‖p_{member_g} − goal_g‖ − offset_g)``: ``(*B, M*nx_a) -> (*B,)``.
+
+    Args:
+        n_members: members ``M`` of the stacked state.
+        members: ``(G,)`` member positions (0-based, in subsystem order) of the ``G`` goal terms.
+        goals: ``(G, 2)`` goal positions.
+        weights, offsets: ``(G,)`` or scalars (the paper: weight 0.9, offset the initial distance).
+        nx_member: state size of one member (4 for the unicycle); position_dims: its position indices.
+    """
+
+    def __init__(self, n_members, members, goals, weights, offsets=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
+        super().__init__(n_members, nx_member, position_dims)
+        self.goals = as_float("goals", goals, dtype, device)
+        check_shape("goals", self.goals, (None, 2))
+        check_finite("goals", self.goals)
+        n = self.goals.shape[0]
+        self.members = torch.as_tensor(members, dtype=torch.long, device=self.goals.device).reshape(-1)
+        check_shape("members", self.members, (n,), " (one member per goal)")
+        if bool(((self.members < 0) | (self.members >= self.n_members)).any()):
+            raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
+        self.weights = _term_vector("weights", weights, n, self.goals)
+        self.offsets = _term_vector("offsets", offsets, n, self.goals)
+
+    def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
+        distance = torch.linalg.vector_norm(self._positions(x)[..., self.members, :] - self.goals, dim=-1)
+        return ((distance - self.offsets) * self.weights).sum(-1)
+
+
+class PairDistanceCost(_PositionCost):
+    """``Σ_p weight_p · (‖p_i − p_j‖ − offset_p)`` over member pairs ``(i, j)``: ``(*B, M*nx_a) -> (*B,)``.
+
+    Args:
+        pairs: ``(P, 2)`` member positions (0-based, in subsystem order).
+        weights, offsets: ``(P,)`` or scalars (the paper: weight 1.5, offset the initial distance).
+    """
+
+    def __init__(self, n_members, pairs, weights, offsets=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
+        super().__init__(n_members, nx_member, position_dims)
+        self.pairs = torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2)
+        if bool(((self.pairs < 0) | (self.pairs >= self.n_members)).any()) or bool((self.pairs[:, 0] == self.pairs[:, 1]).any()):
+            raise ValueError(f"pairs must join two different members in 0..{self.n_members - 1}, got {self.pairs.tolist()}")
+        like = as_float("weights", weights, dtype, device)
+        self.pairs = self.pairs.to(like.device)
+        self.weights = _term_vector("weights", like, self.pairs.shape[0], like)
+        self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
+
+    def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
+        p = self._positions(x)
+        distance = torch.linalg.vector_norm(p[..., self.pairs[:, 0], :] - p[..., self.pairs[:, 1], :], dim=-1)
+        return ((distance - self.offsets) * self.weights).sum(-1)
+
+
+class QuadraticCost(TensorHolder):
+    """``½ (x − target)ᵀ Q (x − target)``: ``(*B, nx) -> (*B,)``.
+
+    Args:
+        Q: ``(nx, nx)`` symmetric positive semi-definite.
+        target: ``(nx,)``; zero by default.
+    """
+
+    def __init__(self, Q, target=None, *, dtype=None, device=None):
+        self.Q = as_float("Q", Q, dtype, device)
+        if self.Q.ndim != 2 or self.Q.shape[0] != self.Q.shape[1]:
+            raise ValueError(f"Q must be square (nx, nx), got shape {tuple(self.Q.shape)}")
+        check_finite("Q", self.Q)
+        self.nx = self.Q.shape[0]
+        self.target = torch.zeros_like(self.Q[0]) if target is None else as_float("target", target, self.Q.dtype, self.Q.device)
+        check_shape("target", self.target, (self.nx,))
+
+    def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
+        d = x - self.target
+        return 0.5 * ((d @ self.Q) * d).sum(-1)
+
+
+class SumCost(TensorHolder):
+    """The sum of running costs ``Σ_i q_i(x, t)``: ``(*B, nx) -> (*B,)``."""
+
+    def __init__(self, *costs):
+        if not costs:
+            raise ValueError("SumCost needs at least one cost")
+        self.costs = list(costs)
+
+    def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
+        total = self.costs[0](x, t)
+        for cost in self.costs[1:]:
+            total = total + cost(x, t)
+        return total

@@ -1,0 +1,111 @@
+"""Final costs of ``F`` tasks at once: ``h(x) : (*B, nx) -> (F, *B)``.
+
+Component tasks differ only in their final cost (Theorem 2), so one object evaluates all of them
+on the shared rollouts. :class:`ComposedFinalCost` is Theorem 2's composite
+``h = −λ log Σ_f w̃_f exp(−h^f/λ)`` as a one-task final cost.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..compose import compose_final_cost
+from ._validate import TensorHolder, as_float, check_finite, check_positive_float, check_shape
+from .costs import member_positions
+
+
+def _per_task(name: str, value, n_tasks: int, like: Tensor) -> Tensor:
+    out = as_float(name, value, like.dtype, like.device)
+    out = out.expand(n_tasks) if out.ndim == 0 else out
+    check_shape(name, out, (n_tasks,), " (one per task)")
+    check_finite(name, out)
+    return out
+
+
+class QuadraticFinalCost(TensorHolder):
+    """``h^f(x) = ½ (x − g_f)ᵀ Q_f (x − g_f)``: ``(*B, nx) -> (F, *B)``.
+
+    Args:
+        targets: ``(F, nx)`` task targets ``g_f``.
+        weight: ``Q_f`` as a scalar, ``(F,)`` scalars, ``(F, nx)`` diagonals, ``(nx, nx)`` shared
+            or ``(F, nx, nx)``.
+    """
+
+    def __init__(self, targets, weight, *, dtype=None, device=None):
+        self.targets = as_float("targets", targets, dtype, device)
+        check_shape("targets", self.targets, (None, None), " (F, nx)")
+        check_finite("targets", self.targets)
+        self.n_tasks, self.nx = self.targets.shape
+        w = as_float("weight", weight, self.targets.dtype, self.targets.device)
+        F, nx = self.n_tasks, self.nx
+        if w.ndim <= 1:
+            check_shape("weight", w.expand(F) if w.ndim == 0 else w, (F,), " (one scalar per task)")
+            w = torch.diag_embed(w.expand(F)[:, None].expand(F, nx))
+        elif w.shape == (F, nx):
+            w = torch.diag_embed(w)
+        elif w.shape == (nx, nx):
+            w = w.expand(F, nx, nx)
+        check_shape("weight", w, (F, nx, nx), " (scalar, (F,), (F, nx), (nx, nx) or (F, nx, nx))")
+        check_finite("weight", w)
+        self.weight = w
+
+    def __call__(self, x: Tensor) -> Tensor:
+        lead = x.ndim - 1
+        d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
+        q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
+        return 0.5 * ((q @ d.unsqueeze(-1)).squeeze(-1) * d).sum(-1)
+
+
+class DistanceFinalCost(TensorHolder):
+    """The paper's final cost, per member summed: ``h^f = Σ_m [(d_f/2)(‖p_m − p^{d,f}_m‖ − c_f) + α_f]``.
+
+    Shapes ``(*B, M*nx_a) -> (F, *B)``.
+
+    Args:
+        targets: ``(F, M, 2)`` target position of every member in every task.
+        scale, offset, bonus: ``d``, ``c``, ``α`` as scalars or ``(F,)``.
+        nx_member, position_dims: the member state size and its position indices.
+    """
+
+    def __init__(self, targets, scale, offset=0.0, bonus=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
+        self.targets = as_float("targets", targets, dtype, device)
+        check_shape("targets", self.targets, (None, None, 2), " (F, M, 2)")
+        check_finite("targets", self.targets)
+        self.n_tasks, self.n_members = self.targets.shape[:2]
+        self.nx_member = int(nx_member)
+        self.nx = self.n_members * self.nx_member
+        lo, hi = position_dims
+        self.position_dims = slice(lo, hi + 1)
+        self.scale = _per_task("scale", scale, self.n_tasks, self.targets)
+        self.offset = _per_task("offset", offset, self.n_tasks, self.targets)
+        self.bonus = _per_task("bonus", bonus, self.n_tasks, self.targets)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        lead = x.ndim - 1
+        p = member_positions(x, self.n_members, self.nx_member, self.position_dims).unsqueeze(0)
+        shape = (self.n_tasks,) + (1,) * lead
+        distance = torch.linalg.vector_norm(p - self.targets.reshape(*shape, self.n_members, 2), dim=-1)
+        per_member = 0.5 * self.scale.reshape(*shape, 1) * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)
+        return per_member.sum(-1)
+
+
+class ComposedFinalCost(TensorHolder):
+    """Theorem 2's composite ``h = −λ log Σ_f w̃_f exp(−h^f/λ)`` of an ``F``-task final cost: ``(*B, nx) -> (1, *B)``.
+
+    Args:
+        components: an ``F``-task final cost.
+        log_weights: ``(F,)`` log task weights (e.g. :func:`torch_lsoc.compose.kernel_log_weights`).
+        lam: the temperature ``λ`` of the controller that uses it.
+    """
+
+    def __init__(self, components, log_weights: Tensor, lam: float = 1.0):
+        self.components = components
+        self.n_tasks = 1
+        self.nx = components.nx
+        self.lam = check_positive_float("lam", lam)
+        self.log_weights = as_float("log_weights", log_weights, components.dtype, components.device)
+        check_shape("log_weights", self.log_weights, (components.n_tasks,), " (one per component task)")
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return compose_final_cost(self.components(x), self.log_weights, self.lam).unsqueeze(0)

@@ -1,0 +1,117 @@
+"""Receding-horizon policies for one subsystem: sampled online, or composed from a desirability model.
+
+Shapes: ``B`` any batch of states (e.g. ``E`` parallel episodes), ``T`` horizon, ``nu`` control dim.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from ._validate import check_shape
+from .composition import compose_estimate
+from .estimate import DesirabilityEstimate, DesirabilityModel
+from .path_integral import PathIntegralEstimator
+
+
+@dataclass(frozen=True)
+class PolicyStep:
+    """What a subsystem's policy decided at one control step.
+
+    Attributes:
+        control: ``(*B, nu)`` joint control of the subsystem (its central agent applies its own block).
+        log_z: ``(*B,)`` ``log Ẑ`` of the task being executed at the current state and time.
+        ess: ``(*B,)`` effective sample size, or ``None`` for policies that do not sample.
+        components: the component estimate it was computed from (``F`` tasks).
+    """
+
+    control: Tensor
+    log_z: Tensor
+    ess: Tensor | None
+    components: DesirabilityEstimate
+
+
+class Policy(Protocol):
+    nu: int
+
+    def reset(self) -> None: ...
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        """``x (*B, nx)`` at time ``t`` -> :class:`PolicyStep` with ``control (*B, nu)``."""
+        ...
+
+
+def _check_log_weights(log_weights, n_tasks: int, like) -> Tensor | None:
+    if log_weights is None:
+        return None
+    out = torch.as_tensor(log_weights, dtype=like.dtype, device=like.device)
+    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
+    return out
+
+
+class RecedingHorizonController:
+    """MPPI-style receding-horizon path-integral control of one subsystem.
+
+    At every call it samples ``K`` rollouts around its plan (one shared proposal for all ``F``
+    tasks), estimates every task, applies the first step of the executed task's plan and keeps the
+    rest, shifted by one step and padded with zero, as the next proposal (warm start).
+
+    Args:
+        estimator: samples the subsystem's ``F`` tasks.
+        log_weights: ``(F,)`` log task weights: execute the Theorem 2 composite of all ``F`` tasks,
+            computed online from the shared rollouts. ``None``: execute task ``task`` alone.
+        task: the task executed when ``log_weights`` is ``None``.
+    """
+
+    def __init__(self, estimator: PathIntegralEstimator, log_weights: Tensor | None = None, task: int = 0):
+        self.estimator = estimator
+        self.nx, self.nu, self.horizon = estimator.nx, estimator.nu, estimator.horizon
+        self.log_weights = _check_log_weights(log_weights, estimator.n_tasks, estimator.noise.sigma)
+        if self.log_weights is None and not 0 <= task < estimator.n_tasks:
+            raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
+        self.task = task
+        self.plan: Tensor | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (call between episodes)."""
+        self.plan = None
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        batch = x.shape[:-1]
+        if self.plan is None or self.plan.shape[:-2] != batch:
+            self.plan = x.new_zeros(*batch, self.horizon, self.nu)
+        components = self.estimator.estimate(x, t, proposal=self.plan)
+        executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
+        plan = executed.control_sequence[0]
+        self.plan = torch.cat((plan[..., 1:, :], torch.zeros_like(plan[..., :1, :])), dim=-2)
+        return PolicyStep(plan[..., 0, :], executed.log_z[0], executed.ess[0], components)
+
+
+class ComposedPolicy:
+    """Theorem 2's composite of a desirability model's ``F`` tasks, with no new rollouts.
+
+    With :class:`~torch_lsoc.continuous.recording.RecordedDesirability` it is the paper's offline
+    mode; a learned ``log_z_θ`` model can stand in for the recording.
+
+    Args:
+        model: gives ``log_z (F, *B)`` and ``control (F, *B, nu)`` at ``(x, t)``.
+        log_weights: ``(F,)`` log task weights.
+    """
+
+    def __init__(self, model: DesirabilityModel, log_weights: Tensor):
+        self.model = model
+        self.nu = model.nu
+        self.nx = getattr(model, "nx", None)
+        log_weights = torch.as_tensor(log_weights)
+        self.log_weights = _check_log_weights(log_weights, model.n_tasks, log_weights if log_weights.is_floating_point() else torch.zeros(()).double())
+
+    def reset(self) -> None:
+        """Stateless; present for the :class:`Policy` protocol."""
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        components = self.model.estimate(x, t)
+        executed = compose_estimate(components, self.log_weights)
+        return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)

@@ -1,0 +1,125 @@
+"""Recordings of a team run's time-indexed joint controls and ``log Ẑ``, and their replay as a model.
+
+The paper's offline composition drives a new task from the components' recordings, with no new
+rollouts; :class:`RecordedDesirability` interpolates them in time (the paper's suggested remedy
+for control updates that do not fall on recorded steps). Shapes: ``n`` recorded steps, ``F``
+component recordings, ``nu`` a subsystem's joint control dimension, ``B`` any batch of states.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .estimate import DesirabilityEstimate
+
+
+@dataclass(frozen=True)
+class TeamRecording:
+    """One team run, per central agent ``j``: its subsystem's joint control and ``log Ẑ`` at each step.
+
+    Attributes:
+        times: ``(n,)`` increasing control times.
+        controls: ``{agent j: (n, nu_j)}``.
+        log_z: ``{agent j: (n,)}``.
+        meta: free-form JSON-like description (task, seed, ...).
+    """
+
+    times: Tensor
+    controls: dict[int, Tensor]
+    log_z: dict[int, Tensor]
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        n = self.times.shape[0]
+        if self.times.ndim != 1 or n == 0:
+            raise ValueError(f"times must be (n,) with n >= 1, got shape {tuple(self.times.shape)}")
+        if n > 1 and not bool((self.times[1:] > self.times[:-1]).all()):
+            raise ValueError("times must be strictly increasing")
+        if set(self.controls) != set(self.log_z):
+            raise ValueError(f"controls and log_z must name the same agents, got {sorted(self.controls)} and {sorted(self.log_z)}")
+        for agent in self.controls:
+            if self.controls[agent].ndim != 2 or self.controls[agent].shape[0] != n:
+                raise ValueError(f"controls[{agent}] must be (n, nu) with n = {n}, got {tuple(self.controls[agent].shape)}")
+            if self.log_z[agent].shape != (n,):
+                raise ValueError(f"log_z[{agent}] must be (n,) = ({n},), got {tuple(self.log_z[agent].shape)}")
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write atomically: a temporary file in the same folder, then ``os.replace``."""
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta)}
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pt")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                torch.save(payload, fh)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location=None) -> "TeamRecording":
+        payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+        return cls(payload["times"], payload["controls"], payload["log_z"], payload.get("meta", {}))
+
+
+class RecordedDesirability:
+    """``F`` component recordings of one subsystem as a desirability model of time only.
+
+    ``estimate(x, t)`` returns the components' recorded ``log Ẑ^f`` and joint control at time
+    ``t`` (linear interpolation between recorded steps, held constant outside them) for every
+    state in ``x``: the recorded values are along the component runs' own trajectories, which is
+    the approximation of the paper's offline mode.
+
+    Args:
+        recordings: the ``F`` component runs, recorded at the same times.
+        agent: central agent ``j`` of the subsystem.
+        interpolation: ``"linear"`` or ``"previous"`` (the last recorded step at or before ``t``).
+    """
+
+    def __init__(self, recordings: Sequence[TeamRecording], agent: int, interpolation: str = "linear"):
+        if not recordings:
+            raise ValueError("RecordedDesirability needs at least one recording")
+        if interpolation not in ("linear", "previous"):
+            raise ValueError(f"interpolation must be 'linear' or 'previous', got {interpolation!r}")
+        times = recordings[0].times
+        for f, rec in enumerate(recordings):
+            if agent not in rec.controls:
+                raise ValueError(f"recording {f} has no subsystem of agent {agent} (it has {sorted(rec.controls)})")
+            if rec.times.shape != times.shape or not torch.allclose(rec.times, times):
+                raise ValueError(f"recording {f} is at other times than recording 0; record components on one time grid")
+        shapes = sorted({tuple(rec.controls[agent].shape) for rec in recordings})
+        if len(shapes) != 1:
+            raise ValueError(f"recordings disagree on the shape of agent {agent}'s joint controls: {shapes}")
+        self.times = times
+        self.controls = torch.stack([rec.controls[agent] for rec in recordings]).to(times)
+        self.log_z = torch.stack([rec.log_z[agent] for rec in recordings]).to(times)
+        self.n_tasks, self.nu = self.controls.shape[0], self.controls.shape[-1]
+        self.linear = interpolation == "linear"
+
+    def _at(self, t: float) -> tuple[Tensor, Tensor]:
+        n = self.times.shape[0]
+        if n == 1:
+            return self.log_z[:, 0], self.controls[:, 0]
+        t = torch.as_tensor(float(t), dtype=self.times.dtype, device=self.times.device)
+        i = (torch.searchsorted(self.times, t.reshape(1), right=True) - 1).clamp(0, n - 2)[0]
+        if not self.linear:
+            i = torch.where(t >= self.times[i + 1], i + 1, i)
+            return self.log_z[:, i], self.controls[:, i]
+        a = ((t - self.times[i]) / (self.times[i + 1] - self.times[i])).clamp(0.0, 1.0)
+        return torch.lerp(self.log_z[:, i], self.log_z[:, i + 1], a), torch.lerp(self.controls[:, i], self.controls[:, i + 1], a)
+
+    def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
+        """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)`` (recorded, so the same for every state)."""
+        log_z, control = self._at(t)
+        batch = x.shape[:-1]
+        log_z = log_z.to(x).reshape(self.n_tasks, *(1,) * len(batch)).expand(self.n_tasks, *batch)
+        control = control.to(x).reshape(self.n_tasks, *(1,) * len(batch), self.nu).expand(self.n_tasks, *batch, self.nu)
+        return DesirabilityEstimate(log_z=log_z, control=control)
