@@ -1,0 +1,185 @@
+"""Path-integral estimator against closed forms (DESIGN §4), importance sampling, ESS, batching."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from torch_lsoc.continuous import (
+    ControlNoise,
+    LinearSDE,
+    PathIntegralEstimator,
+    QuadraticCost,
+    QuadraticFinalCost,
+    Rollouts,
+    effective_sample_size,
+    path_integral_estimate,
+)
+
+from .oracles import F64, brownian_control, brownian_log_z, control_standard_error, log_z_standard_error
+
+SIGMA, LAM, TAU = 0.8, 1.0, 1.0
+GOALS = torch.tensor([[1.0, -0.5], [-1.0, 1.0]], dtype=F64)
+ALPHAS = torch.tensor([2.0, 0.5], dtype=F64)
+X = torch.tensor([0.3, 0.2], dtype=F64)
+
+
+def brownian_estimator(generator, n_rollouts=100_000, steps=4, dtype=F64, lam=LAM):
+    # Euler–Maruyama is exact for Brownian motion, so only sampling error remains.
+    dynamics = LinearSDE.brownian(2, dtype=dtype)
+    noise = ControlNoise(torch.full((2,), SIGMA, dtype=dtype), lam)
+    final = QuadraticFinalCost(GOALS.to(dtype), ALPHAS.to(dtype))
+    return PathIntegralEstimator(dynamics, noise, final, horizon=steps, dt=TAU / steps, n_rollouts=n_rollouts, generator=generator)
+
+
+@pytest.mark.parametrize("lam", [1.0, 2.5])
+def test_brownian_log_z_and_control_match_closed_form(generator, lam):
+    est = brownian_estimator(generator, lam=lam)
+    rollouts = est.sample(X)
+    e = path_integral_estimate(rollouts, est.final_cost, lam)
+    log_z = brownian_log_z(X, GOALS, ALPHAS, SIGMA, lam, TAU)
+    u = brownian_control(X, GOALS, ALPHAS.unsqueeze(-1), SIGMA, lam, TAU)
+    # Sampling error only (EM exact here): 5 standard errors of the self-normalised estimators.
+    assert torch.all((e.log_z - log_z).abs() < 5 * log_z_standard_error(e.log_sample_weights))
+    se_u = control_standard_error(e.log_sample_weights, rollouts.controls[0], e.control)
+    assert torch.all((e.control - u).abs() < 5 * se_u)
+    assert torch.all(se_u < 0.02)  # the check above is not vacuous
+
+
+def test_importance_sampling_open_loop_and_feedback_proposals_give_same_log_z(generator):
+    est = brownian_estimator(generator)
+    log_z = brownian_log_z(X, GOALS, ALPHAS, SIGMA, LAM, TAU)
+    u = brownian_control(X, GOALS, ALPHAS.unsqueeze(-1), SIGMA, LAM, TAU)
+    constant = torch.tensor([[0.6, -0.4]], dtype=F64).expand(est.horizon, 2)
+    for proposal in (constant, lambda x, t: -0.5 * x):
+        rollouts = est.sample(X, proposal=proposal)
+        e = path_integral_estimate(rollouts, est.final_cost, LAM)
+        # Sampling error only: the Girsanov terms make the estimator unbiased for any proposal.
+        assert torch.all((e.log_z - log_z).abs() < 5 * log_z_standard_error(e.log_sample_weights))
+        se_u = control_standard_error(e.log_sample_weights, rollouts.controls[0], e.control)
+        assert torch.all((e.control - u).abs() < 5 * se_u)
+
+
+def test_float32_estimate_follows_dtype_and_matches_closed_form(generator):
+    est = brownian_estimator(generator, n_rollouts=50_000, dtype=torch.float32)
+    e = est.estimate(X.float())
+    assert e.log_z.dtype == e.control.dtype == e.ess.dtype == torch.float32
+    log_z = brownian_log_z(X, GOALS, ALPHAS, SIGMA, LAM, TAU).float()
+    # Sampling error (5 standard errors) plus float32 round-off in the sums (1e-4).
+    assert torch.all((e.log_z - log_z).abs() < 5 * log_z_standard_error(e.log_sample_weights) + 1e-4)
+
+
+class LinearQuadratic:
+    """``dx = Ax dt + B(u dt + σ dw)``, ``q = ½xᵀQx``, ``h = ½xᵀQ_f x``: Riccati solved finely by scipy."""
+
+    A = np.array([[0.0, 1.0], [-1.0, -0.2]])
+    B = np.array([[0.0], [1.0]])
+    Q = np.diag([1.0, 0.5])
+    Qf = np.diag([2.0, 1.0])
+    sigma, lam, T = 0.7, 0.5, 1.0
+    x = torch.tensor([1.0, -0.5], dtype=F64)
+
+    def __init__(self):
+        R = self.lam / self.sigma**2
+        A, B, Q = self.A, self.B, self.Q
+        cov = self.sigma**2 * B @ B.T
+
+        def rhs(t, y):
+            P = y[:4].reshape(2, 2)
+            return np.concatenate([(-(A.T @ P + P @ A - P @ B @ B.T @ P / R + Q)).ravel(), [-0.5 * np.trace(cov @ P)]])
+
+        self.solution = solve_ivp(rhs, [self.T, 0.0], np.concatenate([self.Qf.ravel(), [0.0]]),
+                                  rtol=1e-12, atol=1e-12, dense_output=True)
+        self.R = R
+        P0, c0 = self.P(0.0), self.solution.sol(0.0)[4]
+        x = self.x.numpy()
+        self.log_z = -(0.5 * x @ P0 @ x + c0) / self.lam
+        self.control = float(-(B.T @ P0 @ x)[0] / R)
+
+    def P(self, t):
+        return self.solution.sol(t)[:4].reshape(2, 2)
+
+    def feedback(self, x, t):
+        """The exact optimal control ``−R⁻¹BᵀP(t)x``: ``(…, 2) -> (…, 1)``."""
+        return -(x @ torch.tensor(self.P(t) @ self.B)) / self.R
+
+    def estimator(self, dt, n_rollouts, generator):
+        dynamics = LinearSDE(torch.tensor(self.A), torch.tensor(self.B))
+        noise = ControlNoise(torch.tensor([self.sigma], dtype=F64), self.lam)
+        final = QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), torch.tensor(self.Qf))
+        return PathIntegralEstimator(dynamics, noise, final, horizon=round(self.T / dt), dt=dt,
+                                     n_rollouts=n_rollouts, running_cost=QuadraticCost(torch.tensor(self.Q)), generator=generator)
+
+
+@pytest.fixture(scope="module")
+def lq():
+    return LinearQuadratic()
+
+
+def test_linear_quadratic_value_matches_riccati(lq, generator):
+    dt = 0.01
+    e = lq.estimator(dt, 20_000, generator).estimate(lq.x)
+    # Sampling (5 s.e.) plus the Euler–Maruyama/left-point bias, first order: measured ≈ 1.0·dt here, bounded by 2·dt.
+    assert abs(e.log_z.item() - lq.log_z) < 5 * log_z_standard_error(e.log_sample_weights).item() + 2 * dt
+
+
+def test_linear_quadratic_control_matches_riccati(lq, generator):
+    dt = 0.02
+    est = lq.estimator(dt, 200_000, generator)
+    rollouts = est.sample(lq.x)
+    e = path_integral_estimate(rollouts, est.final_cost, lq.lam)
+    se = control_standard_error(e.log_sample_weights, rollouts.controls[0], e.control).item()
+    # Sampling (5 s.e. ≈ 0.06) plus the O(dt) time-step bias (≈ 1% of u here, bounded by 2·dt·|u|).
+    assert abs(e.control.item() - lq.control) < 5 * se + 2 * dt * abs(lq.control)
+
+
+def test_optimal_feedback_proposal_has_full_ess_and_first_order_bias(lq, generator):
+    errors = []
+    for dt in (0.02, 0.01):
+        e = lq.estimator(dt, 20_000, generator).estimate(lq.x, proposal=lq.feedback)
+        # With the exact optimal control as proposal, S̃ is nearly constant: ESS ≈ K.
+        assert e.ess.item() > 0.99 * 20_000
+        errors.append(e.log_z.item() - lq.log_z)
+    # Sampling error here is ~3e-4 (ESS ≈ K); halving dt must halve the bias (first order).
+    assert 0.35 < errors[1] / errors[0] < 0.65
+    assert abs(errors[1]) < 2 * 0.01
+
+
+def test_ess_formula_matches_direct_computation():
+    gen = torch.Generator().manual_seed(0)
+    log_w = torch.randn(3, 1000, generator=gen, dtype=F64) * torch.tensor([[0.1], [3.0], [30.0]], dtype=F64) - 900.0
+    w = torch.softmax(log_w, -1)
+    assert torch.allclose(effective_sample_size(log_w), 1 / (w**2).sum(-1), rtol=1e-12)
+    assert effective_sample_size(torch.zeros(50, dtype=F64)).item() == pytest.approx(50.0, rel=1e-12)
+    assert effective_sample_size(torch.tensor([0.0, -1e4, -1e4], dtype=F64)).item() == pytest.approx(1.0, rel=1e-12)
+
+
+def test_tasks_batched_equal_per_task(generator):
+    est = brownian_estimator(generator, n_rollouts=2000)
+    rollouts = est.sample(X, proposal=torch.full((est.horizon, 2), 0.3, dtype=F64))
+    batched = path_integral_estimate(rollouts, est.final_cost, LAM)
+    for f in range(2):
+        alone = path_integral_estimate(rollouts, QuadraticFinalCost(GOALS[f:f + 1], ALPHAS[f:f + 1]), LAM)
+        one = batched.task(f)
+        for a, b in zip((one.log_z, one.control, one.ess, one.control_sequence), (alone.log_z, alone.control, alone.ess, alone.control_sequence)):
+            assert torch.allclose(a, b, rtol=1e-13, atol=1e-13)
+
+
+def test_start_states_batched_equal_per_state(generator):
+    est = brownian_estimator(generator, n_rollouts=500)
+    states = torch.tensor([[0.3, 0.2], [-1.0, 0.5], [2.0, 2.0]], dtype=F64)
+    singles = [est.sample(x) for x in states]
+    stacked = Rollouts(
+        torch.stack([r.final_states for r in singles]), torch.stack([r.running_cost for r in singles]),
+        torch.stack([r.girsanov_cost for r in singles]), torch.stack([r.controls for r in singles], dim=1),
+        None, 0.0, est.dt,
+    )
+    batched = path_integral_estimate(stacked, est.final_cost, LAM)
+    assert batched.log_z.shape == (2, 3) and batched.control_sequence.shape == (2, 3, est.horizon, 2)
+    for b, r in enumerate(singles):
+        one = path_integral_estimate(r, est.final_cost, LAM)
+        assert torch.allclose(batched.log_z[:, b], one.log_z, rtol=1e-13)
+        assert torch.allclose(batched.control_sequence[:, b], one.control_sequence, rtol=1e-12, atol=1e-13)
+    assert est.estimate(states).log_z.shape == (2, 3)

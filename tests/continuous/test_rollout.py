@@ -1,0 +1,65 @@
+"""Euler–Maruyama rollouts: left-point running cost, Girsanov terms, generator determinism."""
+
+import math
+
+import torch
+
+from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, Unicycle, sample_rollouts
+
+from .oracles import F64
+
+
+def brownian(nu=2):
+    return LinearSDE.brownian(nu, dtype=F64), ControlNoise(torch.full((nu,), 0.5, dtype=F64), 1.0)
+
+
+def test_running_cost_uses_left_point_rule():
+    dyn, noise = brownian()
+    T, dt, t0 = 7, 0.1, 0.3
+    r = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), dt=dt, horizon=T, n_rollouts=4, t0=t0,
+                        running_cost=lambda x, t: torch.full(x.shape[:-1], t, dtype=x.dtype))
+    left_point = dt * sum(t0 + i * dt for i in range(T))
+    assert torch.allclose(r.running_cost, torch.full((4,), left_point, dtype=F64), rtol=1e-14)
+
+
+def test_paths_follow_euler_maruyama_with_noise_in_control_channels():
+    team = TeamDynamics.replicate(Unicycle(), 2)
+    noise = ControlNoise(torch.tensor([0.3, 0.2, 0.3, 0.2], dtype=F64), 1.0)
+    x0 = torch.tensor([0.0, 0.0, 1.0, 0.5, 3.0, 1.0, 0.5, -0.2], dtype=F64)
+    r = sample_rollouts(team, noise, x0, dt=0.05, horizon=5, n_rollouts=3, store_states=True,
+                        generator=torch.Generator().manual_seed(0))
+    x = r.states[0]
+    for i in range(5):
+        x = x + (team.drift(x, 0.05 * i) + team.apply_control(x, r.controls[i])) * 0.05
+        assert torch.allclose(r.states[i + 1], x, atol=1e-14)
+    assert torch.equal(r.final_states, r.states[-1])
+    positions_noise_free = r.states[1, :, [0, 1, 4, 5]] - x0[[0, 1, 4, 5]]
+    assert torch.allclose(positions_noise_free, (team.drift(x0, 0.0) * 0.05)[[0, 1, 4, 5]].expand(3, 4), atol=1e-15)
+
+
+def test_girsanov_term_open_loop_equals_feedback_path_and_formula():
+    dyn, noise = brownian()
+    T, dt = 6, 0.2
+    u_hat = torch.tensor([[0.4, -0.2]], dtype=F64).expand(T, 2)
+    kw = dict(dt=dt, horizon=T, n_rollouts=5)
+    open_loop = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), proposal=u_hat, generator=torch.Generator().manual_seed(3), **kw)
+    feedback = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), proposal=lambda x, t: u_hat[0].expand(x.shape[0], 2),
+                               generator=torch.Generator().manual_seed(3), **kw)
+    assert torch.allclose(open_loop.girsanov_cost, feedback.girsanov_cost, rtol=1e-13)
+    assert torch.allclose(open_loop.controls, feedback.controls, rtol=1e-13)
+    # ∫ ½ûᵀRû dt + ∫ ûᵀRσ dw with σ dw = (v − û) dt recovered from the applied controls.
+    R = noise.control_weight
+    sigma_dw = (open_loop.controls - u_hat.unsqueeze(1)) * dt
+    expected = 0.5 * dt * T * (u_hat[0] @ R @ u_hat[0]) + (sigma_dw @ R @ u_hat[0]).sum(0)
+    assert torch.allclose(open_loop.girsanov_cost, expected, rtol=1e-12)
+
+
+def test_same_generator_seed_same_rollouts_and_noise_statistics():
+    dyn, noise = brownian()
+    kw = dict(dt=0.25, horizon=4, n_rollouts=20_000)
+    a = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), generator=torch.Generator().manual_seed(9), **kw)
+    b = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), generator=torch.Generator().manual_seed(9), **kw)
+    assert torch.equal(a.final_states, b.final_states)
+    # x_T = σ W_1: variance σ² = 0.25 per coordinate; 5 standard errors of a sample variance (√(2/K)·σ²).
+    var = a.final_states.var(0)
+    assert torch.all((var - 0.25).abs() < 5 * math.sqrt(2 / 20_000) * 0.25)

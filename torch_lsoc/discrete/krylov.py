@@ -1,0 +1,71 @@
+"""Newton–Krylov (soft policy iteration) for the log-space Bellman equation.
+
+``F(L) = T(L) - L`` with ``T(L) = -q/λ + log G[e^L]`` on the interior. ``T`` is convex and its
+Jacobian is the policy ``Π_L(x̄'|x̄) ∝ p̄(x̄'|x̄) e^{L(x̄')}`` (softmax is the derivative of
+logsumexp), so a Newton step solves the policy-evaluation system
+
+    (I - Π_L) δ = T(L) - L   on the interior,    L ← L + δ,
+
+by GMRES, applying ``Π_L`` in log space (:mod:`.expectation`): well scaled however far apart the
+``log_z`` values are. From a sub-solution (``T(L) ≥ L``, e.g. any fixed-point iterate from
+``-inf``) convexity keeps every iterate a sub-solution and ``δ ≥ 0``: the iterates rise
+monotonically to the solution, quadratically near it, like policy iteration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .expectation import policy_expectation
+from .fixed_point import bellman_update
+from .gmres import gmres
+from .problem import FirstExitProblem
+
+
+def evaluation_operator(potential: Tensor, passive, active: Tensor):
+    """``v ↦ (I - Π) v`` on flat ``(F, n)`` vectors supported on ``active (F, n)``."""
+    expect, _ = policy_expectation(potential, passive)
+    shape = potential.shape
+
+    def apply(v: Tensor) -> Tensor:
+        v = torch.where(active, v, 0)
+        return torch.where(active, v - expect(v.reshape(shape)).reshape(shape[0], -1), 0)
+
+    return apply
+
+
+class KrylovRun:
+    """Newton steps from a settled fixed-point iterate; ``error_estimate`` = last step's size."""
+
+    def __init__(self, problem: FirstExitProblem, log_z: Tensor, restart: int):
+        self.problem = problem
+        self.log_z = log_z
+        self.restart = restart
+        self.matvecs = 0
+        self.history: list[float] = []
+        self.error_estimate = math.inf
+
+    def step(self, rtol: float, max_matvecs: int) -> float:
+        """One Newton step; returns its relative size (the error of the previous iterate)."""
+        problem, log_z = self.problem, self.log_z
+        n_tasks = log_z.shape[0]
+        active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
+        residual = torch.where(active, (bellman_update(problem, log_z) - log_z).reshape(n_tasks, -1), 0)
+        delta, used, _ = gmres(
+            evaluation_operator(log_z, problem.passive, active),
+            residual,
+            rtol=rtol,
+            restart=self.restart,
+            max_matvecs=max_matvecs,
+        )
+        self.matvecs += used
+        delta = torch.where(active, delta, 0).reshape(log_z.shape)
+        new = log_z + delta
+        size = float((delta.abs() / (1 + new.abs())).flatten(1).amax(1).max())
+        self.log_z = new
+        self.history.append(size)
+        self.error_estimate = size
+        return size

@@ -1,0 +1,161 @@
+"""``solve``: the desirability ``log_z`` of F first-exit tasks in one batched computation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .fixed_point import FixedPointRun, bellman_update, relative_change
+from .krylov import KrylovRun
+from .problem import FirstExitProblem, make_problem
+
+DEFAULT_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
+METHODS = ("auto", "fixed_point", "krylov")
+# auto switches from the fixed point to Krylov when the measured contraction rate predicts more
+# than this many further iterations (bench/discrete.py: one GMRES step costs about two sweeps, and
+# Krylov needs tens to a few hundred of them where the fixed point needs thousands).
+AUTO_SWITCH_ITERATIONS = 150
+GMRES_RESTART = 40
+# Fixed-point sweeps before the first Newton step: the first policies of a barely settled iterate
+# trap probability mass, and their evaluation costs GMRES thousands of steps (measured on 12×12²).
+KRYLOV_WARMUP = 30
+
+
+@dataclass
+class Solution:
+    """Result of :func:`solve`.
+
+    Attributes:
+        log_z: ``(F, S_1..S_k)`` log desirability; ``-inf`` where no finite exit is reachable.
+        iterations: fixed-point sweeps plus Krylov operator applications.
+        residual: ``max |T(log_z) - log_z| / (1 + |log_z|)`` of the returned ``log_z`` (one
+            Bellman step; where the fixed point mixes slowly this does not bound the error).
+        error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
+            rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
+            Krylov: the size of the last Newton correction).
+        converged: ``error_estimate <= tol``.
+        method: the method that produced ``log_z`` ("fixed_point" or "krylov").
+        history: the change (fixed point) or correction (Krylov) per iteration.
+        problem: the validated problem.
+    """
+
+    log_z: Tensor
+    iterations: int
+    residual: float
+    error_estimate: float
+    converged: bool
+    method: str
+    history: list[float] = field(repr=False)
+    problem: FirstExitProblem = field(repr=False)
+
+    @property
+    def value(self) -> Tensor:
+        """``V = -λ log_z``: ``(F, S_1..S_k)``."""
+        return -self.problem.lam * self.log_z
+
+
+def solve(
+    P,
+    q: Tensor,
+    boundary: Tensor,
+    h: Tensor,
+    lam: float = 1.0,
+    *,
+    tol: float | None = None,
+    max_iter: int = 100_000,
+    method: str = "auto",
+    allow_unreachable: bool = False,
+    callback: Callable[[int, float], None] | None = None,
+) -> Solution:
+    """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
+
+    Args:
+        P: ``(S, S)`` row-stochastic tensor (dense or sparse) or a :class:`KroneckerPassive`
+            with joint state shape ``(S_1..S_k)``.
+        q: ``(S_1..S_k)`` state cost ``>= 0``.
+        boundary: ``(S_1..S_k)`` bool mask of absorbing states.
+        h: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` final costs; only boundary entries are read;
+            ``+inf`` marks a forbidden exit.
+        lam: temperature λ.
+        tol: relative tolerance in log space (default 1e-12 in float64, 1e-5 in float32).
+        max_iter: budget of sweeps (fixed-point iterations plus Krylov operator applications).
+        method: "fixed_point", "krylov", or "auto" (fixed point, switching to Krylov when the
+            measured contraction predicts a slow fixed point).
+        allow_unreachable: accept interior states with no reachable finite exit (``log_z = -inf``)
+            instead of raising.
+        callback: called as ``callback(iteration, change)`` after every iteration.
+
+    Returns:
+        a :class:`Solution`; computed on the inputs' device and dtype.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    problem = make_problem(P, q, boundary, h, lam)
+    tol = DEFAULT_TOL[problem.q.dtype] if tol is None else float(tol)
+    if not tol > 0:
+        raise ValueError(f"tol must be positive, got {tol}")
+    if max_iter < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+    notify = callback or (lambda it, change: None)
+
+    run = FixedPointRun(problem, allow_unreachable)
+    switch = method == "krylov"
+    while len(run.history) < max_iter and not switch:
+        notify(len(run.history) + 1, run.step())
+        if run.error_estimate <= tol or run.stagnated:
+            break
+        if method == "auto" and predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS:
+            switch = True
+        if method == "krylov" and run.settled:
+            switch = True
+    if not switch:
+        return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+
+    while (not run.settled or len(run.history) < KRYLOV_WARMUP) and len(run.history) < max_iter:
+        notify(len(run.history) + 1, run.step())
+    krylov = KrylovRun(problem, run.log_z, GMRES_RESTART)
+    history = list(run.history)
+    eps = torch.finfo(problem.q.dtype).eps
+    while krylov.error_estimate > tol and len(run.history) + krylov.matvecs < max_iter:
+        # Inexact Newton: solve each step only as accurately as the next one can use.
+        previous = krylov.history[-1] if krylov.history else 1.0
+        rtol = min(1e-2, max(previous**2, tol * 1e-2, 10 * eps))
+        size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
+        history.append(size)
+        notify(len(history), size)
+        if len(krylov.history) > 1 and size >= krylov.history[-2]:
+            break  # corrections stopped shrinking: round-off level
+    return _finish(
+        krylov.log_z, problem, len(run.history) + krylov.matvecs, krylov.error_estimate, tol, "krylov", history
+    )
+
+
+def predicted_iterations(run: FixedPointRun, tol: float) -> float:
+    """Further fixed-point iterations until ``error_estimate <= tol`` at the measured rate."""
+    rho = run.rate
+    if not run.settled or math.isnan(rho):
+        return 0.0
+    if rho >= 1:
+        return math.inf
+    estimate = run.error_estimate
+    if estimate <= tol:
+        return 0.0
+    return math.log(tol / estimate) / math.log(rho)
+
+
+def _finish(log_z, problem, iterations, error_estimate, tol, method, history) -> Solution:
+    residual = float(relative_change(bellman_update(problem, log_z), log_z).max())
+    return Solution(
+        log_z=log_z,
+        iterations=iterations,
+        residual=residual,
+        error_estimate=error_estimate,
+        converged=error_estimate <= tol,
+        method=method,
+        history=history,
+        problem=problem,
+    )
