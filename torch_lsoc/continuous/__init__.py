@@ -10,7 +10,7 @@ from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, m
 from .dynamics import ControlAffineSDE, LinearSDE
 from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
 from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
-from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController
+from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
 from .noise import ControlNoise
 from .path_integral import PathIntegralEstimator, path_integral_estimate
 from .recording import RecordedDesirability, TeamRecording
@@ -25,5 +25,5 @@ __all__ = [
     "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TeamDynamics",
     "TeamRecording", "TeamTrajectory", "Unicycle", "compose_estimate", "effective_sample_size",
     "euler_maruyama_step", "member_positions", "path_cost", "path_integral_estimate", "run_team",
-    "sample_rollouts",
+    "sample_rollouts", "subsystem_controllers",
 ]

@@ -73,7 +73,7 @@ def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> N
     """Raise naming ``expected`` (ints, or None for any size) and the actual shape."""
     ok = tensor.ndim == len(expected) and all(e is None or e == a for e, a in zip(expected, tensor.shape))
     if not ok:
-        shown = tuple("*" if e is None else e for e in expected)
+        shown = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ("," if len(expected) == 1 else "") + ")"
         raise ValueError(f"{name} must have shape {shown}{what}, got {tuple(tensor.shape)}")
 
 

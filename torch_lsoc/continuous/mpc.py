@@ -14,7 +14,9 @@ from torch import Tensor
 from ._validate import check_shape
 from .composition import compose_estimate
 from .estimate import DesirabilityEstimate, DesirabilityModel
+from .noise import ControlNoise
 from .path_integral import PathIntegralEstimator
+from .team import TeamDynamics
 
 
 @dataclass(frozen=True)
@@ -115,3 +117,27 @@ class ComposedPolicy:
         components = self.model.estimate(x, t)
         executed = compose_estimate(components, self.log_weights)
         return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)
+
+
+def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
+                          horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
+                          generator: torch.Generator | None = None) -> dict[int, RecedingHorizonController]:
+    """One :class:`RecedingHorizonController` per agent ``j`` of ``graph``, on its subsystem's joint model.
+
+    Args:
+        graph: the :class:`~torch_lsoc.graph.AgentGraph`.
+        agent_dynamics: one agent's model; subsystem ``j`` stacks it over ``graph.subsystem(j)``.
+        running_costs, final_costs: ``{agent j: q_j}`` and ``{agent j: h_j}`` on the joint state.
+        noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member.
+        log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
+    """
+    controllers = {}
+    for agent, members in graph.subsystems().items():
+        sigma = torch.as_tensor(noise_sigma)
+        noise = ControlNoise(sigma.repeat(len(members)), lam)
+        estimator = PathIntegralEstimator(
+            TeamDynamics.replicate(agent_dynamics, len(members)), noise, final_costs[agent], horizon=horizon, dt=dt,
+            n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator,
+        )
+        controllers[agent] = RecedingHorizonController(estimator, None if log_weights is None else log_weights[agent], task)
+    return controllers

@@ -1,0 +1,37 @@
+"""A tiny version of the paper's Example 2 team (3 unicycles, edges 1–2, 2–3) for closed-loop tests."""
+
+import torch
+
+from torch_lsoc.continuous import DistanceFinalCost, GoalDistanceCost, PairDistanceCost, SumCost, Unicycle, subsystem_controllers
+from torch_lsoc.graph import AgentGraph
+
+from .oracles import F64
+
+GRAPH = AgentGraph(3, [(1, 2), (2, 3)])
+STARTS = torch.tensor([[10, 10, 0.3, 0], [10, 30, 0.3, 0], [10, 20, 0.3, 0]], dtype=F64)
+TARGETS = torch.tensor([[35.0, 28.0], [35.0, 14.0]], dtype=F64)
+GOAL = torch.tensor([35.0, 20.0], dtype=F64)
+
+
+def costs(task_targets):
+    """Paper running costs (goal term at the new target for every task, so Theorem 2 applies) and final costs."""
+    running, final = {}, {}
+    p0 = STARTS[:, :2]
+    for agent, members in GRAPH.subsystems().items():
+        pos = {a: i for i, a in enumerate(members)}
+        M = len(members)
+        terms = [GoalDistanceCost(M, [pos[agent]], GOAL[None], 0.9, (p0[agent - 1] - GOAL).norm())]
+        if agent in (1, 2):
+            other = 3 - agent
+            terms.append(PairDistanceCost(M, [[pos[agent], pos[other]]], 1.5, (p0[0] - p0[1]).norm()))
+        running[agent] = SumCost(*terms)
+        final[agent] = DistanceFinalCost(task_targets.unsqueeze(1).expand(-1, M, 2), scale=10.0)
+    return running, final
+
+
+def controllers(task_targets, seed, log_weights=None, task=0, n_rollouts=64, horizon=8):
+    running, final = costs(task_targets)
+    return subsystem_controllers(GRAPH, Unicycle(), running, final,
+                                 torch.tensor([1.0, 0.5], dtype=F64), lam=5.0, horizon=horizon, dt=0.1,
+                                 n_rollouts=n_rollouts, log_weights=log_weights, task=task,
+                                 generator=torch.Generator().manual_seed(seed))

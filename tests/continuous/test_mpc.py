@@ -1,0 +1,60 @@
+"""Receding-horizon controllers: warm start, online composite, composed (model-driven) policy."""
+
+import torch
+
+from torch_lsoc.compose import kernel_log_weights
+from torch_lsoc.continuous import ComposedPolicy, DesirabilityEstimate, RecedingHorizonController, compose_estimate
+
+from .oracles import F64
+from .team_fixtures import GOAL, STARTS, TARGETS, controllers
+
+X2 = STARTS.flatten()  # subsystem of agent 2 = {1, 2, 3}
+
+
+def test_warm_start_is_the_executed_plan_shifted_by_one_step():
+    controller = controllers(TARGETS[:1], seed=0)[2]
+    first = controller.act(X2, 0.0)
+    plan = first.components.control_sequence[0]
+    assert torch.equal(first.control, plan[0])
+    assert torch.equal(controller.plan[:-1], plan[1:]) and torch.all(controller.plan[-1] == 0)
+    controller.reset()
+    assert controller.plan is None
+
+
+def test_online_composite_is_compose_estimate_of_the_shared_rollouts():
+    lw = kernel_log_weights(TARGETS.repeat(1, 3), GOAL.repeat(3), precision=0.05)
+    online = controllers(TARGETS, seed=3, log_weights={1: lw, 2: lw, 3: lw})[2]
+    step = online.act(X2, 0.0)
+    reference = controllers(TARGETS, seed=3)[2].estimator.estimate(X2, 0.0, proposal=torch.zeros(8, 6, dtype=F64))
+    composite = compose_estimate(reference, lw)
+    assert torch.allclose(step.control, composite.control[0], rtol=1e-12, atol=1e-12)
+    assert torch.allclose(step.log_z, composite.log_z[0], rtol=1e-12)
+    assert torch.allclose(step.ess, composite.ess[0], rtol=1e-12)
+    # Both tasks come from the same rollouts: the components differ only through h^f.
+    assert step.components.log_z.shape == (2,)
+
+
+def test_component_mode_executes_the_chosen_task():
+    second = controllers(TARGETS, seed=5, task=1)[2]
+    step = second.act(X2, 0.0)
+    assert torch.equal(step.control, step.components.control[1])
+
+
+class ConstantModel:
+    """A stand-in for a learned desirability model: fixed log Z and controls for two tasks."""
+
+    n_tasks, nu = 2, 3
+
+    def estimate(self, x, t):
+        log_z = torch.tensor([-1.0, -3.0], dtype=x.dtype).reshape(2, *(1,) * (x.ndim - 1)).expand(2, *x.shape[:-1])
+        control = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=x.dtype)
+        return DesirabilityEstimate(log_z, control.reshape(2, *(1,) * (x.ndim - 1), 3).expand(2, *x.shape[:-1], 3))
+
+
+def test_composed_policy_mixes_any_desirability_model():
+    lw = torch.log(torch.tensor([0.5, 0.5], dtype=F64))
+    step = ComposedPolicy(ConstantModel(), lw).act(torch.zeros(4, 5, dtype=F64), 0.0)
+    W = torch.softmax(torch.tensor([-1.0, -3.0], dtype=F64), 0)
+    assert step.control.shape == (4, 3) and step.ess is None
+    assert torch.allclose(step.control[0], torch.tensor([W[0], W[1], 0.0], dtype=F64))
+    assert torch.allclose(step.log_z, torch.logsumexp(lw + torch.tensor([-1.0, -3.0], dtype=F64), 0).expand(4))

@@ -1,0 +1,87 @@
+"""Recordings: atomic save/load, time interpolation, exact replay, offline composition."""
+
+import os
+
+import pytest
+import torch
+
+from torch_lsoc.compose import mixing_weights
+from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, Unicycle, run_team
+
+from .oracles import F64
+from .team_fixtures import GRAPH, STARTS, TARGETS, controllers
+
+DISTURBANCE = torch.tensor([0.05, 0.025], dtype=F64)
+
+
+def synthetic(offset=0.0):
+    times = torch.tensor([0.0, 1.0, 2.0], dtype=F64)
+    controls = {1: torch.tensor([[0.0, 0.0], [2.0, 4.0], [2.0, 8.0]], dtype=F64) + offset}
+    return TeamRecording(times, controls, {1: torch.tensor([-1.0, -2.0, -4.0], dtype=F64) - offset})
+
+
+def test_linear_and_previous_interpolation_and_clamping():
+    linear = RecordedDesirability([synthetic()], agent=1)
+    e = linear.estimate(torch.zeros(3, 5, dtype=F64), 0.25)
+    assert e.log_z.shape == (1, 3) and e.control.shape == (1, 3, 2)
+    assert torch.allclose(e.control[0, 0], torch.tensor([0.5, 1.0], dtype=F64))
+    assert torch.allclose(e.log_z[0, 0], torch.tensor(-1.25, dtype=F64))
+    assert torch.allclose(linear.estimate(torch.zeros(5, dtype=F64), 1.5).control[0], torch.tensor([2.0, 6.0], dtype=F64))
+    assert torch.allclose(linear.estimate(torch.zeros(5, dtype=F64), 9.0).control[0], torch.tensor([2.0, 8.0], dtype=F64))
+    assert torch.allclose(linear.estimate(torch.zeros(5, dtype=F64), -1.0).control[0], torch.zeros(2, dtype=F64))
+    previous = RecordedDesirability([synthetic()], agent=1, interpolation="previous")
+    assert torch.allclose(previous.estimate(torch.zeros(5, dtype=F64), 1.9).control[0], torch.tensor([2.0, 4.0], dtype=F64))
+    assert torch.allclose(previous.estimate(torch.zeros(5, dtype=F64), 2.0).control[0], torch.tensor([2.0, 8.0], dtype=F64))
+
+
+def test_offline_composite_mixes_recordings_with_recorded_log_z():
+    model = RecordedDesirability([synthetic(), synthetic(offset=1.0)], agent=1)
+    lw = torch.log(torch.tensor([0.2, 0.8], dtype=F64))
+    step = ComposedPolicy(model, lw).act(torch.zeros(5, dtype=F64), 1.0)
+    log_z = torch.tensor([-2.0, -3.0], dtype=F64)
+    W = mixing_weights(log_z, lw)
+    expected = W[0] * torch.tensor([2.0, 4.0], dtype=F64) + W[1] * torch.tensor([3.0, 5.0], dtype=F64)
+    assert torch.allclose(step.control, expected, rtol=1e-13)
+
+
+def test_save_load_roundtrip_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "component.pt"
+    rec = synthetic()
+    rec.save(path)
+    again = TeamRecording.load(path)
+    assert torch.equal(again.times, rec.times) and torch.equal(again.controls[1], rec.controls[1])
+    assert os.listdir(tmp_path) == ["component.pt"]
+
+    def broken_save(obj, fh):
+        fh.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        synthetic(offset=5.0).save(path)
+    assert os.listdir(tmp_path) == ["component.pt"]  # no temporary file left behind
+    monkeypatch.undo()
+    assert torch.equal(TeamRecording.load(path).controls[1], rec.controls[1])  # old file intact
+
+
+def test_replaying_a_recording_under_the_same_disturbance_reproduces_the_run(tmp_path):
+    run = run_team(GRAPH, Unicycle(), controllers(TARGETS[:1], seed=0), STARTS, dt=0.1, n_steps=8,
+                   disturbance=DISTURBANCE, generator=torch.Generator().manual_seed(7))
+    run.recording(task="component 1").save(tmp_path / "c1.pt")
+    rec = TeamRecording.load(tmp_path / "c1.pt")
+    assert rec.meta == {"task": "component 1"}
+    replay_policies = {a: ComposedPolicy(RecordedDesirability([rec], a), torch.zeros(1, dtype=F64)) for a in GRAPH.agents}
+    replay = run_team(GRAPH, Unicycle(), replay_policies, STARTS, dt=0.1, n_steps=8, disturbance=DISTURBANCE,
+                      generator=torch.Generator().manual_seed(7))
+    assert torch.allclose(replay.states, run.states, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(replay.log_z, run.log_z, rtol=1e-12)
+
+
+def test_recordings_must_share_times_and_agents():
+    other = TeamRecording(torch.tensor([0.0, 0.5, 2.0], dtype=F64), synthetic().controls, synthetic().log_z)
+    with pytest.raises(ValueError, match="other times"):
+        RecordedDesirability([synthetic(), other], agent=1)
+    with pytest.raises(ValueError, match="no subsystem of agent 2"):
+        RecordedDesirability([synthetic()], agent=2)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        TeamRecording(torch.tensor([0.0, 0.0, 1.0], dtype=F64), synthetic().controls, synthetic().log_z)
