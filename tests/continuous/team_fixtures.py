@@ -23,7 +23,7 @@ def costs(task_targets):
         terms = [GoalDistanceCost(M, [pos[agent]], GOAL[None], 0.9, (p0[agent - 1] - GOAL).norm())]
         if agent in (1, 2):
             other = 3 - agent
-            terms.append(PairDistanceCost(M, [[pos[agent], pos[other]]], 1.5, (p0[0] - p0[1]).norm()))
+            terms.append(PairDistanceCost(M, [[pos[agent], pos[other]]], 1.5, (p0[0] - p0[1]).norm(), dtype=F64))
         running[agent] = SumCost(*terms)
         final[agent] = DistanceFinalCost(task_targets.unsqueeze(1).expand(-1, M, 2), scale=10.0)
     return running, final

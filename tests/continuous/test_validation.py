@@ -110,3 +110,13 @@ def test_unicycle_team_estimator_accepts_any_float_dtype_of_its_parts():
                                     DistanceFinalCost(torch.zeros(1, 2, 2, dtype=dtype), 1.0),
                                     horizon=3, dt=0.1, n_rollouts=4)
         assert est.estimate(torch.zeros(8, dtype=dtype)).control.dtype == dtype
+
+
+def test_parts_built_with_mixed_dtypes_are_rejected():
+    from torch_lsoc.continuous import PairDistanceCost, SumCost
+
+    mixed = SumCost(GoalDistanceCost(2, [0], [[1.0, 1.0]], 1.0, dtype=F64), PairDistanceCost(2, [[0, 1]], 1.0, dtype=torch.float32))
+    with pytest.raises(TypeError, match="SumCost mixes dtypes"):
+        PathIntegralEstimator(TeamDynamics.replicate(Unicycle(), 2), ControlNoise(torch.ones(4, dtype=F64)),
+                              DistanceFinalCost(torch.zeros(1, 2, 2, dtype=F64), 1.0), horizon=3, dt=0.1, n_rollouts=4,
+                              running_cost=mixed)

@@ -26,13 +26,20 @@ class TensorHolder:
                     if isinstance(item, TensorHolder):
                         yield from item._floating_tensors()
 
+    def _only(self, attribute: str):
+        found = {getattr(t, attribute) for t in self._floating_tensors()}
+        if len(found) > 1:
+            raise TypeError(f"{type(self).__name__} mixes {attribute}s {sorted(map(str, found))}: build its parts with one {attribute}")
+        return next(iter(found), None)
+
     @property
     def dtype(self) -> torch.dtype | None:
-        return next((t.dtype for t in self._floating_tensors()), None)
+        """The one dtype of its floating tensors (``None`` without any); mixed dtypes are an error."""
+        return self._only("dtype")
 
     @property
     def device(self) -> torch.device | None:
-        return next((t.device for t in self._floating_tensors()), None)
+        return self._only("device")
 
     def to(self, dtype: torch.dtype | None = None, device=None):
         """A copy with every floating tensor cast to ``dtype`` and every tensor moved to ``device``."""

@@ -27,8 +27,10 @@ class _PositionCost(TensorHolder):
             raise ValueError(f"position_dims must be two adjacent state indices below {self.nx_member}, got {position_dims}")
         self.position_dims = slice(lo, hi + 1)
 
-    def _positions(self, x: Tensor) -> Tensor:
-        return member_positions(x, self.n_members, self.nx_member, self.position_dims)
+    def _columns(self, members: Tensor) -> Tensor:
+        """Flat state columns of the positions of ``members (...)``: ``(..., 2)``, for one ``index_select``."""
+        start = self.position_dims.start
+        return members.unsqueeze(-1) * self.nx_member + start + torch.arange(2, device=members.device)
 
 
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -62,10 +64,12 @@ class GoalDistanceCost(_PositionCost):
             raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
+        self.columns = self._columns(self.members).reshape(-1)
+        self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        distance = torch.linalg.vector_norm(self._positions(x)[..., self.members, :] - self.goals, dim=-1)
-        return ((distance - self.offsets) * self.weights).sum(-1)
+        p = x.index_select(-1, self.columns).unflatten(-1, self.goals.shape)
+        return torch.linalg.vector_norm(p - self.goals, dim=-1) @ self.weights - self.constant
 
 
 class PairDistanceCost(_PositionCost):
@@ -85,11 +89,12 @@ class PairDistanceCost(_PositionCost):
         self.pairs = self.pairs.to(like.device)
         self.weights = _term_vector("weights", like, self.pairs.shape[0], like)
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
+        self.columns = self._columns(self.pairs).reshape(-1)
+        self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        p = self._positions(x)
-        distance = torch.linalg.vector_norm(p[..., self.pairs[:, 0], :] - p[..., self.pairs[:, 1], :], dim=-1)
-        return ((distance - self.offsets) * self.weights).sum(-1)
+        p = x.index_select(-1, self.columns).unflatten(-1, (-1, 2, 2))
+        return torch.linalg.vector_norm(p[..., 0, :] - p[..., 1, :], dim=-1) @ self.weights - self.constant
 
 
 class QuadraticCost(TensorHolder):

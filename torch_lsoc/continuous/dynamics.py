@@ -34,6 +34,10 @@ class ControlAffineSDE(TensorHolder):
         """``B(x) v``: ``(*B, nx), (*B, nu) -> (*B, nx)``. Subclasses override it with a cheaper form."""
         return (self.control_matrix(x) @ v.unsqueeze(-1)).squeeze(-1)
 
+    def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
+        """``f(x, t) + B(x) v``: ``(*B, nx), (*B, nu) -> (*B, nx)``; the Euler–Maruyama step's hot path."""
+        return self.drift(x, t) + self.apply_control(x, v)
+
 
 class LinearSDE(ControlAffineSDE):
     """``dx = A x dt + B (u dt + σ dw)`` with constant ``A (nx, nx)`` and ``B (nx, nu)``.
@@ -69,6 +73,9 @@ class LinearSDE(ControlAffineSDE):
 
     def apply_control(self, x: Tensor, v: Tensor) -> Tensor:
         return v @ self.B.T
+
+    def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
+        return x @ self.A.T + v @ self.B.T
 
     def __repr__(self) -> str:
         return f"LinearSDE(nx={self.nx}, nu={self.nu})"

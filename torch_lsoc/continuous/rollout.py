@@ -50,7 +50,7 @@ def euler_maruyama_step(dynamics: ControlAffineSDE, x: Tensor, t: float, control
 
     ``(*B, nx), (*B, nu) -> (*B, nx)``.
     """
-    return x + (dynamics.drift(x, t) + dynamics.apply_control(x, control)) * dt
+    return torch.add(x, dynamics.velocity(x, t, control), alpha=dt)
 
 
 def sample_rollouts(
@@ -101,7 +101,7 @@ def sample_rollouts(
         if states is not None:
             states[i] = x
         if running_cost is not None:
-            cost = cost + running_cost(x, t)
+            cost.add_(running_cost(x, t))
         if feedback:
             u_hat = proposal(x, t)
             girsanov = girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1) + ((u_hat @ noise.weight_sigma) * dw[i]).sum(-1)

@@ -67,5 +67,15 @@ class TeamDynamics(ControlAffineSDE):
             dim=-1,
         )
 
+    def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
+        """``(*B, nx), (*B, nu) -> (*B, nx)``, member by member."""
+        if self._homogeneous:
+            shape = (self.n_members, -1)
+            return self.members[0].velocity(x.unflatten(-1, shape), t, v.unflatten(-1, shape)).flatten(-2)
+        return torch.cat(
+            [m.velocity(x[..., xs], t, v[..., us]) for m, xs, us in zip(self.members, self.state_slices, self.control_slices)],
+            dim=-1,
+        )
+
     def __repr__(self) -> str:
         return f"TeamDynamics({list(self.members)})"

@@ -40,5 +40,10 @@ class Unicycle(ControlAffineSDE):
         """``(*B, 4), (*B, 2) -> (*B, 4)``: ``(0, 0, v_a, v_ω)``."""
         return nnf.pad(v, (2, 0))
 
+    def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
+        """``(*B, 4), (*B, 2) -> (*B, 4)``: ``(v cos φ, v sin φ, a, ω)`` in one stack (the hot path)."""
+        speed, heading = x[..., 2], x[..., 3]
+        return torch.stack((speed * torch.cos(heading), speed * torch.sin(heading), v[..., 0], v[..., 1]), dim=-1)
+
     def __repr__(self) -> str:
         return "Unicycle()"

@@ -1,0 +1,186 @@
+"""Bench: torch_lsoc's continuous path-integral control vs pytorch-mppi, side by side, one JSON line.
+
+Workload: the control update of subsystem {1, 2, 3} of the paper's Example 2 (DESIGN §3): three
+unicycles stacked into a 12-dimensional joint state with a 6-dimensional control, the paper's
+running cost of agent 2 and the paper's final cost, same K, horizon, dt, λ and model noise on both
+sides. pytorch-mppi (pip ``pytorch-mppi``) gets the same Euler–Maruyama dynamics
+``x + (f(x) + B v) dt``, the running cost ``q(x) dt`` and the final cost ``h(x_T)``, control noise
+covariance ``σσᵀ/dt`` (so its perturbation cost ``λ uᵀΣ⁻¹ε`` is our Girsanov term ``ûᵀRσΔw``)
+and a zero initial plan. The running cost's constant offsets (the paper's ``d_max``) are left out:
+they shift every rollout's cost by the same amount and change neither controller, and without them
+the closed-loop cost is positive, so its ratio means something.
+
+(a) F = 1: median time per control update, ratio theirs/ours.
+(b) F = 8 final costs (8 targets): theirs needs 8 controllers, or MPPI_Batched with the final cost
+    folded into the last step's running cost; ours shares one batch of rollouts. Ratio against the
+    faster of the two.
+(c) closed-loop cost of the shared task (new target (35, 20)) over seeds, same plant disturbance
+    per seed on both sides: ratio mean(ours)/mean(theirs) with a paired bootstrap 95% CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+
+import torch
+from pytorch_mppi import MPPI, MPPI_Batched
+
+from torch_lsoc.continuous import (
+    ControlNoise,
+    DistanceFinalCost,
+    GoalDistanceCost,
+    PairDistanceCost,
+    PathIntegralEstimator,
+    RecedingHorizonController,
+    SumCost,
+    TeamDynamics,
+    Unicycle,
+    euler_maruyama_step,
+    path_cost,
+)
+
+F64 = torch.float64
+START = torch.tensor([10, 10, 0.3, 0, 10, 30, 0.3, 0, 10, 20, 0.3, 0], dtype=F64)
+NEW_TARGET = (35.0, 20.0)
+DISTURBANCE = (0.05, 0.025)
+
+
+class Workload:
+    def __init__(self, n_rollouts: int, horizon: int, dt: float, lam: float, sigma=(1.0, 0.5), scale=10.0):
+        self.K, self.T, self.dt, self.lam = n_rollouts, horizon, dt, lam
+        self.team = TeamDynamics.replicate(Unicycle(), 3)
+        self.noise = ControlNoise(torch.tensor(sigma * 3, dtype=F64), lam)
+        # Paper's q_2 (agent 2 is member 1 of {1, 2, 3}), goal term at the new target for every task.
+        self.q = SumCost(GoalDistanceCost(3, [1], [NEW_TARGET], 0.9, dtype=F64), PairDistanceCost(3, [[1, 0]], 1.5, dtype=F64))
+        self.scale = scale
+        ys = torch.linspace(14.0, 28.0, 8, dtype=F64)
+        self.targets8 = torch.stack([torch.tensor([35.0, 0.0], dtype=F64) + torch.tensor([0.0, 1.0], dtype=F64) * y for y in ys])
+        self.h8 = DistanceFinalCost(self.targets8.unsqueeze(1).expand(8, 3, 2), scale=scale)
+        self.h1 = self.single_task(torch.tensor(NEW_TARGET, dtype=F64))
+
+    def single_task(self, target):
+        return DistanceFinalCost(target.reshape(1, 1, 2).expand(1, 3, 2), scale=self.scale)
+
+    # ours
+    def ours(self, final_cost, generator):
+        est = PathIntegralEstimator(self.team, self.noise, final_cost, horizon=self.T, dt=self.dt,
+                                    n_rollouts=self.K, running_cost=self.q, generator=generator)
+        return RecedingHorizonController(est)
+
+    # theirs
+    def _dynamics(self, state, action):
+        return euler_maruyama_step(self.team, state, 0.0, action, self.dt)
+
+    def _running(self, state, action):
+        return self.q(state) * self.dt
+
+    def theirs(self, final_cost):
+        return MPPI(
+            self._dynamics, self._running, 12, self.noise.covariance / self.dt, num_samples=self.K, horizon=self.T,
+            lambda_=self.lam, terminal_state_cost=lambda states, actions: final_cost(states[..., -1, :])[0],
+            U_init=torch.zeros(self.T, 6, dtype=F64), u_init=torch.zeros(6, dtype=F64),
+        )
+
+    def theirs_batched(self):
+        """MPPI_Batched over the 8 tasks: it has no final-cost hook, so h^n is added at the last step."""
+        T, K, n = self.T, self.K, 8
+        task = torch.arange(n)
+
+        def running(state, action, t):
+            cost = self.q(state) * self.dt
+            if t == T - 1:
+                h = self.h8(state.view(n, K, 12))  # (F, N, K): task f on env n; keep f == n
+                cost = cost + h[task, task].reshape(-1)
+            return cost
+
+        return MPPI_Batched(
+            lambda s, a, t: self._dynamics(s, a), running, 12, self.noise.covariance / self.dt, n, num_samples=K,
+            horizon=T, lambda_=self.lam, step_dependent_dynamics=True, u_init=torch.zeros(6, dtype=F64),
+        )
+
+
+def median_time(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def episode(w: Workload, act, n_steps: int, seed: int) -> float:
+    """Closed loop of the joint subsystem under the paper's disturbance; cost ∫(q + ½uᵀRu)dt + h."""
+    gen = torch.Generator().manual_seed(10_000 + seed)
+    sigma_p = torch.tensor(DISTURBANCE * 3, dtype=F64)
+    disturbance = torch.randn(n_steps, 6, generator=gen, dtype=F64) * sigma_p / math.sqrt(w.dt)
+    x, states, controls = START.clone(), [START], []
+    for n in range(n_steps):
+        u = act(x, n * w.dt)
+        controls.append(u)
+        x = euler_maruyama_step(w.team, x, n * w.dt, u + disturbance[n], w.dt)
+        states.append(x)
+    return path_cost(torch.stack(states), torch.stack(controls), w.dt, w.q, w.noise.control_weight, w.h1)[0].item()
+
+
+def bootstrap_ratio(ours, theirs, n_boot=5000, seed=0):
+    a, b = torch.tensor(ours, dtype=F64), torch.tensor(theirs, dtype=F64)
+    idx = torch.randint(0, len(a), (n_boot, len(a)), generator=torch.Generator().manual_seed(seed))
+    ratios = a[idx].mean(1) / b[idx].mean(1)
+    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=F64)).tolist()
+    return (a.mean() / b.mean()).item(), lo, hi
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small K, few repeats, 5 seeds, short episodes")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    quick = args.quick
+    w = Workload(n_rollouts=128 if quick else 512, horizon=20, dt=0.1, lam=5.0)
+    repeats, seeds, steps = (5, 5, 60) if quick else (30, 20, 150)
+
+    ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
+    theirs1 = w.theirs(w.h1)
+    t_ours1 = median_time(lambda: ours1.act(START, 0.0), repeats)
+    t_theirs1 = median_time(lambda: theirs1.command(START), repeats)
+
+    ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
+    plan = torch.zeros(w.T, 6, dtype=F64)
+    t_ours8 = median_time(lambda: ours8.estimate(START, 0.0, proposal=plan), repeats)
+    theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
+    t_theirs8_separate = median_time(lambda: [c.command(START) for c in theirs8], repeats)
+    batched = w.theirs_batched()
+    start8 = START.expand(8, 12)
+    t_theirs8_batched = median_time(lambda: batched.command(start8), repeats)
+    t_theirs8 = min(t_theirs8_separate, t_theirs8_batched)
+
+    ours_cost, theirs_cost = [], []
+    for seed in range(seeds):
+        controller = w.ours(w.h1, torch.Generator().manual_seed(seed))
+        ours_cost.append(episode(w, lambda x, t: controller.act(x, t).control, steps, seed))
+        torch.manual_seed(seed)  # pytorch-mppi samples from torch's global generator
+        mppi = w.theirs(w.h1)
+        theirs_cost.append(episode(w, lambda x, t: mppi.command(x), steps, seed))
+    ratio, lo, hi = bootstrap_ratio(ours_cost, theirs_cost)
+
+    print(json.dumps({
+        "bench": "continuous", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(),
+        "workload": {"subsystem": [1, 2, 3], "nx": 12, "nu": 6, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam},
+        "f1_update_s": {"ours": t_ours1, "theirs": t_theirs1},
+        "f1_ratio_theirs_over_ours": t_theirs1 / t_ours1,
+        "f8_update_s": {"ours": t_ours8, "theirs_8_controllers": t_theirs8_separate, "theirs_mppi_batched": t_theirs8_batched},
+        "f8_ratio_theirs_over_ours": t_theirs8 / t_ours8,
+        "closed_loop": {"seeds": seeds, "steps": steps, "ours_mean_cost": statistics.fmean(ours_cost),
+                        "theirs_mean_cost": statistics.fmean(theirs_cost), "ratio_ours_over_theirs": ratio,
+                        "ratio_ci95": [lo, hi]},
+    }))
+
+
+if __name__ == "__main__":
+    main()
