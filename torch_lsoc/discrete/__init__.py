@@ -1,0 +1,50 @@
+"""Discrete-time LSOC: first-exit LMDPs, factorial joint operators, solvers, policies, simulation.
+
+Shapes: ``F`` tasks, ``(S_1..S_k)`` joint state of a subsystem, ``B`` a batch of joint states,
+``E`` episodes, ``T`` steps, ``N`` agents.
+"""
+
+from .basis import WeightFit, basis_log_weights, boundary_basis_costs, compose_basis, fit_weights, nnls, solve_basis
+from .evaluate import PolicyValue, evaluate_matrix_policy, evaluate_policy
+from .expectation import log_gain
+from .grid import GridWorld
+from .io import SolvedComponents
+from .passive import KroneckerPassive, PassiveFactor
+from .policy import JointControl, composite_joint_control, joint_control, local_control
+from .problem import FirstExitProblem, make_problem
+from .simulate import SubsystemPolicy, TeamEpisodes, simulate_team
+from .solve import Solution, solve
+from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem
+
+__all__ = [
+    "FirstExitProblem",
+    "GridTeam",
+    "GridWorld",
+    "JointControl",
+    "KroneckerPassive",
+    "ObstacleProduct",
+    "PairDistance",
+    "PassiveFactor",
+    "PolicyValue",
+    "Solution",
+    "SolvedComponents",
+    "Subsystem",
+    "SubsystemPolicy",
+    "TeamEpisodes",
+    "WeightFit",
+    "basis_log_weights",
+    "boundary_basis_costs",
+    "compose_basis",
+    "composite_joint_control",
+    "evaluate_matrix_policy",
+    "evaluate_policy",
+    "fit_weights",
+    "joint_control",
+    "local_control",
+    "log_gain",
+    "make_problem",
+    "nnls",
+    "simulate_team",
+    "solve",
+    "solve_basis",
+]

@@ -1,13 +1,11 @@
 """Expectations under desirability policies ``u(x̄'|x̄) ∝ p̄(x̄'|x̄) exp(φ(x̄'))``, in log space.
 
 Every policy this library produces has that form (optimal, composite, basis): ``φ`` is a
-(possibly composite) ``log_z``. ``E_u[g](x̄) = Σ_± ±exp(log G[e^φ g_±](x̄) - log G[e^φ](x̄))``
-with ``g = g_+ - g_-``: each part is a positive mode product, exact per state in log space.
+(possibly composite) ``log_z``. ``E_u[g](x̄) = exp(log G[e^φ g](x̄) - log G[e^φ](x̄))`` for ``g ≥ 0``,
+computed as one positive mode product in log space after a shift (see :func:`policy_expectation`).
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import Tensor
@@ -24,17 +22,20 @@ def log_gain(log_z: Tensor, passive: KroneckerPassive) -> Tensor:
 def policy_expectation(potential: Tensor, passive: KroneckerPassive):
     """``g ↦ E_u[g]`` for ``u ∝ p̄ exp(potential)``; ``potential, g: (F, S_1..S_k)``.
 
-    Where a successor has ``u = 0`` (``potential = -inf``) ``g`` is not read there.
+    A ``g`` with negative entries is shifted by ``c = max(-g)`` per task so one positive mode
+    product serves (``E[g] = E[g + c] - c``, since ``u`` sums to one; absolute error
+    ``~ eps · c``); a non-negative ``g`` (a cost-to-go) is not shifted and keeps full relative
+    precision.
+    ``g`` is not read where ``potential = -inf`` (``u = 0`` there).
     """
     normaliser = log_gain(potential, passive)
-    neg_inf = potential.new_full((), -math.inf)
     reachable = torch.isfinite(potential)
+    lead = (-1,) + (1,) * (potential.ndim - 1)
 
     def expect(g: Tensor) -> Tensor:
         g = torch.where(reachable, g, 0)
-        log_abs = g.abs().log()
-        parts = torch.stack([torch.where(g > 0, potential + log_abs, neg_inf), torch.where(g < 0, potential + log_abs, neg_inf)])
-        mapped = (log_passive_apply(parts, passive) - normaliser).exp()
-        return torch.nan_to_num(mapped[0] - mapped[1], nan=0.0)
+        shift = (-g).clamp_min(0).flatten(1).amax(1).reshape(lead)
+        mapped = (log_passive_apply(potential + (g + shift).log(), passive) - normaliser).exp()
+        return mapped - shift
 
     return expect, normaliser

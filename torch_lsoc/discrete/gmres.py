@@ -8,6 +8,10 @@ import torch
 from torch import Tensor
 
 
+# A restart cycle that leaves the worst residual above this fraction of its start has stagnated.
+STAGNATION = 0.99
+
+
 def _givens(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     r = torch.hypot(a, b)
     safe = r > 0
@@ -28,8 +32,9 @@ def gmres(
     """Solve ``A x = b`` for every row of ``b (F, n)`` by GMRES(restart).
 
     Returns ``(x (F, n), matvecs, relative residual (F,))``; stops when every row has
-    ``‖b - A x‖ ≤ rtol ‖b‖`` or after ``max_matvecs`` applications of ``A`` (batched, so one
-    application serves all rows). Classical Gram–Schmidt with one re-orthogonalisation.
+    ``‖b - A x‖ ≤ rtol ‖b‖``, after ``max_matvecs`` applications of ``A`` (batched, so one
+    application serves all rows), or when a restart cycle no longer reduces the worst residual
+    (round-off). Classical Gram–Schmidt with one re-orthogonalisation.
     """
     n_rows = b.shape[0]
     x = torch.zeros_like(b) if x0 is None else x0.clone()
@@ -39,8 +44,9 @@ def gmres(
     while True:
         r = b - apply_a(x) if matvecs or x0 is not None else b.clone()
         beta = r.norm(dim=1)
-        rel = beta / b_norm
-        if bool((rel <= rtol).all()) or matvecs >= max_matvecs:
+        previous, rel = rel, beta / b_norm
+        worst = rel.masked_fill(rel <= rtol, 0).max()
+        if bool((rel <= rtol).all()) or matvecs >= max_matvecs or worst > STAGNATION * previous.max():
             return x, matvecs, rel
         m = min(restart, max_matvecs - matvecs)
         basis = b.new_zeros(m + 1, *b.shape)

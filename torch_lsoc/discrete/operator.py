@@ -1,4 +1,16 @@
-"""Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``."""
+"""Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``.
+
+Mode by mode (one member agent's ``(S_a, S_a)`` factor at a time). Each mode product takes a
+fast path and repairs it where it could be inexact:
+
+- fast: shift every fibre (the ``S_a`` states that differ only in this member) by its max,
+  ``exp``, multiply by the factor in linear space (dense matmul for small factors, a gathered sum
+  over the successor lists otherwise), ``log``, unshift: one exp and one log per state.
+- exact: where the linear sum fell below ``e^-600`` (float64; ``e^-60`` float32) the shift may
+  have underflowed a successor that matters (a fibre can span 10⁵ in log: DESIGN §1), so those
+  states are recomputed as a logsumexp gathered over their own successors, which is exact per
+  state. Above that threshold any underflowed term is < e⁻¹⁴⁵ (f32: e⁻²⁷) of the sum.
+"""
 
 from __future__ import annotations
 
@@ -12,34 +24,61 @@ from .passive import KroneckerPassive, PassiveFactor
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
 # product to about 8 bytes × this in float64, whatever the joint state size.
 CHUNK_ELEMENTS = 1 << 23
+# Factors up to this many states are applied by a dense matmul (faster than gathers there).
+DENSE_MAX_STATES = 128
+SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
 
 
-def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int) -> Tensor:
+def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
+    """``Σ_x' p(x'|x) values[:, x', :]`` for ``values (pre, S, post)``, in linear space."""
+    if dense is not None:
+        return torch.matmul(dense, values)
+    pre, n, post = values.shape
+    d = factor.max_successors
+    index = factor.successors.reshape(-1)
+    p = factor.log_p.exp().reshape(1, n, d, 1)
+    out = torch.empty_like(values)
+    step = max(1, CHUNK_ELEMENTS // (n * d * pre))
+    for j in range(0, post, step):
+        block = values[:, :, j : j + step]
+        out[:, :, j : j + step] = (block.index_select(1, index).view(pre, n, d, -1) * p).sum(2)
+    return out
+
+
+def _exact_at(factor: PassiveFactor, v: Tensor, flat_positions: Tensor) -> Tensor:
+    """Gathered logsumexp at flat positions of ``v (pre, S, post)``; exact per state."""
+    _, n, post = v.shape
+    outer = flat_positions // (n * post)
+    state = (flat_positions // post) % n
+    inner = flat_positions % post
+    succ = factor.successors[state]
+    gathered = v[outer[:, None], succ, inner[:, None]] + factor.log_p[state]
+    return torch.logsumexp(gathered, dim=1)
+
+
+def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tensor | None = None) -> Tensor:
     """``logsumexp_{x'} (log p(x'|x) + log_v[..., x', ...])`` along ``dim``; same shape out."""
     shape = log_v.shape
-    n, d = factor.n_states, factor.max_successors
-    pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
-    v = log_v.reshape(pre, n, post)
-    index = factor.successors.reshape(-1)
-    log_p = factor.log_p.reshape(1, n, d, 1)
-    out = torch.empty_like(v)
-    pre_step = max(1, CHUNK_ELEMENTS // (n * d * post))
-    post_step = post if pre_step > 1 or n * d * post <= CHUNK_ELEMENTS else max(1, CHUNK_ELEMENTS // (n * d))
-    for i in range(0, pre, pre_step):
-        for j in range(0, post, post_step):
-            block = v[i : i + pre_step, :, j : j + post_step]
-            gathered = block.index_select(1, index).view(block.shape[0], n, d, block.shape[2])
-            out[i : i + pre_step, :, j : j + post_step] = torch.logsumexp(gathered + log_p, dim=2)
+    n = factor.n_states
+    v = log_v.reshape(math.prod(shape[:dim]), n, math.prod(shape[dim + 1 :]))
+    shift = v.amax(1, keepdim=True)
+    shift = torch.where(torch.isfinite(shift), shift, 0)
+    linear_sum = _linear_product(factor, (v - shift).exp(), dense)
+    out = linear_sum.log() + shift
+    unsafe = (linear_sum < math.exp(SAFE_LOG_SUM[log_v.dtype])).reshape(-1).nonzero().squeeze(1)
+    if unsafe.numel():
+        out.view(-1)[unsafe] = _exact_at(factor, v, unsafe)
     return out.view(shape)
 
 
 def log_passive_apply(log_v: Tensor, passive: KroneckerPassive) -> Tensor:
     """``log G[exp(log_v)]`` over the trailing ``k`` state dims of ``log_v (*B, S_1..S_k)``.
 
-    One gathered logsumexp per member agent (mode product); memory stays O(size of log_v).
+    Memory stays O(size of log_v) plus bounded chunks.
     """
     k = len(passive.factors)
     lead = log_v.ndim - k
     for a, factor in enumerate(passive.factors):
-        log_v = log_apply_factor(log_v, factor, lead + a)
+        dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
+        log_v = log_apply_factor(log_v, factor, lead + a, dense)
     return log_v

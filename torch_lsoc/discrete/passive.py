@@ -57,6 +57,15 @@ class PassiveFactor:
         # Padding points at state 0 with log-probability -inf, so gathers stay in range.
         self.successors = torch.where(torch.isfinite(self.log_p), order, order.new_zeros(()))
 
+    @classmethod
+    def from_lists(cls, successors: Tensor, log_p: Tensor) -> "PassiveFactor":
+        """Rebuild from padded lists ``successors, log_p (S, D)`` (as stored by ``io``)."""
+        factor = object.__new__(cls)
+        factor.successors, factor.log_p = successors, log_p
+        factor.n_states, factor.max_successors = log_p.shape
+        factor.dtype, factor.device = log_p.dtype, log_p.device
+        return factor
+
     def dense(self) -> Tensor:
         """The ``(S, S)`` matrix."""
         out = torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)

@@ -121,9 +121,10 @@ def solve(
     history = list(run.history)
     eps = torch.finfo(problem.q.dtype).eps
     while krylov.error_estimate > tol and len(run.history) + krylov.matvecs < max_iter:
-        # Inexact Newton: solve each step only as accurately as the next one can use.
+        # Inexact Newton: each step solved only as accurately as the next can use (forcing term
+        # = the last step's size); the floor is what GMRES reaches at round-off.
         previous = krylov.history[-1] if krylov.history else 1.0
-        rtol = min(1e-2, max(previous**2, tol * 1e-2, 10 * eps))
+        rtol = min(1e-2, max(previous, 1e4 * eps))
         size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
         history.append(size)
         notify(len(history), size)
