@@ -1,0 +1,111 @@
+import math
+
+import pytest
+import torch
+
+from torch_lsoc import compose_log_z, kernel_log_weights
+from torch_lsoc.discrete import SubsystemPolicy, joint_control, simulate_team, solve
+
+from .oracles import PAPER_COMPONENTS, PAPER_NEW, paper_team
+
+STARTS = [(5, 1), (5, 2), (1, 5)]
+
+
+@pytest.fixture(scope="module")
+def team_and_solutions():
+    team = paper_team()
+    sols = {}
+    for j, sub in team.subsystems.items():
+        h = torch.stack([team.final_cost(j, c, 100.0) for c in PAPER_COMPONENTS])
+        sols[j] = (solve(sub.passive, sub.q, sub.boundary, h).log_z, h)
+    return team, sols
+
+
+def _policies(team, sols, task):
+    return {
+        j: SubsystemPolicy(j, sub.members, sub.passive, sub.q, sub.boundary, sols[j][0][task], sols[j][1][task])
+        for j, sub in team.subsystems.items()
+    }
+
+
+def _cells(team, cells):
+    return torch.tensor([team.grid.index(c) for c in cells])
+
+
+def test_component_episodes_shapes_and_semantics(team_and_solutions):
+    team, sols = team_and_solutions
+    targets = _cells(team, [PAPER_COMPONENTS[0][a] for a in (1, 2, 3)])
+    ep = simulate_team(_policies(team, sols, 0), _cells(team, STARTS), targets, 300, generator=torch.Generator().manual_seed(0))
+    E, T1, N = ep.trajectories.shape
+    assert (E, N) == (300, 3) and T1 <= 51 and ep.costs.shape == (300, 3)
+    assert torch.equal(ep.trajectories[:, 0], _cells(team, STARTS).expand(300, 3))
+    # Frozen agents never move again; agents that froze sit on a boundary of their subsystem.
+    for e in range(20):
+        for a in range(3):
+            s = int(ep.freeze_steps[e, a])
+            if s >= 0:
+                assert (ep.trajectories[e, s:, a] == ep.trajectories[e, s, a]).all()
+    # Every move is to a wind successor (self or 4-neighbour).
+    steps = (ep.trajectories[:, 1:] - ep.trajectories[:, :-1]).abs()
+    assert bool(((steps == 0) | (steps == 1) | (steps == 5)).all())
+    assert ep.success.float().mean() > 0.9  # the component policy reaches its own targets
+
+
+def test_seeded_runs_repeat(team_and_solutions):
+    team, sols = team_and_solutions
+    args = (_policies(team, sols, 1), _cells(team, STARTS), _cells(team, [(3, 3), (3, 3), (5, 4)]), 50)
+    a = simulate_team(*args, generator=torch.Generator().manual_seed(5))
+    b = simulate_team(*args, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a.trajectories, b.trajectories) and torch.equal(a.costs, b.costs)
+
+
+def test_first_move_frequencies_follow_local_marginal(team_and_solutions):
+    team, sols = team_and_solutions
+    pols = _policies(team, sols, 0)
+    starts = _cells(team, STARTS)
+    E = 4000
+    ep = simulate_team(pols, starts, starts, E, max_steps=1, generator=torch.Generator().manual_seed(1))
+    pol = pols[3]  # agent 3 in subsystem (2, 3)
+    control = joint_control(pol.log_z, pol.passive, starts[[1, 2]][None])
+    probs, succ = control.local(1)[0, 0].exp(), control.successors[1][0]
+    for p, s in zip(probs.tolist(), succ.tolist()):
+        freq = (ep.trajectories[:, 1, 2] == s).float().mean().item()
+        assert abs(freq - p) < 4 * math.sqrt(p * (1 - p) / E) + 1e-12  # 4σ binomial band
+
+
+def test_one_step_cost_accounting():
+    # Agent 3 starts one step from its goal: its cost = q + λ log(u/p) of the step, plus the
+    # final cost at the new joint state of its subsystem (agents 2, 3) if it froze there.
+    team = paper_team()
+    sub = team.subsystems[3]
+    h = team.final_cost(3, PAPER_COMPONENTS[0], 100.0)
+    log_z = solve(sub.passive, sub.q, sub.boundary, h).log_z[0]
+    pol = SubsystemPolicy(3, sub.members, sub.passive, sub.q, sub.boundary, log_z, h)
+    others = {j: SubsystemPolicy(j, s.members, s.passive, s.q, s.boundary, torch.zeros_like(s.q), torch.zeros_like(s.q)) for j, s in team.subsystems.items() if j != 3}
+    starts = _cells(team, [(2, 2), (2, 2), (3, 5)])
+    ep = simulate_team({**others, 3: pol}, starts, starts, 200, max_steps=1, generator=torch.Generator().manual_seed(2))
+    assert (ep.freeze_steps[:, 2] == 1).any() and (ep.freeze_steps[:, 2] == -1).any()  # both branches
+    control = joint_control(log_z, sub.passive, starts[[1, 2]][None])
+    local = control.local(1)[0, 0]
+    for e in range(200):
+        nxt = int(ep.trajectories[e, 1, 2])
+        d = control.successors[1][0].tolist().index(nxt)
+        expected = sub.q[starts[1], starts[2]] + local[d] - control.log_passive[1][0, d]
+        if ep.freeze_steps[e, 2] == 1:
+            assert sub.boundary[ep.trajectories[e, 1, 1], nxt]
+            expected = expected + h[ep.trajectories[e, 1, 1], nxt]
+        assert ep.costs[e, 2].item() == pytest.approx(expected.item(), abs=1e-10)
+
+
+def test_kernel_composite_ends_on_component_targets(team_and_solutions):
+    # DESIGN §3: the kernel composite's composed final cost has its minima at the components'
+    # targets, so it does not reach the new targets: report it, don't tune it away.
+    team, sols = team_and_solutions
+    pols = {}
+    for j, sub in team.subsystems.items():
+        targets = torch.stack([team.stacked_target(j, c) for c in PAPER_COMPONENTS])
+        log_w = kernel_log_weights(targets, team.stacked_target(j, PAPER_NEW), 1.0)
+        pols[j] = SubsystemPolicy(j, sub.members, sub.passive, sub.q, sub.boundary, compose_log_z(sols[j][0], log_w), team.final_cost(j, PAPER_NEW, 100.0))
+    new = _cells(team, [PAPER_NEW[a] for a in (1, 2, 3)])
+    ep = simulate_team(pols, _cells(team, STARTS), new, 200, generator=torch.Generator().manual_seed(3))
+    assert ep.success.float().mean() < 0.1

@@ -1,0 +1,56 @@
+import math
+
+import pytest
+import torch
+
+from torch_lsoc import compose_controls, compose_final_cost, compose_log_z, kernel_log_weights, kernel_weights, mixing_weights
+
+
+def test_kernel_weights_formula():
+    targets = torch.tensor([[2.0, 2.0], [3.0, 3.0]], dtype=torch.float64)
+    new = torch.tensor([2.0, 3.0], dtype=torch.float64)
+    # Per-coordinate precision (row 1, column 4): exp(-½·4·1) for component 1, exp(-½·1·1) for 2.
+    w = kernel_weights(targets, new, [1.0, 4.0])
+    expected = torch.tensor([math.exp(-2.0), math.exp(-0.5)], dtype=torch.float64)
+    torch.testing.assert_close(w, expected / expected.sum(), rtol=1e-12, atol=0)
+    # Equidistant target: a scalar precision gives (½, ½) whatever its value.
+    torch.testing.assert_close(kernel_weights(targets, new, 7.0), torch.tensor([0.5, 0.5], dtype=w.dtype))
+
+
+def test_log_weights_survive_float32_underflow():
+    targets = torch.tensor([[0.0], [14.0]], dtype=torch.float32)
+    log_w = kernel_log_weights(targets, torch.tensor([0.0]), 1.0)  # w̄_2 = e^-98 underflows float32
+    assert torch.isfinite(log_w).all()
+    assert abs(log_w[1].item() + 98.0) < 1e-4
+
+
+@pytest.mark.parametrize("precision", [torch.tensor([1.0, 2.0, 3.0]), -1.0, float("nan"), torch.ones(2, 2)])
+def test_bad_precision(precision):
+    with pytest.raises(ValueError, match="precision"):
+        kernel_log_weights(torch.zeros(2, 2), torch.zeros(2), precision)
+
+
+def test_shape_errors():
+    with pytest.raises(ValueError, match="new_target"):
+        kernel_log_weights(torch.zeros(2, 3), torch.zeros(2), 1.0)
+    with pytest.raises(ValueError, match="log_weights"):
+        compose_log_z(torch.zeros(3, 4), torch.zeros(2))
+    with pytest.raises(ValueError, match="controls"):
+        compose_controls(torch.zeros(2, 5, 2), torch.zeros(2, 4), torch.zeros(2))
+
+
+def test_composite_final_cost_matches_log_z_mixture():
+    h = torch.rand(3, 6, dtype=torch.float64) * 10
+    log_w = torch.log_softmax(torch.randn(3, dtype=torch.float64), 0)
+    lam = 0.7
+    # log Z on the boundary is -h/λ: composing either side must agree.
+    torch.testing.assert_close(-compose_final_cost(h, log_w, lam) / lam, compose_log_z(-h / lam, log_w), rtol=1e-13, atol=1e-13)
+
+
+def test_compose_controls_is_weighted_mean():
+    u = torch.randn(2, 4, 3, dtype=torch.float64)
+    log_z = torch.randn(2, 4, dtype=torch.float64)
+    log_w = torch.log(torch.tensor([0.3, 0.7], dtype=torch.float64))
+    W = mixing_weights(log_z, log_w)
+    torch.testing.assert_close(W.sum(0), torch.ones(4, dtype=torch.float64))
+    torch.testing.assert_close(compose_controls(u, log_z, log_w), (W[..., None] * u).sum(0))
