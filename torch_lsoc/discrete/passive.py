@@ -67,14 +67,19 @@ class PassiveFactor:
         return factor
 
     def dense(self) -> Tensor:
-        """The ``(S, S)`` matrix."""
-        out = torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)
-        return out.scatter_add_(1, self.successors, self.log_p.exp())
+        """The ``(S, S)`` matrix (built once, then cached)."""
+        cached = self.__dict__.get("_dense")
+        if cached is None:
+            cached = torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)
+            cached.scatter_add_(1, self.successors, self.log_p.exp())
+            self._dense = cached
+        return cached
 
     def to(self, device=None, dtype=None) -> "PassiveFactor":
         """A copy on another device and/or dtype."""
         clone = object.__new__(PassiveFactor)
         clone.__dict__.update(self.__dict__)
+        clone._dense = None
         clone.log_p = self.log_p.to(device=device, dtype=dtype)
         clone.successors = self.successors.to(device=clone.log_p.device)
         clone.dtype, clone.device = clone.log_p.dtype, clone.log_p.device

@@ -20,6 +20,8 @@ METHODS = ("auto", "fixed_point", "krylov")
 # Krylov needs tens to a few hundred of them where the fixed point needs thousands).
 AUTO_SWITCH_ITERATIONS = 150
 GMRES_RESTART = 40
+# The Krylov basis holds (restart + 1) copies of log_z: cap its memory on large joint spaces.
+GMRES_BASIS_BYTES = 1 << 30
 # Fixed-point sweeps before the first Newton step: the first policies of a barely settled iterate
 # trap probability mass, and their evaluation costs GMRES thousands of steps (measured on 12×12²).
 KRYLOV_WARMUP = 30
@@ -117,7 +119,8 @@ def solve(
 
     while (not run.settled or len(run.history) < KRYLOV_WARMUP) and len(run.history) < max_iter:
         notify(len(run.history) + 1, run.step())
-    krylov = KrylovRun(problem, run.log_z, GMRES_RESTART)
+    restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (run.log_z.numel() * run.log_z.element_size()) - 1))
+    krylov = KrylovRun(problem, run.log_z, restart)
     history = list(run.history)
     eps = torch.finfo(problem.q.dtype).eps
     while krylov.error_estimate > tol and len(run.history) + krylov.matvecs < max_iter:
