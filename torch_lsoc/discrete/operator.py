@@ -9,7 +9,8 @@ fast path and repairs it where it could be inexact:
 - exact: where the linear sum fell below ``e^-600`` (float64; ``e^-60`` float32) the shift may
   have underflowed a successor that matters (a fibre can span 10⁵ in log: DESIGN §1), so those
   states are recomputed as a logsumexp gathered over their own successors, which is exact per
-  state. Above that threshold any underflowed term is < e⁻¹⁴⁵ (f32: e⁻²⁷) of the sum.
+  state (or set to ``-inf`` where no successor is finite). Above that threshold a term floored
+  at ``e^-700`` (f32: ``e^-80``) is < e⁻¹⁰⁰ (f32: e⁻²⁰) of the sum.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ CHUNK_ELEMENTS = 1 << 23
 # Factors up to this many states are applied by a dense matmul (faster than gathers there).
 DENSE_MAX_STATES = 128
 SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
+EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 
 
 def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
@@ -63,11 +65,20 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     v = log_v.reshape(math.prod(shape[:dim]), n, math.prod(shape[dim + 1 :]))
     shift = v.amax(1, keepdim=True)
     shift = torch.where(torch.isfinite(shift), shift, 0)
-    linear_sum = _linear_product(factor, (v - shift).exp(), dense)
+    # Floored so exp stays a normal number (subnormal arithmetic is ~100× slower); a floored
+    # term is < e^(FLOOR - SAFE) of any sum that is not repaired below.
+    shifted = (v - shift).clamp_min(EXP_FLOOR[log_v.dtype])
+    linear_sum = _linear_product(factor, shifted.exp(), dense)
     out = linear_sum.log() + shift
-    unsafe = (linear_sum < math.exp(SAFE_LOG_SUM[log_v.dtype])).reshape(-1).nonzero().squeeze(1)
-    if unsafe.numel():
-        out.view(-1)[unsafe] = _exact_at(factor, v, unsafe)
+    unsafe = linear_sum < math.exp(SAFE_LOG_SUM[log_v.dtype])
+    if bool(unsafe.any()):
+        # Most small sums belong to states with no finite successor yet (early sweeps from
+        # -inf): one indicator product tells them apart from true underflows.
+        has_finite_successor = _linear_product(factor, torch.isfinite(v).to(v.dtype), dense) > 0
+        out = torch.where(unsafe & ~has_finite_successor, -math.inf, out)
+        positions = (unsafe & has_finite_successor).reshape(-1).nonzero().squeeze(1)
+        if positions.numel():
+            out.view(-1)[positions] = _exact_at(factor, v, positions)
     return out.view(shape)
 
 
