@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torch_lsoc import compose_final_cost
-from torch_lsoc.discrete import KroneckerPassive, compose_basis, fit_weights, nnls, solve, solve_basis
+from torch_lsoc.discrete import KroneckerPassive, compose_basis, fit_weights, nnls, solve_basis
 
 from .oracles import direct_log_z, random_problem
 

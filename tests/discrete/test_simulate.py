@@ -68,7 +68,7 @@ def test_first_move_frequencies_follow_local_marginal(team_and_solutions):
     pol = pols[3]  # agent 3 in subsystem (2, 3)
     control = joint_control(pol.log_z, pol.passive, starts[[1, 2]][None])
     probs, succ = control.local(1)[0, 0].exp(), control.successors[1][0]
-    for p, s in zip(probs.tolist(), succ.tolist()):
+    for p, s in zip(probs.tolist(), succ.tolist(), strict=True):
         freq = (ep.trajectories[:, 1, 2] == s).float().mean().item()
         assert abs(freq - p) < 4 * math.sqrt(p * (1 - p) / E) + 1e-12  # 4σ binomial band
 

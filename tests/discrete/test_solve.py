@@ -5,7 +5,7 @@ import torch
 
 from torch_lsoc.discrete import KroneckerPassive, solve
 
-from .oracles import direct_log_z, paper_team, random_problem, PAPER_COMPONENTS
+from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team, random_problem
 
 METHODS = ["fixed_point", "krylov", "auto"]
 
@@ -16,9 +16,9 @@ def test_matches_dense_direct_solve(state_shape, method, device):
     factors, q, boundary, h = random_problem(state_shape, seed=len(state_shape))
     K = KroneckerPassive(factors)
     ref = direct_log_z(K.dense(), q, boundary, h, lam=0.8)
-    P = factors[0] if len(state_shape) == 1 else K
-    to = (lambda t: t.to(device))
-    sol = solve(P if device.type == "cpu" else K.to(device), to(q), to(boundary), to(h), lam=0.8, method=method)
+    # A single agent goes in as its (S, S) matrix; on another device, as the moved operator.
+    P = (factors[0] if len(state_shape) == 1 else K) if device.type == "cpu" else K.to(device)
+    sol = solve(P, q.to(device), boundary.to(device), h.to(device), lam=0.8, method=method)
     assert sol.converged and sol.log_z.shape == h.shape
     # The solver's tolerance is 1e-12 relative in log space; |log_z| < 30 here.
     torch.testing.assert_close(sol.log_z.cpu(), ref, rtol=0, atol=1e-10)

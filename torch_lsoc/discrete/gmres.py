@@ -7,7 +7,6 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-
 # A restart cycle that leaves the worst residual above this fraction of its start has stagnated.
 STAGNATION = 0.99
 

@@ -44,7 +44,7 @@ class SolvedComponents:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, map_location=None) -> "SolvedComponents":
+    def load(cls, path: str | os.PathLike, map_location=None) -> SolvedComponents:
         """Load what :meth:`save` wrote (tensors only: safe ``weights_only`` unpickling)."""
         payload = torch.load(path, map_location=map_location, weights_only=True)
         if payload.get("format") != FORMAT:

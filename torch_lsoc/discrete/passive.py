@@ -58,7 +58,7 @@ class PassiveFactor:
         self.successors = torch.where(torch.isfinite(self.log_p), order, order.new_zeros(()))
 
     @classmethod
-    def from_lists(cls, successors: Tensor, log_p: Tensor) -> "PassiveFactor":
+    def from_lists(cls, successors: Tensor, log_p: Tensor) -> PassiveFactor:
         """Rebuild from padded lists ``successors, log_p (S, D)`` (as stored by ``io``)."""
         factor = object.__new__(cls)
         factor.successors, factor.log_p = successors, log_p
@@ -75,7 +75,7 @@ class PassiveFactor:
             self._dense = cached
         return cached
 
-    def to(self, device=None, dtype=None) -> "PassiveFactor":
+    def to(self, device=None, dtype=None) -> PassiveFactor:
         """A copy on another device and/or dtype."""
         clone = object.__new__(PassiveFactor)
         clone.__dict__.update(self.__dict__)
@@ -124,7 +124,7 @@ class KroneckerPassive:
     def device(self) -> torch.device:
         return self.factors[0].device
 
-    def to(self, device=None, dtype=None) -> "KroneckerPassive":
+    def to(self, device=None, dtype=None) -> KroneckerPassive:
         """A copy on another device and/or dtype."""
         return KroneckerPassive([f.to(device=device, dtype=dtype) for f in self.factors])
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..compose import kernel_log_weights
 from ..graph import AgentGraph
 from .grid import GridWorld
 from .passive import KroneckerPassive, PassiveFactor
@@ -162,3 +163,36 @@ class GridTeam:
         """``(2k,)`` the members' target cells ``(r, c)`` stacked in member order."""
         members = self.subsystems[central].members
         return torch.tensor([v for a in members for v in targets[a]], dtype=dtype or self.dtype, device=self.device)
+
+
+class TargetKernel:
+    """Gaussian kernel weights of component tasks for a new task of a :class:`GridTeam` (DESIGN §3).
+
+    ``w̄_f = exp(-½ (x^d - x^{d,f})ᵀ P (x^d - x^{d,f}))`` on a subsystem's stacked ``(2k,)`` targets.
+
+    Args:
+        precision: a positive scalar (``P = precision · I``), or one value per cell coordinate
+            ``(row, col)``, repeated for every member of the subsystem's stacked targets.
+    """
+
+    def __init__(self, precision):
+        try:
+            values = torch.as_tensor(precision, dtype=torch.float64).reshape(-1)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"precision must be a positive scalar or a (row, col) pair, got {precision!r}") from None
+        if values.numel() not in (1, 2) or not bool(torch.isfinite(values).all()) or bool((values <= 0).any()):
+            raise ValueError(f"precision must be a positive scalar or a (row, col) pair, got {values.tolist()}")
+        self.precision = values
+
+    def log_weights(
+        self, team: GridTeam, central: int, components: Sequence[Mapping[int, Iterable[int]]], new: Mapping[int, Iterable[int]]
+    ) -> Tensor:
+        """``(F,)`` normalised log-weights of the ``F`` component targets for the ``new`` targets."""
+        targets = torch.stack([team.stacked_target(central, c) for c in components])
+        k = len(team.subsystems[central].members)
+        precision = self.precision.to(targets)
+        if precision.numel() == 2:
+            precision = precision.repeat(k)
+        else:
+            precision = precision[0]
+        return kernel_log_weights(targets, team.stacked_target(central, new), precision)
