@@ -9,6 +9,7 @@ from .composition import compose_estimate
 from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
 from .dynamics import ControlAffineSDE, LinearSDE
 from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
+from .gradient import GradientDesirability
 from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
 from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
 from .noise import ControlNoise
@@ -20,7 +21,7 @@ from .unicycle import Unicycle
 
 __all__ = [
     "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
-    "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "LinearSDE", "PairDistanceCost",
+    "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "GradientDesirability", "LinearSDE", "PairDistanceCost",
     "PathIntegralEstimator", "Policy", "PolicyStep", "QuadraticCost", "QuadraticFinalCost",
     "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TeamDynamics",
     "TeamRecording", "TeamTrajectory", "Unicycle", "compose_estimate", "effective_sample_size",

@@ -49,10 +49,12 @@ class DesirabilityModel(Protocol):
 
     :class:`~torch_lsoc.continuous.path_integral.PathIntegralEstimator` samples it,
     :class:`~torch_lsoc.continuous.recording.RecordedDesirability` replays it, and a learned
-    ``log_z_θ(x̄, t)`` (with ``u = σσᵀBᵀ∇ log_z_θ``) can stand in for either.
+    ``log_z_θ(x̄, t)`` wrapped in :class:`~torch_lsoc.continuous.gradient.GradientDesirability`
+    (``u = σσᵀBᵀ∇ log_z_θ``) can stand in for either.
     """
 
     n_tasks: int
+    nu: int
 
     def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
         """``x (*B, nx)`` at time ``t`` -> estimate with ``log_z (F, *B)``, ``control (F, *B, nu)``."""

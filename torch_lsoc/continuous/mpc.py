@@ -61,31 +61,46 @@ class RecedingHorizonController:
     tasks), estimates every task, applies the first step of the executed task's plan and keeps the
     rest, shifted by one step and padded with zero, as the next proposal (warm start).
 
+    Without ``final_time`` the window is receding: the final cost is charged ``T`` steps ahead.
+    With ``final_time`` (the paper's finite-horizon problem, final cost at ``t_f``) the window is
+    ``min(T, steps left to t_f)``: it recedes until ``t_f`` is within reach, then shrinks to end there.
+
     Args:
         estimator: samples the subsystem's ``F`` tasks.
         log_weights: ``(F,)`` log task weights: execute the Theorem 2 composite of all ``F`` tasks,
             computed online from the shared rollouts. ``None``: execute task ``task`` alone.
         task: the task executed when ``log_weights`` is ``None``.
+        final_time: optional fixed final time ``t_f`` of the task.
     """
 
-    def __init__(self, estimator: PathIntegralEstimator, log_weights: Tensor | None = None, task: int = 0):
+    def __init__(self, estimator: PathIntegralEstimator, log_weights: Tensor | None = None, task: int = 0,
+                 final_time: float | None = None):
         self.estimator = estimator
         self.nx, self.nu, self.horizon = estimator.nx, estimator.nu, estimator.horizon
         self.log_weights = _check_log_weights(log_weights, estimator.n_tasks, estimator.noise.sigma)
         if self.log_weights is None and not 0 <= task < estimator.n_tasks:
             raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
         self.task = task
+        self.final_time = None if final_time is None else float(final_time)
         self.plan: Tensor | None = None
 
     def reset(self) -> None:
         """Forget the warm start (call between episodes)."""
         self.plan = None
 
+    def window(self, t: float) -> int:
+        """Steps of the rollouts at time ``t``: ``T``, or fewer when ``final_time`` is closer."""
+        if self.final_time is None:
+            return self.horizon
+        left = round((self.final_time - t) / self.estimator.dt)
+        return max(1, min(self.horizon, left))
+
     def act(self, x: Tensor, t: float) -> PolicyStep:
-        batch = x.shape[:-1]
+        batch, steps = x.shape[:-1], self.window(t)
         if self.plan is None or self.plan.shape[:-2] != batch:
             self.plan = x.new_zeros(*batch, self.horizon, self.nu)
-        components = self.estimator.estimate(x, t, proposal=self.plan)
+        self.plan = self.plan[..., :steps, :]
+        components = self.estimator.estimate(x, t, proposal=self.plan, horizon=steps)
         executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
         plan = executed.control_sequence[0]
         self.plan = torch.cat((plan[..., 1:, :], torch.zeros_like(plan[..., :1, :])), dim=-2)
@@ -121,6 +136,7 @@ class ComposedPolicy:
 
 def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
                           horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
+                          final_time: float | None = None,
                           generator: torch.Generator | None = None) -> dict[int, RecedingHorizonController]:
     """One :class:`RecedingHorizonController` per agent ``j`` of ``graph``, on its subsystem's joint model.
 
@@ -130,6 +146,7 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         running_costs, final_costs: ``{agent j: q_j}`` and ``{agent j: h_j}`` on the joint state.
         noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member.
         log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
+        final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
     """
     controllers = {}
     for agent, members in graph.subsystems().items():
@@ -139,5 +156,6 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
             TeamDynamics.replicate(agent_dynamics, len(members)), noise, final_costs[agent], horizon=horizon, dt=dt,
             n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator,
         )
-        controllers[agent] = RecedingHorizonController(estimator, None if log_weights is None else log_weights[agent], task)
+        controllers[agent] = RecedingHorizonController(
+            estimator, None if log_weights is None else log_weights[agent], task, final_time)
     return controllers

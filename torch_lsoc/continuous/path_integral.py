@@ -97,12 +97,21 @@ class PathIntegralEstimator:
         check_compatible(noise=self.noise, x=x)
         check_finite("x (state)", x)
 
-    def check_proposal(self, x: Tensor, proposal: Proposal) -> None:
+    def check_horizon(self, horizon: int | None) -> int:
+        """The horizon of one call: the estimator's, or a shorter one (e.g. near a fixed final time)."""
+        if horizon is None:
+            return self.horizon
+        horizon = check_positive_int("horizon", horizon)
+        if horizon > self.horizon:
+            raise ValueError(f"horizon {horizon} exceeds the estimator's horizon {self.horizon}")
+        return horizon
+
+    def check_proposal(self, x: Tensor, proposal: Proposal, horizon: int) -> None:
         if proposal is None or callable(proposal):
             return
         if not isinstance(proposal, Tensor):
             raise TypeError(f"proposal must be None, a tensor (T, nu) / (*B, T, nu) or a callable, got {type(proposal).__name__}")
-        expected = (self.horizon, self.nu)
+        expected = (horizon, self.nu)
         if proposal.shape != expected and proposal.shape != (*x.shape[:-1], *expected):
             raise ValueError(
                 f"proposal must have shape (T, nu) = {expected} or (*B, T, nu) = {(*x.shape[:-1], *expected)}, "
@@ -111,16 +120,21 @@ class PathIntegralEstimator:
         check_compatible(x=x, proposal=proposal)
         check_finite("proposal", proposal)
 
-    def sample(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, store_states: bool = False) -> Rollouts:
-        """``K`` rollouts from each state ``x (*B, nx)`` at time ``t`` under ``proposal``."""
+    def sample(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, store_states: bool = False,
+               horizon: int | None = None) -> Rollouts:
+        """``K`` rollouts from each state ``x (*B, nx)`` at time ``t`` under ``proposal``.
+
+        ``horizon`` (at most the estimator's) shortens this call's rollouts, e.g. to end at a fixed final time.
+        """
+        horizon = self.check_horizon(horizon)
         self.check_state(x)
-        self.check_proposal(x, proposal)
+        self.check_proposal(x, proposal, horizon)
         return sample_rollouts(
-            self.dynamics, self.noise, x, dt=self.dt, horizon=self.horizon, n_rollouts=self.n_rollouts,
+            self.dynamics, self.noise, x, dt=self.dt, horizon=horizon, n_rollouts=self.n_rollouts,
             t0=float(t), proposal=proposal, running_cost=self.running_cost, generator=self.generator,
             store_states=store_states,
         )
 
-    def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None) -> DesirabilityEstimate:
+    def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, horizon: int | None = None) -> DesirabilityEstimate:
         """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts."""
-        return path_integral_estimate(self.sample(x, t, proposal), self.final_cost, self.noise.lam)
+        return path_integral_estimate(self.sample(x, t, proposal, horizon=horizon), self.final_cost, self.noise.lam)
