@@ -163,10 +163,10 @@ def main():
     ours_cost, theirs_cost = [], []
     for seed in range(seeds):
         controller = w.ours(w.h1, torch.Generator().manual_seed(seed))
-        ours_cost.append(episode(w, lambda x, t: controller.act(x, t).control, steps, seed))
+        ours_cost.append(episode(w, lambda x, t, c=controller: c.act(x, t).control, steps, seed))
         torch.manual_seed(seed)  # pytorch-mppi samples from torch's global generator
         mppi = w.theirs(w.h1)
-        theirs_cost.append(episode(w, lambda x, t: mppi.command(x), steps, seed))
+        theirs_cost.append(episode(w, lambda x, t, m=mppi: m.command(x), steps, seed))
     ratio, lo, hi = bootstrap_ratio(ours_cost, theirs_cost)
 
     print(json.dumps({

@@ -1,6 +1,5 @@
 """Closed-form oracles (DESIGN §4) and sampling-error helpers for the continuous-time tests."""
 
-import math
 
 import torch
 

@@ -28,7 +28,7 @@ def test_team_is_block_diagonal_and_matches_members():
         b = team.control_matrix(x)
         assert b.shape == (5, 7, team.nx, team.nu)
         assert torch.allclose(team.apply_control(x, v), (b @ v.unsqueeze(-1)).squeeze(-1), atol=1e-14)
-        for m, xs, us in zip(team.members, team.state_slices, team.control_slices):
+        for m, xs, us in zip(team.members, team.state_slices, team.control_slices, strict=True):
             assert torch.equal(team.drift(x, 0.0)[..., xs], m.drift(x[..., xs], 0.0))
             assert torch.equal(b[..., xs, us], m.control_matrix(x[..., xs]))
             off = b[..., xs, :].clone()

@@ -3,7 +3,7 @@
 import torch
 
 from torch_lsoc.compose import kernel_log_weights
-from torch_lsoc.continuous import ComposedPolicy, DesirabilityEstimate, RecedingHorizonController, compose_estimate
+from torch_lsoc.continuous import ComposedPolicy, DesirabilityEstimate, compose_estimate
 
 from .oracles import F64
 from .team_fixtures import GOAL, STARTS, TARGETS, controllers

@@ -1,6 +1,5 @@
 """Path-integral estimator against closed forms (DESIGN §4), importance sampling, ESS, batching."""
 
-import math
 
 import numpy as np
 import pytest
@@ -163,7 +162,7 @@ def test_tasks_batched_equal_per_task(generator):
     for f in range(2):
         alone = path_integral_estimate(rollouts, QuadraticFinalCost(GOALS[f:f + 1], ALPHAS[f:f + 1]), LAM)
         one = batched.task(f)
-        for a, b in zip((one.log_z, one.control, one.ess, one.control_sequence), (alone.log_z, alone.control, alone.ess, alone.control_sequence)):
+        for a, b in zip((one.log_z, one.control, one.ess, one.control_sequence), (alone.log_z, alone.control, alone.ess, alone.control_sequence), strict=True):
             assert torch.allclose(a, b, rtol=1e-13, atol=1e-13)
 
 

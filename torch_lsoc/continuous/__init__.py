@@ -9,8 +9,8 @@ from .composition import compose_estimate
 from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
 from .dynamics import ControlAffineSDE, LinearSDE
 from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
-from .gradient import GradientDesirability
 from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
+from .gradient import GradientDesirability
 from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
 from .noise import ControlNoise
 from .path_integral import PathIntegralEstimator, path_integral_estimate

@@ -78,7 +78,7 @@ def check_dtype(name: str, tensor: Tensor) -> None:
 
 def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> None:
     """Raise naming ``expected`` (ints, or None for any size) and the actual shape."""
-    ok = tensor.ndim == len(expected) and all(e is None or e == a for e, a in zip(expected, tensor.shape))
+    ok = tensor.ndim == len(expected) and all(e is None or e == a for e, a in zip(expected, tensor.shape, strict=True))
     if not ok:
         shown = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ("," if len(expected) == 1 else "") + ")"
         raise ValueError(f"{name} must have shape {shown}{what}, got {tuple(tensor.shape)}")

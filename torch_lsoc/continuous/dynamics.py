@@ -60,7 +60,7 @@ class LinearSDE(ControlAffineSDE):
         self.nu = self.B.shape[1]
 
     @classmethod
-    def brownian(cls, n: int, *, dtype=None, device=None) -> "LinearSDE":
+    def brownian(cls, n: int, *, dtype=None, device=None) -> LinearSDE:
         """Brownian motion in ``R^n``: ``A = 0``, ``B = I``."""
         eye = torch.eye(n, dtype=dtype or torch.get_default_dtype(), device=device)
         return cls(torch.zeros_like(eye), eye)

@@ -34,13 +34,13 @@ class DesirabilityEstimate:
     def n_tasks(self) -> int:
         return self.log_z.shape[0]
 
-    def task(self, f: int) -> "DesirabilityEstimate":
+    def task(self, f: int) -> DesirabilityEstimate:
         """Task ``f`` alone, keeping a leading task dimension of size 1."""
         pick = slice(f, f + 1)
         return DesirabilityEstimate(*(None if v is None else v[pick] for v in (
             self.log_z, self.control, self.ess, self.control_sequence, self.log_sample_weights)))
 
-    def detach(self) -> "DesirabilityEstimate":
+    def detach(self) -> DesirabilityEstimate:
         return replace(self, **{k: v.detach() for k, v in vars(self).items() if v is not None})
 
 

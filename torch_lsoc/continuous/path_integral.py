@@ -19,7 +19,6 @@ from ._validate import (
     check_finite,
     check_positive_float,
     check_positive_int,
-    check_shape,
 )
 from .dynamics import ControlAffineSDE
 from .estimate import DesirabilityEstimate, effective_sample_size

@@ -65,7 +65,7 @@ class TeamRecording:
             raise
 
     @classmethod
-    def load(cls, path: str | os.PathLike, map_location=None) -> "TeamRecording":
+    def load(cls, path: str | os.PathLike, map_location=None) -> TeamRecording:
         payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
         return cls(payload["times"], payload["controls"], payload["log_z"], payload.get("meta", {}))
 

@@ -35,12 +35,12 @@ class TeamDynamics(ControlAffineSDE):
         nu = [m.nu for m in members]
         self.nx, self.nu = sum(nx), sum(nu)
         x_ends, u_ends = torch.tensor(nx).cumsum(0).tolist(), torch.tensor(nu).cumsum(0).tolist()
-        self.state_slices = tuple(slice(e - n, e) for e, n in zip(x_ends, nx))
-        self.control_slices = tuple(slice(e - n, e) for e, n in zip(u_ends, nu))
+        self.state_slices = tuple(slice(e - n, e) for e, n in zip(x_ends, nx, strict=True))
+        self.control_slices = tuple(slice(e - n, e) for e, n in zip(u_ends, nu, strict=True))
         self._homogeneous = all(m is members[0] for m in members)
 
     @classmethod
-    def replicate(cls, member: ControlAffineSDE, n_members: int) -> "TeamDynamics":
+    def replicate(cls, member: ControlAffineSDE, n_members: int) -> TeamDynamics:
         """``n_members`` copies of one model (the fast, reshaping path)."""
         return cls([member] * int(n_members))
 
@@ -48,12 +48,12 @@ class TeamDynamics(ControlAffineSDE):
         """``(*B, M*nx_a) -> (*B, M*nx_a)``."""
         if self._homogeneous:
             return self.members[0].drift(x.unflatten(-1, (self.n_members, -1)), t).flatten(-2)
-        return torch.cat([m.drift(x[..., s], t) for m, s in zip(self.members, self.state_slices)], dim=-1)
+        return torch.cat([m.drift(x[..., s], t) for m, s in zip(self.members, self.state_slices, strict=True)], dim=-1)
 
     def control_matrix(self, x: Tensor) -> Tensor:
         """Block-diagonal ``(*B, M*nx_a) -> (*B, M*nx_a, M*nu_a)``."""
         out = x.new_zeros(*x.shape[:-1], self.nx, self.nu)
-        for m, xs, us in zip(self.members, self.state_slices, self.control_slices):
+        for m, xs, us in zip(self.members, self.state_slices, self.control_slices, strict=True):
             out[..., xs, us] = m.control_matrix(x[..., xs])
         return out
 
@@ -63,7 +63,7 @@ class TeamDynamics(ControlAffineSDE):
             shape = (self.n_members, -1)
             return self.members[0].apply_control(x.unflatten(-1, shape), v.unflatten(-1, shape)).flatten(-2)
         return torch.cat(
-            [m.apply_control(x[..., xs], v[..., us]) for m, xs, us in zip(self.members, self.state_slices, self.control_slices)],
+            [m.apply_control(x[..., xs], v[..., us]) for m, xs, us in zip(self.members, self.state_slices, self.control_slices, strict=True)],
             dim=-1,
         )
 
@@ -73,7 +73,7 @@ class TeamDynamics(ControlAffineSDE):
             shape = (self.n_members, -1)
             return self.members[0].velocity(x.unflatten(-1, shape), t, v.unflatten(-1, shape)).flatten(-2)
         return torch.cat(
-            [m.velocity(x[..., xs], t, v[..., us]) for m, xs, us in zip(self.members, self.state_slices, self.control_slices)],
+            [m.velocity(x[..., xs], t, v[..., us]) for m, xs, us in zip(self.members, self.state_slices, self.control_slices, strict=True)],
             dim=-1,
         )
 
