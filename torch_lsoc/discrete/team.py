@@ -191,8 +191,5 @@ class TargetKernel:
         targets = torch.stack([team.stacked_target(central, c) for c in components])
         k = len(team.subsystems[central].members)
         precision = self.precision.to(targets)
-        if precision.numel() == 2:
-            precision = precision.repeat(k)
-        else:
-            precision = precision[0]
+        precision = precision.repeat(k) if precision.numel() == 2 else precision[0]
         return kernel_log_weights(targets, team.stacked_target(central, new), precision)

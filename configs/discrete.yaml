@@ -1,0 +1,22 @@
+# train/discrete.py: the discrete LSOC experiment (DESIGN §3). Each group builds one library
+# object from a `_target_` node; an experiment picks the groups and sets the rest. Keys, types and
+# defaults of everything else (lam, seed, episodes, ...) are the structured config
+# `DiscreteConfig` in train/discrete.py: a misspelt key or a wrong type fails at composition.
+# See every value with: python train/discrete.py --cfg job
+defaults:
+  - discrete_schema
+  - _self_
+  - world: paper_5x5
+  - graph: chain3
+  - cost: paper
+  - tasks: paper
+  - kernel: identity
+  - solver: auto
+  - experiment: uav_grid
+
+hydra:
+  run:
+    dir: outputs/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

@@ -1,0 +1,121 @@
+"""Figures: grid worlds in the paper's style, value heat maps, and sweep summaries.
+
+Built on :class:`matplotlib.figure.Figure` (no pyplot state), saved atomically as PNG.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+
+from .results import atomic_path
+
+Cell = tuple[int, int]
+
+
+def agent_colours(n: int) -> list:
+    """One distinct colour per agent (matplotlib's tab10 cycle)."""
+    return [f"C{i % 10}" for i in range(n)]
+
+
+def save_figure(figure: Figure, path: Path) -> Path:
+    """``figure`` as a PNG at ``path``, written atomically."""
+    FigureCanvasAgg(figure)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    return Path(path)
+
+
+def _grid_axes(ax, rows: int, cols: int, obstacles: Sequence[Cell]) -> None:
+    """Cells ``(r, c)`` as unit squares centred on ``(c, r)``, row 1 at the top; obstacles shaded."""
+    ax.set_xlim(0.5, cols + 0.5)
+    ax.set_ylim(rows + 0.5, 0.5)
+    ax.set_aspect("equal")
+    ax.set_xticks(range(1, cols + 1))
+    ax.set_yticks(range(1, rows + 1))
+    ax.set_xticks(np.arange(0.5, cols + 1), minor=True)
+    ax.set_yticks(np.arange(0.5, rows + 1), minor=True)
+    ax.grid(which="minor", color="0.6", linewidth=0.8)
+    ax.tick_params(which="minor", length=0)
+    ax.set_xlabel("column")
+    ax.set_ylabel("row")
+    for r, c in obstacles:
+        ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, facecolor="0.55", edgecolor="0.3", hatch="//", alpha=0.6, zorder=1))
+
+
+def grid_trajectories(
+    rows: int,
+    cols: int,
+    obstacles: Sequence[Cell],
+    paths: Mapping[int, Sequence[Cell]],
+    targets: Mapping[int, Cell],
+    title: str = "",
+) -> Figure:
+    """One sampled trajectory per agent on the grid, in the agent's colour, ``S`` at its start and
+    ``T`` at its terminal cell (the paper's figures); its target cell is starred.
+
+    Args:
+        paths: ``{agent: [(r, c), ...]}`` cells visited, start first.
+        targets: ``{agent: (r, c)}`` the task's target cells.
+    """
+    figure = Figure(figsize=(4.6, 4.6))
+    ax = figure.add_subplot()
+    _grid_axes(ax, rows, cols, obstacles)
+    colours = agent_colours(max(paths))
+    n = len(paths)
+    for i, (agent, cells) in enumerate(sorted(paths.items())):
+        colour = colours[agent - 1]
+        # Agents sharing cells would hide each other: shift each one's line a little.
+        shift = 0.18 * (i - (n - 1) / 2)
+        xy = np.array([(c + shift, r + shift) for r, c in cells], dtype=float)
+        ax.plot(xy[:, 0], xy[:, 1], "-o", color=colour, markersize=3, linewidth=2, alpha=0.85, label=f"UAV {agent}", zorder=3)
+        for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
+            ax.text(x, y, letter, color="white", fontsize=8, fontweight="bold", ha="center", va="center", zorder=5,
+                    bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"})
+        r, c = targets[agent]
+        ax.plot(c + shift, r + shift, marker="*", color=colour, markersize=13, markeredgecolor="k", zorder=4)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=n, frameon=False, fontsize=8)
+    ax.set_title(title, fontsize=9)
+    return figure
+
+
+def grid_values(
+    rows: int, cols: int, obstacles: Sequence[Cell], panels: Mapping[str, np.ndarray], title: str = ""
+) -> Figure:
+    """Heat maps of ``(rows, cols)`` values (e.g. ``V``), one panel each, values written in the cells."""
+    figure = Figure(figsize=(3.4 * len(panels), 3.4), layout="constrained")
+    axes = figure.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (name, values) in zip(axes, panels.items()):
+        values = np.asarray(values, dtype=float)
+        image = ax.imshow(values, cmap="viridis_r", extent=(0.5, cols + 0.5, rows + 0.5, 0.5))
+        _grid_axes(ax, rows, cols, obstacles)
+        for r in range(rows):
+            for c in range(cols):
+                dark = image.norm(values[r, c]) > 0.5  # viridis_r: high values are dark
+                ax.text(c + 1, r + 1, f"{values[r, c]:.0f}", ha="center", va="center", fontsize=6, color="w" if dark else "k", zorder=2)
+        figure.colorbar(image, ax=ax, shrink=0.75)
+        ax.set_title(name, fontsize=9)
+    figure.suptitle(title, fontsize=10)
+    return figure
+
+
+def sweep_lines(labels: Sequence[str], panels: Mapping[str, Mapping[str, Sequence[float]]], xlabel: str) -> Figure:
+    """One panel per quantity: ``{panel: {line: values per run}}`` against the runs' ``labels``."""
+    figure = Figure(figsize=(5.0 * len(panels), 3.8))
+    axes = figure.subplots(1, len(panels), squeeze=False)[0]
+    x = np.arange(len(labels))
+    for ax, (name, lines) in zip(axes, panels.items()):
+        for line, values in lines.items():
+            ax.plot(x, values, "-o", label=line)
+        ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
+        ax.set_xlabel(xlabel)
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    figure.tight_layout()
+    return figure

@@ -1,0 +1,117 @@
+"""``results.json``: written atomically, read back from every run of a sweep, flattened to columns."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+RESULTS_NAME = "results.json"
+
+
+def jsonable(value):
+    """``value`` with tensors, numpy scalars and tuples made JSON types; non-finite floats -> None."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; on success it is fsynced, given the usual
+    permissions and renamed over ``path`` (``os.replace``), so a reader or a crash never sees
+    half a file; on failure it is removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private (0600)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_results(run_dir: Path, results: Mapping) -> Path:
+    """``run_dir/results.json``, atomically, strict JSON (no NaN/Infinity tokens)."""
+    return write_atomic(Path(run_dir) / RESULTS_NAME, json.dumps(jsonable(results), indent=2, allow_nan=False) + "\n")
+
+
+def flatten(tree, prefix: str = "", skip: tuple[str, ...] = ()) -> dict[str, float]:
+    """Numeric leaves of a nested dict/list as ``{"a.b.0": value}``; subtrees named in ``skip``
+    are left out."""
+    out: dict[str, float] = {}
+    items = tree.items() if isinstance(tree, Mapping) else enumerate(tree) if isinstance(tree, list) else None
+    if items is None:
+        if isinstance(tree, (int, float)) and not isinstance(tree, bool):
+            out[prefix] = float(tree)
+        return out
+    for key, value in items:
+        if str(key) in skip:
+            continue
+        out.update(flatten(value, f"{prefix}.{key}" if prefix else str(key), skip))
+    return out
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of a sweep: its folder, its ``results.json`` and its command-line overrides."""
+
+    path: Path
+    results: dict
+    overrides: dict[str, str]
+
+
+def load_runs(sweep_dir: Path) -> list[Run]:
+    """Every run under ``sweep_dir`` that finished (has ``results.json``), in job order.
+
+    Overrides come from Hydra's ``.hydra/overrides.yaml`` beside each ``results.json``.
+    """
+    runs = []
+    for results_path in Path(sweep_dir).rglob(RESULTS_NAME):
+        overrides_path = results_path.parent / ".hydra" / "overrides.yaml"
+        lines = list(OmegaConf.load(overrides_path)) if overrides_path.exists() else []
+        overrides = dict(line.split("=", 1) for line in lines if "=" in line)
+        runs.append(Run(results_path.parent, json.loads(results_path.read_text()), overrides))
+    return sorted(runs, key=lambda run: _natural_key(run.path.relative_to(sweep_dir)))
+
+
+def _natural_key(path: Path) -> tuple:
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in path.parts)
+
+
+def swept(runs: list[Run]) -> list[str]:
+    """The override keys whose values differ between runs, in first-seen order."""
+    keys = list(dict.fromkeys(k for run in runs for k in run.overrides))
+    return [k for k in keys if len({run.overrides.get(k) for run in runs}) > 1]
