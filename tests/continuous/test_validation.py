@@ -120,3 +120,16 @@ def test_parts_built_with_mixed_dtypes_are_rejected():
         PathIntegralEstimator(TeamDynamics.replicate(Unicycle(), 2), ControlNoise(torch.ones(4, dtype=F64)),
                               DistanceFinalCost(torch.zeros(1, 2, 2, dtype=F64), 1.0), horizon=3, dt=0.1, n_rollouts=4,
                               running_cost=mixed)
+
+
+def test_cost_output_shapes_are_probed_at_construction():
+    class Flat:
+        n_tasks, nx = 2, 2
+
+        def __call__(self, x):
+            return x.sum(-1)
+
+    with pytest.raises(ValueError, match=r"final_cost must map \(\*B, nx\) to \(F, \*B\) = \(2, 2\)"):
+        estimator(final_cost=Flat())
+    with pytest.raises(ValueError, match=r"running_cost must map \(\*B, nx\) to \(\*B,\) = \(2,\)"):
+        estimator(running_cost=lambda x, t: x)

@@ -105,12 +105,12 @@ def check_positive_float(name: str, value) -> float:
 
 
 def check_compatible(**objects) -> None:
-    """All named tensors/holders share one dtype and device (holders without tensors match anything)."""
+    """All named tensors/holders share one dtype and device (objects without tensors, e.g. plain callables, match anything)."""
     seen: tuple[str, torch.dtype, torch.device] | None = None
     for name, obj in objects.items():
         if obj is None:
             continue
-        dtype, device = obj.dtype, obj.device
+        dtype, device = getattr(obj, "dtype", None), getattr(obj, "device", None)
         if dtype is None:
             continue
         if seen is None:

@@ -87,6 +87,16 @@ class PathIntegralEstimator:
         self.generator = generator
         self.n_tasks = final_cost.n_tasks
         self.nx, self.nu = dynamics.nx, dynamics.nu
+        self._check_cost_shapes()
+
+    def _check_cost_shapes(self) -> None:
+        """Evaluate the costs once on two probe states: ``h`` must give ``(F, 2)`` and ``q`` ``(2,)``."""
+        probe = self.noise.sigma.new_ones(2, self.nx)
+        h = self.final_cost(probe)
+        if h.shape != (self.n_tasks, 2):
+            raise ValueError(f"final_cost must map (*B, nx) to (F, *B) = ({self.n_tasks}, 2) on a (2, {self.nx}) probe, got {tuple(h.shape)}")
+        if self.running_cost is not None and (q := self.running_cost(probe, 0.0)).shape != (2,):
+            raise ValueError(f"running_cost must map (*B, nx) to (*B,) = (2,) on a (2, {self.nx}) probe, got {tuple(q.shape)}")
 
     def check_state(self, x: Tensor) -> None:
         """``x`` must be a finite ``(*B, nx)`` tensor of the noise's dtype and device."""
