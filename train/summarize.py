@@ -55,9 +55,9 @@ def write_csv(path: Path, header: list[str], rows: list[dict]) -> None:
 def print_table(header: list[str], rows: list[dict]) -> None:
     cells = [[_format(row.get(h, "")) for h in header] for row in rows]
     widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(header)]
-    print("  ".join(h.rjust(w) for h, w in zip(header, widths)))
+    print("  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True)))
     for r in cells:
-        print("  ".join(c.rjust(w) for c, w in zip(r, widths)))
+        print("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)))
 
 
 def _format(value) -> str:

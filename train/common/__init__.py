@@ -5,4 +5,5 @@
 - ``results``: atomic ``results.json``, reading a sweep's runs back, flattening to columns;
 - ``logging``: tensorboard runs (namespaced scalars, series, figures, hyper-parameters);
 - ``plots``: grid-world trajectories and heat maps in the paper's style, sweep plots.
+- ``timing``: named wall-clock timings of phases.
 """

@@ -75,8 +75,18 @@ def grid_trajectories(
         xy = np.array([(c + shift, r + shift) for r, c in cells], dtype=float)
         ax.plot(xy[:, 0], xy[:, 1], "-o", color=colour, markersize=3, linewidth=2, alpha=0.85, label=f"UAV {agent}", zorder=3)
         for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
-            ax.text(x, y, letter, color="white", fontsize=8, fontweight="bold", ha="center", va="center", zorder=5,
-                    bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"})
+            ax.text(
+                x,
+                y,
+                letter,
+                color="white",
+                fontsize=8,
+                fontweight="bold",
+                ha="center",
+                va="center",
+                zorder=5,
+                bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"},
+            )
         r, c = targets[agent]
         ax.plot(c + shift, r + shift, marker="*", color=colour, markersize=13, markeredgecolor="k", zorder=4)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=n, frameon=False, fontsize=8)
@@ -84,20 +94,27 @@ def grid_trajectories(
     return figure
 
 
-def grid_values(
-    rows: int, cols: int, obstacles: Sequence[Cell], panels: Mapping[str, np.ndarray], title: str = ""
-) -> Figure:
+def grid_values(rows: int, cols: int, obstacles: Sequence[Cell], panels: Mapping[str, np.ndarray], title: str = "") -> Figure:
     """Heat maps of ``(rows, cols)`` values (e.g. ``V``), one panel each, values written in the cells."""
     figure = Figure(figsize=(3.4 * len(panels), 3.4), layout="constrained")
     axes = figure.subplots(1, len(panels), squeeze=False)[0]
-    for ax, (name, values) in zip(axes, panels.items()):
+    for ax, (name, values) in zip(axes, panels.items(), strict=True):
         values = np.asarray(values, dtype=float)
         image = ax.imshow(values, cmap="viridis_r", extent=(0.5, cols + 0.5, rows + 0.5, 0.5))
         _grid_axes(ax, rows, cols, obstacles)
         for r in range(rows):
             for c in range(cols):
                 dark = image.norm(values[r, c]) > 0.5  # viridis_r: high values are dark
-                ax.text(c + 1, r + 1, f"{values[r, c]:.0f}", ha="center", va="center", fontsize=6, color="w" if dark else "k", zorder=2)
+                ax.text(
+                    c + 1,
+                    r + 1,
+                    f"{values[r, c]:.0f}",
+                    ha="center",
+                    va="center",
+                    fontsize=6,
+                    color="w" if dark else "k",
+                    zorder=2,
+                )
         figure.colorbar(image, ax=ax, shrink=0.75)
         ax.set_title(name, fontsize=9)
     figure.suptitle(title, fontsize=10)
@@ -109,7 +126,7 @@ def sweep_lines(labels: Sequence[str], panels: Mapping[str, Mapping[str, Sequenc
     figure = Figure(figsize=(5.0 * len(panels), 3.8))
     axes = figure.subplots(1, len(panels), squeeze=False)[0]
     x = np.arange(len(labels))
-    for ax, (name, lines) in zip(axes, panels.items()):
+    for ax, (name, lines) in zip(axes, panels.items(), strict=True):
         for line, values in lines.items():
             ax.plot(x, values, "-o", label=line)
         ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)

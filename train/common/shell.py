@@ -11,6 +11,7 @@ Quoting the override (``'tasks.new={1:[2,2]}'``) skips all of this; zsh users mu
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
+from itertools import pairwise
 
 
 def brace_expand(word: str) -> list[str]:
@@ -27,7 +28,7 @@ def brace_expand(word: str) -> list[str]:
             return [word]
         if commas and (opening == 0 or word[opening - 1] != "$"):
             bounds = [opening, *commas, closing]
-            alternatives = [word[a + 1 : b] for a, b in zip(bounds, bounds[1:])]
+            alternatives = [word[a + 1 : b] for a, b in pairwise(bounds)]
             head, tail = word[:opening], word[closing + 1 :]
             return [head + rest for alternative in alternatives for rest in brace_expand(alternative + tail)]
         start = opening + 1
@@ -81,7 +82,7 @@ def _collapse_rows(rows: list[list[str]]) -> Iterator[list[str]]:
             collapsed = []
             for row in rows:
                 head = row[0][: max(0, len(row[0]) - s - len(parts[0]))]
-                if any(w != head + part + tail for w, part in zip(row, parts)):
+                if any(w != head + part + tail for w, part in zip(row, parts, strict=True)):
                     break
                 collapsed.append(head + "{" + ",".join(parts) + "}" + tail)
             else:

@@ -1,0 +1,54 @@
+"""Fixtures for the entry points in train/: their modules, composed configs, one default run."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[2]
+TRAIN = ROOT / "train"
+CONFIGS = ROOT / "configs"
+# Few episodes keep the suite quick; the deterministic results do not depend on them.
+EPISODES = 40
+
+if str(TRAIN) not in sys.path:
+    sys.path.insert(0, str(TRAIN))  # the entry points import their helpers as `common`
+
+
+def load_entry_point(name: str):
+    """``train/<name>.py`` as a module, under a name no test package can shadow."""
+    module_name = f"train_{name}"
+    if module_name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(module_name, TRAIN / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[module_name] = module  # before exec: dataclass annotations resolve through it
+        spec.loader.exec_module(module)
+    return sys.modules[module_name]
+
+
+@pytest.fixture(scope="session")
+def discrete():
+    return load_entry_point("discrete")
+
+
+@pytest.fixture(scope="session")
+def compose_discrete(discrete):
+    """``compose_discrete(*overrides)``: configs/discrete.yaml composed with Hydra's compose API."""
+
+    def compose_with(*overrides: str):
+        with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+            return compose("discrete", overrides=["progress=false", *overrides])
+
+    return compose_with
+
+
+@pytest.fixture(scope="session")
+def default_run(discrete, compose_discrete, tmp_path_factory):
+    """The default experiment (experiment=uav_grid), shrunk to a few episodes: ``(run_dir, results)``."""
+    run_dir = tmp_path_factory.mktemp("default_run")
+    results = discrete.run(compose_discrete(f"episodes={EPISODES}"), run_dir)
+    return run_dir, results

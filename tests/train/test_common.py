@@ -1,0 +1,73 @@
+"""train/common: brace-expansion undoing, one-line errors, atomic writes, flattening."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+from common.config import ConfigError, config_errors, one_line
+from common.results import flatten, write_atomic
+from common.shell import brace_expand, rejoin_overrides
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
+
+OVERRIDES = [
+    "tasks.new={1:[2,2],2:[2,3],3:[4,5]}",
+    "tasks.components=[{1:[2,2],2:[2,2],3:[4,5]},{1:[3,3],2:[3,3],3:[5,4]}]",
+    "tasks.new={1:[1,1],2:[1,1],3:[1,1]}",  # the alternatives share characters with their neighbours
+    "tasks.new={1:[2,2],2:[2,3],3:[4,5]},{1:[3,3],2:[3,3],3:[5,5]}",  # a sweep of two dicts
+]
+
+
+def is_override(word: str) -> bool:
+    try:
+        OverridesParser.create().parse_override(word)
+        return True
+    except HydraException:
+        return False
+
+
+def bash_words(word: str) -> list[str]:
+    """The words bash makes of ``word`` unquoted."""
+    done = subprocess.run(
+        ["bash", "-c", f'for w in {word}; do printf "%s\\n" "$w"; done'], capture_output=True, text=True, check=True
+    )
+    return done.stdout.splitlines()
+
+
+@pytest.mark.parametrize("override", OVERRIDES)
+def test_brace_expanded_overrides_are_put_back_together(override):
+    words = bash_words(override)
+    assert len(words) > 1 and brace_expand(override) == words
+    assert rejoin_overrides(["-m", *words, "seed=1"], is_override) == ["-m", override, "seed=1"]
+
+
+def test_valid_overrides_are_left_alone():
+    args = ["kernel.precision=[1,1],[1,4]", "x=a:1", "x=b:1", "hydra.run.dir=out"]
+    assert rejoin_overrides(args, is_override) == args
+
+
+def test_one_line_joins_causes_and_drops_bookkeeping():
+    try:
+        try:
+            raise ValueError("Key 'kapa' not in 'TasksConfig'\n    full_key: tasks.kapa\n    object_type=dict")
+        except ValueError as cause:
+            raise HydraException("Could not override 'tasks.kapa'.\nTo append use +tasks.kapa=3") from cause
+    except HydraException as err:
+        assert one_line(err) == "Could not override 'tasks.kapa'. To append use +tasks.kapa=3: Key 'kapa' not in 'TasksConfig'"
+    with pytest.raises(ConfigError, match="^world: bad$"), config_errors("world"):
+        raise ValueError("bad")
+
+
+def test_write_atomic_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatch):
+    path = write_atomic(tmp_path / "results.json", "old")
+    monkeypatch.setattr("os.replace", lambda *args: (_ for _ in ()).throw(OSError("disk full")))
+    with pytest.raises(OSError, match="disk full"):
+        write_atomic(path, "new")
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_flatten_keeps_numeric_leaves():
+    tree = {"a": {"b": [1, 2.5], "c": "text", "d": True}, "config": {"x": 1}}
+    assert flatten(tree, skip=("config",)) == {"a.b.0": 1.0, "a.b.1": 2.5}
