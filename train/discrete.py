@@ -141,7 +141,7 @@ def build(cfg: DictConfig) -> Experiment:
     world = instantiate(cfg.world, "world")
     graph = instantiate(cfg.graph, "graph")
     tasks = OmegaConf.to_container(cfg.tasks)
-    with config_errors("team"):
+    with config_errors("tasks.goals, cost"):
         team = GridTeam(world, graph, tasks["goals"], instantiate(cfg.cost, "cost"), getattr(torch, cfg.dtype.value), device)
     with config_errors("starts"):
         starts = {a: world.check_cell(c, f"start of agent {a}") for a, c in cfg.starts.items()}
