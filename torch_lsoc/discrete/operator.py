@@ -34,6 +34,11 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
     """``Σ_x' p(x'|x) values[:, x', :]`` for ``values (pre, S, post)``, in linear space."""
     if dense is not None:
+        pre, n, post = values.shape
+        if post == 1:  # last mode: one GEMM, not `pre` tiny matrix-vector products
+            return (values.view(pre, n) @ dense.T).view(pre, n, 1)
+        if pre == 1:
+            return (dense @ values.view(n, post)).view(1, n, post)
         return torch.matmul(dense, values)
     pre, n, post = values.shape
     d = factor.max_successors
@@ -67,11 +72,12 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     shift = torch.where(torch.isfinite(shift), shift, 0)
     # Floored so exp stays a normal number (subnormal arithmetic is ~100× slower); a floored
     # term is < e^(FLOOR - SAFE) of any sum that is not repaired below.
-    shifted = (v - shift).clamp_min(EXP_FLOOR[log_v.dtype])
-    linear_sum = _linear_product(factor, shifted.exp(), dense)
-    out = linear_sum.log() + shift
-    unsafe = linear_sum < math.exp(SAFE_LOG_SUM[log_v.dtype])
-    if bool(unsafe.any()):
+    linear_sum = _linear_product(factor, (v - shift).clamp_min_(EXP_FLOOR[log_v.dtype]).exp_(), dense)
+    safe_sum = math.exp(SAFE_LOG_SUM[log_v.dtype])
+    small = bool(linear_sum.amin() < safe_sum)  # one reduction instead of a mask, usually
+    unsafe = linear_sum < safe_sum if small else None
+    out = linear_sum.log_().add_(shift)
+    if small:
         # Most small sums belong to states with no finite successor yet (early sweeps from
         # -inf): one indicator product tells them apart from true underflows.
         has_finite_successor = _linear_product(factor, torch.isfinite(v).to(v.dtype), dense) > 0
