@@ -13,7 +13,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
-from .results import atomic_path
+from .results import write_bytes_atomic
 
 Cell = tuple[int, int]
 
@@ -26,9 +26,7 @@ def agent_colours(n: int) -> list:
 def save_figure(figure: Figure, path: Path) -> Path:
     """``figure`` as a PNG at ``path``, written atomically."""
     FigureCanvasAgg(figure)
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    return Path(path)
+    return write_bytes_atomic(path, lambda f: figure.savefig(f, format="png", dpi=120, bbox_inches="tight"))
 
 
 def _grid_axes(ax, rows: int, cols: int, obstacles: Sequence[Cell]) -> None:

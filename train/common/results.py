@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from omegaconf import OmegaConf
+
+from torch_lsoc.discrete.io import write_atomic as library_write_atomic
 
 RESULTS_NAME = "results.json"
 
@@ -29,38 +29,18 @@ def jsonable(value):
     return value
 
 
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; on success it is fsynced, given the usual
-    permissions and renamed over ``path`` (``os.replace``), so a reader or a crash never sees
-    half a file; on failure it is removed."""
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (the library's
+    :func:`torch_lsoc.discrete.io.write_atomic`): a reader or a crash never sees half a file."""
+    return write_bytes_atomic(path, lambda f: f.write(text.encode()))
+
+
+def write_bytes_atomic(path: Path, write: Callable[[BinaryIO], object]) -> Path:
+    """Call ``write(file)`` on a temporary binary file that then replaces ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private (0600)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
-    return Path(path)
+    library_write_atomic(path, write)
+    return path
 
 
 def write_results(run_dir: Path, results: Mapping) -> Path:
