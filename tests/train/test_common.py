@@ -5,10 +5,9 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from common.config import ConfigError, config_errors, one_line
+from common.config import ConfigError, config_errors, is_override, one_line
 from common.results import flatten, write_atomic
 from common.shell import brace_expand, rejoin_overrides
-from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException
 
 OVERRIDES = [
@@ -17,14 +16,6 @@ OVERRIDES = [
     "tasks.new={1:[1,1],2:[1,1],3:[1,1]}",  # the alternatives share characters with their neighbours
     "tasks.new={1:[2,2],2:[2,3],3:[4,5]},{1:[3,3],2:[3,3],3:[5,5]}",  # a sweep of two dicts
 ]
-
-
-def is_override(word: str) -> bool:
-    try:
-        OverridesParser.create().parse_override(word)
-        return True
-    except HydraException:
-        return False
 
 
 def bash_words(word: str) -> list[str]:

@@ -72,7 +72,8 @@ def one_line(err: BaseException) -> str:
     return ": ".join(parts)
 
 
-def _is_override(word: str) -> bool:
+def is_override(word: str) -> bool:
+    """Whether ``word`` parses as one Hydra override."""
     try:
         OverridesParser.create().parse_override(word)
         return True
@@ -107,7 +108,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
         except ConfigError as err:
             fail(err)
 
-    sys.argv = [sys.argv[0], *rejoin_overrides(sys.argv[1:], _is_override)]
+    sys.argv = [sys.argv[0], *rejoin_overrides(sys.argv[1:], is_override)]
     app = hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(task)
     previous = os.environ.get("HYDRA_FULL_ERROR")
     os.environ["HYDRA_FULL_ERROR"] = "1"
