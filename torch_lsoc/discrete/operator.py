@@ -28,6 +28,8 @@ CHUNK_ELEMENTS = 1 << 23
 # Factors up to this many states are applied by a dense matmul (faster than gathers there).
 DENSE_MAX_STATES = 128
 SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
+# Above this fraction of states to repair, one chunked gathered pass over all states is cheaper.
+REPAIR_ALL_FRACTION = 0.05
 EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 
 
@@ -55,12 +57,27 @@ def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None)
 def _exact_at(factor: PassiveFactor, v: Tensor, flat_positions: Tensor) -> Tensor:
     """Gathered logsumexp at flat positions of ``v (pre, S, post)``; exact per state."""
     _, n, post = v.shape
-    outer = flat_positions // (n * post)
     state = (flat_positions // post) % n
-    inner = flat_positions % post
-    succ = factor.successors[state]
-    gathered = v[outer[:, None], succ, inner[:, None]] + factor.log_p[state]
+    base = flat_positions - state * post  # the position with this state index set to 0
+    gathered = v.reshape(-1)[base[:, None] + factor.successors[state] * post] + factor.log_p[state]
     return torch.logsumexp(gathered, dim=1)
+
+
+def _exact_all(factor: PassiveFactor, v: Tensor) -> Tensor:
+    """Gathered logsumexp at every position of ``v (pre, S, post)``, in bounded chunks."""
+    pre, n, post = v.shape
+    d = factor.max_successors
+    index = factor.successors.reshape(-1)
+    log_p = factor.log_p.reshape(1, n, d, 1)
+    out = torch.empty_like(v)
+    step = max(1, CHUNK_ELEMENTS // (n * d * post))
+    inner = post if step > 1 or n * d * post <= CHUNK_ELEMENTS else max(1, CHUNK_ELEMENTS // (n * d))
+    for i in range(0, pre, step):
+        for j in range(0, post, inner):
+            block = v[i : i + step, :, j : j + inner]
+            gathered = block.index_select(1, index).view(block.shape[0], n, d, block.shape[2])
+            out[i : i + step, :, j : j + inner] = torch.logsumexp(gathered + log_p, dim=2)
+    return out
 
 
 def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tensor | None = None) -> Tensor:
@@ -82,8 +99,12 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
         # -inf): one indicator product tells them apart from true underflows.
         has_finite_successor = _linear_product(factor, torch.isfinite(v).to(v.dtype), dense) > 0
         out = torch.where(unsafe & ~has_finite_successor, -math.inf, out)
-        positions = (unsafe & has_finite_successor).reshape(-1).nonzero().squeeze(1)
-        if positions.numel():
+        repair = unsafe & has_finite_successor
+        count = int(repair.sum())
+        if count > REPAIR_ALL_FRACTION * repair.numel():
+            out = torch.where(repair, _exact_all(factor, v), out)
+        elif count:
+            positions = repair.reshape(-1).nonzero().squeeze(1)
             out.view(-1)[positions] = _exact_at(factor, v, positions)
     return out.view(shape)
 
