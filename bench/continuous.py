@@ -103,15 +103,19 @@ class Workload:
         )
 
 
-def median_time(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
+def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
+    """Median seconds per call of each function, timed interleaved (one call of each per round),
+    so that load from other processes falls on every side alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times = {name: [] for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(ts) for name, ts in times.items()}
 
 
 def episode(w: Workload, act, n_steps: int, seed: int) -> float:
@@ -147,17 +151,20 @@ def main():
 
     ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
     theirs1 = w.theirs(w.h1)
-    t_ours1 = median_time(lambda: ours1.act(START, 0.0), repeats)
-    t_theirs1 = median_time(lambda: theirs1.command(START), repeats)
-
     ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
     plan = torch.zeros(w.T, 6, dtype=F64)
-    t_ours8 = median_time(lambda: ours8.estimate(START, 0.0, proposal=plan), repeats)
     theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
-    t_theirs8_separate = median_time(lambda: [c.command(START) for c in theirs8], repeats)
     batched = w.theirs_batched()
     start8 = START.expand(8, 12)
-    t_theirs8_batched = median_time(lambda: batched.command(start8), repeats)
+    t = median_times({
+        "ours1": lambda: ours1.act(START, 0.0),
+        "theirs1": lambda: theirs1.command(START),
+        "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
+        "theirs8_separate": lambda: [c.command(START) for c in theirs8],
+        "theirs8_batched": lambda: batched.command(start8),
+    }, repeats)
+    t_ours1, t_theirs1, t_ours8 = t["ours1"], t["theirs1"], t["ours8"]
+    t_theirs8_separate, t_theirs8_batched = t["theirs8_separate"], t["theirs8_batched"]
     t_theirs8 = min(t_theirs8_separate, t_theirs8_batched)
 
     ours_cost, theirs_cost = [], []
