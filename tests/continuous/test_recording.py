@@ -51,6 +51,9 @@ def test_save_load_roundtrip_is_atomic(tmp_path, monkeypatch):
     again = TeamRecording.load(path)
     assert torch.equal(again.times, rec.times) and torch.equal(again.controls[1], rec.controls[1])
     assert os.listdir(tmp_path) == ["component.pt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
 
     def broken_save(obj, fh):
         fh.write(b"partial")

@@ -50,7 +50,7 @@ class TeamRecording:
                 raise ValueError(f"log_z[{agent}] must be (n,) = ({n},), got {tuple(self.log_z[agent].shape)}")
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write atomically: a temporary file in the same folder, then ``os.replace``."""
+        """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``."""
         path = os.fspath(path)
         folder = os.path.dirname(os.path.abspath(path))
         payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta)}
@@ -58,6 +58,12 @@ class TeamRecording:
         try:
             with os.fdopen(fd, "wb") as fh:
                 torch.save(payload, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+            # mkstemp creates 0600; give the file the permissions a plain open() would have.
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
