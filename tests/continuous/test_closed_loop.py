@@ -94,3 +94,22 @@ def test_path_cost_left_point_rule():
     cost = path_cost(states, controls, 0.5, running_cost=lambda x, t: x[..., 0], control_weight=torch.eye(1, dtype=F64) * 4, final_cost=h)
     # q: (0 + 1 + 2)·0.5; ½uᵀRu: 3·½·4·0.5; h(3) = ½·2·9.
     assert torch.allclose(cost, torch.full((1, 2), 1.5 + 3.0 + 9.0, dtype=F64))
+
+
+def test_team_run_and_offline_replay_follow_the_device(device):
+    from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability
+
+    graph = AgentGraph(2, [(1, 2)])
+    agent = LinearSDE.brownian(2, dtype=F64, device=device)
+    goals = torch.tensor([[1.0, 0.0, 0.0, 1.0]], dtype=F64, device=device)
+    final = {a: QuadraticFinalCost(goals, 2.0) for a in graph.agents}
+    policies = subsystem_controllers(graph, agent, {}, final, torch.tensor([0.5, 0.5], dtype=F64, device=device),
+                                     horizon=5, dt=0.1, n_rollouts=32, generator=torch.Generator(device=device).manual_seed(0))
+    x0 = torch.zeros(2, 2, dtype=F64, device=device)
+    kw = dict(dt=0.1, n_steps=5, disturbance=torch.tensor([0.05, 0.05], dtype=F64, device=device))
+    run = run_team(graph, agent, policies, x0, generator=torch.Generator(device=device).manual_seed(1), **kw)
+    assert run.states.device.type == device.type
+    rec = run.recording()
+    replay = run_team(graph, agent, {a: ComposedPolicy(RecordedDesirability([rec], a), torch.zeros(1, dtype=F64, device=device))
+                                     for a in graph.agents}, x0, generator=torch.Generator(device=device).manual_seed(1), **kw)
+    assert torch.allclose(replay.states, run.states, rtol=1e-12, atol=1e-12)

@@ -182,3 +182,16 @@ def test_start_states_batched_equal_per_state(generator):
         assert torch.allclose(batched.log_z[:, b], one.log_z, rtol=1e-13)
         assert torch.allclose(batched.control_sequence[:, b], one.control_sequence, rtol=1e-12, atol=1e-13)
     assert est.estimate(states).log_z.shape == (2, 3)
+
+
+def test_estimator_follows_the_device_of_its_parts(device):
+    gen = torch.Generator(device=device).manual_seed(0)
+    dynamics = LinearSDE.brownian(2, dtype=F64, device=device)
+    noise = ControlNoise(torch.full((2,), SIGMA, dtype=F64, device=device), LAM)
+    est = PathIntegralEstimator(dynamics, noise, QuadraticFinalCost(GOALS.to(device), ALPHAS.to(device)), horizon=4,
+                                dt=TAU / 4, n_rollouts=50_000, generator=gen)
+    e = est.estimate(X.to(device))
+    assert e.log_z.device.type == e.control.device.type == device.type
+    log_z = brownian_log_z(X, GOALS, ALPHAS, SIGMA, LAM, TAU)
+    # Sampling error only: 5 standard errors.
+    assert torch.all((e.log_z.cpu() - log_z).abs() < 5 * log_z_standard_error(e.log_sample_weights.cpu()))
