@@ -4,6 +4,6 @@
 - ``shell``: undoing the shell's brace expansion of unquoted dict overrides;
 - ``results``: atomic ``results.json``, reading a sweep's runs back, flattening to columns;
 - ``logging``: tensorboard runs (namespaced scalars, series, figures, hyper-parameters);
-- ``plots``: grid-world trajectories and heat maps in the paper's style, sweep plots.
+- ``plots``: grid-world and plane trajectories and heat maps in the paper's style, sweep plots.
 - ``timing``: named wall-clock timings of phases.
 """

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Circle, Rectangle
 
 from .results import write_bytes_atomic
 
@@ -133,4 +133,42 @@ def sweep_lines(labels: Sequence[str], panels: Mapping[str, Mapping[str, Sequenc
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     figure.tight_layout()
+    return figure
+
+
+def plane_trajectories(
+    paths: Mapping[int, np.ndarray],
+    targets: Mapping[int, Sequence[float]],
+    circles: Sequence[Sequence[float]] = (),
+    radius: float = 2.5,
+    title: str = "",
+) -> Figure:
+    """Agents' paths in the plane in the paper's style: agents 1, 2, 3 red, blue, green (then
+    tab10), ``S`` at the start and ``T`` at the end, each agent's target starred, and tolerance
+    circles of ``radius`` (dashed) around the points in ``circles``.
+
+    Args:
+        paths: ``{agent: (n+1, 2)}`` positions, start first.
+        targets: ``{agent: (x, y)}`` the task's target of each agent.
+    """
+    colours = {1: "red", 2: "blue", 3: "green"}
+    figure = Figure(figsize=(5.0, 4.4))
+    ax = figure.add_subplot()
+    for centre in circles:
+        ax.add_patch(Circle(tuple(centre), radius, fill=False, color="red", linestyle="--", linewidth=1.2, zorder=1))
+    for agent, xy in sorted(paths.items()):
+        colour = colours.get(agent, f"C{(agent - 1) % 10}")
+        xy = np.asarray(xy, dtype=float)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, linewidth=1.6, alpha=0.9, label=f"UAV {agent}", zorder=3)
+        for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
+            ax.text(x, y, letter, color="white", fontsize=8, fontweight="bold", ha="center", va="center", zorder=5,
+                    bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"})
+        tx, ty = targets[agent]
+        ax.plot(tx, ty, marker="*", color=colour, markersize=12, markeredgecolor="k", zorder=4)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=len(paths), frameon=False, fontsize=8)
+    ax.set_title(title, fontsize=9)
     return figure

@@ -1,0 +1,100 @@
+"""train/continuous.py: every experiment composed with Hydra's compose API, shrunk and run; errors."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from .conftest import CONFIGS, ROOT, load_entry_point
+
+EXPERIMENTS = {"new_target": 2, "final_cost": 3}  # experiment -> number of component tasks
+KERNELS = ("identity", "balanced")
+MODE_KEYS = {
+    "task", "kernel", "success_rate", "terminal_error", "terminal_error_max", "total_cost", "mean_ess",
+    "rollouts_per_s", "time_s", "seeds",
+}  # fmt: skip
+SEEDS = 2  # quick=true sets it
+
+
+@pytest.fixture(scope="module")
+def continuous():
+    return load_entry_point("continuous")
+
+
+def compose_continuous(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose("continuous", overrides=["progress=false", "quick=true", *overrides])
+
+
+def mode_names(n_tasks: int) -> list[str]:
+    names = [f"component_{f + 1}" for f in range(n_tasks)]
+    for kernel in KERNELS:
+        names += [f"online_composite_{kernel}", f"offline_composite_{kernel}"]
+    return names
+
+
+def test_default_is_example_2(continuous):  # the fixture registers the schema
+    cfg = compose_continuous()
+    assert cfg.name == "new_target" and cfg.tasks.new == [35.0, 20.0] and cfg.seeds >= 20
+
+
+@pytest.mark.parametrize("experiment", sorted(EXPERIMENTS))
+def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_path):
+    n_tasks = EXPERIMENTS[experiment]
+    results = continuous.run(compose_continuous(f"experiment={experiment}"), tmp_path)
+    assert set(results) == {"modes", "weights", "timings", "config"}
+    assert list(results["modes"]) == mode_names(n_tasks)
+    for name, mode in results["modes"].items():
+        assert set(mode) == MODE_KEYS
+        assert mode["seeds"] == SEEDS and 0 <= mode["success_rate"] <= 1
+        assert sorted(mode["terminal_error"]) == ["1", "2", "3"]
+        assert all(math.isfinite(v) and v >= 0 for v in mode["terminal_error"].values())
+        assert math.isfinite(mode["total_cost"]) and mode["time_s"] > 0
+        if name.startswith("offline"):  # replays recordings: no rollouts, no ESS
+            assert mode["mean_ess"] is None and mode["rollouts_per_s"] is None
+        else:
+            assert 1 <= mode["mean_ess"] <= results["config"]["controller"]["n_rollouts"]
+            assert mode["rollouts_per_s"] > 0
+    for kernel in KERNELS:
+        weights = results["weights"][kernel]
+        assert sorted(weights) == ["1", "2", "3"]
+        assert all(len(w) == n_tasks and math.isclose(sum(w), 1.0, rel_tol=1e-9) for w in weights.values())
+    if experiment == "new_target":  # DESIGN §3: P = I makes subsystem 2's composite component 2
+        assert results["weights"]["identity"]["2"][1] > 1 - 1e-12
+        assert 0.3 < results["weights"]["balanced"]["2"][0] < 0.7
+    else:  # one target for every component: any kernel gives equal weights
+        assert all(w == pytest.approx([1 / 3] * 3) for k in KERNELS for w in results["weights"][k].values())
+
+    assert (tmp_path / "results.json").exists() and not list(tmp_path.rglob(".tmp-*"))
+    assert {p.name for p in (tmp_path / "figures").glob("*.png")} == {f"{m}.png" for m in mode_names(n_tasks)}
+    assert len(list((tmp_path / "recordings").glob("*.pt"))) == n_tasks * SEEDS
+    (event_file,) = tmp_path.glob(f"tensorboard/{experiment}__seed0__*/events.out.tfevents.*")
+    events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
+    tags = events.Tags()
+    for tag in ("perf/component_1/success_rate", "perf/offline_composite_balanced/success_rate",
+                "weights/balanced/subsystem_2/component_1", "error/online_composite_identity/agent_3"):
+        assert tag in tags["scalars"]
+    assert "trajectories/offline_composite_balanced" in tags["images"]
+    assert "_hparams_/session_start_info" in events.PluginTagToContent("hparams")
+
+
+def test_duration_must_be_a_multiple_of_dt(continuous, tmp_path):
+    with pytest.raises(continuous.ConfigError, match="duration must be a positive multiple of controller.dt"):
+        continuous.run(compose_continuous("controller.dt=0.3"), tmp_path)  # quick: duration 1.0
+    assert not list(tmp_path.iterdir())  # refused before anything is written
+
+
+def test_bad_config_is_one_line_on_the_command_line(tmp_path):
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "train" / "continuous.py"), "quick=true", "kernels.balanced.precision=-1",
+         f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 2
+    assert done.stderr.startswith("error: kernels.balanced: precision must be finite and positive")
+    assert len(done.stderr.strip().splitlines()) == 1

@@ -1,0 +1,367 @@
+"""The paper's continuous multi-UAV examples end to end (DESIGN §3; configs/continuous.yaml).
+
+    python train/continuous.py                          # experiment=new_target (paper Example 2)
+    python train/continuous.py experiment=final_cost    # paper Example 1
+    python train/continuous.py seeds=50 controller.n_rollouts=128 kernels.balanced.precision=0.01
+    python train/continuous.py quick=true               # a few seconds: 2 seeds, tiny controller
+
+One run: every component task in closed loop over ``seeds`` parallel episodes (one batch, the
+library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved under
+``recordings/``); for every kernel in ``kernels`` the composite computed online from shared
+rollouts, and the paper's offline composite driven by the saved recordings alone (no rollouts,
+one episode per seed, each from its own seed's recordings). Writes ``results.json``, figures and
+a tensorboard run into the run directory.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from common.config import ConfigError, config_errors, instantiate, run_hydra
+from common.logging import TensorboardRun, run_name, select
+from common.plots import plane_trajectories, save_figure
+from common.results import write_results
+from common.timing import Stopwatch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
+from torch import Tensor
+from tqdm import tqdm
+
+from torch_lsoc import AgentGraph
+from torch_lsoc.continuous import (
+    ComposedFinalCost,
+    ComposedPolicy,
+    ControlNoise,
+    RecordedDesirability,
+    SumCost,
+    TeamRecording,
+    TeamTrajectory,
+    path_cost,
+    run_team,
+)
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+RECORDINGS_DIR = "recordings"
+# quick=true: what the tests and a first look need, whatever the experiment.
+QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
+HPARAMS = (
+    "seeds", "seed", "duration", "radius", "dtype", "controller.n_rollouts", "controller.horizon", "controller.dt",
+    "controller.lam", "controller.noise_sigma", "kernels.identity.precision", "kernels.balanced.precision",
+    "tasks.new", "tasks.components",
+)  # fmt: skip
+
+
+class DType(Enum):
+    float32 = "float32"
+    float64 = "float64"
+
+
+@dataclass
+class TasksConfig:
+    starts: list[list[float]] = MISSING  # [[x, y, v, φ], ...] one per agent
+    goal: list[float] = MISSING  # the running cost's goal g, shared by every task
+    components: list[list[float]] = MISSING  # [[x, y], ...] component f's target (every agent)
+    new: list[float] = MISSING  # the new task's target (every agent)
+    final_cost: Any = MISSING  # partial DistanceFinalCost(scale, offset, bonus): targets filled in
+
+
+@dataclass
+class ContinuousConfig:
+    """Schema of configs/continuous.yaml; graph, dynamics, cost terms, controller and kernels are `_target_` nodes."""
+
+    name: str = MISSING
+    graph: Any = MISSING
+    dynamics: Any = MISSING
+    cost: Any = MISSING  # {goal: partial GoalDistanceCost, pair: partial PairDistanceCost, pairs: [[j, k]]}
+    controller: Any = MISSING  # partial subsystem_controllers(n_rollouts, horizon, dt, lam, noise_sigma)
+    kernels: Any = MISSING  # {name: partial kernel_log_weights(precision)}
+    tasks: TasksConfig = field(default_factory=TasksConfig)
+    duration: float = 20.0  # episode length t_f (s): the tasks' fixed final time
+    seeds: int = 20  # episodes per mode (parallel in the sampled modes)
+    seed: int = 0  # plant disturbance and controller noise streams
+    disturbance: list[float] = field(default_factory=lambda: [0.05, 0.025])  # the plant's (σ, ν)
+    radius: float = 2.5  # success: every agent within this of its target at t_f
+    dtype: DType = DType.float64
+    quick: bool = False  # shrink to QUICK (tests, a first look)
+    progress: bool = True
+
+
+ConfigStore.instance().store(name="continuous_schema", node=ContinuousConfig)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A validated configuration: the team, its costs and controllers, built before any run."""
+
+    graph: AgentGraph
+    dynamics: Any
+    controllers: partial
+    starts: Tensor  # (N, 4)
+    component_targets: Tensor  # (F, 2)
+    new_target: Tensor  # (2,)
+    running: dict[int, Any]  # {central j: q_j}
+    final: dict[int, Any]  # {central j: F-task final cost}
+    log_weights: dict[str, dict[int, Tensor]]  # {kernel: {central j: (F,)}}
+    noise: ControlNoise  # one agent's model noise σ and λ; R = λ(σσᵀ)⁻¹
+    disturbance: Tensor
+    dt: float
+    n_steps: int
+
+    @property
+    def n_tasks(self) -> int:
+        return self.component_targets.shape[0]
+
+
+def shrink(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with :data:`QUICK` applied when ``cfg.quick``."""
+    if cfg.quick:
+        cfg = cfg.copy()
+        with open_dict(cfg):
+            for key, value in QUICK.items():
+                OmegaConf.update(cfg, key, value)
+    return cfg
+
+
+def _positive(cfg: DictConfig, key: str) -> float:
+    value = OmegaConf.select(cfg, key)
+    if not value > 0:
+        raise ConfigError(f"{key} must be positive, got {value}")
+    return value
+
+
+def running_costs(cfg: DictConfig, graph: AgentGraph, starts: Tensor, goal: Tensor) -> dict[int, Any]:
+    """The paper's ``q_j`` per subsystem: the goal term of agent ``j`` and its pair terms, offsets the initial distances."""
+    goal_term, pair_term = instantiate(cfg.cost.goal, "cost.goal"), instantiate(cfg.cost.pair, "cost.pair")
+    pairs = [tuple(p) for p in cfg.cost.pairs]
+    p0 = starts[:, :2]
+    out = {}
+    with config_errors("cost"):
+        for j, members in graph.subsystems().items():
+            pos = {a: i for i, a in enumerate(members)}
+            terms = [goal_term(len(members), [pos[j]], goal[None], offsets=(p0[j - 1] - goal).norm(), dtype=starts.dtype)]
+            for a, b in pairs:
+                if j in (a, b) and {a, b} <= set(members):
+                    k = b if j == a else a
+                    terms.append(pair_term(len(members), [[pos[j], pos[k]]], offsets=(p0[j - 1] - p0[k - 1]).norm(), dtype=starts.dtype))
+            out[j] = SumCost(*terms)
+    return out
+
+
+def build(cfg: DictConfig) -> Experiment:
+    """Instantiate and validate the configuration; raises :class:`ConfigError` naming the key."""
+    dtype = getattr(torch, cfg.dtype.value)
+    graph = instantiate(cfg.graph, "graph")
+    dynamics = instantiate(cfg.dynamics, "dynamics")
+    tasks = OmegaConf.to_container(cfg.tasks)
+    starts = torch.tensor(tasks["starts"], dtype=dtype)
+    if starts.shape != (graph.n_agents, dynamics.nx):
+        raise ConfigError(f"tasks.starts must be one ({dynamics.nx},) state per agent: ({graph.n_agents}, {dynamics.nx}), got {tuple(starts.shape)}")
+    components = torch.tensor(tasks["components"], dtype=dtype)
+    if components.ndim != 2 or components.shape[1] != 2 or components.shape[0] == 0:
+        raise ConfigError(f"tasks.components must be [[x, y], ...] with at least one target, got {tasks['components']}")
+    new, goal = torch.tensor(tasks["new"], dtype=dtype), torch.tensor(tasks["goal"], dtype=dtype)
+    for key, value in (("tasks.new", new), ("tasks.goal", goal)):
+        if value.shape != (2,):
+            raise ConfigError(f"{key} must be [x, y], got {value.tolist()}")
+    for key in ("duration", "seeds", "radius", "controller.dt"):
+        _positive(cfg, key)
+    final_cost = instantiate(cfg.tasks.final_cost, "tasks.final_cost")
+    controllers = instantiate(cfg.controller, "controller")
+    with config_errors("controller"):
+        noise = ControlNoise(torch.tensor(controllers.keywords["noise_sigma"], dtype=dtype), controllers.keywords.get("lam", 1.0))
+    dt = float(controllers.keywords["dt"])
+    n_steps = round(cfg.duration / dt)
+    if n_steps < 1 or abs(n_steps * dt - cfg.duration) > 1e-9 * cfg.duration:
+        raise ConfigError(f"duration must be a positive multiple of controller.dt = {dt}, got {cfg.duration}")
+    running = running_costs(cfg, graph, starts, goal)
+    final, log_weights = {}, {name: {} for name in cfg.kernels}
+    kernels = {name: instantiate(node, f"kernels.{name}") for name, node in cfg.kernels.items()}
+    for j, members in graph.subsystems().items():
+        M = len(members)
+        with config_errors("tasks.final_cost"):
+            final[j] = final_cost(components.unsqueeze(1).expand(-1, M, 2), dtype=dtype)
+        for name, kernel in kernels.items():
+            with config_errors(f"kernels.{name}"):
+                log_weights[name][j] = kernel(component_targets=components.repeat(1, M), new_target=new.repeat(M))
+    disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype)
+    return Experiment(graph, dynamics, controllers, starts, components, new, running, final, log_weights,
+                      noise, disturbance, dt, n_steps)
+
+
+def team_costs(exp: Experiment, traj: TeamTrajectory, final: dict[int, Any], task: int) -> Tensor:
+    """``(E,)`` Σ_j [∫ q_j dt + ½ ∫ u_jᵀ R u_j dt + h_j(x_T)] with each agent's own control and task ``task`` of ``final[j]``."""
+    total = 0.0
+    for j in exp.graph.agents:
+        cost = path_cost(traj.subsystem_states(j), traj.controls[..., j - 1, :], exp.dt, exp.running[j],
+                         exp.noise.control_weight, final[j])
+        total = total + cost[task]
+    return total
+
+
+def summary(exp: Experiment, traj: TeamTrajectory, targets: Tensor, cost: Tensor, seconds: float, radius: float,
+            rollouts: int | None) -> dict:
+    """One mode's numbers over its seeds; ``targets (N, 2)``."""
+    error = torch.linalg.vector_norm(traj.states[-1, ..., :2] - targets, dim=-1)  # (E, N)
+    ess = traj.ess[torch.isfinite(traj.ess)]
+    return {
+        "success_rate": (error < radius).all(-1).double().mean().item(),
+        "terminal_error": {str(a): error[:, a - 1].mean().item() for a in exp.graph.agents},
+        "terminal_error_max": {str(a): error[:, a - 1].max().item() for a in exp.graph.agents},
+        "total_cost": cost.mean().item(),
+        "mean_ess": ess.mean().item() if ess.numel() else None,
+        "rollouts_per_s": None if rollouts is None else rollouts / seconds,
+        "time_s": seconds,
+        "seeds": error.shape[0],
+    }
+
+
+def stack(trajectories: list[TeamTrajectory]) -> TeamTrajectory:
+    """Single-episode runs as one run of ``E`` parallel episodes."""
+    first = trajectories[0]
+    cat = lambda name: torch.stack([getattr(t, name) for t in trajectories], dim=1)  # noqa: E731
+    joint = {a: torch.stack([t.joint_controls[a] for t in trajectories], dim=1) for a in first.joint_controls}
+    return TeamTrajectory(first.times, cat("states"), cat("controls"), joint, cat("log_z"), cat("ess"), first.subsystems)
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``."""
+    cfg = shrink(cfg)
+    exp = build(cfg)
+    run_dir = Path(run_dir)
+    board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
+    E, N, K = cfg.seeds, exp.graph.n_agents, exp.controllers.keywords["n_rollouts"]
+    x0 = exp.starts.expand(E, N, exp.starts.shape[-1]).clone()
+    watch = Stopwatch()
+    modes, trajectories, targets_of = {}, {}, {}
+    rollouts = exp.n_steps * E * K * len(exp.graph.subsystems())
+
+    def sampled(name: str, controller_seed: int, **kwargs) -> TeamTrajectory:
+        controllers = exp.controllers(exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration,
+                                      noise_sigma=torch.diagonal(exp.noise.sigma), lam=exp.noise.lam,
+                                      generator=torch.Generator().manual_seed(controller_seed), **kwargs)
+        start = time.perf_counter()
+        with watch(f"{name}_s"):
+            traj = run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps,
+                            disturbance=exp.disturbance, generator=torch.Generator().manual_seed(cfg.seed))
+        trajectories[name] = traj
+        return traj, time.perf_counter() - start
+
+    bar = tqdm(total=exp.n_tasks + 2 * len(exp.log_weights), desc="modes", disable=not cfg.progress, file=sys.stderr)
+    recordings_dir = run_dir / RECORDINGS_DIR
+    recordings_dir.mkdir(parents=True, exist_ok=True)
+    for f in range(exp.n_tasks):
+        name = f"component_{f + 1}"
+        bar.set_postfix(mode=name)
+        traj, seconds = sampled(name, 1000 * cfg.seed + f, task=f)
+        targets_of[name] = exp.component_targets[f].expand(N, 2)
+        modes[name] = {"task": name, "kernel": None,
+                       **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts)}
+        for e in range(E):
+            traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
+        bar.update()
+    new_targets = exp.new_target.expand(N, 2)
+    for kernel, log_w in exp.log_weights.items():
+        composed = {j: ComposedFinalCost(exp.final[j], log_w[j], exp.noise.lam) for j in exp.graph.agents}
+        name = f"online_composite_{kernel}"
+        bar.set_postfix(mode=name)
+        traj, seconds = sampled(name, 1000 * cfg.seed + 999, log_weights=log_w)
+        targets_of[name] = new_targets
+        modes[name] = {"task": "new", "kernel": kernel,
+                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts)}
+        bar.update()
+        name = f"offline_composite_{kernel}"
+        bar.set_postfix(mode=name)
+        start = time.perf_counter()
+        with watch(f"{name}_s"):
+            episodes = []
+            for e in tqdm(range(E), desc=name, leave=False, disable=not cfg.progress, file=sys.stderr):
+                recordings = [TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for f in range(exp.n_tasks)]
+                policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
+                episodes.append(run_team(exp.graph, exp.dynamics, policies, x0[e], dt=exp.dt, n_steps=exp.n_steps,
+                                         disturbance=exp.disturbance,
+                                         generator=torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1)))
+            traj = trajectories[name] = stack(episodes)
+        seconds = time.perf_counter() - start
+        targets_of[name] = new_targets
+        modes[name] = {"task": "new", "kernel": kernel,
+                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None)}
+        bar.update()
+    bar.close()
+
+    weights = {k: {str(j): w.exp().tolist() for j, w in lw.items()} for k, lw in exp.log_weights.items()}
+    results = {
+        "modes": modes,
+        "weights": weights,
+        "timings": dict(watch.seconds),
+        "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+    }
+    results_path = write_results(run_dir, results)
+    figures = write_figures(exp, cfg, run_dir, board, trajectories, targets_of, modes)
+    log_results(board, results)
+    board.close()
+    report(results, results_path, figures, board.log_dir)
+    return results
+
+
+def write_figures(exp: Experiment, cfg, run_dir: Path, board: TensorboardRun, trajectories, targets_of, modes) -> list[Path]:
+    """Seed 0's trajectories of every mode, with the tolerance circle around the new target for composites."""
+    figures = []
+    for name, traj in trajectories.items():
+        positions = traj.states[:, 0, :, :2].cpu().numpy()
+        paths = {a: positions[:, a - 1] for a in exp.graph.agents}
+        targets = {a: targets_of[name][a - 1].tolist() for a in exp.graph.agents}
+        circles = [exp.new_target.tolist()] if modes[name]["task"] == "new" else []
+        title = f"{name.replace('_', ' ')}: seed 0 (success {modes[name]['success_rate']:.0%} of {cfg.seeds})"
+        figure = plane_trajectories(paths, targets, circles, cfg.radius, title)
+        figures.append(save_figure(figure, run_dir / "figures" / f"{name}.png"))
+        board.figure(f"trajectories/{name}", figure)
+    return figures
+
+
+def log_results(board: TensorboardRun, results: dict) -> None:
+    scalars = {}
+    for kernel, per_subsystem in results["weights"].items():
+        for j, ws in per_subsystem.items():
+            scalars.update({f"weights/{kernel}/subsystem_{j}/component_{f + 1}": w for f, w in enumerate(ws)})
+    for name, m in results["modes"].items():
+        for key in ("success_rate", "total_cost", "mean_ess", "rollouts_per_s", "time_s"):
+            if m[key] is not None:
+                scalars[f"perf/{name}/{key}"] = m[key]
+        scalars.update({f"error/{name}/agent_{a}": v for a, v in m["terminal_error"].items()})
+    board.scalars(scalars)
+    metrics = {k: v for k, v in scalars.items() if k.endswith("/success_rate") or k.startswith("weights/")}
+    board.hparams(select(results["config"], HPARAMS), metrics)
+
+
+def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path) -> None:
+    for kernel, per_subsystem in results["weights"].items():
+        print(f"weights ({kernel}): " + "; ".join(f"subsystem {j} ({', '.join(f'{w:.3g}' for w in ws)})" for j, ws in per_subsystem.items()))
+    for name, m in results["modes"].items():
+        errors = ", ".join(f"{v:.2f}" for v in m["terminal_error"].values())
+        ess = "-" if m["mean_ess"] is None else f"{m['mean_ess']:.1f}"
+        rate = "-" if m["rollouts_per_s"] is None else f"{m['rollouts_per_s']:.3g}"
+        print(f"{name:>27}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
+              f"cost {m['total_cost']:.1f}, ESS {ess}, rollouts/s {rate}, {m['time_s']:.1f} s")
+    print(f"results:     {results_path}")
+    print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
+    print(f"tensorboard: tensorboard --logdir {log_dir.parent}")
+
+
+def hydra_task(cfg: DictConfig) -> None:
+    run(cfg, Path(HydraConfig.get().runtime.output_dir))
+
+
+def main() -> None:
+    run_hydra(hydra_task, config_path=str(CONFIGS), config_name="continuous")
+
+
+if __name__ == "__main__":
+    main()
