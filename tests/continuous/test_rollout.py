@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, Unicycle, sample_rollouts
@@ -37,8 +38,9 @@ def test_paths_follow_euler_maruyama_with_noise_in_control_channels():
     assert torch.allclose(positions_noise_free, (team.drift(x0, 0.0) * 0.05)[[0, 1, 4, 5]].expand(3, 4), atol=1e-15)
 
 
-def test_girsanov_term_open_loop_equals_feedback_path_and_formula():
-    dyn, noise = brownian()
+@pytest.mark.parametrize("sigma", [[0.5, 0.5], [[0.5, 0.0], [0.3, 0.4]]], ids=["diagonal", "full"])
+def test_girsanov_term_open_loop_equals_feedback_path_and_formula(sigma):
+    dyn, noise = LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.tensor(sigma, dtype=F64), 1.0)
     T, dt = 6, 0.2
     u_hat = torch.tensor([[0.4, -0.2]], dtype=F64).expand(T, 2)
     kw = dict(dt=dt, horizon=T, n_rollouts=5)
@@ -63,3 +65,15 @@ def test_same_generator_seed_same_rollouts_and_noise_statistics():
     # x_T = σ W_1: variance σ² = 0.25 per coordinate; 5 standard errors of a sample variance (√(2/K)·σ²).
     var = a.final_states.var(0)
     assert torch.all((var - 0.25).abs() < 5 * math.sqrt(2 / 20_000) * 0.25)
+
+
+def test_full_noise_matrix_gives_noise_velocity_covariance_sigma_sigma_t_over_dt():
+    sigma = torch.tensor([[0.5, 0.0], [0.3, 0.4]], dtype=F64)
+    noise = ControlNoise(sigma, 1.0)
+    assert not noise.diagonal
+    dt, K = 0.1, 40_000
+    r = sample_rollouts(LinearSDE.brownian(2, dtype=F64), noise, torch.zeros(2, dtype=F64), dt=dt, horizon=1, n_rollouts=K,
+                        generator=torch.Generator().manual_seed(2))
+    cov = torch.cov(r.controls[0].T) * dt
+    # Sample covariance error ~ √(2/K)·|σσᵀ|: 5 such standard errors.
+    assert torch.allclose(cov, sigma @ sigma.T, atol=5 * math.sqrt(2 / K) * 0.5)

@@ -22,7 +22,8 @@ class ControlNoise(TensorHolder):
         dtype, device: for ``sigma`` given as numbers.
 
     Attributes:
-        sigma ``(nu, nu)``, covariance ``σσᵀ (nu, nu)``, control_weight ``R (nu, nu)``, lam, nu.
+        sigma ``(nu, nu)``, covariance ``σσᵀ (nu, nu)``, control_weight ``R (nu, nu)``, lam, nu,
+        diagonal (whether ``σ`` is diagonal) and sigma_diagonal ``(nu,)``.
     """
 
     def __init__(self, sigma, lam: float = 1.0, control_weight=None, *, rtol: float = 1e-6, dtype=None, device=None):
@@ -49,6 +50,9 @@ class ControlNoise(TensorHolder):
             self.control_weight = weight
         # R σ, used by the Girsanov term ûᵀRσ dw of every rollout step.
         self.weight_sigma = self.control_weight @ self.sigma
+        # A diagonal σ (the usual per-channel case) lets rollouts scale noise elementwise, without a matmul.
+        self.sigma_diagonal = torch.diagonal(self.sigma).clone()
+        self.diagonal = bool(torch.equal(self.sigma, torch.diag(self.sigma_diagonal)))
 
     def __repr__(self) -> str:
         return f"ControlNoise(nu={self.nu}, lam={self.lam}, sigma_diag={torch.diagonal(self.sigma).tolist()})"

@@ -80,8 +80,9 @@ def sample_rollouts(
     """
     batch = x0.shape[:-1]
     T, K, nu = horizon, n_rollouts, noise.nu
-    dw = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device) * math.sqrt(dt)
-    sigma_dw = dw @ noise.sigma.T
+    # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt, built in one pass.
+    z = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device)
+    noise_velocity = z * noise.sigma_diagonal / math.sqrt(dt) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
     cost = x.new_zeros(*batch, K)
     girsanov = x.new_zeros(*batch, K)
@@ -90,12 +91,12 @@ def sample_rollouts(
     if feedback:
         controls = x.new_empty(T, *batch, K, nu)
     else:
-        controls = sigma_dw / dt
+        controls = noise_velocity
         if proposal is not None:
             u_hat = proposal.expand(*batch, T, nu).movedim(-2, 0).unsqueeze(-2)
             controls = controls + u_hat
             girsanov = girsanov + (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
-                                   + ((u_hat @ noise.weight_sigma) * dw).sum((0, -1)))
+                                   + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z).sum((0, -1)))
     for i in range(T):
         t = t0 + i * dt
         if states is not None:
@@ -104,8 +105,9 @@ def sample_rollouts(
             cost.add_(running_cost(x, t))
         if feedback:
             u_hat = proposal(x, t)
-            girsanov = girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1) + ((u_hat @ noise.weight_sigma) * dw[i]).sum(-1)
-            controls[i] = u_hat + sigma_dw[i] / dt
+            girsanov = (girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1)
+                        + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z[i]).sum(-1))
+            controls[i] = u_hat + noise_velocity[i]
         x = euler_maruyama_step(dynamics, x, t, controls[i], dt)
     if states is not None:
         states[T] = x
