@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import time
 
@@ -143,8 +144,12 @@ def bootstrap_ratio(ours, theirs, n_boot=5000, seed=0):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small K, few repeats, 5 seeds, short episodes")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
+    # Timings at 2 threads are only meaningful on an otherwise idle machine: OpenMP barriers on
+    # shared cores cost milliseconds per op. The load averages go into the JSON line to show it.
+    load_start = os.getloadavg()[0]
     quick = args.quick
     w = Workload(n_rollouts=128 if quick else 512, horizon=20, dt=0.1, lam=5.0)
     repeats, seeds, steps = (5, 5, 60) if quick else (30, 20, 150)
@@ -178,6 +183,7 @@ def main():
 
     print(json.dumps({
         "bench": "continuous", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(),
+        "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "workload": {"subsystem": [1, 2, 3], "nx": 12, "nu": 6, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam},
         "f1_update_s": {"ours": t_ours1, "theirs": t_theirs1},
         "f1_ratio_theirs_over_ours": t_theirs1 / t_ours1,
