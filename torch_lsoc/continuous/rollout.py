@@ -82,7 +82,7 @@ def sample_rollouts(
     T, K, nu = horizon, n_rollouts, noise.nu
     # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt, built in one pass.
     z = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device)
-    noise_velocity = z * noise.sigma_diagonal / math.sqrt(dt) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
+    noise_velocity = z * (noise.sigma_diagonal / math.sqrt(dt)) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
     cost = x.new_zeros(*batch, K)
     girsanov = x.new_zeros(*batch, K)
