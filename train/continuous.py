@@ -35,7 +35,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 from torch import Tensor
 from tqdm import tqdm
 
-from torch_lsoc import AgentGraph
+from torch_lsoc import AgentGraph, mixing_weights
 from torch_lsoc.continuous import (
     ComposedFinalCost,
     ComposedPolicy,
@@ -223,6 +223,22 @@ def summary(exp: Experiment, traj: TeamTrajectory, targets: Tensor, cost: Tensor
     }
 
 
+def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: dict[int, Tensor]) -> dict:
+    """What the offline composite mixes: per subsystem ``j`` the weights ``W_f = softmax_f(log w̃_f + log Ẑ^f(t))``
+    of the recorded components, averaged over steps and seeds, and how often per episode the
+    dominant component changes from one step to the next."""
+    log_z = torch.stack([traj.log_z for traj in components])  # (F, n, E, N)
+    out = {}
+    for j in exp.graph.agents:
+        W = mixing_weights(log_z[..., j - 1], log_w[j])  # (F, n, E)
+        dominant = W.argmax(0)
+        out[str(j)] = {
+            "mean_weights": W.mean((1, 2)).tolist(),
+            "dominant_switches_per_episode": (dominant[1:] != dominant[:-1]).double().sum(0).mean().item(),
+        }
+    return out
+
+
 def stack(trajectories: list[TeamTrajectory]) -> TeamTrajectory:
     """Single-episode runs as one run of ``E`` parallel episodes."""
     first = trajectories[0]
@@ -292,7 +308,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         seconds = time.perf_counter() - start
         targets_of[name] = new_targets
         modes[name] = {"task": "new", "kernel": kernel,
-                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None)}
+                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
+                       "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w)}
         bar.update()
     bar.close()
 
@@ -350,6 +367,9 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
         rate = "-" if m["rollouts_per_s"] is None else f"{m['rollouts_per_s']:.3g}"
         print(f"{name:>27}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
               f"cost {m['total_cost']:.1f}, ESS {ess}, rollouts/s {rate}, {m['time_s']:.1f} s")
+        for j, mix in m.get("mixing", {}).items():
+            print(f"{'':>29}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
+                  f"dominant component changes {mix['dominant_switches_per_episode']:.1f} times per episode")
     print(f"results:     {results_path}")
     print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
     print(f"tensorboard: tensorboard --logdir {log_dir.parent}")

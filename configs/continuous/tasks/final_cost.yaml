@@ -7,6 +7,6 @@ new: [30.0, 20.0]
 final_cost:
   _target_: torch_lsoc.continuous.DistanceFinalCost
   _partial_: true
-  scale: [40.0, 30.0, 50.0]
+  scale: [80.0, 60.0, 100.0]
   offset: [0.0, 1.0, 2.0]
   bonus: [0.0, 5.0, 10.0]

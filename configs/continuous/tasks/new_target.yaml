@@ -8,6 +8,6 @@ new: [35.0, 20.0]
 final_cost:
   _target_: torch_lsoc.continuous.DistanceFinalCost
   _partial_: true
-  scale: 40.0
+  scale: 80.0
   offset: 0.0
   bonus: 0.0
