@@ -25,6 +25,9 @@ GMRES_BASIS_BYTES = 1 << 30
 # Fixed-point sweeps before the first Newton step: the first policies of a barely settled iterate
 # trap probability mass, and their evaluation costs GMRES thousands of steps (measured on 12×12²).
 KRYLOV_WARMUP = 30
+# auto decides from the contraction measured over this many sweeps after the reachable set has
+# settled: the first ratios after a start from -inf overstate it (new paths still arriving).
+RATE_SAMPLES = 5
 
 
 @dataclass
@@ -105,20 +108,18 @@ def solve(
     notify = callback or (lambda it, change: None)
 
     run = FixedPointRun(problem, allow_unreachable)
-    switch = method == "krylov"
-    while len(run.history) < max_iter and not switch:
+    use_krylov = method == "krylov"
+    while True:
+        if len(run.history) >= max_iter:
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
         notify(len(run.history) + 1, run.step())
         if run.error_estimate <= tol or run.stagnated:
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+        if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
+            use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
+        if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
             break
-        if method == "auto" and predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS:
-            switch = True
-        if method == "krylov" and run.settled:
-            switch = True
-    if not switch:
-        return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
 
-    while (not run.settled or len(run.history) < KRYLOV_WARMUP) and len(run.history) < max_iter:
-        notify(len(run.history) + 1, run.step())
     restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (run.log_z.numel() * run.log_z.element_size()) - 1))
     krylov = KrylovRun(problem, run.log_z, restart)
     history = list(run.history)
