@@ -49,6 +49,9 @@ from torch_lsoc.continuous import (
 )
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+# configs/continuous/ holds this experiment's groups (experiment/ among them, so that
+# `experiment=new_target` works as in train/discrete.py) apart from the discrete ones.
+SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 RECORDINGS_DIR = "recordings"
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
@@ -380,6 +383,7 @@ def hydra_task(cfg: DictConfig) -> None:
 
 
 def main() -> None:
+    sys.argv.insert(1, SEARCH_PATH)
     run_hydra(hydra_task, config_path=str(CONFIGS), config_name="continuous")
 
 

@@ -27,8 +27,9 @@ def continuous():
 
 
 def compose_continuous(*overrides: str):
+    entry_point = load_entry_point("continuous")
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("continuous", overrides=["progress=false", "quick=true", *overrides])
+        return compose("continuous", overrides=[entry_point.SEARCH_PATH, "progress=false", "quick=true", *overrides])
 
 
 def mode_names(n_tasks: int) -> list[str]:
@@ -38,7 +39,7 @@ def mode_names(n_tasks: int) -> list[str]:
     return names
 
 
-def test_default_is_example_2(continuous):  # the fixture registers the schema
+def test_default_is_example_2():
     cfg = compose_continuous()
     assert cfg.name == "new_target" and cfg.tasks.new == [35.0, 20.0] and cfg.seeds >= 20
 
