@@ -3,7 +3,15 @@ import math
 import pytest
 import torch
 
-from torch_lsoc import compose_controls, compose_final_cost, compose_log_z, kernel_log_weights, kernel_weights, mixing_weights
+from torch_lsoc import (
+    compose_controls,
+    compose_final_cost,
+    compose_log_z,
+    kernel_log_weights,
+    kernel_weights,
+    log_mixing_weights,
+    mixing_weights,
+)
 
 
 def test_kernel_weights_formula():
@@ -54,3 +62,10 @@ def test_compose_controls_is_weighted_mean():
     W = mixing_weights(log_z, log_w)
     torch.testing.assert_close(W.sum(0), torch.ones(4, dtype=torch.float64))
     torch.testing.assert_close(compose_controls(u, log_z, log_w), (W[..., None] * u).sum(0))
+
+
+def test_log_mixing_weights_keep_tiny_weights():
+    log_z = torch.tensor([[0.0], [-800.0]], dtype=torch.float64)  # W_2 = e^-800 underflows float64
+    log_w = torch.zeros(2, dtype=torch.float64)
+    log_mix = log_mixing_weights(log_z, log_w)
+    assert mixing_weights(log_z, log_w)[1] == 0 and log_mix[1].item() == pytest.approx(-800.0, abs=1e-9)

@@ -5,8 +5,16 @@ agents, ``S`` states of one agent, ``(S_1..S_k)`` joint state of a subsystem, ``
 state/control dimensions, ``B`` any leading batch. The library stores ``log_z``, never ``Z``.
 """
 
-from . import discrete
-from .compose import compose_controls, compose_final_cost, compose_log_z, kernel_log_weights, kernel_weights, mixing_weights
+from . import continuous, discrete
+from .compose import (
+    compose_controls,
+    compose_final_cost,
+    compose_log_z,
+    kernel_log_weights,
+    kernel_weights,
+    log_mixing_weights,
+    mixing_weights,
+)
 from .graph import AgentGraph
 
 __all__ = [
@@ -14,9 +22,11 @@ __all__ = [
     "compose_controls",
     "compose_final_cost",
     "compose_log_z",
+    "continuous",
     "discrete",
     "kernel_log_weights",
     "kernel_weights",
+    "log_mixing_weights",
     "mixing_weights",
 ]
 __version__ = "0.1.0"

@@ -73,6 +73,12 @@ def mixing_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
     return torch.softmax(_check_log_weights(log_values, log_weights) + log_values, dim=0)
 
 
+def log_mixing_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
+    """``log W_f = log_softmax_f(log w_f + log_values^f)``: ``(F, *B) -> (F, *B)``; keeps weights
+    that :func:`mixing_weights` would underflow to 0."""
+    return torch.log_softmax(_check_log_weights(log_values, log_weights) + log_values, dim=0)
+
+
 def compose_controls(controls: Tensor, log_values: Tensor, log_weights: Tensor) -> Tensor:
     """Composite continuous control ``u = Σ_f W_f u^f``.
 

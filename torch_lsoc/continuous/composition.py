@@ -1,6 +1,6 @@
 """Theorem 2 on estimates: the composite of ``F`` components' ``log Z^f`` and ``u^f``.
 
-Uses :mod:`torch_lsoc.compose` (``compose_log_z``, ``compose_controls``, ``mixing_weights``).
+Uses :mod:`torch_lsoc.compose` (``compose_log_z``, ``compose_controls``, ``log_mixing_weights``).
 From shared rollouts the composite equals, to round-off, the path-integral estimate of the
 composed final cost ``h = −λ log Σ_f w̃_f exp(−h^f/λ)``: its sample weights are
 ``Σ_f W_f w^f_k`` with ``W_f = softmax_f(log w̃_f + log Ẑ^f)``.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..compose import compose_controls, compose_log_z, mixing_weights
+from ..compose import compose_controls, compose_log_z, log_mixing_weights
 from ._validate import check_shape
 from .estimate import DesirabilityEstimate, effective_sample_size
 
@@ -36,7 +36,7 @@ def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> Des
             estimate.control_sequence, log_z.unsqueeze(-1).expand(*log_z.shape, steps), log_weights
         ).unsqueeze(0)
     if estimate.log_sample_weights is not None:
-        log_mix = mixing_weights(log_z, log_weights).log().unsqueeze(-1)
+        log_mix = log_mixing_weights(log_z, log_weights).unsqueeze(-1)
         log_sample_weights = torch.logsumexp(log_mix + estimate.log_sample_weights, dim=0, keepdim=True)
         ess = effective_sample_size(log_sample_weights)
     return DesirabilityEstimate(
