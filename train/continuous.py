@@ -153,7 +153,9 @@ def running_costs(cfg: DictConfig, graph: AgentGraph, starts: Tensor, goal: Tens
             for a, b in pairs:
                 if j in (a, b) and {a, b} <= set(members):
                     k = b if j == a else a
-                    terms.append(pair_term(len(members), [[pos[j], pos[k]]], offsets=(p0[j - 1] - p0[k - 1]).norm(), dtype=starts.dtype))
+                    terms.append(
+                        pair_term(len(members), [[pos[j], pos[k]]], offsets=(p0[j - 1] - p0[k - 1]).norm(), dtype=starts.dtype)
+                    )
             out[j] = SumCost(*terms)
     return out
 
@@ -166,7 +168,9 @@ def build(cfg: DictConfig) -> Experiment:
     tasks = OmegaConf.to_container(cfg.tasks)
     starts = torch.tensor(tasks["starts"], dtype=dtype)
     if starts.shape != (graph.n_agents, dynamics.nx):
-        raise ConfigError(f"tasks.starts must be one ({dynamics.nx},) state per agent: ({graph.n_agents}, {dynamics.nx}), got {tuple(starts.shape)}")
+        raise ConfigError(
+            f"tasks.starts must be one ({dynamics.nx},) state per agent: ({graph.n_agents}, {dynamics.nx}), got {tuple(starts.shape)}"
+        )
     components = torch.tensor(tasks["components"], dtype=dtype)
     if components.ndim != 2 or components.shape[1] != 2 or components.shape[0] == 0:
         raise ConfigError(f"tasks.components must be [[x, y], ...] with at least one target, got {tasks['components']}")
@@ -195,22 +199,25 @@ def build(cfg: DictConfig) -> Experiment:
             with config_errors(f"kernels.{name}"):
                 log_weights[name][j] = kernel(component_targets=components.repeat(1, M), new_target=new.repeat(M))
     disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype)
-    return Experiment(graph, dynamics, controllers, starts, components, new, running, final, log_weights,
-                      noise, disturbance, dt, n_steps)
+    return Experiment(
+        graph, dynamics, controllers, starts, components, new, running, final, log_weights, noise, disturbance, dt, n_steps
+    )
 
 
 def team_costs(exp: Experiment, traj: TeamTrajectory, final: dict[int, Any], task: int) -> Tensor:
     """``(E,)`` Σ_j [∫ q_j dt + ½ ∫ u_jᵀ R u_j dt + h_j(x_T)] with each agent's own control and task ``task`` of ``final[j]``."""
     total = 0.0
     for j in exp.graph.agents:
-        cost = path_cost(traj.subsystem_states(j), traj.controls[..., j - 1, :], exp.dt, exp.running[j],
-                         exp.noise.control_weight, final[j])
+        cost = path_cost(
+            traj.subsystem_states(j), traj.controls[..., j - 1, :], exp.dt, exp.running[j], exp.noise.control_weight, final[j]
+        )
         total = total + cost[task]
     return total
 
 
-def summary(exp: Experiment, traj: TeamTrajectory, targets: Tensor, cost: Tensor, seconds: float, radius: float,
-            rollouts: int | None) -> dict:
+def summary(
+    exp: Experiment, traj: TeamTrajectory, targets: Tensor, cost: Tensor, seconds: float, radius: float, rollouts: int | None
+) -> dict:
     """One mode's numbers over its seeds; ``targets (N, 2)``."""
     error = torch.linalg.vector_norm(traj.states[-1, ..., :2] - targets, dim=-1)  # (E, N)
     ess = traj.ess[torch.isfinite(traj.ess)]
@@ -263,13 +270,29 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     rollouts = exp.n_steps * E * K * len(exp.graph.subsystems())
 
     def sampled(name: str, controller_seed: int, **kwargs) -> TeamTrajectory:
-        controllers = exp.controllers(exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration,
-                                      noise_sigma=torch.diagonal(exp.noise.sigma), lam=exp.noise.lam,
-                                      generator=torch.Generator().manual_seed(controller_seed), **kwargs)
+        controllers = exp.controllers(
+            exp.graph,
+            exp.dynamics,
+            exp.running,
+            exp.final,
+            final_time=cfg.duration,
+            noise_sigma=torch.diagonal(exp.noise.sigma),
+            lam=exp.noise.lam,
+            generator=torch.Generator().manual_seed(controller_seed),
+            **kwargs,
+        )
         start = time.perf_counter()
         with watch(f"{name}_s"):
-            traj = run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps,
-                            disturbance=exp.disturbance, generator=torch.Generator().manual_seed(cfg.seed))
+            traj = run_team(
+                exp.graph,
+                exp.dynamics,
+                controllers,
+                x0,
+                dt=exp.dt,
+                n_steps=exp.n_steps,
+                disturbance=exp.disturbance,
+                generator=torch.Generator().manual_seed(cfg.seed),
+            )
         trajectories[name] = traj
         return traj, time.perf_counter() - start
 
@@ -281,8 +304,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         bar.set_postfix(mode=name)
         traj, seconds = sampled(name, 1000 * cfg.seed + f, task=f)
         targets_of[name] = exp.component_targets[f].expand(N, 2)
-        modes[name] = {"task": name, "kernel": None,
-                       **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts)}
+        modes[name] = {
+            "task": name,
+            "kernel": None,
+            **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts),
+        }
         for e in range(E):
             traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
         bar.update()
@@ -293,8 +319,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         bar.set_postfix(mode=name)
         traj, seconds = sampled(name, 1000 * cfg.seed + 999, log_weights=log_w)
         targets_of[name] = new_targets
-        modes[name] = {"task": "new", "kernel": kernel,
-                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts)}
+        modes[name] = {
+            "task": "new",
+            "kernel": kernel,
+            **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
+        }
         bar.update()
         name = f"offline_composite_{kernel}"
         bar.set_postfix(mode=name)
@@ -304,15 +333,27 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             for e in tqdm(range(E), desc=name, leave=False, disable=not cfg.progress, file=sys.stderr):
                 recordings = [TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for f in range(exp.n_tasks)]
                 policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
-                episodes.append(run_team(exp.graph, exp.dynamics, policies, x0[e], dt=exp.dt, n_steps=exp.n_steps,
-                                         disturbance=exp.disturbance,
-                                         generator=torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1)))
+                episodes.append(
+                    run_team(
+                        exp.graph,
+                        exp.dynamics,
+                        policies,
+                        x0[e],
+                        dt=exp.dt,
+                        n_steps=exp.n_steps,
+                        disturbance=exp.disturbance,
+                        generator=torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1),
+                    )
+                )
             traj = trajectories[name] = stack(episodes)
         seconds = time.perf_counter() - start
         targets_of[name] = new_targets
-        modes[name] = {"task": "new", "kernel": kernel,
-                       **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-                       "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w)}
+        modes[name] = {
+            "task": "new",
+            "kernel": kernel,
+            **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
+            "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w),
+        }
         bar.update()
     bar.close()
 
@@ -363,16 +404,23 @@ def log_results(board: TensorboardRun, results: dict) -> None:
 
 def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path) -> None:
     for kernel, per_subsystem in results["weights"].items():
-        print(f"weights ({kernel}): " + "; ".join(f"subsystem {j} ({', '.join(f'{w:.3g}' for w in ws)})" for j, ws in per_subsystem.items()))
+        print(
+            f"weights ({kernel}): "
+            + "; ".join(f"subsystem {j} ({', '.join(f'{w:.3g}' for w in ws)})" for j, ws in per_subsystem.items())
+        )
     for name, m in results["modes"].items():
         errors = ", ".join(f"{v:.2f}" for v in m["terminal_error"].values())
         ess = "-" if m["mean_ess"] is None else f"{m['mean_ess']:.1f}"
         rate = "-" if m["rollouts_per_s"] is None else f"{m['rollouts_per_s']:.3g}"
-        print(f"{name:>27}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
-              f"cost {m['total_cost']:.1f}, ESS {ess}, rollouts/s {rate}, {m['time_s']:.1f} s")
+        print(
+            f"{name:>27}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
+            f"cost {m['total_cost']:.1f}, ESS {ess}, rollouts/s {rate}, {m['time_s']:.1f} s"
+        )
         for j, mix in m.get("mixing", {}).items():
-            print(f"{'':>29}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
-                  f"dominant component changes {mix['dominant_switches_per_episode']:.1f} times per episode")
+            print(
+                f"{'':>29}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
+                f"dominant component changes {mix['dominant_switches_per_episode']:.1f} times per episode"
+            )
     print(f"results:     {results_path}")
     print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
     print(f"tensorboard: tensorboard --logdir {log_dir.parent}")

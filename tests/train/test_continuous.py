@@ -80,8 +80,12 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     (event_file,) = tmp_path.glob(f"tensorboard/{experiment}__seed0__*/events.out.tfevents.*")
     events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
     tags = events.Tags()
-    for tag in ("perf/component_1/success_rate", "perf/offline_composite_balanced/success_rate",
-                "weights/balanced/subsystem_2/component_1", "error/online_composite_identity/agent_3"):
+    for tag in (
+        "perf/component_1/success_rate",
+        "perf/offline_composite_balanced/success_rate",
+        "weights/balanced/subsystem_2/component_1",
+        "error/online_composite_identity/agent_3",
+    ):
         assert tag in tags["scalars"]
     assert "trajectories/offline_composite_balanced" in tags["images"]
     assert "_hparams_/session_start_info" in events.PluginTagToContent("hparams")
@@ -95,9 +99,16 @@ def test_duration_must_be_a_multiple_of_dt(continuous, tmp_path):
 
 def test_bad_config_is_one_line_on_the_command_line(tmp_path):
     done = subprocess.run(
-        [sys.executable, str(ROOT / "train" / "continuous.py"), "quick=true", "kernels.balanced.precision=-1",
-         f"hydra.run.dir={tmp_path}"],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            str(ROOT / "train" / "continuous.py"),
+            "quick=true",
+            "kernels.balanced.precision=-1",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert done.returncode == 2
     assert done.stderr.startswith("error: kernels.balanced: precision must be finite and positive")

@@ -161,8 +161,18 @@ def plane_trajectories(
         xy = np.asarray(xy, dtype=float)
         ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, linewidth=1.6, alpha=0.9, label=f"UAV {agent}", zorder=3)
         for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
-            ax.text(x, y, letter, color="white", fontsize=8, fontweight="bold", ha="center", va="center", zorder=5,
-                    bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"})
+            ax.text(
+                x,
+                y,
+                letter,
+                color="white",
+                fontsize=8,
+                fontweight="bold",
+                ha="center",
+                va="center",
+                zorder=5,
+                bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"},
+            )
         tx, ty = targets[agent]
         ax.plot(tx, ty, marker="*", color=colour, markersize=12, markeredgecolor="k", zorder=4)
     ax.set_aspect("equal", adjustable="datalim")
