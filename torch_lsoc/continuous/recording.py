@@ -9,13 +9,13 @@ component recordings, ``nu`` a subsystem's joint control dimension, ``B`` any ba
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
+from .._atomic import write_atomic
 from .estimate import DesirabilityEstimate
 
 
@@ -51,24 +51,8 @@ class TeamRecording:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
         payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta)}
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pt")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(payload, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            # mkstemp creates 0600; give the file the permissions a plain open() would have.
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        write_atomic(path, lambda fh: torch.save(payload, fh))
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location=None) -> TeamRecording:

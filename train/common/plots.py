@@ -46,6 +46,13 @@ def _grid_axes(ax, rows: int, cols: int, obstacles: Sequence[Cell]) -> None:
         ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, facecolor="0.55", edgecolor="0.3", hatch="//", alpha=0.6, zorder=1))
 
 
+def start_end_markers(ax, xy: np.ndarray, colour) -> None:
+    """The paper's ``S`` and ``T`` discs at the first and last point of a path ``xy (T, 2)``."""
+    for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
+        bbox = {"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"}
+        ax.text(x, y, letter, color="white", fontsize=8, fontweight="bold", ha="center", va="center", zorder=5, bbox=bbox)
+
+
 def grid_trajectories(
     rows: int,
     cols: int,
@@ -72,19 +79,7 @@ def grid_trajectories(
         shift = 0.18 * (i - (n - 1) / 2)
         xy = np.array([(c + shift, r + shift) for r, c in cells], dtype=float)
         ax.plot(xy[:, 0], xy[:, 1], "-o", color=colour, markersize=3, linewidth=2, alpha=0.85, label=f"UAV {agent}", zorder=3)
-        for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
-            ax.text(
-                x,
-                y,
-                letter,
-                color="white",
-                fontsize=8,
-                fontweight="bold",
-                ha="center",
-                va="center",
-                zorder=5,
-                bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"},
-            )
+        start_end_markers(ax, xy, colour)
         r, c = targets[agent]
         ax.plot(c + shift, r + shift, marker="*", color=colour, markersize=13, markeredgecolor="k", zorder=4)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=n, frameon=False, fontsize=8)
@@ -160,19 +155,7 @@ def plane_trajectories(
         colour = colours.get(agent, f"C{(agent - 1) % 10}")
         xy = np.asarray(xy, dtype=float)
         ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, linewidth=1.6, alpha=0.9, label=f"UAV {agent}", zorder=3)
-        for (x, y), letter in ((xy[0], "S"), (xy[-1], "T")):
-            ax.text(
-                x,
-                y,
-                letter,
-                color="white",
-                fontsize=8,
-                fontweight="bold",
-                ha="center",
-                va="center",
-                zorder=5,
-                bbox={"boxstyle": "circle,pad=0.2", "facecolor": colour, "edgecolor": "none"},
-            )
+        start_end_markers(ax, xy, colour)
         tx, ty = targets[agent]
         ax.plot(tx, ty, marker="*", color=colour, markersize=12, markeredgecolor="k", zorder=4)
     ax.set_aspect("equal", adjustable="datalim")
