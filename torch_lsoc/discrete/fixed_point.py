@@ -23,15 +23,15 @@ STAGNATION = 20
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor) -> Tensor:
     """One application of the log-space Bellman operator ``T``: ``(F, *S) -> (F, *S)``."""
-    interior_value = log_passive_apply(log_z, problem.passive) - problem.q / problem.lam
+    interior_value = log_passive_apply(log_z, problem.passive).add_(problem.neg_q_over_lam)
     return torch.where(problem.boundary, problem.log_z_boundary, interior_value)
 
 
 def relative_change(new: Tensor, old: Tensor) -> Tensor:
     """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state just turned finite."""
-    both_inf = torch.isneginf(new) & torch.isneginf(old)
-    diff = torch.where(both_inf, 0, (new - old).abs() / (1 + new.abs()))
-    return diff.flatten(1).amax(1)
+    # In place, few passes (this runs every sweep on the whole log_z): -inf - -inf = NaN -> 0.
+    diff = (new - old).abs_().div_(new.abs().add_(1))
+    return torch.nan_to_num_(diff, nan=0.0, posinf=math.inf).flatten(1).amax(1)
 
 
 def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:

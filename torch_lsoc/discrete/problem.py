@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -62,6 +63,11 @@ class FirstExitProblem:
     @property
     def interior(self) -> Tensor:
         return ~self.boundary
+
+    @functools.cached_property
+    def neg_q_over_lam(self) -> Tensor:
+        """``-q/λ``, computed once (every sweep adds it)."""
+        return -self.q / self.lam
 
 
 def check_lam(lam) -> float:
