@@ -144,3 +144,14 @@ def noise_matrix(name: str, value, nu: int, dtype=None, device=None, allow_zero:
     if not allow_zero and torch.linalg.matrix_rank(sigma).item() < nu:
         raise ValueError(f"{name} must be non-singular (positive noise on every channel), got {sigma.tolist()}")
     return sigma
+
+
+def as_vector(name: str, value, n: int, like: Tensor, what: str) -> Tensor:
+    """``value`` as a finite ``(n,)`` tensor like ``like`` (a scalar is broadcast); ``what`` names
+    the entries in the error, e.g. " (one per task)"."""
+    out = as_float(name, value, like.dtype, like.device)
+    out = out.expand(n) if out.ndim == 0 else out
+    check_shape(name, out, (n,), what)
+    check_finite(name, out)
+    return out
+

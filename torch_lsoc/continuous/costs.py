@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._validate import TensorHolder, as_float, check_finite, check_shape
+from ._validate import TensorHolder, as_float, as_vector, check_finite, check_shape
 
 
 def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: slice) -> Tensor:
@@ -34,11 +34,7 @@ class _PositionCost(TensorHolder):
 
 
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
-    out = as_float(name, value, like.dtype, like.device)
-    out = out.expand(n) if out.ndim == 0 else out
-    check_shape(name, out, (n,), " (one per term)")
-    check_finite(name, out)
-    return out
+    return as_vector(name, value, n, like, " (one per term)")
 
 
 class GoalDistanceCost(_PositionCost):

@@ -11,16 +11,12 @@ import torch
 from torch import Tensor
 
 from ..compose import compose_final_cost
-from ._validate import TensorHolder, as_float, check_finite, check_positive_float, check_shape
+from ._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
 from .costs import member_positions
 
 
-def _per_task(name: str, value, n_tasks: int, like: Tensor) -> Tensor:
-    out = as_float(name, value, like.dtype, like.device)
-    out = out.expand(n_tasks) if out.ndim == 0 else out
-    check_shape(name, out, (n_tasks,), " (one per task)")
-    check_finite(name, out)
-    return out
+def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
+    return as_vector(name, value, n, like, " (one per task)")
 
 
 class QuadraticFinalCost(TensorHolder):
