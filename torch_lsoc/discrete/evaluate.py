@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .expectation import policy_expectation
+from .expectation import evaluation_operator, policy_expectation
 from .gmres import gmres
 from .operator import log_passive_apply
 from .passive import as_passive
@@ -73,10 +73,7 @@ def evaluate_policy(
     exit_cost = torch.where(boundary & ~infinite, h, 0)
     rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
 
-    def apply(v: Tensor) -> Tensor:
-        v = torch.where(active, v, 0)
-        return torch.where(active, v - expect(v.reshape(n_tasks, *shape)).reshape(n_tasks, -1), 0)
-
+    apply = evaluation_operator(expect, (n_tasks, *shape), active)
     rtol = DEFAULT_RTOL[q.dtype] if rtol is None else rtol
     interior_value, matvecs, _ = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
     # One step of iterative refinement against the exact residual.

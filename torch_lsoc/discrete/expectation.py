@@ -39,3 +39,15 @@ def policy_expectation(potential: Tensor, passive: KroneckerPassive):
         return mapped - shift
 
     return expect, normaliser
+
+
+def evaluation_operator(expect, shape: tuple[int, ...], active: Tensor):
+    """``v ↦ (I - Π) v`` on flat ``(F, n)`` vectors supported on ``active (F, n)``, with ``Π``
+    the policy behind ``expect`` (from :func:`policy_expectation`) over states ``shape = (F, *S)``."""
+
+    def apply(v: Tensor) -> Tensor:
+        v = torch.where(active, v, 0)
+        return torch.where(active, v - expect(v.reshape(shape)).reshape(shape[0], -1), 0)
+
+    return apply
+

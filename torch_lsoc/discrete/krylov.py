@@ -19,22 +19,10 @@ import math
 import torch
 from torch import Tensor
 
-from .expectation import policy_expectation
+from .expectation import evaluation_operator, policy_expectation
 from .fixed_point import bellman_update
 from .gmres import gmres
 from .problem import FirstExitProblem
-
-
-def evaluation_operator(potential: Tensor, passive, active: Tensor):
-    """``v ↦ (I - Π) v`` on flat ``(F, n)`` vectors supported on ``active (F, n)``."""
-    expect, _ = policy_expectation(potential, passive)
-    shape = potential.shape
-
-    def apply(v: Tensor) -> Tensor:
-        v = torch.where(active, v, 0)
-        return torch.where(active, v - expect(v.reshape(shape)).reshape(shape[0], -1), 0)
-
-    return apply
 
 
 class KrylovRun:
@@ -55,7 +43,7 @@ class KrylovRun:
         active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
         residual = torch.where(active, (bellman_update(problem, log_z) - log_z).reshape(n_tasks, -1), 0)
         delta, used, _ = gmres(
-            evaluation_operator(log_z, problem.passive, active),
+            evaluation_operator(policy_expectation(log_z, problem.passive)[0], log_z.shape, active),
             residual,
             rtol=rtol,
             restart=self.restart,
