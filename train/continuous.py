@@ -53,6 +53,9 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 # `experiment=new_target` works as in train/discrete.py) apart from the discrete ones.
 SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 RECORDINGS_DIR = "recordings"
+# The offline composite runs under a fresh plant disturbance (a new execution) and under the one
+# its recordings were made under (the same simulated episode: what open-loop replay can do at best).
+OFFLINE_DISTURBANCES = ("fresh", "recorded")
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
 HPARAMS = (
@@ -249,12 +252,22 @@ def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: di
     return out
 
 
+def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
+    """The plant disturbance all ``recordings`` were made under (the component runs of one seed share it)."""
+    noise = recordings[0].plant_noise
+    if noise is None or any(r.plant_noise is None or not torch.equal(r.plant_noise, noise) for r in recordings):
+        raise ValueError("the component recordings were not made under one recorded plant disturbance")
+    return noise
+
+
 def stack(trajectories: list[TeamTrajectory]) -> TeamTrajectory:
     """Single-episode runs as one run of ``E`` parallel episodes."""
     first = trajectories[0]
     cat = lambda name: torch.stack([getattr(t, name) for t in trajectories], dim=1)  # noqa: E731
     joint = {a: torch.stack([t.joint_controls[a] for t in trajectories], dim=1) for a in first.joint_controls}
-    return TeamTrajectory(first.times, cat("states"), cat("controls"), joint, cat("log_z"), cat("ess"), first.subsystems)
+    return TeamTrajectory(
+        first.times, cat("states"), cat("controls"), joint, cat("log_z"), cat("ess"), first.subsystems, cat("plant_noise")
+    )
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
@@ -296,7 +309,27 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         trajectories[name] = traj
         return traj, time.perf_counter() - start
 
-    bar = tqdm(total=exp.n_tasks + 2 * len(exp.log_weights), desc="modes", disable=not cfg.progress, file=sys.stderr)
+    def offline(name: str, log_w: dict[int, Tensor], disturbance: str) -> tuple[TeamTrajectory, float]:
+        """Episode ``e`` driven by seed ``e``'s saved component recordings alone (no rollouts), under a
+        fresh plant disturbance or the one the recordings were made under."""
+        start = time.perf_counter()
+        with watch(f"{name}_s"):
+            episodes = []
+            for e in tqdm(range(E), desc=name, leave=False, disable=not cfg.progress, file=sys.stderr):
+                recordings = [TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for f in range(exp.n_tasks)]
+                policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
+                noise = {"generator": torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1)}
+                if disturbance == "recorded":
+                    noise = {"plant_noise": shared_plant_noise(recordings)}
+                episodes.append(
+                    run_team(exp.graph, exp.dynamics, policies, x0[e], dt=exp.dt, n_steps=exp.n_steps,
+                             disturbance=exp.disturbance, **noise)
+                )  # fmt: skip
+            traj = trajectories[name] = stack(episodes)
+        return traj, time.perf_counter() - start
+
+    n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_DISTURBANCES))
+    bar = tqdm(total=n_modes, desc="modes", disable=not cfg.progress, file=sys.stderr)
     recordings_dir = run_dir / RECORDINGS_DIR
     recordings_dir.mkdir(parents=True, exist_ok=True)
     for f in range(exp.n_tasks):
@@ -325,35 +358,32 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
         }
         bar.update()
-        name = f"offline_composite_{kernel}"
+        for disturbance in OFFLINE_DISTURBANCES:
+            name = f"offline_composite_{kernel}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
+            bar.set_postfix(mode=name)
+            traj, seconds = offline(name, log_w, disturbance)
+            targets_of[name] = new_targets
+            modes[name] = {
+                "task": "new",
+                "kernel": kernel,
+                "disturbance": disturbance,
+                **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
+                "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w),
+            }
+            bar.update()
+    for f in range(exp.n_tasks):
+        name = f"replay_component_{f + 1}"
         bar.set_postfix(mode=name)
-        start = time.perf_counter()
-        with watch(f"{name}_s"):
-            episodes = []
-            for e in tqdm(range(E), desc=name, leave=False, disable=not cfg.progress, file=sys.stderr):
-                recordings = [TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for f in range(exp.n_tasks)]
-                policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
-                episodes.append(
-                    run_team(
-                        exp.graph,
-                        exp.dynamics,
-                        policies,
-                        x0[e],
-                        dt=exp.dt,
-                        n_steps=exp.n_steps,
-                        disturbance=exp.disturbance,
-                        generator=torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1),
-                    )
-                )
-            traj = trajectories[name] = stack(episodes)
-        seconds = time.perf_counter() - start
-        targets_of[name] = new_targets
+        only = torch.full((exp.n_tasks,), -torch.inf, dtype=exp.starts.dtype).index_fill_(0, torch.tensor([f]), 0.0)
+        traj, seconds = offline(name, {j: only for j in exp.graph.agents}, "fresh")
+        targets_of[name] = exp.component_targets[f].expand(N, 2)
         modes[name] = {
-            "task": "new",
-            "kernel": kernel,
-            **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-            "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w),
+            "task": f"component_{f + 1}",
+            "kernel": None,
+            "disturbance": "fresh",
+            **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, None),
         }
+        bar.update()
         bar.update()
     bar.close()
 

@@ -88,3 +88,40 @@ def test_recordings_must_share_times_and_agents():
         RecordedDesirability([synthetic()], agent=2)
     with pytest.raises(ValueError, match="strictly increasing"):
         TeamRecording(torch.tensor([0.0, 0.0, 1.0], dtype=F64), synthetic().controls, synthetic().log_z)
+
+
+def test_each_episode_of_a_batched_run_replays_exactly_under_its_recorded_plant_noise(tmp_path):
+    """Common random numbers: a recording carries the disturbance it was made under; replaying
+    episode e open loop under it reproduces that episode to round-off (float64)."""
+    x0 = STARTS.expand(3, *STARTS.shape).clone()
+    run = run_team(GRAPH, Unicycle(), controllers(TARGETS[:1], seed=0), x0, dt=0.1, n_steps=6,
+                   disturbance=DISTURBANCE, generator=torch.Generator().manual_seed(3))
+    assert run.plant_noise.shape == (6, 3, GRAPH.n_agents, 2)
+    for e in range(3):
+        run.recording(episode=e).save(tmp_path / f"e{e}.pt")
+        rec = TeamRecording.load(tmp_path / f"e{e}.pt")
+        assert torch.equal(rec.plant_noise, run.plant_noise[:, e])
+        policies = {a: ComposedPolicy(RecordedDesirability([rec], a), torch.zeros(1, dtype=F64)) for a in GRAPH.agents}
+        replay = run_team(GRAPH, Unicycle(), policies, x0[e], dt=0.1, n_steps=6, disturbance=DISTURBANCE,
+                          plant_noise=rec.plant_noise)
+        assert torch.allclose(replay.states, run.states[:, e], rtol=1e-12, atol=1e-12)
+        fresh = run_team(GRAPH, Unicycle(), policies, x0[e], dt=0.1, n_steps=6, disturbance=DISTURBANCE,
+                         generator=torch.Generator().manual_seed(100 + e))
+        assert not torch.allclose(fresh.states[-1], run.states[-1, e], atol=1e-6)  # the disturbance does move it
+
+
+def test_plant_noise_is_checked():
+    policies = {a: ComposedPolicy(RecordedDesirability([synthetic()], 1), torch.zeros(1, dtype=F64)) for a in (1,)}
+    from torch_lsoc import AgentGraph
+
+    graph = AgentGraph(1, [])
+    x0 = torch.zeros(1, 4, dtype=F64)
+    with pytest.raises(ValueError, match=r"plant_noise must have shape \(n_steps, \*E, N, nu_a\) = \(2, 1, 2\)"):
+        run_team(graph, Unicycle(), policies, x0, dt=0.1, n_steps=2, disturbance=DISTURBANCE, plant_noise=torch.zeros(3, 1, 2, dtype=F64))
+    with pytest.raises(TypeError, match="dtype mismatch"):
+        run_team(graph, Unicycle(), policies, x0, dt=0.1, n_steps=2, disturbance=DISTURBANCE, plant_noise=torch.zeros(2, 1, 2))
+    with pytest.raises(ValueError, match="plant_noise must be finite"):
+        run_team(graph, Unicycle(), policies, x0, dt=0.1, n_steps=2, disturbance=DISTURBANCE,
+                 plant_noise=torch.full((2, 1, 2), float("nan"), dtype=F64))
+    with pytest.raises(ValueError, match=r"plant_noise must be \(n, N, nu_a\)"):
+        TeamRecording(synthetic().times, synthetic().controls, synthetic().log_z, plant_noise=torch.zeros(2, 1, 2, dtype=F64))

@@ -35,8 +35,8 @@ def compose_continuous(*overrides: str):
 def mode_names(n_tasks: int) -> list[str]:
     names = [f"component_{f + 1}" for f in range(n_tasks)]
     for kernel in KERNELS:
-        names += [f"online_composite_{kernel}", f"offline_composite_{kernel}"]
-    return names
+        names += [f"online_composite_{kernel}", f"offline_composite_{kernel}", f"offline_composite_{kernel}_recorded_disturbance"]
+    return names + [f"replay_component_{f + 1}" for f in range(n_tasks)]
 
 
 def test_default_is_example_2():
@@ -51,17 +51,21 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     assert set(results) == {"modes", "weights", "timings", "config"}
     assert list(results["modes"]) == mode_names(n_tasks)
     for name, mode in results["modes"].items():
-        assert set(mode) == (MODE_KEYS | {"mixing"} if name.startswith("offline") else MODE_KEYS)
+        replayed = name.startswith(("offline", "replay"))
+        extra = {"disturbance", "mixing"} if name.startswith("offline") else {"disturbance"} if replayed else set()
+        assert set(mode) == MODE_KEYS | extra
         assert mode["seeds"] == SEEDS and 0 <= mode["success_rate"] <= 1
         assert sorted(mode["terminal_error"]) == ["1", "2", "3"]
         assert all(math.isfinite(v) and v >= 0 for v in mode["terminal_error"].values())
         assert math.isfinite(mode["total_cost"]) and mode["time_s"] > 0
-        if name.startswith("offline"):  # replays recordings: no rollouts, no ESS
+        if replayed:  # replays recordings: no rollouts, no ESS
             assert mode["mean_ess"] is None and mode["rollouts_per_s"] is None
+            assert mode["disturbance"] == ("recorded" if name.endswith("recorded_disturbance") else "fresh")
+        if name.startswith("offline"):
             assert sorted(mode["mixing"]) == ["1", "2", "3"]
             for mix in mode["mixing"].values():
                 assert math.isclose(sum(mix["mean_weights"]), 1.0, rel_tol=1e-9) and mix["dominant_switches_per_episode"] >= 0
-        else:
+        if not replayed:
             assert 1 <= mode["mean_ess"] <= results["config"]["controller"]["n_rollouts"]
             assert mode["rollouts_per_s"] > 0
     for kernel in KERNELS:

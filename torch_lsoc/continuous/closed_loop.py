@@ -35,6 +35,7 @@ class TeamTrajectory:
         log_z: ``(n, *E, N)`` each agent's subsystem ``log Ẑ`` of the executed task.
         ess: ``(n, *E, N)`` effective sample sizes (NaN where the policy does not sample).
         subsystems: ``{agent j: member ids}``.
+        plant_noise: ``(n, *E, N, nu_a)`` the standard-normal increments of the plant's disturbance.
     """
 
     times: Tensor
@@ -44,6 +45,7 @@ class TeamTrajectory:
     log_z: Tensor
     ess: Tensor
     subsystems: dict[int, tuple[int, ...]]
+    plant_noise: Tensor
 
     def subsystem_states(self, agent: int) -> Tensor:
         """Joint states of agent ``j``'s subsystem: ``(n+1, *E, nx_j)``."""
@@ -65,6 +67,7 @@ class TeamTrajectory:
             controls={a: pick(self.joint_controls[a]).clone() for a in agents},
             log_z={a: pick(self.log_z)[..., a - 1].clone() for a in agents},
             meta=dict(meta),
+            plant_noise=pick(self.plant_noise).clone(),
         )
 
 
@@ -79,6 +82,7 @@ def run_team(
     disturbance,
     t0: float = 0.0,
     generator: torch.Generator | None = None,
+    plant_noise: Tensor | None = None,
     reset: bool = True,
 ) -> TeamTrajectory:
     """Run the team in closed loop for ``n_steps`` control steps of length ``dt``.
@@ -92,6 +96,9 @@ def run_team(
             or ``(nu_a, nu_a)``; the paper's is ``(0.05, 0.025)``.
         generator: the plant noise source, separate from the controllers' generators, so a run can
             be replayed under the same disturbance.
+        plant_noise: ``(n_steps, *E, N, nu_a)`` standard-normal increments to use instead of drawing
+            them from ``generator``: another run's :attr:`TeamTrajectory.plant_noise` replays it
+            under the same disturbance realisation (common random numbers).
         reset: reset every policy first (drops warm starts from a previous episode).
 
     Raises:
@@ -131,8 +138,15 @@ def run_team(
     log_z = x0.new_empty(n_steps, *batch, N)
     ess = x0.new_full((n_steps, *batch, N), math.nan)
     joint = {a: x0.new_empty(n_steps, *batch, len(m) * nu_a) for a, m in subsystems.items()}
-    dw = torch.randn((n_steps, *batch, N, nu_a), generator=generator, dtype=x0.dtype, device=x0.device) * math.sqrt(dt)
-    disturbance_velocity = dw @ sigma_p.T / dt
+    shape = (n_steps, *batch, N, nu_a)
+    if plant_noise is None:
+        plant_noise = torch.randn(shape, generator=generator, dtype=x0.dtype, device=x0.device)
+    else:
+        check_compatible(x0=x0, plant_noise=plant_noise)
+        if tuple(plant_noise.shape) != shape:
+            raise ValueError(f"plant_noise must have shape (n_steps, *E, N, nu_a) = {shape}, got {tuple(plant_noise.shape)}")
+        check_finite("plant_noise", plant_noise)
+    disturbance_velocity = plant_noise @ sigma_p.T / math.sqrt(dt)
     times = t0 + dt * torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device)
     x = x0
     states[0] = x
@@ -150,7 +164,7 @@ def run_team(
             bad = sorted({int(i) + 1 for i in (~torch.isfinite(x)).nonzero()[:, -2].tolist()})
             raise RuntimeError(f"the team state became non-finite at step {n + 1} (t = {t + dt:g}) for agents {bad}")
         states[n + 1] = x
-    return TeamTrajectory(times, states, controls, joint, log_z, ess, subsystems)
+    return TeamTrajectory(times, states, controls, joint, log_z, ess, subsystems, plant_noise)
 
 
 def path_cost(states: Tensor, controls: Tensor, dt: float, running_cost=None, control_weight=None, final_cost=None, t0: float = 0.0) -> Tensor:

@@ -28,12 +28,16 @@ class TeamRecording:
         controls: ``{agent j: (n, nu_j)}``.
         log_z: ``{agent j: (n,)}``.
         meta: free-form JSON-like description (task, seed, ...).
+        plant_noise: ``(n, N, nu_a)`` the standard-normal increments of the plant's disturbance
+            during the run (a simulation knows them), or ``None``; ``run_team(plant_noise=...)``
+            replays another run under the same disturbance realisation.
     """
 
     times: Tensor
     controls: dict[int, Tensor]
     log_z: dict[int, Tensor]
     meta: dict = field(default_factory=dict)
+    plant_noise: Tensor | None = None
 
     def __post_init__(self):
         n = self.times.shape[0]
@@ -48,16 +52,19 @@ class TeamRecording:
                 raise ValueError(f"controls[{agent}] must be (n, nu) with n = {n}, got {tuple(self.controls[agent].shape)}")
             if self.log_z[agent].shape != (n,):
                 raise ValueError(f"log_z[{agent}] must be (n,) = ({n},), got {tuple(self.log_z[agent].shape)}")
+        if self.plant_noise is not None and (self.plant_noise.ndim != 3 or self.plant_noise.shape[0] != n):
+            raise ValueError(f"plant_noise must be (n, N, nu_a) with n = {n}, got {tuple(self.plant_noise.shape)}")
 
     def save(self, path: str | os.PathLike) -> None:
         """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``."""
-        payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta)}
+        payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta),
+                   "plant_noise": self.plant_noise}
         write_atomic(path, lambda fh: torch.save(payload, fh))
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location=None) -> TeamRecording:
         payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
-        return cls(payload["times"], payload["controls"], payload["log_z"], payload.get("meta", {}))
+        return cls(payload["times"], payload["controls"], payload["log_z"], payload.get("meta", {}), payload.get("plant_noise"))
 
 
 class RecordedDesirability:
