@@ -15,6 +15,7 @@ a tensorboard run into the run directory.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,7 @@ from torch_lsoc.continuous import (
     SumCost,
     TeamRecording,
     TeamTrajectory,
+    euler_maruyama_step,
     path_cost,
     run_team,
 )
@@ -56,6 +58,7 @@ RECORDINGS_DIR = "recordings"
 # The offline composite runs under a fresh plant disturbance (a new execution) and under the one
 # its recordings were made under (the same simulated episode: what open-loop replay can do at best).
 OFFLINE_DISTURBANCES = ("fresh", "recorded")
+OPEN_LOOP_EPISODES = 10_000  # Monte Carlo draws of the disturbance for open_loop_reference
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
 HPARAMS = (
@@ -252,6 +255,33 @@ def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: di
     return out
 
 
+def open_loop_reference(exp: Experiment, targets: Tensor, duration: float, radius: float, episodes: int, seed: int) -> dict:
+    """What time-indexed (open-loop) replay can reach under the plant's disturbance, whatever its controls.
+
+    ``straight_line_success``: each agent flies the straight line to its target ``targets (N, 2)``
+    at the constant speed that ends there at ``t_f`` without disturbance (no control at all);
+    ``episodes`` Monte Carlo draws of the disturbance. ``along_track_sd``: the s.d. of the position
+    error a speed disturbance ``σ w(t)`` leaves along a straight track, ``σ t_f^{3/2}/√3``, the
+    same for every plan; ``along_track_bound``: the chance that all ``N`` agents' along-track
+    errors alone stay inside ``radius`` (an upper bound on straight-path replay success).
+    """
+    start = exp.starts[:, :2]
+    offset = targets - start
+    heading = torch.atan2(offset[:, 1], offset[:, 0])
+    x = torch.cat((start, (offset.norm(dim=-1) / duration)[:, None], heading[:, None]), dim=-1).expand(episodes, -1, -1)
+    noise = torch.randn((exp.n_steps, *x.shape[:-1], exp.dynamics.nu), generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
+    push = noise * exp.disturbance / math.sqrt(exp.dt)
+    for n in range(exp.n_steps):
+        x = euler_maruyama_step(exp.dynamics, x, n * exp.dt, push[n], exp.dt)
+    sd = exp.disturbance[0].item() * duration**1.5 / math.sqrt(3)
+    return {
+        "straight_line_success": ((x[..., :2] - targets).norm(dim=-1) < radius).all(-1).double().mean().item(),
+        "along_track_sd": sd,
+        "along_track_bound": math.erf(radius / (sd * math.sqrt(2))) ** exp.graph.n_agents if sd > 0 else 1.0,
+        "episodes": episodes,
+    }
+
+
 def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
     """The plant disturbance all ``recordings`` were made under (the component runs of one seed share it)."""
     noise = recordings[0].plant_noise
@@ -388,9 +418,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     bar.close()
 
     weights = {k: {str(j): w.exp().tolist() for j, w in lw.items()} for k, lw in exp.log_weights.items()}
+    open_loop = {
+        name: open_loop_reference(exp, targets, cfg.duration, cfg.radius, OPEN_LOOP_EPISODES, cfg.seed)
+        for name, targets in [*((f"component_{f + 1}", exp.component_targets[f].expand(N, 2)) for f in range(exp.n_tasks)),
+                              ("new", new_targets)]
+    }  # fmt: skip
     results = {
         "modes": modes,
         "weights": weights,
+        "open_loop_reference": open_loop,
         "timings": dict(watch.seconds),
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
     }
@@ -451,6 +487,12 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
                 f"{'':>29}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
                 f"dominant component changes {mix['dominant_switches_per_episode']:.1f} times per episode"
             )
+    for name, ref in results["open_loop_reference"].items():
+        print(
+            f"open-loop reference, {name} targets: straight-line plan under the disturbance alone succeeds in "
+            f"{ref['straight_line_success']:.2f}; along-track error s.d. {ref['along_track_sd']:.2f}, "
+            f"all agents' along-track errors inside the radius {ref['along_track_bound']:.2f}"
+        )
     print(f"results:     {results_path}")
     print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
     print(f"tensorboard: tensorboard --logdir {log_dir.parent}")

@@ -29,9 +29,9 @@ def costs(task_targets):
     return running, final
 
 
-def controllers(task_targets, seed, log_weights=None, task=0, n_rollouts=64, horizon=8, final_time=None):
+def controllers(task_targets, seed, log_weights=None, task=0, n_rollouts=64, horizon=8, final_time=None, warm_start=True):
     running, final = costs(task_targets)
     return subsystem_controllers(GRAPH, Unicycle(), running, final,
                                  torch.tensor([1.0, 0.5], dtype=F64), lam=5.0, horizon=horizon, dt=0.1,
                                  n_rollouts=n_rollouts, log_weights=log_weights, task=task, final_time=final_time,
-                                 generator=torch.Generator().manual_seed(seed))
+                                 warm_start=warm_start, generator=torch.Generator().manual_seed(seed))

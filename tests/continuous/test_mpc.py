@@ -21,6 +21,20 @@ def test_warm_start_is_the_executed_plan_shifted_by_one_step():
     assert controller.plan is None
 
 
+def test_without_warm_start_every_step_samples_around_zero():
+    """Same generator seed: the cold controller's second step equals a fresh controller's first
+    step at that state (a zero proposal), and differs from the warm-started one's."""
+    cold, warm = controllers(TARGETS[:1], seed=0, warm_start=False)[2], controllers(TARGETS[:1], seed=0)[2]
+    cold.act(X2, 0.0), warm.act(X2, 0.0)
+    second_cold, second_warm = cold.act(X2, 0.1), warm.act(X2, 0.1)
+    fresh = controllers(TARGETS[:1], seed=0)[2]
+    fresh.act(X2, 0.0)  # advance the generator exactly as the others did
+    fresh.reset()
+    zero_proposal = fresh.act(X2, 0.1)
+    assert torch.equal(second_cold.control, zero_proposal.control)
+    assert not torch.allclose(second_warm.control, zero_proposal.control)
+
+
 def test_online_composite_is_compose_estimate_of_the_shared_rollouts():
     lw = kernel_log_weights(TARGETS.repeat(1, 3), GOAL.repeat(3), precision=0.05)
     online = controllers(TARGETS, seed=3, log_weights={1: lw, 2: lw, 3: lw})[2]

@@ -48,7 +48,8 @@ def test_default_is_example_2():
 def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_path):
     n_tasks = EXPERIMENTS[experiment]
     results = continuous.run(compose_continuous(f"experiment={experiment}"), tmp_path)
-    assert set(results) == {"modes", "weights", "timings", "config"}
+    assert set(results) == {"modes", "weights", "open_loop_reference", "timings", "config"}
+    assert sorted(results["open_loop_reference"]) == sorted([f"component_{f + 1}" for f in range(n_tasks)] + ["new"])
     assert list(results["modes"]) == mode_names(n_tasks)
     for name, mode in results["modes"].items():
         replayed = name.startswith(("offline", "replay"))
@@ -93,6 +94,19 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
         assert tag in tags["scalars"]
     assert "trajectories/offline_composite_balanced" in tags["images"]
     assert "_hparams_/session_start_info" in events.PluginTagToContent("hparams")
+
+
+def test_open_loop_reference_is_exact_without_disturbance_and_bounded_by_along_track_drift(continuous):
+    cfg = compose_continuous("quick=false", "disturbance=[0.0,0.0]")
+    exp = continuous.build(cfg)
+    targets = exp.new_target.expand(3, 2)
+    calm = continuous.open_loop_reference(exp, targets, cfg.duration, cfg.radius, episodes=10, seed=0)
+    assert calm["straight_line_success"] == 1.0 and calm["along_track_sd"] == 0.0 and calm["along_track_bound"] == 1.0
+    exp = continuous.build(compose_continuous("quick=false"))  # the paper's disturbance (0.05, 0.025), t_f = 20 s
+    ref = continuous.open_loop_reference(exp, targets, cfg.duration, cfg.radius, episodes=4000, seed=0)
+    assert ref["along_track_sd"] == pytest.approx(0.05 * 20**1.5 / math.sqrt(3), rel=1e-12)  # 2.58 m
+    # Monte Carlo success (s.e. <= 0.008 at 4000 episodes) cannot beat the along-track bound by 4 s.e.
+    assert ref["straight_line_success"] <= ref["along_track_bound"] + 0.032
 
 
 def test_duration_must_be_a_multiple_of_dt(continuous, tmp_path):

@@ -71,10 +71,13 @@ class RecedingHorizonController:
             computed online from the shared rollouts. ``None``: execute task ``task`` alone.
         task: the task executed when ``log_weights`` is ``None``.
         final_time: optional fixed final time ``t_f`` of the task.
+        warm_start: keep the shifted plan as the next proposal (MPPI's usual choice). ``False``
+            samples every step around zero (the passive dynamics): no finite-sample noise carries
+            over from one step's plan to the next, at the cost of exploring from scratch.
     """
 
     def __init__(self, estimator: PathIntegralEstimator, log_weights: Tensor | None = None, task: int = 0,
-                 final_time: float | None = None):
+                 final_time: float | None = None, warm_start: bool = True):
         self.estimator = estimator
         self.nx, self.nu, self.horizon = estimator.nx, estimator.nu, estimator.horizon
         self.log_weights = _check_log_weights(log_weights, estimator.n_tasks, estimator.noise.sigma)
@@ -82,6 +85,7 @@ class RecedingHorizonController:
             raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
         self.task = task
         self.final_time = None if final_time is None else float(final_time)
+        self.warm_start = bool(warm_start)
         self.plan: Tensor | None = None
 
     def reset(self) -> None:
@@ -97,7 +101,7 @@ class RecedingHorizonController:
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
         batch, steps = x.shape[:-1], self.window(t)
-        if self.plan is None or self.plan.shape[:-2] != batch:
+        if self.plan is None or self.plan.shape[:-2] != batch or not self.warm_start:
             self.plan = x.new_zeros(*batch, self.horizon, self.nu)
         self.plan = self.plan[..., :steps, :]
         components = self.estimator.estimate(x, t, proposal=self.plan, horizon=steps)
@@ -136,7 +140,7 @@ class ComposedPolicy:
 
 def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
                           horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
-                          final_time: float | None = None,
+                          final_time: float | None = None, warm_start: bool = True,
                           generator: torch.Generator | None = None) -> dict[int, RecedingHorizonController]:
     """One :class:`RecedingHorizonController` per agent ``j`` of ``graph``, on its subsystem's joint model.
 
@@ -147,6 +151,7 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member.
         log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
         final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
+        warm_start: see :class:`RecedingHorizonController`.
     """
     controllers = {}
     for agent, members in graph.subsystems().items():
@@ -157,5 +162,5 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
             n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator,
         )
         controllers[agent] = RecedingHorizonController(
-            estimator, None if log_weights is None else log_weights[agent], task, final_time)
+            estimator, None if log_weights is None else log_weights[agent], task, final_time, warm_start)
     return controllers

@@ -8,3 +8,5 @@ horizon: 15
 dt: 0.2
 lam: 5.0
 noise_sigma: [1.0, 0.5]
+# false: every step samples around zero (no plan carried over), see RecedingHorizonController.
+warm_start: true
