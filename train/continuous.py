@@ -463,6 +463,8 @@ def log_results(board: TensorboardRun, results: dict) -> None:
             if m[key] is not None:
                 scalars[f"perf/{name}/{key}"] = m[key]
         scalars.update({f"error/{name}/agent_{a}": v for a, v in m["terminal_error"].items()})
+    for name, ref in results["open_loop_reference"].items():
+        scalars.update({f"open_loop/{name}/{key}": ref[key] for key in ("straight_line_success", "along_track_bound")})
     board.scalars(scalars)
     metrics = {k: v for k, v in scalars.items() if k.endswith("/success_rate") or k.startswith("weights/")}
     board.hparams(select(results["config"], HPARAMS), metrics)

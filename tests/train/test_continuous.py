@@ -88,6 +88,8 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     for tag in (
         "perf/component_1/success_rate",
         "perf/offline_composite_balanced/success_rate",
+        "perf/replay_component_1/success_rate",
+        "open_loop/new/straight_line_success",
         "weights/balanced/subsystem_2/component_1",
         "error/online_composite_identity/agent_3",
     ):
