@@ -9,8 +9,10 @@ One run: every component task in closed loop over ``seeds`` parallel episodes (o
 library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved under
 ``recordings/``); for every kernel in ``kernels`` the composite computed online from shared
 rollouts, and the paper's offline composite driven by the saved recordings alone (no rollouts,
-one episode per seed, each from its own seed's recordings). Writes ``results.json``, figures and
-a tensorboard run into the run directory.
+one episode per seed, each from its own seed's recordings) under a fresh and under the recorded
+plant disturbance; each component's recordings replayed alone; and the open-loop reference (what
+a time-indexed plan can reach under the disturbance at all). Writes ``results.json``, figures
+and a tensorboard run into the run directory.
 """
 
 from __future__ import annotations
@@ -312,7 +314,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     modes, trajectories, targets_of = {}, {}, {}
     rollouts = exp.n_steps * E * K * len(exp.graph.subsystems())
 
-    def sampled(name: str, controller_seed: int, **kwargs) -> TeamTrajectory:
+    def sampled(name: str, controller_seed: int, **kwargs) -> tuple[TeamTrajectory, float]:
         controllers = exp.controllers(
             exp.graph,
             exp.dynamics,
@@ -413,7 +415,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             "disturbance": "fresh",
             **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, None),
         }
-        bar.update()
         bar.update()
     bar.close()
 
