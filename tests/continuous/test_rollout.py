@@ -77,3 +77,23 @@ def test_full_noise_matrix_gives_noise_velocity_covariance_sigma_sigma_t_over_dt
     cov = torch.cov(r.controls[0].T) * dt
     # Sample covariance error ~ √(2/K)·|σσᵀ|: 5 such standard errors.
     assert torch.allclose(cov, sigma @ sigma.T, atol=5 * math.sqrt(2 / K) * 0.5)
+
+
+@pytest.mark.parametrize("store_states", [False, True])
+def test_time_invariant_running_cost_evaluated_once_equals_per_step_sum(store_states):
+    """A cost marked ``time_invariant`` is charged on all steps' states after the loop; the total
+    is the same left-point sum as one call per step (round-off only, float64)."""
+    from torch_lsoc.continuous import GoalDistanceCost, PairDistanceCost, SumCost
+
+    team = TeamDynamics.replicate(Unicycle(), 2)
+    noise = ControlNoise(torch.tensor([1.0, 0.5, 1.0, 0.5], dtype=F64), 2.0)
+    x0 = torch.tensor([[0.0, 0.0, 1.0, 0.5, 3.0, 1.0, 0.5, -0.2], [1.0, 2.0, 0.3, 0.0, 4.0, 4.0, 0.3, 1.0]], dtype=F64)
+    q = SumCost(GoalDistanceCost(2, [0, 1], [[5.0, 5.0], [6.0, 1.0]], [0.9, 0.7], dtype=F64), PairDistanceCost(2, [[0, 1]], 1.5, dtype=F64))
+    assert q.time_invariant
+    kw = dict(dt=0.1, horizon=9, n_rollouts=16, proposal=torch.full((9, 4), 0.2, dtype=F64), store_states=store_states)
+    once = sample_rollouts(team, noise, x0, running_cost=q, generator=torch.Generator().manual_seed(4), **kw)
+    per_step = sample_rollouts(team, noise, x0, running_cost=lambda x, t: q(x, t),  # no attribute: one call per step
+                               generator=torch.Generator().manual_seed(4), **kw)
+    assert torch.equal(once.final_states, per_step.final_states)
+    torch.testing.assert_close(once.running_cost, per_step.running_cost, rtol=1e-13, atol=1e-12)
+    assert not SumCost(q, lambda x, t: x[..., 0] * t).time_invariant

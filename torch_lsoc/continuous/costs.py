@@ -19,6 +19,8 @@ def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: s
 
 
 class _PositionCost(TensorHolder):
+    time_invariant = True  # q(x, t) = q(x): rollouts may evaluate all steps in one call
+
     def __init__(self, n_members: int, nx_member: int, position_dims: tuple[int, int]):
         self.n_members, self.nx_member = int(n_members), int(nx_member)
         self.nx = self.n_members * self.nx_member
@@ -101,6 +103,8 @@ class QuadraticCost(TensorHolder):
         target: ``(nx,)``; zero by default.
     """
 
+    time_invariant = True
+
     def __init__(self, Q, target=None, *, dtype=None, device=None):
         self.Q = as_float("Q", Q, dtype, device)
         if self.Q.ndim != 2 or self.Q.shape[0] != self.Q.shape[1]:
@@ -122,6 +126,10 @@ class SumCost(TensorHolder):
         if not costs:
             raise ValueError("SumCost needs at least one cost")
         self.costs = list(costs)
+
+    @property
+    def time_invariant(self) -> bool:
+        return all(getattr(c, "time_invariant", False) for c in self.costs)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
         total = self.costs[0](x, t)

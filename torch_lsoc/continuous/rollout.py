@@ -76,7 +76,9 @@ def sample_rollouts(
         x0: ``(*B, nx)`` start states.
         proposal: ``None`` (passive), an open-loop sequence ``(T, nu)`` or ``(*B, T, nu)``, or a
             feedback ``û(x, t): (*B, K, nx) -> (*B, K, nu)``.
-        running_cost: ``q(x, t): (*B, K, nx) -> (*B, K)``, or ``None`` for none.
+        running_cost: ``q(x, t): (*B, K, nx) -> (*B, K)``, or ``None`` for none. A cost with a
+            true ``time_invariant`` attribute is evaluated once on all ``T`` steps' states after
+            the loop (one call instead of ``T``: on small batches the per-call overhead dominates).
     """
     batch = x0.shape[:-1]
     T, K, nu = horizon, n_rollouts, noise.nu
@@ -87,6 +89,8 @@ def sample_rollouts(
     cost = x.new_zeros(*batch, K)
     girsanov = x.new_zeros(*batch, K)
     states = x.new_empty(T + 1, *batch, K, x.shape[-1]) if store_states else None
+    cost_at_end = running_cost is not None and bool(getattr(running_cost, "time_invariant", False))
+    path = (states if states is not None else x.new_empty(T, *batch, K, x.shape[-1])) if cost_at_end else None
     feedback = callable(proposal)
     if feedback:
         controls = x.new_empty(T, *batch, K, nu)
@@ -101,7 +105,9 @@ def sample_rollouts(
         t = t0 + i * dt
         if states is not None:
             states[i] = x
-        if running_cost is not None:
+        elif path is not None:
+            path[i] = x
+        if running_cost is not None and not cost_at_end:
             cost.add_(running_cost(x, t))
         if feedback:
             u_hat = proposal(x, t)
@@ -111,4 +117,6 @@ def sample_rollouts(
         x = euler_maruyama_step(dynamics, x, t, controls[i], dt)
     if states is not None:
         states[T] = x
+    if cost_at_end:
+        cost = running_cost(path[:T], t0).sum(0)
     return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt))
