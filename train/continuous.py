@@ -9,7 +9,7 @@ One run: every component task in closed loop over ``seeds`` parallel episodes (o
 library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved under
 ``recordings/``); for every kernel in ``kernels`` the composite computed online from shared
 rollouts, and the paper's offline composite driven by the saved recordings alone (no rollouts,
-one episode per seed, each from its own seed's recordings) under a fresh and under the recorded
+episode e from seed e's recordings, all episodes in one batched replay) under a fresh and under the recorded
 plant disturbance; each component's recordings replayed alone; and the open-loop reference (what
 a time-indexed plan can reach under the disturbance at all). Writes ``results.json``, figures
 and a tensorboard run into the run directory.
@@ -292,16 +292,6 @@ def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
     return noise
 
 
-def stack(trajectories: list[TeamTrajectory]) -> TeamTrajectory:
-    """Single-episode runs as one run of ``E`` parallel episodes."""
-    first = trajectories[0]
-    cat = lambda name: torch.stack([getattr(t, name) for t in trajectories], dim=1)  # noqa: E731
-    joint = {a: torch.stack([t.joint_controls[a] for t in trajectories], dim=1) for a in first.joint_controls}
-    return TeamTrajectory(
-        first.times, cat("states"), cat("controls"), joint, cat("log_z"), cat("ess"), first.subsystems, cat("plant_noise")
-    )
-
-
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``."""
     cfg = shrink(cfg)
@@ -343,21 +333,26 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     def offline(name: str, log_w: dict[int, Tensor], disturbance: str) -> tuple[TeamTrajectory, float]:
         """Episode ``e`` driven by seed ``e``'s saved component recordings alone (no rollouts), under a
-        fresh plant disturbance or the one the recordings were made under."""
+        fresh plant disturbance or the one the recordings were made under; all episodes in one run."""
         start = time.perf_counter()
         with watch(f"{name}_s"):
-            episodes = []
-            for e in tqdm(range(E), desc=name, leave=False, disable=not cfg.progress, file=sys.stderr):
-                recordings = [TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for f in range(exp.n_tasks)]
-                policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
-                noise = {"generator": torch.Generator().manual_seed(cfg.seed * 100_003 + e + 1)}
-                if disturbance == "recorded":
-                    noise = {"plant_noise": shared_plant_noise(recordings)}
-                episodes.append(
-                    run_team(exp.graph, exp.dynamics, policies, x0[e], dt=exp.dt, n_steps=exp.n_steps,
-                             disturbance=exp.disturbance, **noise)
-                )  # fmt: skip
-            traj = trajectories[name] = stack(episodes)
+            recordings = [
+                TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
+                for f in range(exp.n_tasks)
+            ]
+            policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
+            if disturbance == "recorded":
+                plant_noise = shared_plant_noise(recordings)
+            else:  # episode e's own stream, as a one-episode run_team would draw it
+                shape = (exp.n_steps, N, exp.dynamics.nu)
+                seeds = [cfg.seed * 100_003 + e + 1 for e in range(E)]
+                plant_noise = torch.stack(
+                    [torch.randn(shape, generator=torch.Generator().manual_seed(s), dtype=x0.dtype) for s in seeds], dim=1
+                )
+            traj = trajectories[name] = run_team(
+                exp.graph, exp.dynamics, policies, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
+                plant_noise=plant_noise,
+            )  # fmt: skip
         return traj, time.perf_counter() - start
 
     n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_DISTURBANCES))
@@ -390,6 +385,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
         }
         bar.update()
+        mixing = recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w)
         for disturbance in OFFLINE_DISTURBANCES:
             name = f"offline_composite_{kernel}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
             bar.set_postfix(mode=name)
@@ -400,7 +396,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 "kernel": kernel,
                 "disturbance": disturbance,
                 **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-                "mixing": recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w),
+                "mixing": mixing,
             }
             bar.update()
     for f in range(exp.n_tasks):

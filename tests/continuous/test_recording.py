@@ -125,3 +125,28 @@ def test_plant_noise_is_checked():
                  plant_noise=torch.full((2, 1, 2), float("nan"), dtype=F64))
     with pytest.raises(ValueError, match=r"plant_noise must be \(n, N, nu_a\)"):
         TeamRecording(synthetic().times, synthetic().controls, synthetic().log_z, plant_noise=torch.zeros(2, 1, 2, dtype=F64))
+
+
+def test_stacked_recordings_replay_all_episodes_in_one_run_as_each_alone(tmp_path):
+    """TeamRecording.stack + one batched run_team == one run per episode (float64, to round-off)."""
+    x0 = STARTS.expand(3, *STARTS.shape).clone()
+    run = run_team(GRAPH, Unicycle(), controllers(TARGETS[:1], seed=0), x0, dt=0.1, n_steps=6,
+                   disturbance=DISTURBANCE, generator=torch.Generator().manual_seed(5))
+    recs = [run.recording(episode=e, episode_index=e) for e in range(3)]
+    stacked = TeamRecording.stack(recs)
+    assert stacked.episodes == (3,) and stacked.meta == {"episodes": [{"episode_index": e} for e in range(3)]}
+    stacked.save(tmp_path / "all.pt")
+    stacked = TeamRecording.load(tmp_path / "all.pt")
+    assert torch.equal(stacked.plant_noise, run.plant_noise)
+    lw = torch.zeros(1, dtype=F64)
+    batched = run_team(GRAPH, Unicycle(), {a: ComposedPolicy(RecordedDesirability([stacked], a), lw) for a in GRAPH.agents},
+                       x0, dt=0.1, n_steps=6, disturbance=DISTURBANCE, plant_noise=stacked.plant_noise)
+    for e, rec in enumerate(recs):
+        alone = run_team(GRAPH, Unicycle(), {a: ComposedPolicy(RecordedDesirability([rec], a), lw) for a in GRAPH.agents},
+                         x0[e], dt=0.1, n_steps=6, disturbance=DISTURBANCE, plant_noise=rec.plant_noise)
+        assert torch.allclose(batched.states[:, e], alone.states, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(batched.states, run.states, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=r"episode dimensions E = \(3,\): x must be \(\*B, E, nx\)"):
+        RecordedDesirability([stacked], 1).estimate(torch.zeros(2, 8, dtype=F64), 0.0)
+    with pytest.raises(ValueError, match="already has episode dimensions"):
+        TeamRecording.stack([stacked])

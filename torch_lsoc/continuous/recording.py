@@ -3,7 +3,8 @@
 The paper's offline composition drives a new task from the components' recordings, with no new
 rollouts; :class:`RecordedDesirability` interpolates them in time (the paper's suggested remedy
 for control updates that do not fall on recorded steps). Shapes: ``n`` recorded steps, ``F``
-component recordings, ``nu`` a subsystem's joint control dimension, ``B`` any batch of states.
+component recordings, ``nu`` a subsystem's joint control dimension, ``E`` optional parallel
+episodes (:meth:`TeamRecording.stack`), ``B`` any batch of states.
 """
 
 from __future__ import annotations
@@ -25,12 +26,14 @@ class TeamRecording:
 
     Attributes:
         times: ``(n,)`` increasing control times.
-        controls: ``{agent j: (n, nu_j)}``.
-        log_z: ``{agent j: (n,)}``.
+        controls: ``{agent j: (n, *E, nu_j)}``.
+        log_z: ``{agent j: (n, *E)}``.
         meta: free-form JSON-like description (task, seed, ...).
-        plant_noise: ``(n, N, nu_a)`` the standard-normal increments of the plant's disturbance
+        plant_noise: ``(n, *E, N, nu_a)`` the standard-normal increments of the plant's disturbance
             during the run (a simulation knows them), or ``None``; ``run_team(plant_noise=...)``
             replays another run under the same disturbance realisation.
+
+    ``E`` is empty for one episode; :meth:`stack` makes ``E`` parallel episodes of one-episode recordings.
     """
 
     times: Tensor
@@ -47,13 +50,50 @@ class TeamRecording:
             raise ValueError("times must be strictly increasing")
         if set(self.controls) != set(self.log_z):
             raise ValueError(f"controls and log_z must name the same agents, got {sorted(self.controls)} and {sorted(self.log_z)}")
+        episodes = {tuple(c.shape[1:-1]) for c in self.controls.values()}
+        if len(episodes) > 1:
+            raise ValueError(f"controls disagree on the episode dimensions: {sorted(episodes)}")
+        E = episodes.pop() if episodes else ()
         for agent in self.controls:
-            if self.controls[agent].ndim != 2 or self.controls[agent].shape[0] != n:
-                raise ValueError(f"controls[{agent}] must be (n, nu) with n = {n}, got {tuple(self.controls[agent].shape)}")
-            if self.log_z[agent].shape != (n,):
-                raise ValueError(f"log_z[{agent}] must be (n,) = ({n},), got {tuple(self.log_z[agent].shape)}")
-        if self.plant_noise is not None and (self.plant_noise.ndim != 3 or self.plant_noise.shape[0] != n):
-            raise ValueError(f"plant_noise must be (n, N, nu_a) with n = {n}, got {tuple(self.plant_noise.shape)}")
+            if self.controls[agent].ndim < 2 or self.controls[agent].shape[0] != n:
+                raise ValueError(f"controls[{agent}] must be (n, *E, nu) with n = {n}, got {tuple(self.controls[agent].shape)}")
+            if self.log_z[agent].shape != (n, *E):
+                raise ValueError(f"log_z[{agent}] must be (n, *E) = {(n, *E)}, got {tuple(self.log_z[agent].shape)}")
+        if self.plant_noise is not None and (self.plant_noise.ndim != 3 + len(E) or self.plant_noise.shape[: 1 + len(E)] != (n, *E)):
+            raise ValueError(
+                f"plant_noise must be (n, N, nu_a) with n = {n} (with E = {E} episodes: (n, *E, N, nu_a)), "
+                f"got {tuple(self.plant_noise.shape)}"
+            )
+
+    @property
+    def episodes(self) -> tuple[int, ...]:
+        """The episode dimensions ``E`` (empty for one episode)."""
+        return tuple(next(iter(self.controls.values())).shape[1:-1])
+
+    @classmethod
+    def stack(cls, recordings: Sequence[TeamRecording]) -> TeamRecording:
+        """One-episode recordings on one time grid as one recording of ``E = len(recordings)`` episodes.
+
+        ``plant_noise`` is kept when every recording has it; ``meta`` becomes ``{"episodes": [meta, ...]}``.
+        """
+        if not recordings:
+            raise ValueError("TeamRecording.stack needs at least one recording")
+        first = recordings[0]
+        for e, rec in enumerate(recordings):
+            if rec.episodes:
+                raise ValueError(f"recording {e} already has episode dimensions {rec.episodes}")
+            if rec.times.shape != first.times.shape or not torch.allclose(rec.times, first.times):
+                raise ValueError(f"recording {e} is at other times than recording 0")
+            if set(rec.controls) != set(first.controls):
+                raise ValueError(f"recording {e} has agents {sorted(rec.controls)}, recording 0 {sorted(first.controls)}")
+        noises = [rec.plant_noise for rec in recordings]
+        return cls(
+            times=first.times,
+            controls={a: torch.stack([rec.controls[a] for rec in recordings], dim=1) for a in first.controls},
+            log_z={a: torch.stack([rec.log_z[a] for rec in recordings], dim=1) for a in first.controls},
+            meta={"episodes": [dict(rec.meta) for rec in recordings]},
+            plant_noise=None if any(v is None for v in noises) else torch.stack(noises, dim=1),
+        )
 
     def save(self, path: str | os.PathLike) -> None:
         """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``."""
@@ -73,7 +113,9 @@ class RecordedDesirability:
     ``estimate(x, t)`` returns the components' recorded ``log Ẑ^f`` and joint control at time
     ``t`` (linear interpolation between recorded steps, held constant outside them) for every
     state in ``x``: the recorded values are along the component runs' own trajectories, which is
-    the approximation of the paper's offline mode.
+    the approximation of the paper's offline mode. Recordings of ``E`` episodes
+    (:meth:`TeamRecording.stack`) give episode ``e``'s values to the states of episode ``e``:
+    ``x``'s batch must then end in ``E``.
 
     Args:
         recordings: the ``F`` component runs, recorded at the same times.
@@ -94,11 +136,12 @@ class RecordedDesirability:
                 raise ValueError(f"recording {f} is at other times than recording 0; record components on one time grid")
         shapes = sorted({tuple(rec.controls[agent].shape) for rec in recordings})
         if len(shapes) != 1:
-            raise ValueError(f"recordings disagree on the shape of agent {agent}'s joint controls: {shapes}")
+            raise ValueError(f"recordings disagree on the shape (n, *E, nu) of agent {agent}'s joint controls: {shapes}")
         self.times = times
-        self.controls = torch.stack([rec.controls[agent] for rec in recordings]).to(times)
-        self.log_z = torch.stack([rec.log_z[agent] for rec in recordings]).to(times)
+        self.controls = torch.stack([rec.controls[agent] for rec in recordings]).to(times)  # (F, n, *E, nu)
+        self.log_z = torch.stack([rec.log_z[agent] for rec in recordings]).to(times)  # (F, n, *E)
         self.n_tasks, self.nu = self.controls.shape[0], self.controls.shape[-1]
+        self.episodes = tuple(self.log_z.shape[2:])
         self.linear = interpolation == "linear"
 
     def _at(self, t: float) -> tuple[Tensor, Tensor]:
@@ -114,9 +157,13 @@ class RecordedDesirability:
         return torch.lerp(self.log_z[:, i], self.log_z[:, i + 1], a), torch.lerp(self.controls[:, i], self.controls[:, i + 1], a)
 
     def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
-        """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)`` (recorded, so the same for every state)."""
-        log_z, control = self._at(t)
-        batch = x.shape[:-1]
-        log_z = log_z.to(x).reshape(self.n_tasks, *(1,) * len(batch)).expand(self.n_tasks, *batch)
-        control = control.to(x).reshape(self.n_tasks, *(1,) * len(batch), self.nu).expand(self.n_tasks, *batch, self.nu)
+        """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)`` (recorded: the same for every
+        state of an episode)."""
+        log_z, control = self._at(t)  # (F, *E), (F, *E, nu)
+        batch, E = x.shape[:-1], self.episodes
+        if tuple(batch[len(batch) - len(E):]) != E or len(batch) < len(E):
+            raise ValueError(f"the recordings have episode dimensions E = {E}: x must be (*B, E, nx), got {tuple(x.shape)}")
+        pad = (1,) * (len(batch) - len(E))
+        log_z = log_z.to(x).reshape(self.n_tasks, *pad, *E).expand(self.n_tasks, *batch)
+        control = control.to(x).reshape(self.n_tasks, *pad, *E, self.nu).expand(self.n_tasks, *batch, self.nu)
         return DesirabilityEstimate(log_z=log_z, control=control)
