@@ -10,7 +10,8 @@ library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved 
 ``recordings/``); for every kernel in ``kernels`` the composite computed online from shared
 rollouts, and the paper's offline composite driven by the saved recordings alone (no rollouts,
 episode e from seed e's recordings, all episodes in one batched replay) under a fresh and under the recorded
-plant disturbance; each component's recordings replayed alone; and the open-loop reference (what
+plant disturbance, mixing with Theorem 2's weights from the recorded ``log Ẑ`` and with the kernel
+weights alone; each component's recordings replayed alone; and the open-loop reference (what
 a time-indexed plan can reach under the disturbance at all). Writes ``results.json``, figures
 and a tensorboard run into the run directory.
 """
@@ -60,6 +61,10 @@ RECORDINGS_DIR = "recordings"
 # The offline composite runs under a fresh plant disturbance (a new execution) and under the one
 # its recordings were made under (the same simulated episode: what open-loop replay can do at best).
 OFFLINE_DISTURBANCES = ("fresh", "recorded")
+# What the offline composite mixes with: Theorem 2's W_f = softmax(log w̃_f + log Ẑ^f(t)) from the
+# recorded log Ẑ (taken along the components' own paths), or the kernel weights w̃ alone, constant
+# in time (RecordedDesirability(log_z="equal"): the paper's weight equation read literally).
+OFFLINE_WEIGHTS = {"recorded": "", "equal": "_kernel_weights"}  # RecordedDesirability log_z -> mode suffix
 OPEN_LOOP_EPISODES = 10_000  # Monte Carlo draws of the disturbance for open_loop_reference
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
@@ -241,11 +246,13 @@ def summary(
     }
 
 
-def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: dict[int, Tensor]) -> dict:
+def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: dict[int, Tensor], desirability: str) -> dict:
     """What the offline composite mixes: per subsystem ``j`` the weights ``W_f = softmax_f(log w̃_f + log Ẑ^f(t))``
-    of the recorded components, averaged over steps and seeds, and how often per episode the
-    dominant component changes from one step to the next."""
+    of the recorded components (``desirability="equal"``: ``log Ẑ^f = 0``, the kernel weights), averaged
+    over steps and seeds, and how often per episode the dominant component changes from one step to the next."""
     log_z = torch.stack([traj.log_z for traj in components])  # (F, n, E, N)
+    if desirability == "equal":
+        log_z = torch.zeros_like(log_z)
     out = {}
     for j in exp.graph.agents:
         W = mixing_weights(log_z[..., j - 1], log_w[j])  # (F, n, E)
@@ -331,16 +338,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         trajectories[name] = traj
         return traj, time.perf_counter() - start
 
-    def offline(name: str, log_w: dict[int, Tensor], disturbance: str) -> tuple[TeamTrajectory, float]:
+    def offline(name: str, log_w: dict[int, Tensor], disturbance: str, desirability: str = "recorded") -> tuple[TeamTrajectory, float]:
         """Episode ``e`` driven by seed ``e``'s saved component recordings alone (no rollouts), under a
-        fresh plant disturbance or the one the recordings were made under; all episodes in one run."""
+        fresh plant disturbance or the one the recordings were made under, mixing with the recorded
+        ``log Ẑ`` or the kernel weights alone (``desirability``); all episodes in one run."""
         start = time.perf_counter()
         with watch(f"{name}_s"):
             recordings = [
                 TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
                 for f in range(exp.n_tasks)
             ]
-            policies = {j: ComposedPolicy(RecordedDesirability(recordings, j), log_w[j]) for j in exp.graph.agents}
+            policies = {
+                j: ComposedPolicy(RecordedDesirability(recordings, j, log_z=desirability), log_w[j]) for j in exp.graph.agents
+            }
             if disturbance == "recorded":
                 plant_noise = shared_plant_noise(recordings)
             else:  # episode e's own stream, as a one-episode run_team would draw it
@@ -355,7 +365,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             )  # fmt: skip
         return traj, time.perf_counter() - start
 
-    n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_DISTURBANCES))
+    n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_WEIGHTS) * len(OFFLINE_DISTURBANCES))
     bar = tqdm(total=n_modes, desc="modes", disable=not cfg.progress, file=sys.stderr)
     recordings_dir = run_dir / RECORDINGS_DIR
     recordings_dir.mkdir(parents=True, exist_ok=True)
@@ -385,20 +395,23 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
         }
         bar.update()
-        mixing = recorded_mixing(exp, [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)], log_w)
-        for disturbance in OFFLINE_DISTURBANCES:
-            name = f"offline_composite_{kernel}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
-            bar.set_postfix(mode=name)
-            traj, seconds = offline(name, log_w, disturbance)
-            targets_of[name] = new_targets
-            modes[name] = {
-                "task": "new",
-                "kernel": kernel,
-                "disturbance": disturbance,
-                **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-                "mixing": mixing,
-            }
-            bar.update()
+        components = [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)]
+        for desirability, suffix in OFFLINE_WEIGHTS.items():
+            mixing = recorded_mixing(exp, components, log_w, desirability)
+            for disturbance in OFFLINE_DISTURBANCES:
+                name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
+                bar.set_postfix(mode=name)
+                traj, seconds = offline(name, log_w, disturbance, desirability)
+                targets_of[name] = new_targets
+                modes[name] = {
+                    "task": "new",
+                    "kernel": kernel,
+                    "disturbance": disturbance,
+                    "offline_weights": "recorded_log_z" if desirability == "recorded" else "kernel",
+                    **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
+                    "mixing": mixing,
+                }
+                bar.update()
     for f in range(exp.n_tasks):
         name = f"replay_component_{f + 1}"
         bar.set_postfix(mode=name)

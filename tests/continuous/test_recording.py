@@ -44,6 +44,18 @@ def test_offline_composite_mixes_recordings_with_recorded_log_z():
     assert torch.allclose(step.control, expected, rtol=1e-13)
 
 
+def test_equal_log_z_mixes_with_the_kernel_weights_alone_at_every_time():
+    lw = torch.log(torch.tensor([0.2, 0.8], dtype=F64))
+    model = RecordedDesirability([synthetic(), synthetic(offset=1.0)], agent=1, log_z="equal")
+    policy = ComposedPolicy(model, lw)
+    for t, u0 in ((0.0, [0.0, 0.0]), (1.0, [2.0, 4.0]), (1.5, [2.0, 6.0])):
+        expected = 0.2 * torch.tensor(u0, dtype=F64) + 0.8 * (torch.tensor(u0, dtype=F64) + 1.0)
+        assert torch.allclose(policy.act(torch.zeros(5, dtype=F64), t).control, expected, rtol=1e-13)
+    assert torch.equal(model.log_z, torch.zeros_like(model.log_z))
+    with pytest.raises(ValueError, match="log_z must be 'recorded' or 'equal'"):
+        RecordedDesirability([synthetic()], agent=1, log_z="kernel")
+
+
 def test_save_load_roundtrip_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "component.pt"
     rec = synthetic()

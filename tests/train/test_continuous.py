@@ -35,7 +35,9 @@ def compose_continuous(*overrides: str):
 def mode_names(n_tasks: int) -> list[str]:
     names = [f"component_{f + 1}" for f in range(n_tasks)]
     for kernel in KERNELS:
-        names += [f"online_composite_{kernel}", f"offline_composite_{kernel}", f"offline_composite_{kernel}_recorded_disturbance"]
+        names.append(f"online_composite_{kernel}")
+        for weights in ("", "_kernel_weights"):
+            names += [f"offline_composite_{kernel}{weights}", f"offline_composite_{kernel}{weights}_recorded_disturbance"]
     return names + [f"replay_component_{f + 1}" for f in range(n_tasks)]
 
 
@@ -53,7 +55,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     assert list(results["modes"]) == mode_names(n_tasks)
     for name, mode in results["modes"].items():
         replayed = name.startswith(("offline", "replay"))
-        extra = {"disturbance", "mixing"} if name.startswith("offline") else {"disturbance"} if replayed else set()
+        extra = {"disturbance", "mixing", "offline_weights"} if name.startswith("offline") else {"disturbance"} if replayed else set()
         assert set(mode) == MODE_KEYS | extra
         assert mode["seeds"] == SEEDS and 0 <= mode["success_rate"] <= 1
         assert sorted(mode["terminal_error"]) == ["1", "2", "3"]
@@ -66,6 +68,12 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
             assert sorted(mode["mixing"]) == ["1", "2", "3"]
             for mix in mode["mixing"].values():
                 assert math.isclose(sum(mix["mean_weights"]), 1.0, rel_tol=1e-9) and mix["dominant_switches_per_episode"] >= 0
+            kernel_only = "_kernel_weights" in name
+            assert mode["offline_weights"] == ("kernel" if kernel_only else "recorded_log_z")
+            if kernel_only:  # constant in time: exactly the kernel weights w̃, never a switch
+                for j, mix in mode["mixing"].items():
+                    assert mix["mean_weights"] == pytest.approx(results["weights"][mode["kernel"]][j], rel=1e-12)
+                    assert mix["dominant_switches_per_episode"] == 0
         if not replayed:
             assert 1 <= mode["mean_ess"] <= results["config"]["controller"]["n_rollouts"]
             assert mode["rollouts_per_s"] > 0
@@ -88,6 +96,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     for tag in (
         "perf/component_1/success_rate",
         "perf/offline_composite_balanced/success_rate",
+        "perf/offline_composite_balanced_kernel_weights_recorded_disturbance/success_rate",
         "perf/replay_component_1/success_rate",
         "open_loop/new/straight_line_success",
         "weights/balanced/subsystem_2/component_1",
