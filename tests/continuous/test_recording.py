@@ -162,3 +162,35 @@ def test_stacked_recordings_replay_all_episodes_in_one_run_as_each_alone(tmp_pat
         RecordedDesirability([stacked], 1).estimate(torch.zeros(2, 8, dtype=F64), 0.0)
     with pytest.raises(ValueError, match="already has episode dimensions"):
         TeamRecording.stack([stacked])
+
+
+def test_kernel_weight_blend_of_recordings_under_their_disturbance_is_the_blend_of_their_runs():
+    """Exact oracle for the kernel-weight offline composite: with linear dynamics, constant weights
+    summing to one and the recordings' own disturbance, the composite's path is Σ_f w̃_f x^f(t)
+    (to round-off); Theorem 2's recorded weights, which vary in time, are not."""
+    from torch_lsoc.continuous import LinearSDE
+
+    A = torch.zeros(4, 4, dtype=F64)
+    A[0, 2] = A[1, 3] = 1.0
+    double_integrator = LinearSDE(A, torch.eye(4, dtype=F64)[:, 2:])
+    n, gen = 12, torch.Generator().manual_seed(11)
+    times = torch.arange(n, dtype=F64) * 0.1
+    plant_noise = torch.randn(n, GRAPH.n_agents, 2, generator=gen, dtype=F64)
+    sizes = {a: 2 * len(m) for a, m in GRAPH.subsystems().items()}
+    recordings = [
+        TeamRecording(times, {a: torch.randn(n, k, generator=gen, dtype=F64) for a, k in sizes.items()},
+                      {a: torch.randn(n, generator=gen, dtype=F64) * 3.0 for a in sizes}, plant_noise=plant_noise)
+        for _ in range(2)
+    ]
+    x0 = torch.randn(GRAPH.n_agents, 4, generator=gen, dtype=F64)
+    weights = torch.tensor([0.3, 0.7], dtype=F64)
+
+    def fly(log_w, log_z="recorded"):
+        policies = {a: ComposedPolicy(RecordedDesirability(recordings, a, log_z=log_z), log_w) for a in GRAPH.agents}
+        return run_team(GRAPH, double_integrator, policies, x0, dt=0.1, n_steps=n, disturbance=DISTURBANCE,
+                        plant_noise=plant_noise).states
+
+    alone = [fly(torch.tensor([0.0, -torch.inf], dtype=F64)), fly(torch.tensor([-torch.inf, 0.0], dtype=F64))]
+    blend = weights[0] * alone[0] + weights[1] * alone[1]
+    torch.testing.assert_close(fly(weights.log(), log_z="equal"), blend, rtol=1e-12, atol=1e-12)
+    assert (fly(weights.log()) - blend).abs().max() > 1e-3

@@ -46,6 +46,12 @@ def test_default_is_example_2():
     assert cfg.name == "new_target" and cfg.tasks.new == [35.0, 20.0] and cfg.seeds >= 20
 
 
+def test_default_controller_is_the_papers_finite_horizon_at_its_noise_level():
+    cfg = compose_continuous("quick=false")
+    assert cfg.controller.horizon * cfg.controller.dt >= cfg.duration  # every window runs to t_f
+    assert list(cfg.controller.noise_sigma) == list(cfg.disturbance) == [0.05, 0.025]
+
+
 @pytest.mark.parametrize("experiment", sorted(EXPERIMENTS))
 def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_path):
     n_tasks = EXPERIMENTS[experiment]
