@@ -14,6 +14,9 @@ the closed-loop cost is positive, so its ratio means something.
 (b) F = 8 final costs (8 targets): theirs needs 8 controllers, or MPPI_Batched with the final cost
     folded into the last step's running cost; ours shares one batch of rollouts. Ratio against the
     faster of the two.
+(a'), (b') the same two update timings at train/continuous.py's default controller (K = 64, the
+    whole 100-step window, dt = 0.2, λ = 0.0125, σ = (0.05, 0.025), final-cost scale 80):
+    ``experiment_defaults``. Few rollouts over long windows: per-step overhead weighs more here.
 (c) closed-loop cost of the shared task (new target (35, 20)) over seeds, same plant disturbance
     per seed on both sides: ratio mean(ours)/mean(theirs) with a paired bootstrap 95% CI.
 """
@@ -119,6 +122,24 @@ def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
+def update_times(w: Workload, repeats: int) -> dict:
+    """Median seconds per control update at F = 1 and F = 8 on both sides (see the module doc)."""
+    ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
+    theirs1 = w.theirs(w.h1)
+    ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
+    plan = torch.zeros(w.T, 6, dtype=F64)
+    theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
+    batched = w.theirs_batched()
+    start8 = START.expand(8, 12)
+    return median_times({
+        "ours1": lambda: ours1.act(START, 0.0),
+        "theirs1": lambda: theirs1.command(START),
+        "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
+        "theirs8_separate": lambda: [c.command(START) for c in theirs8],
+        "theirs8_batched": lambda: batched.command(start8),
+    }, repeats)
+
+
 def episode(w: Workload, act, n_steps: int, seed: int) -> float:
     """Closed loop of the joint subsystem under the paper's disturbance; cost ∫(q + ½uᵀRu)dt + h."""
     gen = torch.Generator().manual_seed(10_000 + seed)
@@ -154,23 +175,14 @@ def main():
     w = Workload(n_rollouts=128 if quick else 512, horizon=20, dt=0.1, lam=5.0)
     repeats, seeds, steps = (5, 5, 60) if quick else (30, 20, 150)
 
-    ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
-    theirs1 = w.theirs(w.h1)
-    ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
-    plan = torch.zeros(w.T, 6, dtype=F64)
-    theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
-    batched = w.theirs_batched()
-    start8 = START.expand(8, 12)
-    t = median_times({
-        "ours1": lambda: ours1.act(START, 0.0),
-        "theirs1": lambda: theirs1.command(START),
-        "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
-        "theirs8_separate": lambda: [c.command(START) for c in theirs8],
-        "theirs8_batched": lambda: batched.command(start8),
-    }, repeats)
+    t = update_times(w, repeats)
     t_ours1, t_theirs1, t_ours8 = t["ours1"], t["theirs1"], t["ours8"]
     t_theirs8_separate, t_theirs8_batched = t["theirs8_separate"], t["theirs8_batched"]
     t_theirs8 = min(t_theirs8_separate, t_theirs8_batched)
+    # The same update at train/continuous.py's defaults (configs/continuous/controller/path_integral.yaml
+    # and Example 2's final-cost scale): few rollouts over the whole 20 s window.
+    d = Workload(n_rollouts=16 if quick else 64, horizon=100, dt=0.2, lam=0.0125, sigma=(0.05, 0.025), scale=80.0)
+    td = update_times(d, 3 if quick else 15)
 
     ours_cost, theirs_cost = [], []
     for seed in range(seeds):
@@ -189,6 +201,12 @@ def main():
         "f1_ratio_theirs_over_ours": t_theirs1 / t_ours1,
         "f8_update_s": {"ours": t_ours8, "theirs_8_controllers": t_theirs8_separate, "theirs_mppi_batched": t_theirs8_batched},
         "f8_ratio_theirs_over_ours": t_theirs8 / t_ours8,
+        "experiment_defaults": {
+            "workload": {"K": d.K, "horizon": d.T, "dt": d.dt, "lam": d.lam, "sigma": [0.05, 0.025], "final_cost_scale": d.scale},
+            "update_s": td,
+            "f1_ratio_theirs_over_ours": td["theirs1"] / td["ours1"],
+            "f8_ratio_theirs_over_ours": min(td["theirs8_separate"], td["theirs8_batched"]) / td["ours8"],
+        },
         "closed_loop": {"seeds": seeds, "steps": steps, "ours_mean_cost": statistics.fmean(ours_cost),
                         "theirs_mean_cost": statistics.fmean(theirs_cost), "ratio_ours_over_theirs": ratio,
                         "ratio_ci95": [lo, hi]},
