@@ -30,7 +30,7 @@ from typing import Any
 import torch
 from common.config import ConfigError, config_errors, instantiate, run_hydra
 from common.logging import TensorboardRun, run_name, select
-from common.plots import plane_trajectories, save_figure
+from common.plots import mode_bars, plane_trajectories, save_figure
 from common.results import write_results
 from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
@@ -442,6 +442,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     }
     results_path = write_results(run_dir, results)
     figures = write_figures(exp, cfg, run_dir, board, trajectories, targets_of, modes)
+    figures.append(write_success_figure(cfg, run_dir, board, modes, open_loop["new"]["along_track_bound"]))
     log_results(board, results)
     board.close()
     report(results, results_path, figures, board.log_dir)
@@ -461,6 +462,17 @@ def write_figures(exp: Experiment, cfg, run_dir: Path, board: TensorboardRun, tr
         figures.append(save_figure(figure, run_dir / "figures" / f"{name}.png"))
         board.figure(f"trajectories/{name}", figure)
     return figures
+
+
+def write_success_figure(cfg, run_dir: Path, board: TensorboardRun, modes: dict, bound: float) -> Path:
+    """Every mode's success rate in one bar chart, with the open-loop bound for a fresh disturbance."""
+    figure = mode_bars(
+        {name: m["success_rate"] for name, m in modes.items()}, f"success rate over {cfg.seeds} seeds",
+        {f"open-loop replay bound, fresh disturbance ({bound:.2f})": bound}, f"{cfg.name}: every agent within {cfg.radius} of its target",
+    )  # fmt: skip
+    path = save_figure(figure, run_dir / "figures" / "success_rates.png")
+    board.figure("summary/success_rates", figure)
+    return path
 
 
 def log_results(board: TensorboardRun, results: dict) -> None:

@@ -94,7 +94,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
         assert all(w == pytest.approx([1 / 3] * 3) for k in KERNELS for w in results["weights"][k].values())
 
     assert (tmp_path / "results.json").exists() and not list(tmp_path.rglob(".tmp-*"))
-    assert {p.name for p in (tmp_path / "figures").glob("*.png")} == {f"{m}.png" for m in mode_names(n_tasks)}
+    assert {p.name for p in (tmp_path / "figures").glob("*.png")} == {f"{m}.png" for m in mode_names(n_tasks)} | {"success_rates.png"}
     assert len(list((tmp_path / "recordings").glob("*.pt"))) == n_tasks * SEEDS
     (event_file,) = tmp_path.glob(f"tensorboard/{experiment}__seed0__*/events.out.tfevents.*")
     events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
@@ -109,7 +109,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
         "error/online_composite_identity/agent_3",
     ):
         assert tag in tags["scalars"]
-    assert "trajectories/offline_composite_balanced" in tags["images"]
+    assert "trajectories/offline_composite_balanced" in tags["images"] and "summary/success_rates" in tags["images"]
     assert "_hparams_/session_start_info" in events.PluginTagToContent("hparams")
 
 
