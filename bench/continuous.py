@@ -17,6 +17,7 @@ the closed-loop cost is positive, so its ratio means something.
 (a'), (b') the same two update timings at train/continuous.py's default controller (K = 64, the
     whole 100-step window, dt = 0.2, λ = 0.0125, σ = (0.05, 0.025), final-cost scale 80):
     ``experiment_defaults``. Few rollouts over long windows: per-step overhead weighs more here.
+    This times the first step's full window; the experiment's later windows shrink towards t_f.
 (c) closed-loop cost of the shared task (new target (35, 20)) over seeds, same plant disturbance
     per seed on both sides: ratio mean(ours)/mean(theirs) with a paired bootstrap 95% CI.
 """
@@ -55,7 +56,7 @@ DISTURBANCE = (0.05, 0.025)
 
 class Workload:
     def __init__(self, n_rollouts: int, horizon: int, dt: float, lam: float, sigma=(1.0, 0.5), scale=10.0):
-        self.K, self.T, self.dt, self.lam = n_rollouts, horizon, dt, lam
+        self.K, self.T, self.dt, self.lam, self.sigma = n_rollouts, horizon, dt, lam, list(sigma)
         self.team = TeamDynamics.replicate(Unicycle(), 3)
         self.noise = ControlNoise(torch.tensor(sigma * 3, dtype=F64), lam)
         # Paper's q_2 (agent 2 is member 1 of {1, 2, 3}), goal term at the new target for every task.
@@ -202,7 +203,7 @@ def main():
         "f8_update_s": {"ours": t_ours8, "theirs_8_controllers": t_theirs8_separate, "theirs_mppi_batched": t_theirs8_batched},
         "f8_ratio_theirs_over_ours": t_theirs8 / t_ours8,
         "experiment_defaults": {
-            "workload": {"K": d.K, "horizon": d.T, "dt": d.dt, "lam": d.lam, "sigma": [0.05, 0.025], "final_cost_scale": d.scale},
+            "workload": {"K": d.K, "horizon": d.T, "dt": d.dt, "lam": d.lam, "sigma": d.sigma, "final_cost_scale": d.scale},
             "update_s": td,
             "f1_ratio_theirs_over_ours": td["theirs1"] / td["ours1"],
             "f8_ratio_theirs_over_ours": min(td["theirs8_separate"], td["theirs8_batched"]) / td["ours8"],

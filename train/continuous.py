@@ -63,8 +63,9 @@ RECORDINGS_DIR = "recordings"
 OFFLINE_DISTURBANCES = ("fresh", "recorded")
 # What the offline composite mixes with: Theorem 2's W_f = softmax(log w̃_f + log Ẑ^f(t)) from the
 # recorded log Ẑ (taken along the components' own paths), or the kernel weights w̃ alone, constant
-# in time (RecordedDesirability(log_z="equal"): the paper's weight equation read literally).
-OFFLINE_WEIGHTS = {"recorded": "", "equal": "_kernel_weights"}  # RecordedDesirability log_z -> mode suffix
+# in time (RecordedDesirability(desirability="equal"): the paper's weight equation read literally).
+# results.json's `offline_weights` -> (RecordedDesirability's `desirability`, mode name suffix).
+OFFLINE_WEIGHTS = {"recorded_log_z": ("recorded", ""), "kernel": ("equal", "_kernel_weights")}
 OPEN_LOOP_EPISODES = 10_000  # Monte Carlo draws of the disturbance for open_loop_reference
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
@@ -349,7 +350,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 for f in range(exp.n_tasks)
             ]
             policies = {
-                j: ComposedPolicy(RecordedDesirability(recordings, j, log_z=desirability), log_w[j]) for j in exp.graph.agents
+                j: ComposedPolicy(RecordedDesirability(recordings, j, desirability=desirability), log_w[j])
+                for j in exp.graph.agents
             }
             if disturbance == "recorded":
                 plant_noise = shared_plant_noise(recordings)
@@ -396,7 +398,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         }
         bar.update()
         components = [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)]
-        for desirability, suffix in OFFLINE_WEIGHTS.items():
+        for weights, (desirability, suffix) in OFFLINE_WEIGHTS.items():
             mixing = recorded_mixing(exp, components, log_w, desirability)
             for disturbance in OFFLINE_DISTURBANCES:
                 name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
@@ -407,7 +409,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                     "task": "new",
                     "kernel": kernel,
                     "disturbance": disturbance,
-                    "offline_weights": "recorded_log_z" if desirability == "recorded" else "kernel",
+                    "offline_weights": weights,
                     **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
                     "mixing": mixing,
                 }
@@ -469,6 +471,7 @@ def write_success_figure(cfg, run_dir: Path, board: TensorboardRun, modes: dict,
     figure = mode_bars(
         {name: m["success_rate"] for name, m in modes.items()}, f"success rate over {cfg.seeds} seeds",
         {f"open-loop replay bound, fresh disturbance ({bound:.2f})": bound}, f"{cfg.name}: every agent within {cfg.radius} of its target",
+        xlim=(0.0, 1.02),
     )  # fmt: skip
     path = save_figure(figure, run_dir / "figures" / "success_rates.png")
     board.figure("summary/success_rates", figure)
@@ -498,17 +501,18 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
             f"weights ({kernel}): "
             + "; ".join(f"subsystem {j} ({', '.join(f'{w:.3g}' for w in ws)})" for j, ws in per_subsystem.items())
         )
+    width = max(map(len, results["modes"]))
     for name, m in results["modes"].items():
         errors = ", ".join(f"{v:.2f}" for v in m["terminal_error"].values())
         ess = "-" if m["mean_ess"] is None else f"{m['mean_ess']:.1f}"
         rate = "-" if m["rollouts_per_s"] is None else f"{m['rollouts_per_s']:.3g}"
         print(
-            f"{name:>27}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
+            f"{name:>{width}}: success {m['success_rate']:.2f} of {m['seeds']}, terminal error per agent ({errors}), "
             f"cost {m['total_cost']:.1f}, ESS {ess}, rollouts/s {rate}, {m['time_s']:.1f} s"
         )
-        for j, mix in m.get("mixing", {}).items():
+        for j, mix in m.get("mixing", {}).items() if m.get("offline_weights") == "recorded_log_z" else ():
             print(
-                f"{'':>29}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
+                f"{'':>{width + 2}}recorded mixing, subsystem {j}: mean W ({', '.join(f'{w:.2f}' for w in mix['mean_weights'])}), "
                 f"dominant component changes {mix['dominant_switches_per_episode']:.1f} times per episode"
             )
     for name, ref in results["open_loop_reference"].items():

@@ -46,14 +46,14 @@ def test_offline_composite_mixes_recordings_with_recorded_log_z():
 
 def test_equal_log_z_mixes_with_the_kernel_weights_alone_at_every_time():
     lw = torch.log(torch.tensor([0.2, 0.8], dtype=F64))
-    model = RecordedDesirability([synthetic(), synthetic(offset=1.0)], agent=1, log_z="equal")
+    model = RecordedDesirability([synthetic(), synthetic(offset=1.0)], agent=1, desirability="equal")
     policy = ComposedPolicy(model, lw)
     for t, u0 in ((0.0, [0.0, 0.0]), (1.0, [2.0, 4.0]), (1.5, [2.0, 6.0])):
         expected = 0.2 * torch.tensor(u0, dtype=F64) + 0.8 * (torch.tensor(u0, dtype=F64) + 1.0)
         assert torch.allclose(policy.act(torch.zeros(5, dtype=F64), t).control, expected, rtol=1e-13)
     assert torch.equal(model.log_z, torch.zeros_like(model.log_z))
-    with pytest.raises(ValueError, match="log_z must be 'recorded' or 'equal'"):
-        RecordedDesirability([synthetic()], agent=1, log_z="kernel")
+    with pytest.raises(ValueError, match="desirability must be 'recorded' or 'equal'"):
+        RecordedDesirability([synthetic()], agent=1, desirability="kernel")
 
 
 def test_save_load_roundtrip_is_atomic(tmp_path, monkeypatch):
@@ -185,12 +185,12 @@ def test_kernel_weight_blend_of_recordings_under_their_disturbance_is_the_blend_
     x0 = torch.randn(GRAPH.n_agents, 4, generator=gen, dtype=F64)
     weights = torch.tensor([0.3, 0.7], dtype=F64)
 
-    def fly(log_w, log_z="recorded"):
-        policies = {a: ComposedPolicy(RecordedDesirability(recordings, a, log_z=log_z), log_w) for a in GRAPH.agents}
+    def fly(log_w, desirability="recorded"):
+        policies = {a: ComposedPolicy(RecordedDesirability(recordings, a, desirability=desirability), log_w) for a in GRAPH.agents}
         return run_team(GRAPH, double_integrator, policies, x0, dt=0.1, n_steps=n, disturbance=DISTURBANCE,
                         plant_noise=plant_noise).states
 
     alone = [fly(torch.tensor([0.0, -torch.inf], dtype=F64)), fly(torch.tensor([-torch.inf, 0.0], dtype=F64))]
     blend = weights[0] * alone[0] + weights[1] * alone[1]
-    torch.testing.assert_close(fly(weights.log(), log_z="equal"), blend, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fly(weights.log(), desirability="equal"), blend, rtol=1e-12, atol=1e-12)
     assert (fly(weights.log()) - blend).abs().max() > 1e-3

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -46,9 +47,13 @@ def test_default_is_example_2():
     assert cfg.name == "new_target" and cfg.tasks.new == [35.0, 20.0] and cfg.seeds >= 20
 
 
-def test_default_controller_is_the_papers_finite_horizon_at_its_noise_level():
+def test_default_controller_is_the_papers_finite_horizon_at_its_noise_level(continuous):
     cfg = compose_continuous("quick=false")
-    assert cfg.controller.horizon * cfg.controller.dt >= cfg.duration  # every window runs to t_f
+    exp = continuous.build(cfg)
+    controllers = exp.controllers(exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration,
+                                  noise_sigma=torch.diagonal(exp.noise.sigma), lam=exp.noise.lam)
+    for controller in controllers.values():  # every window runs to t_f: all steps left, from the first
+        assert [controller.window(n * exp.dt) for n in (0, 1, exp.n_steps - 1)] == [exp.n_steps, exp.n_steps - 1, 1]
     assert list(cfg.controller.noise_sigma) == list(cfg.disturbance) == [0.05, 0.025]
 
 
@@ -83,6 +88,9 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
         if not replayed:
             assert 1 <= mode["mean_ess"] <= results["config"]["controller"]["n_rollouts"]
             assert mode["rollouts_per_s"] > 0
+    for kernel in KERNELS:  # the kernel-weight replay is a different flight from the recorded-weight one
+        recorded, constant = (results["modes"][f"offline_composite_{kernel}{s}"]["terminal_error"] for s in ("", "_kernel_weights"))
+        assert recorded != constant
     for kernel in KERNELS:
         weights = results["weights"][kernel]
         assert sorted(weights) == ["1", "2", "3"]

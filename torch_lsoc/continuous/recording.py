@@ -121,7 +121,7 @@ class RecordedDesirability:
         recordings: the ``F`` component runs, recorded at the same times.
         agent: central agent ``j`` of the subsystem.
         interpolation: ``"linear"`` or ``"previous"`` (the last recorded step at or before ``t``).
-        log_z: ``"recorded"``: the components' recorded ``log Ẑ^f(t)``, so a composite mixes with
+        desirability: ``"recorded"``: the components' recorded ``log Ẑ^f(t)``, so a composite mixes with
             Theorem 2's ``W_f = softmax_f(log w̃_f + log Ẑ^f)``. ``"equal"``: ``log Ẑ^f = 0`` for
             every task, so the composite mixes with the kernel weights ``w̃`` alone, constant in
             time (the paper's eq. for the weights read literally: offline, the components'
@@ -130,13 +130,13 @@ class RecordedDesirability:
     """
 
     def __init__(self, recordings: Sequence[TeamRecording], agent: int, interpolation: str = "linear",
-                 log_z: str = "recorded"):
+                 desirability: str = "recorded"):
         if not recordings:
             raise ValueError("RecordedDesirability needs at least one recording")
         if interpolation not in ("linear", "previous"):
             raise ValueError(f"interpolation must be 'linear' or 'previous', got {interpolation!r}")
-        if log_z not in ("recorded", "equal"):
-            raise ValueError(f"log_z must be 'recorded' or 'equal', got {log_z!r}")
+        if desirability not in ("recorded", "equal"):
+            raise ValueError(f"desirability must be 'recorded' or 'equal', got {desirability!r}")
         times = recordings[0].times
         for f, rec in enumerate(recordings):
             if agent not in rec.controls:
@@ -149,7 +149,7 @@ class RecordedDesirability:
         self.times = times
         self.controls = torch.stack([rec.controls[agent] for rec in recordings]).to(times)  # (F, n, *E, nu)
         self.log_z = torch.stack([rec.log_z[agent] for rec in recordings]).to(times)  # (F, n, *E)
-        if log_z == "equal":
+        if desirability == "equal":
             self.log_z = torch.zeros_like(self.log_z)
         self.n_tasks, self.nu = self.controls.shape[0], self.controls.shape[-1]
         self.episodes = tuple(self.log_z.shape[2:])

@@ -131,17 +131,21 @@ def sweep_lines(labels: Sequence[str], panels: Mapping[str, Mapping[str, Sequenc
     return figure
 
 
-def mode_bars(values: Mapping[str, float], xlabel: str, lines: Mapping[str, float] = (), title: str = "") -> Figure:
+def mode_bars(values: Mapping[str, float], xlabel: str, lines: Mapping[str, float] | None = None, title: str = "",
+              xlim: tuple[float, float] | None = None) -> Figure:
     """One horizontal bar per mode (first at the top), with dashed vertical reference ``lines`` ``{label: x}``."""
+    lines = lines or {}
     figure = Figure(figsize=(7.0, 0.3 * len(values) + 1.4))
     ax = figure.add_subplot()
     y = np.arange(len(values))[::-1]
     ax.barh(y, list(values.values()), color="C0", alpha=0.8)
     ax.set_yticks(y, list(values), fontsize=7)
-    for i, (label, x) in enumerate(dict(lines).items()):
+    for i, (label, x) in enumerate(lines.items()):
         ax.axvline(x, color=f"C{i + 1}", linestyle="--", linewidth=1.2, label=label)
     if lines:
         ax.legend(fontsize=7, loc="lower right")
+    if xlim is not None:
+        ax.set_xlim(*xlim)
     ax.set_xlabel(xlabel)
     ax.grid(alpha=0.3, axis="x")
     ax.set_title(title, fontsize=9)
