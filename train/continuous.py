@@ -247,16 +247,13 @@ def summary(
     }
 
 
-def recorded_mixing(exp: Experiment, components: list[TeamTrajectory], log_w: dict[int, Tensor], desirability: str) -> dict:
+def recorded_mixing(models: dict[int, RecordedDesirability], log_w: dict[int, Tensor]) -> dict:
     """What the offline composite mixes: per subsystem ``j`` the weights ``W_f = softmax_f(log w̃_f + log Ẑ^f(t))``
-    of the recorded components (``desirability="equal"``: ``log Ẑ^f = 0``, the kernel weights), averaged
+    of its recorded model (``log Ẑ^f = 0`` for ``desirability="equal"``: the kernel weights), averaged
     over steps and seeds, and how often per episode the dominant component changes from one step to the next."""
-    log_z = torch.stack([traj.log_z for traj in components])  # (F, n, E, N)
-    if desirability == "equal":
-        log_z = torch.zeros_like(log_z)
     out = {}
-    for j in exp.graph.agents:
-        W = mixing_weights(log_z[..., j - 1], log_w[j])  # (F, n, E)
+    for j, model in models.items():
+        W = mixing_weights(model.log_z, log_w[j])  # (F, n, E)
         dominant = W.argmax(0)
         out[str(j)] = {
             "mean_weights": W.mean((1, 2)).tolist(),
@@ -339,31 +336,16 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         trajectories[name] = traj
         return traj, time.perf_counter() - start
 
-    def offline(name: str, log_w: dict[int, Tensor], disturbance: str, desirability: str = "recorded") -> tuple[TeamTrajectory, float]:
-        """Episode ``e`` driven by seed ``e``'s saved component recordings alone (no rollouts), under a
-        fresh plant disturbance or the one the recordings were made under, mixing with the recorded
-        ``log Ẑ`` or the kernel weights alone (``desirability``); all episodes in one run."""
+    def offline(name: str, models: dict[int, RecordedDesirability], log_w: dict[int, Tensor], disturbance: str) -> tuple[TeamTrajectory, float]:
+        """Episode ``e`` driven by seed ``e``'s saved component recordings alone (``models``, no rollouts)
+        mixed with ``log_w``, under a fresh plant disturbance or the one the recordings were made under;
+        all episodes in one run."""
         start = time.perf_counter()
         with watch(f"{name}_s"):
-            recordings = [
-                TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
-                for f in range(exp.n_tasks)
-            ]
-            policies = {
-                j: ComposedPolicy(RecordedDesirability(recordings, j, desirability=desirability), log_w[j])
-                for j in exp.graph.agents
-            }
-            if disturbance == "recorded":
-                plant_noise = shared_plant_noise(recordings)
-            else:  # episode e's own stream, as a one-episode run_team would draw it
-                shape = (exp.n_steps, N, exp.dynamics.nu)
-                seeds = [cfg.seed * 100_003 + e + 1 for e in range(E)]
-                plant_noise = torch.stack(
-                    [torch.randn(shape, generator=torch.Generator().manual_seed(s), dtype=x0.dtype) for s in seeds], dim=1
-                )
+            policies = {j: ComposedPolicy(models[j], log_w[j]) for j in exp.graph.agents}
             traj = trajectories[name] = run_team(
                 exp.graph, exp.dynamics, policies, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
-                plant_noise=plant_noise,
+                plant_noise=plant_noise[disturbance],
             )  # fmt: skip
         return traj, time.perf_counter() - start
 
@@ -384,6 +366,22 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         for e in range(E):
             traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
         bar.update()
+    # The offline modes read the saved recordings back (seed e's drive episode e, stacked into one run).
+    recordings = [
+        TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
+        for f in range(exp.n_tasks)
+    ]
+    models = {
+        desirability: {j: RecordedDesirability(recordings, j, desirability=desirability) for j in exp.graph.agents}
+        for desirability, _ in OFFLINE_WEIGHTS.values()
+    }
+    fresh_seeds = [cfg.seed * 100_003 + e + 1 for e in range(E)]  # episode e's own stream, as a one-episode run_team would draw it
+    plant_noise = {
+        "recorded": shared_plant_noise(recordings),
+        "fresh": torch.stack(
+            [torch.randn((exp.n_steps, N, exp.dynamics.nu), generator=torch.Generator().manual_seed(s), dtype=x0.dtype)
+             for s in fresh_seeds], dim=1),
+    }  # fmt: skip
     new_targets = exp.new_target.expand(N, 2)
     for kernel, log_w in exp.log_weights.items():
         composed = {j: ComposedFinalCost(exp.final[j], log_w[j], exp.noise.lam) for j in exp.graph.agents}
@@ -397,13 +395,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
         }
         bar.update()
-        components = [trajectories[f"component_{f + 1}"] for f in range(exp.n_tasks)]
         for weights, (desirability, suffix) in OFFLINE_WEIGHTS.items():
-            mixing = recorded_mixing(exp, components, log_w, desirability)
+            mixing = recorded_mixing(models[desirability], log_w)
             for disturbance in OFFLINE_DISTURBANCES:
                 name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
                 bar.set_postfix(mode=name)
-                traj, seconds = offline(name, log_w, disturbance, desirability)
+                traj, seconds = offline(name, models[desirability], log_w, disturbance)
                 targets_of[name] = new_targets
                 modes[name] = {
                     "task": "new",
@@ -418,7 +415,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         name = f"replay_component_{f + 1}"
         bar.set_postfix(mode=name)
         only = torch.full((exp.n_tasks,), -torch.inf, dtype=exp.starts.dtype).index_fill_(0, torch.tensor([f]), 0.0)
-        traj, seconds = offline(name, {j: only for j in exp.graph.agents}, "fresh")
+        traj, seconds = offline(name, models["recorded"], {j: only for j in exp.graph.agents}, "fresh")
         targets_of[name] = exp.component_targets[f].expand(N, 2)
         modes[name] = {
             "task": f"component_{f + 1}",
