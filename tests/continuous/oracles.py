@@ -32,3 +32,36 @@ def control_standard_error(log_sample_weights, first_controls, control):
     """
     w2 = torch.exp(2 * log_sample_weights).unsqueeze(-1)
     return torch.sqrt((w2 * (first_controls.unsqueeze(0) - control.unsqueeze(1)) ** 2).sum(1))
+
+
+class BrownianValue:
+    """The closed-form ``V = −λ log Z`` of Brownian motion with quadratic final costs (DESIGN §4),
+    with the interface the learned-value losses and rollouts call (a stand-in for a trained network).
+
+    ``goals (F, n)``, ``alphas (F,)``; ``shift(x, t)`` optionally adds a perturbation ``(F, *B)`` to ``V``.
+    """
+
+    n_params = 0
+
+    def __init__(self, goals, alphas, sigma, lam, t_final, shift=None):
+        self.goals, self.alphas, self.sigma, self.lam, self.t_final = goals, alphas, sigma, lam, t_final
+        self.n_tasks, self.nx = goals.shape
+        self.value_scale = torch.ones((), dtype=goals.dtype)
+        self.shift = shift
+
+    def final_value(self, x, params=None):
+        d = x.unsqueeze(0) - self.goals.reshape(self.n_tasks, *(1,) * (x.ndim - 1), self.nx)
+        return 0.5 * self.alphas.reshape(-1, *(1,) * (x.ndim - 1)) * d.pow(2).sum(-1)
+
+    def value_and_grad_unchecked(self, x, t, params=None, grad=True):
+        t = torch.as_tensor(t, dtype=x.dtype)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            tau = self.t_final - t
+            values = torch.stack([
+                -self.lam * brownian_log_z(xg, self.goals[f], self.alphas[f].item(), self.sigma, self.lam, tau)
+                for f in range(self.n_tasks)])
+            if self.shift is not None:
+                values = values + self.shift(xg, t)
+            grads = torch.stack([torch.autograd.grad(values[f].sum(), xg, retain_graph=True)[0] for f in range(self.n_tasks)])
+        return values.detach(), grads

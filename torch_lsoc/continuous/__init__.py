@@ -9,7 +9,7 @@ from .composition import compose_estimate
 from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
 from .dynamics import ControlAffineSDE, LinearSDE
 from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
-from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
+from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
 from .gradient import GradientDesirability
 from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
 from .noise import ControlNoise
@@ -23,7 +23,7 @@ __all__ = [
     "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
     "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "GradientDesirability", "LinearSDE", "PairDistanceCost",
     "PathIntegralEstimator", "Policy", "PolicyStep", "QuadraticCost", "QuadraticFinalCost",
-    "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TeamDynamics",
+    "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TargetDistanceFinalCost", "TeamDynamics",
     "TeamRecording", "TeamTrajectory", "Unicycle", "compose_estimate", "effective_sample_size",
     "euler_maruyama_step", "member_positions", "path_cost", "path_integral_estimate", "run_team",
     "sample_rollouts", "subsystem_controllers",

@@ -105,3 +105,38 @@ class ComposedFinalCost(TensorHolder):
 
     def __call__(self, x: Tensor) -> Tensor:
         return compose_final_cost(self.components(x), self.log_weights, self.lam).unsqueeze(0)
+
+
+class TargetDistanceFinalCost(TensorHolder):
+    """The paper's final cost with the members' targets as an input, for target-conditioned values.
+
+    ``h(x; c) = Σ_m [(d/2)(‖p_m − c_m‖ − c₀) + α]`` with ``c = (c_1, …, c_M)`` the stacked member
+    targets: ``(*B, M*nx_a), (*B, 2M) -> (*B,)``. :meth:`tasks` fixes ``F`` target vectors and
+    gives the :class:`DistanceFinalCost` of those tasks.
+
+    Args:
+        n_members: ``M``; scale, offset, bonus: ``d``, ``c₀``, ``α`` (scalars, shared by every task).
+        nx_member, position_dims: the member state size and its position indices.
+    """
+
+    def __init__(self, n_members: int, scale, offset=0.0, bonus=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
+        self.n_members, self.nx_member = int(n_members), int(nx_member)
+        self.nx, self.n_params = self.n_members * self.nx_member, 2 * self.n_members
+        lo, hi = position_dims
+        self.position_dims = slice(lo, hi + 1)
+        self.scale = as_float("scale", scale, dtype, device)
+        self.offset = as_float("offset", offset, self.scale.dtype, self.scale.device)
+        self.bonus = as_float("bonus", bonus, self.scale.dtype, self.scale.device)
+        for name in ("scale", "offset", "bonus"):
+            check_shape(name, getattr(self, name), ())
+            check_finite(name, getattr(self, name))
+
+    def __call__(self, x: Tensor, params: Tensor) -> Tensor:
+        p = member_positions(x, self.n_members, self.nx_member, self.position_dims)
+        distance = torch.linalg.vector_norm(p - params.unflatten(-1, (self.n_members, 2)), dim=-1)
+        return (0.5 * self.scale * (distance - self.offset) + self.bonus).sum(-1)
+
+    def tasks(self, params: Tensor) -> DistanceFinalCost:
+        """The ``F``-task final cost at targets ``params (F, 2M)``."""
+        return DistanceFinalCost(params.unflatten(-1, (self.n_members, 2)), self.scale, self.offset, self.bonus,
+                                 nx_member=self.nx_member, position_dims=(self.position_dims.start, self.position_dims.stop - 1))

@@ -17,6 +17,40 @@ from .estimate import DesirabilityEstimate
 from .noise import ControlNoise
 
 
+def task_gradients(fn: Callable[[Tensor], Tensor], x: Tensor, n_tasks: int) -> tuple[Tensor, Tensor]:
+    """``fn(x) (F, *B)`` and its per-task gradient ``∂fn^f/∂x (F, *B, nx)``, detached.
+
+    One backward pass for all ``F`` tasks: with ``F > 1``, ``fn`` is evaluated on ``F`` copies of
+    ``x`` and copy ``f`` keeps task ``f`` (points of a batch are independent, so a task's gradient
+    is that of its sum over the batch): cheaper than a batched (vmapped) backward for the few
+    tasks of a subsystem.
+    """
+    with torch.enable_grad():
+        if n_tasks == 1:
+            xg = x.detach().requires_grad_(True)
+            values = fn(xg)
+            _check_tasks(values, 1, x)
+            (grad,) = torch.autograd.grad(values.sum(), xg)
+            return values.detach(), grad.unsqueeze(0)
+        copies = x.detach().unsqueeze(0).expand(n_tasks, *x.shape).clone().requires_grad_(True)
+        every = fn(copies)  # (F, F, *B): task f' at copy f
+        _check_tasks(every, n_tasks, copies)
+        own = torch.diagonal(every, dim1=0, dim2=1).movedim(-1, 0)  # (F, *B)
+        (grad,) = torch.autograd.grad(own.sum(), copies)
+    return own.detach(), grad
+
+
+def _check_tasks(values: Tensor, n_tasks: int, x: Tensor) -> None:
+    if values.shape != (n_tasks, *x.shape[:-1]):
+        raise ValueError(f"log_z must return (F, *B) = {(n_tasks, *x.shape[:-1])}, got {tuple(values.shape)}")
+
+
+def lsoc_control(grad_log_z: Tensor, x: Tensor, dynamics: ControlAffineSDE, noise: ControlNoise) -> Tensor:
+    """``u = σσᵀ B(x)ᵀ ∇ log Z``: ``(F, *B, nx)`` at ``x (*B, nx)`` -> ``(F, *B, nu)``."""
+    b = dynamics.control_matrix(x)
+    return (b.transpose(-1, -2) @ grad_log_z.unsqueeze(-1)).squeeze(-1) @ noise.covariance.T
+
+
 class GradientDesirability:
     """Wraps ``log_z(x (*B, nx), t) -> (F, *B)`` as a :class:`~.estimate.DesirabilityModel`.
 
@@ -34,15 +68,5 @@ class GradientDesirability:
 
     def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
         """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)`` (no ESS: nothing is sampled)."""
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            log_z = self.log_z_fn(xg, t)
-            if log_z.shape != (self.n_tasks, *x.shape[:-1]):
-                raise ValueError(f"log_z must return (F, *B) = {(self.n_tasks, *x.shape[:-1])}, got {tuple(log_z.shape)}")
-            eye = torch.eye(self.n_tasks, dtype=log_z.dtype, device=log_z.device)
-            seeds = eye.reshape(self.n_tasks, self.n_tasks, *(1,) * (log_z.ndim - 1)).expand(self.n_tasks, *log_z.shape)
-            (grad,) = torch.autograd.grad(log_z, xg, grad_outputs=seeds, is_grads_batched=True)
-        # grad (F, *B, nx) -> Bᵀ ∇ (F, *B, nu) -> σσᵀ Bᵀ ∇.
-        b = self.dynamics.control_matrix(x)
-        control = (b.transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1) @ self.noise.covariance.T
-        return DesirabilityEstimate(log_z=log_z.detach(), control=control)
+        log_z, grad = task_gradients(lambda xg: self.log_z_fn(xg, t), x, self.n_tasks)
+        return DesirabilityEstimate(log_z=log_z, control=lsoc_control(grad, x, self.dynamics, self.noise))

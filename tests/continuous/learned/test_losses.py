@@ -1,0 +1,60 @@
+"""Path-space losses on the closed-form Brownian value: the truth sits at the discretisation floor."""
+
+import torch
+
+from torch_lsoc.continuous import ControlNoise, LinearSDE
+from torch_lsoc.continuous.learned import path_loss, sample_training_paths, step_terms
+
+from ..oracles import F64, BrownianValue
+
+SIGMA, LAM, T = 0.8, 1.0, 1.0
+GOALS = torch.tensor([[1.0, -0.5], [-1.0, 1.0]], dtype=F64)
+ALPHAS = torch.tensor([1.0, 1.5], dtype=F64)
+DYNAMICS = LinearSDE.brownian(2, dtype=F64)
+NOISE = ControlNoise(torch.full((2,), SIGMA, dtype=F64), LAM)
+
+
+def paths(dt, n_paths=4000, seed=0):
+    """Paths under the true optimal controls (half follow each task), starting at random steps."""
+    g = torch.Generator().manual_seed(seed)
+    steps = round(T / dt)
+    x0 = torch.randn(n_paths, 2, generator=g, dtype=F64)
+    start = torch.randint(0, steps, (n_paths,), generator=g)
+    follows = torch.arange(n_paths) % 2
+    return sample_training_paths(BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T), DYNAMICS, NOISE, x0, start, dt=dt, n_steps=steps,
+                                 params=None, follows=follows, exploration=torch.full((2,), 0.3, dtype=F64), correlation=0.5,
+                                 generator=g)
+
+
+def loss(kind, value, batch):
+    terms = step_terms(value, DYNAMICS, NOISE, None, batch)
+    return path_loss(kind, *terms, batch.active, value.value_scale)[0].item()
+
+
+def test_true_value_sits_at_a_floor_that_vanishes_with_dt():
+    """For the true V, R_n is a sum of per-step Itô remainders (variance ~ dt² each, ~ (T − t)/dt of
+    them) and of the O(dt²) drift of the Euler step: the path loss of the truth shrinks like dt."""
+    truth = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T)
+    floor = {dt: loss("path", truth, paths(dt)) for dt in (0.1, 0.025)}
+    assert 0.1 < floor[0.025] / floor[0.1] < 0.35  # dt ratio 0.25; not a constant floor
+    # The one-step residual of the truth is one remainder: ~ dt² per step.
+    one_step = {dt: loss("one_step", truth, paths(dt)) for dt in (0.1, 0.025)}
+    assert one_step[0.025] / one_step[0.1] < 0.1
+
+
+def test_a_wrong_value_is_far_above_the_floor_of_the_path_loss_only():
+    """An O(1) error in ∇V adds ~ dt per step to R_n's variance and accumulates along the path, but
+    only ~ dt² to a one-step residual (as its floor does): the path loss separates it far better."""
+    batch = paths(0.025)
+    truth = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T)
+    wrong = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T, shift=lambda x, t: (T - t) * x[..., 0].expand(2, *x.shape[:-1]))
+    assert loss("path", wrong, batch) > 20 * loss("path", truth, batch)
+    assert 1 < loss("one_step", wrong, batch) / loss("one_step", truth, batch) < 8
+
+
+def test_log_variance_loss_is_blind_to_a_shift_in_time_alone():
+    batch = paths(0.05)
+    truth = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T)
+    shifted = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T, shift=lambda x, t: (T - t) * torch.ones(2, *x.shape[:-1], dtype=F64))
+    assert abs(loss("log_variance", shifted, batch) - loss("log_variance", truth, batch)) < 1e-12
+    assert loss("path", shifted, batch) > 10 * loss("path", truth, batch)

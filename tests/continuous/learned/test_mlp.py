@@ -1,0 +1,54 @@
+"""GradientMLP: the hand-written input gradient equals autograd's, and is differentiable in the weights."""
+
+import pytest
+import torch
+
+from torch_lsoc.continuous.learned import ACTIVATIONS, GradientMLP
+
+F64 = torch.float64
+
+
+@pytest.mark.parametrize("activation", ACTIVATIONS)
+@pytest.mark.parametrize("depth", [1, 3])
+def test_input_gradient_equals_autograd(activation, depth):
+    torch.manual_seed(0)
+    mlp = GradientMLP(5, 3, width=16, depth=depth, activation=activation, grad_inputs=4, dtype=F64)
+    z = torch.randn(7, 5, dtype=F64, requires_grad=True)
+    out, grad = mlp.forward_and_input_grad(z)
+    torch.testing.assert_close(out, mlp(z), rtol=0, atol=0)
+    expected = torch.stack([torch.autograd.grad(mlp(z)[:, f].sum(), z)[0][:, :4] for f in range(3)], dim=1)
+    assert grad.shape == (7, 3, 4)
+    torch.testing.assert_close(grad, expected, rtol=1e-12, atol=1e-13)  # round-off of two orderings of one chain rule
+
+
+class InputGradient(torch.nn.Module):
+    """``forward`` = the MLP's input gradient, so ``torch.func.functional_call`` can swap a weight."""
+
+    def __init__(self, mlp):
+        super().__init__()
+        self.mlp = mlp
+
+    def forward(self, z):
+        return self.mlp.forward_and_input_grad(z)[1]
+
+
+def test_input_gradient_is_differentiable_in_the_weights():
+    """The loss differentiates ∇_x V_θ again, in θ: gradcheck the hand-written chain rule in float64."""
+    torch.manual_seed(1)
+    wrapped = InputGradient(GradientMLP(3, 2, width=6, depth=2, dtype=F64))
+    z = torch.randn(4, 3, dtype=F64)
+    params = dict(wrapped.named_parameters())
+
+    def input_grad(weight):
+        return torch.func.functional_call(wrapped, {**params, "mlp.hidden.1.weight": weight}, (z,))
+
+    weight = params["mlp.hidden.1.weight"].detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(input_grad, (weight,))
+    assert torch.autograd.gradgradcheck(input_grad, (weight,))
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="activation must be one of"):
+        GradientMLP(2, 1, activation="relu")
+    with pytest.raises(ValueError, match="width and depth must be >= 1"):
+        GradientMLP(2, 1, depth=0)

@@ -1,0 +1,93 @@
+"""Learned values: the final condition holds exactly, gradients are right, inputs are checked."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.continuous import DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
+from torch_lsoc.continuous.learned import ConditionedValueNetwork, ValueNetwork
+
+F64 = torch.float64
+GOALS = torch.tensor([[1.0, -0.5, 0.0], [-1.0, 1.0, 2.0]], dtype=F64)
+
+
+def network(dtype=F64, **kw):
+    torch.manual_seed(0)
+    net = ValueNetwork(QuadraticFinalCost(GOALS.to(dtype), 1.5), lam=0.5, t_final=2.0, width=16, dtype=dtype, **kw)
+    with torch.no_grad():  # a non-trivial normalisation, as training would fit
+        net.fit_normalisation(torch.randn(100, 3, dtype=dtype) * 2 + 1, torch.randn(100, dtype=dtype) * 3)
+    return net
+
+
+def test_final_condition_is_built_in():
+    net = network()
+    x = torch.randn(5, 4, 3, dtype=F64)
+    torch.testing.assert_close(net.value(x, 2.0), net.final_cost(x), rtol=0, atol=0)
+    assert not torch.allclose(net.value(x, 1.0), net.final_cost(x))
+
+
+def test_value_gradient_and_log_z_agree_with_autograd():
+    net = network()
+    x = torch.randn(6, 3, dtype=F64, requires_grad=True)
+    t = torch.rand(6, dtype=F64) * 2
+    value, grad = net.value_and_grad(x, t)
+    assert value.shape == (2, 6) and grad.shape == (2, 6, 3)
+    expected = torch.stack([torch.autograd.grad(net.value(x, t)[f].sum(), x)[0] for f in range(2)])
+    torch.testing.assert_close(grad, expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(net.log_z(x, t), -value / 0.5, rtol=1e-14, atol=0)
+
+
+def test_dtype_follows_torch_default_and_float64_on_request():
+    assert network(dtype=None if torch.get_default_dtype() == torch.float32 else torch.float32).dtype == torch.float32
+    assert network().dtype == F64
+
+
+def test_fitted_normalisation_leaves_constant_coordinates_at_unit_scale():
+    net = network()
+    states = torch.randn(50, 3, dtype=F64)
+    states[:, 1] = 4.0
+    net.fit_normalisation(states, torch.zeros(50, dtype=F64))
+    assert net.x_scale[1] == 1.0 and net.x_mean[1] == 4.0 and net.value_scale == 1.0
+
+
+def test_bad_input_is_refused():
+    net = network()
+    with pytest.raises(ValueError, match=r"t must be in \[0, t_f\] = \[0, 2\]"):
+        net.value(torch.zeros(3, dtype=F64), 2.5)
+    with pytest.raises(ValueError, match=r"t must be in \[0, t_f\]"):
+        net.value(torch.zeros(3, dtype=F64), torch.tensor([-0.1, 1.0], dtype=F64))
+    with pytest.raises(ValueError, match=r"x must have shape \(\*B, nx\) with nx = 3"):
+        net.value(torch.zeros(2, dtype=F64), 1.0)
+    with pytest.raises(TypeError, match="x is torch.float32 .* the network is torch.float64"):
+        net.value(torch.zeros(3), 1.0)
+    with pytest.raises(ValueError, match="activation must be one of"):
+        network(activation="relu")
+
+
+def test_conditioned_network_at_fixed_tasks_is_an_f_task_value():
+    torch.manual_seed(0)
+    family = TargetDistanceFinalCost(2, scale=80.0, dtype=F64)
+    net = ConditionedValueNetwork(family, lam=0.0125, t_final=20.0, width=16, dtype=F64)
+    targets = torch.tensor([[35.0, 28.0] * 2, [35.0, 14.0] * 2], dtype=F64)
+    fixed = net.tasks(targets)
+    x = torch.randn(5, 8, dtype=F64) * 5 + 20
+    value, grad = fixed.value_and_grad(x, 3.0)
+    assert value.shape == (2, 5) and grad.shape == (2, 5, 8)
+    for f in range(2):
+        v_f, g_f = net.value_and_grad(x, 3.0, targets[f].expand(5, 4))
+        torch.testing.assert_close(value[f], v_f[0], rtol=1e-14, atol=1e-12)
+        torch.testing.assert_close(grad[f], g_f[0], rtol=1e-14, atol=1e-12)
+    # The built-in final condition is the family's final cost at those tasks.
+    torch.testing.assert_close(fixed.log_z(x, 20.0), -family.tasks(targets)(x) / 0.0125, rtol=1e-14, atol=0)
+    with pytest.raises(ValueError, match=r"params must be \(\*B, p\) with p = 4"):
+        net.tasks(targets[:, :2])
+
+
+def test_target_family_matches_the_fixed_task_final_cost():
+    family = TargetDistanceFinalCost(3, scale=60.0, offset=1.0, bonus=5.0, dtype=F64)
+    targets = torch.randn(4, 6, dtype=F64) * 10
+    x = torch.randn(7, 12, dtype=F64) * 10
+    fixed = DistanceFinalCost(targets.unflatten(-1, (3, 2)), 60.0, 1.0, 5.0)
+    torch.testing.assert_close(family(x.unsqueeze(0), targets.unsqueeze(1)), fixed(x), rtol=1e-14, atol=1e-12)
+    assert not math.isnan(family.tasks(targets)(x).sum().item())

@@ -1,0 +1,137 @@
+"""Where training paths start (states and times) and which tasks a conditioned network sees.
+
+Shapes: ``n`` paths, ``nx`` state dim, ``p`` task parameters.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from .._validate import TensorHolder, as_float, check_finite, check_shape
+
+
+class StartDistribution(Protocol):
+    """Start states and start times of training paths."""
+
+    nx: int
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """``x0 (n, nx)`` and start times ``t0 (n,)`` (snapped to the training grid by the trainer)."""
+        ...
+
+
+class TaskDistribution(Protocol):
+    """Task parameters ``c (n, p)`` of a conditioned network's training paths."""
+
+    n_params: int
+
+    def sample(self, n: int, generator: torch.Generator) -> Tensor: ...
+
+
+def _box(name: str, low, high, dtype, device) -> tuple[Tensor, Tensor]:
+    low = as_float(f"{name} low", low, dtype, device)
+    high = as_float(f"{name} high", high, low.dtype, low.device)
+    check_shape(f"{name} low", low, (None,))
+    check_shape(f"{name} high", high, tuple(low.shape), " (as low)")
+    check_finite(f"{name} low", low)
+    check_finite(f"{name} high", high)
+    if bool((high < low).any()):
+        raise ValueError(f"{name}: high must be >= low in every coordinate, got low {low.tolist()} and high {high.tolist()}")
+    return low, high
+
+
+class BoxStarts(TensorHolder):
+    """States uniform in the box ``[low, high]`` and times uniform in ``[0, latest]``.
+
+    Args:
+        low, high: ``(nx,)`` corners (equal entries fix a coordinate).
+        latest: the latest start time (``0``: every path starts at ``t = 0``).
+    """
+
+    def __init__(self, low, high, latest: float = 0.0, *, dtype=None, device=None):
+        self.low, self.high = _box("BoxStarts", low, high, dtype, device)
+        self.nx = self.low.shape[0]
+        if not latest >= 0:
+            raise ValueError(f"latest must be >= 0, got {latest}")
+        self.latest = float(latest)
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        u = torch.rand((n, self.nx), generator=generator, dtype=self.low.dtype, device=self.low.device)
+        t = torch.rand((n,), generator=generator, dtype=self.low.dtype, device=self.low.device) * self.latest
+        return self.low + u * (self.high - self.low), t
+
+
+class GaussianStarts(TensorHolder):
+    """States ``mean + std ⊙ N(0, I)`` and times uniform in ``[0, latest]``.
+
+    Args:
+        mean, std: ``(nx,)``; a zero ``std`` fixes a coordinate.
+        latest: the latest start time.
+    """
+
+    def __init__(self, mean, std, latest: float = 0.0, *, dtype=None, device=None):
+        self.mean = as_float("mean", mean, dtype, device)
+        self.std = as_float("std", std, self.mean.dtype, self.mean.device)
+        check_shape("mean", self.mean, (None,))
+        check_shape("std", self.std, tuple(self.mean.shape), " (as mean)")
+        check_finite("mean", self.mean)
+        check_finite("std", self.std)
+        if bool((self.std < 0).any()):
+            raise ValueError(f"std must be >= 0, got {self.std.tolist()}")
+        self.nx = self.mean.shape[0]
+        if not latest >= 0:
+            raise ValueError(f"latest must be >= 0, got {latest}")
+        self.latest = float(latest)
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        z = torch.randn((n, self.nx), generator=generator, dtype=self.mean.dtype, device=self.mean.device)
+        t = torch.rand((n,), generator=generator, dtype=self.mean.dtype, device=self.mean.device) * self.latest
+        return self.mean + z * self.std, t
+
+
+class MixedStarts:
+    """Each path from one of several start distributions, chosen with the given probabilities."""
+
+    def __init__(self, parts, weights=None):
+        self.parts = list(parts)
+        if not self.parts:
+            raise ValueError("MixedStarts needs at least one start distribution")
+        nx = {p.nx for p in self.parts}
+        if len(nx) > 1:
+            raise ValueError(f"the start distributions disagree on nx: {sorted(nx)}")
+        self.nx = nx.pop()
+        w = torch.ones(len(self.parts), dtype=torch.float64) if weights is None else torch.as_tensor(weights, dtype=torch.float64)
+        if w.shape != (len(self.parts),) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or w.sum() <= 0:
+            raise ValueError(f"weights must be {len(self.parts)} non-negative numbers with a positive sum, got {w.tolist()}")
+        self.weights = w / w.sum()
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        draws = [p.sample(n, generator) for p in self.parts]
+        pick = torch.multinomial(self.weights, n, replacement=True, generator=generator)
+        x = torch.stack([d[0] for d in draws])  # (parts, n, nx)
+        t = torch.stack([d[1] for d in draws])
+        index = pick.to(x.device)
+        rows = torch.arange(n, device=x.device)
+        return x[index, rows], t[index, rows]
+
+
+class BoxTasks(TensorHolder):
+    """Task parameters uniform in ``[low, high]``, each draw repeated ``repeat`` times.
+
+    E.g. one target ``(x, y)`` shared by ``M`` members: ``BoxTasks([30, 10], [40, 32], repeat=M)``
+    gives parameters ``(n, 2M)``.
+    """
+
+    def __init__(self, low, high, repeat: int = 1, *, dtype=None, device=None):
+        self.low, self.high = _box("BoxTasks", low, high, dtype, device)
+        self.repeat = int(repeat)
+        if self.repeat < 1:
+            raise ValueError(f"repeat must be >= 1, got {repeat}")
+        self.n_params = self.low.shape[0] * self.repeat
+
+    def sample(self, n: int, generator: torch.Generator) -> Tensor:
+        u = torch.rand((n, self.low.shape[0]), generator=generator, dtype=self.low.dtype, device=self.low.device)
+        return (self.low + u * (self.high - self.low)).repeat(1, self.repeat)

@@ -1,0 +1,254 @@
+"""Training a learned value from the library's own batched rollouts; killable and resumable.
+
+The only Python loops are over optimisation steps and (inside the rollouts) time steps. Every
+``reuse`` optimisation steps a new batch of paths is simulated under the current network's
+control plus exploration (:mod:`.paths`); each step minimises a path-space loss (:mod:`.losses`)
+with Adam, a cosine learning-rate schedule and gradient-norm clipping. With a checkpoint path,
+the whole training state is written atomically every ``checkpoint_every`` steps and at the end,
+and a trainer given an existing checkpoint resumes from it: on the same device the resumed run
+reproduces the uninterrupted one exactly (the random stream is part of the state).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from .._validate import as_float, check_compatible, check_positive_float, check_positive_int
+from .checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
+from .losses import LOSSES, path_loss, step_terms
+from .paths import TrainingPaths, sample_training_paths
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """How a learned value is trained.
+
+    Attributes:
+        steps: optimisation steps; paths: paths per rollout batch; reuse: optimisation steps per
+            batch (the identity holds for any recorded control, so a batch may serve several).
+        dt: the training time step (``t_f`` must be a multiple of it).
+        loss: one of :data:`~.losses.LOSSES`.
+        lr, lr_final: Adam's learning rate, decayed by a cosine to ``lr_final``.
+        clip: the gradient-norm clipping threshold.
+        exploration: s.d. per control channel of the perturbation added to the learned control
+            (a number for every channel); exploration_time: its correlation time (0: white).
+        checkpoint_every: steps between checkpoints (a multiple of ``reuse``; 0: only at the end).
+        seed: the random stream of the rollouts.
+    """
+
+    steps: int = 2000
+    paths: int = 256
+    reuse: int = 1
+    dt: float = 0.02
+    loss: str = "path"
+    lr: float = 3e-3
+    lr_final: float = 3e-5
+    clip: float = 10.0
+    exploration: float | tuple[float, ...] = 0.0
+    exploration_time: float = 0.0
+    checkpoint_every: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        for key in ("steps", "paths", "reuse"):
+            check_positive_int(key, getattr(self, key))
+        for key in ("dt", "lr", "lr_final", "clip"):
+            check_positive_float(key, getattr(self, key))
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if not self.exploration_time >= 0:
+            raise ValueError(f"exploration_time must be >= 0, got {self.exploration_time}")
+        if self.checkpoint_every < 0 or self.checkpoint_every % self.reuse:
+            raise ValueError(f"checkpoint_every must be a non-negative multiple of reuse = {self.reuse}, got {self.checkpoint_every}")
+
+
+def exploration_vector(value, nu: int, like) -> torch.Tensor:
+    """``(nu,)`` exploration s.d.: a number for every channel, ``nu`` values, or one member's
+    pattern repeated over the members of a stacked team (a length dividing ``nu``)."""
+    std = as_float("exploration", value, like.dtype, like.device).reshape(-1)
+    if std.numel() == 0 or nu % std.numel():
+        raise ValueError(f"exploration must be a number, {nu} values, or a per-member pattern whose length divides {nu}; "
+                         f"got {std.tolist()}")
+    return std.repeat(nu // std.numel())
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss or its gradient stopped being finite; the last good checkpoint is kept."""
+
+
+@dataclass
+class TrainingHistory:
+    """Per optimisation step: the loss, its per-task parts, the learning rate and the gradient norm."""
+
+    loss: list[float] = field(default_factory=list)
+    per_task: list[list[float]] = field(default_factory=list)
+    lr: list[float] = field(default_factory=list)
+    grad_norm: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class ValueTrainer:
+    """Trains a :class:`~.value.ValueNetwork` or :class:`~.value.ConditionedValueNetwork`.
+
+    Args:
+        network: the learned value (its final cost defines the tasks).
+        dynamics, noise, running_cost: the problem the tasks share (``noise.lam`` must be the network's λ).
+        starts: where training paths start (:mod:`.sampling`).
+        config: :class:`TrainingConfig`.
+        tasks: for a conditioned network, the distribution of task parameters.
+        checkpoint: a file to write the training state to (and resume from when it exists).
+        callback: ``callback(step, record)`` after every step, ``record`` a dict of the step's numbers.
+    """
+
+    def __init__(self, network, dynamics, noise, running_cost, starts, config: TrainingConfig, *, tasks=None,
+                 checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
+        if abs(noise.lam - network.lam) > 1e-12 * network.lam:
+            raise ValueError(f"noise.lam = {noise.lam} differs from the network's lam = {network.lam}")
+        if dynamics.nx != network.nx or noise.nu != dynamics.nu:
+            raise ValueError(f"dimensions differ: network nx = {network.nx}, dynamics (nx, nu) = ({dynamics.nx}, {dynamics.nu}), noise nu = {noise.nu}")
+        if starts.nx != network.nx:
+            raise ValueError(f"starts give nx = {starts.nx} states, the network takes nx = {network.nx}")
+        if network.n_params and tasks is None:
+            raise ValueError("a conditioned network needs tasks= (a distribution of task parameters)")
+        if tasks is not None and tasks.n_params != network.n_params:
+            raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
+        check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost)
+        self.n_steps = round(network.t_final / config.dt)
+        if self.n_steps < 1 or abs(self.n_steps * config.dt - network.t_final) > 1e-9 * network.t_final:
+            raise ValueError(f"t_final = {network.t_final} must be a positive multiple of dt = {config.dt}")
+        self.network, self.dynamics, self.noise, self.running_cost = network, dynamics, noise, running_cost
+        self.starts, self.tasks, self.config = starts, tasks, config
+        self.exploration = exploration_vector(config.exploration, noise.nu, network)
+        if bool((self.exploration < 0).any()):
+            raise ValueError(f"exploration must be >= 0, got {self.exploration.tolist()}")
+        self.correlation = math.exp(-config.dt / config.exploration_time) if config.exploration_time > 0 else 0.0
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.callback = callback
+        self.generator = torch.Generator(device=network.device).manual_seed(config.seed)
+        self.optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
+        self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=config.steps, eta_min=config.lr_final)
+        self.history = TrainingHistory()
+        self.step = 0
+        self.fitted = False
+
+    def sample(self, controlled: bool = True) -> TrainingPaths:
+        """A batch of training paths under the current network (``controlled``) or exploration alone."""
+        cfg, net = self.config, self.network
+        x0, t0 = self.starts.sample(cfg.paths, self.generator)
+        check_compatible(network=net, starts=x0)
+        start = torch.round(t0 / cfg.dt).long().clamp(0, self.n_steps - 1)
+        params = None if self.tasks is None else self.tasks.sample(cfg.paths, self.generator)
+        follows = torch.arange(cfg.paths, device=x0.device) % net.n_tasks
+        return sample_training_paths(
+            net, self.dynamics, self.noise, x0, start, dt=cfg.dt, n_steps=self.n_steps, params=params, follows=follows,
+            exploration=self.exploration, correlation=self.correlation, generator=self.generator, controlled=controlled)
+
+    def fit_normalisation(self) -> None:
+        """Normalise the network's inputs and value scale from a first batch of uncontrolled paths."""
+        paths = self.sample(controlled=False)
+        with torch.no_grad():
+            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+            # Cost to go from each path's start, minus the final cost there: what the network adds to h.
+            rows = torch.arange(paths.start.shape[0], device=paths.start.device)
+            start_states = paths.states[paths.start, rows]
+            spread = final + increments.sum(1) - self.network.final_value(start_states, paths.params)
+        active = torch.cat((paths.active, paths.active[-1:]), 0)
+        self.network.fit_normalisation(paths.states[active], spread, paths.params)
+        self.fitted = True
+
+    def loss(self, paths: TrainingPaths):
+        value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+        return path_loss(self.config.loss, value, increments, final, paths.active, self.network.value_scale)
+
+    def state(self) -> dict:
+        return {
+            "step": self.step, "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict(),
+            "generator": self.generator.get_state(), "history": asdict(self.history), "config": asdict(self.config),
+        }
+
+    def save(self) -> None:
+        if self.checkpoint is not None:
+            save_checkpoint(self.checkpoint, self.network, dynamics=self.dynamics, noise=self.noise,
+                            running_cost=self.running_cost, training=self.state())
+
+    def resume(self) -> bool:
+        """Load the training state from the checkpoint if there is one; ``False`` when starting fresh."""
+        if self.checkpoint is None or not self.checkpoint.exists():
+            return False
+        payload = read_checkpoint(self.checkpoint)
+        training = payload.get("training")
+        if training is None:
+            raise ValueError(f"{self.checkpoint} holds a network without training state: it cannot be resumed")
+        saved = {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
+        if saved != asdict(self.config):
+            changed = sorted(k for k in saved if saved[k] != asdict(self.config).get(k))
+            raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
+                             "resume with the same one or start a new checkpoint")
+        self.network.load_state_dict(payload["state_dict"])
+        differs = fingerprint_mismatch(payload["fingerprint"], problem_fingerprint(
+            self.network, self.dynamics, self.noise, self.running_cost), self.network.dtype)
+        if differs is not None:
+            raise ValueError(f"{self.checkpoint} was trained for another problem: its {differs}")
+        self.optimizer.load_state_dict(training["optimizer"])
+        self.schedule.load_state_dict(training["schedule"])
+        self.generator.set_state(training["generator"])
+        self.history = TrainingHistory(**training["history"])
+        self.step = int(training["step"])
+        self.fitted = True
+        return True
+
+    def train(self, progress: bool = False) -> TrainingHistory:
+        """Run (or resume) training to ``config.steps``; returns the history.
+
+        Raises:
+            TrainingDiverged: when the loss or its gradient is not finite (the checkpoint keeps
+                the last good state).
+        """
+        cfg = self.config
+        self.resume()
+        if not self.fitted:
+            self.fit_normalisation()
+        started = time.perf_counter()
+        paths = None
+        bar = tqdm(total=cfg.steps, initial=self.step, desc="training", disable=not progress, file=sys.stderr)
+        while self.step < cfg.steps:
+            if paths is None or self.step % cfg.reuse == 0:
+                paths = self.sample()
+            loss, per_task = self.loss(paths)
+            self.optimizer.zero_grad(set_to_none=True)
+            if torch.isfinite(loss):
+                loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.network.parameters(), cfg.clip)
+            if not (torch.isfinite(loss) and torch.isfinite(grad_norm)):
+                bad = [f + 1 for f in (~torch.isfinite(per_task)).nonzero().flatten().tolist()]
+                kept = f"; the checkpoint {self.checkpoint} keeps the last good state" if self.checkpoint else ""
+                raise TrainingDiverged(
+                    f"the {cfg.loss} loss became non-finite at step {self.step + 1} (loss {loss.item()}, gradient norm "
+                    f"{grad_norm.item()}, tasks {bad or 'all finite: the gradient'}){kept}; lower lr or clip")
+            self.optimizer.step()
+            self.schedule.step()
+            self.step += 1
+            record = {"loss": loss.item(), "per_task": per_task.tolist(), "lr": self.schedule.get_last_lr()[0],
+                      "grad_norm": grad_norm.item()}
+            for key in ("loss", "per_task", "lr", "grad_norm"):
+                getattr(self.history, key).append(record[key])
+            if self.callback is not None:
+                self.callback(self.step, record)
+            bar.update()
+            bar.set_postfix(loss=f"{record['loss']:.3g}", refresh=False)
+            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                self.history.seconds += time.perf_counter() - started
+                started = time.perf_counter()
+                self.save()
+        bar.close()
+        self.history.seconds += time.perf_counter() - started
+        self.save()
+        return self.history
