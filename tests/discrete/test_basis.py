@@ -48,6 +48,14 @@ def test_nnls_matches_scipy():
         np.testing.assert_allclose(ours, theirs, atol=1e-10)
 
 
+def test_nnls_out_of_iterations_raises():
+    # The identity with b = 1 needs one outer iteration per weight: 3.
+    A, b = torch.eye(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    torch.testing.assert_close(nnls(A, b, max_iter=3), b, rtol=0, atol=1e-15)
+    with pytest.raises(RuntimeError, match="nnls did not converge in max_iter = 2 iterations"):
+        nnls(A, b, max_iter=2)
+
+
 def test_basis_weights_reject_nan():
     boundary = torch.tensor([False, True])
     with pytest.raises(ValueError, match="h_new"):

@@ -14,6 +14,15 @@ def test_optimal_policy_value_is_minus_lambda_log_z():
     sol = solve(K, q, boundary, h, lam=0.6)
     pv = evaluate_policy(sol.log_z, K, q, boundary, h, lam=0.6)
     torch.testing.assert_close(pv.value, -0.6 * sol.log_z, rtol=0, atol=1e-10)
+    assert pv.converged and pv.linear_residual <= 1e-13
+
+
+def test_evaluation_out_of_budget_is_not_converged():
+    factors, q, boundary, h = random_problem((4, 3, 5), n_tasks=2, seed=2)
+    K = KroneckerPassive(factors)
+    sol = solve(K, q, boundary, h)
+    pv = evaluate_policy(sol.log_z, K, q, boundary, h, max_matvecs=2)
+    assert not pv.converged and pv.linear_residual > 1e-13
 
 
 def test_paper_subsystem_optimal_policy_value():

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from torch_lsoc.discrete import KroneckerPassive, solve
+from torch_lsoc.discrete.solve import check_options
 
 from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team, random_problem
 
@@ -123,6 +124,36 @@ def test_bad_options():
         solve(*_ok(), method="magic")
     with pytest.raises(ValueError, match="lam"):
         solve(*_ok(), lam=0.0)
+    for options, message in (
+        ({"tol": 0.0}, "tol must be a positive finite number"),
+        ({"tol": -1e-3}, "tol must be a positive finite number"),
+        ({"tol": math.nan}, "tol must be a positive finite number"),
+        ({"max_iter": 0}, "max_iter must be an integer >= 1, got 0"),
+        ({"max_iter": 2.5}, "max_iter must be an integer >= 1, got 2.5"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            check_options(**options)  # what a caller checks before any work; solve checks the same
+        with pytest.raises(ValueError, match=message):
+            solve(*_ok(), **options)
+
+
+def test_unconverged_solution_says_how_far_it_got():
+    factors, q, boundary, h = random_problem((6, 7), seed=3, q_scale=0.02, boundary_fraction=0.05)
+    sol = solve(KroneckerPassive(factors), q, boundary, h, method="fixed_point", max_iter=20)
+    assert not sol.converged and sol.iterations == 20 and sol.tol == 1e-12
+    assert sol.error_estimate > sol.tol
+    assert sol.describe().startswith("20 iterations (fixed_point), error estimate ") and "> tol 1e-12" in sol.describe()
+
+
+def test_krylov_step_that_gmres_did_not_solve_is_not_convergence(monkeypatch):
+    # A GMRES that stagnates at once returns a zero correction with relative residual 1: the
+    # step's size (0) says nothing about the error, so the solve must not claim convergence.
+    monkeypatch.setattr(
+        "torch_lsoc.discrete.krylov.gmres", lambda apply, b, **kwargs: (torch.zeros_like(b), 1, b.new_ones(b.shape[0]))
+    )
+    factors, q, boundary, h = random_problem((6, 7), seed=3, q_scale=0.02, boundary_fraction=0.05)
+    sol = solve(KroneckerPassive(factors), q, boundary, h, method="krylov", max_iter=200)
+    assert sol.method == "krylov" and not sol.converged and sol.error_estimate == math.inf
 
 
 def test_residual_history_and_callback():

@@ -102,16 +102,26 @@ def fit_weights(h_components: Tensor, h_new: Tensor, boundary: Tensor, lam: floa
 
 
 def nnls(A: Tensor, b: Tensor, max_iter: int | None = None) -> Tensor:
-    """Lawson–Hanson active-set non-negative least squares ``min_{x≥0} ‖A x - b‖``; ``A (m, n)``."""
+    """Lawson–Hanson active-set non-negative least squares ``min_{x≥0} ‖A x - b‖``; ``A (m, n)``.
+
+    Raises ``RuntimeError`` when ``max_iter`` (default ``3n + 10``) outer iterations end before
+    the optimality conditions hold: an unfinished fit is never returned as the answer.
+    """
     n = A.shape[1]
     x = A.new_zeros(n)
     passive = torch.zeros(n, dtype=torch.bool, device=A.device)
     tol = 10 * torch.finfo(A.dtype).eps * float(A.abs().max().clamp_min(1)) * max(A.shape)
-    for _ in range(max_iter or 3 * n + 10):
+    budget = max_iter or 3 * n + 10
+    for iteration in range(budget + 1):
         grad = A.T @ (b - A @ x)
         candidates = torch.where(~passive, grad, -math.inf)
         if not bool((candidates > tol).any()):
-            break
+            return x
+        if iteration == budget:
+            raise RuntimeError(
+                f"nnls did not converge in max_iter = {budget} iterations (largest gradient of a zero weight "
+                f"{float(candidates.max()):.3g} > {tol:.3g}); pass a larger max_iter"
+            )
         passive[int(candidates.argmax())] = True
         while True:
             z = A.new_zeros(n)
@@ -124,4 +134,4 @@ def nnls(A: Tensor, b: Tensor, max_iter: int | None = None) -> Tensor:
             x = x + alpha * (z - x)
             passive &= x > tol
             x = torch.where(passive, x, 0)
-    return x
+    raise AssertionError("the loop returns or raises at iteration == budget")

@@ -25,11 +25,16 @@ DEFAULT_RTOL = {torch.float32: 1e-6, torch.float64: 1e-13}
 @dataclass(frozen=True)
 class PolicyValue:
     """``value (F, S_1..S_k)``: expected cost-to-go; ``matvecs``; ``residual``: the relative
-    Bellman-evaluation residual ``max |V - (c + E_u V)| / (1 + |V|)`` over finite states."""
+    Bellman-evaluation residual ``max |V - (c + E_u V)| / (1 + |V|)`` over finite states;
+    ``linear_residual``: the worst task's relative residual ``‖b - A v‖ / ‖b‖`` of the linear
+    solve (GMRES and its refinement step); ``converged``: ``linear_residual <= rtol``. An
+    unconverged value is returned, not raised: check ``converged`` before using ``value``."""
 
     value: Tensor
     matvecs: int
     residual: float
+    linear_residual: float
+    converged: bool
 
 
 def _infinite_cost_states(potential: Tensor, passive, boundary: Tensor, h: Tensor) -> Tensor:
@@ -54,8 +59,11 @@ def evaluate_policy(
         policy_log_z: ``(F, S_1..S_k)`` or ``(S_1..S_k)``: e.g. a solved or composite ``log_z``.
         P, q, boundary, lam: the problem, as for :func:`solve`.
         h: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` final costs the policies are charged (broadcast).
+        rtol: relative residual the linear solve must reach (default 1e-13 in float64, 1e-6 in
+            float32); max_matvecs: its budget of operator applications per GMRES call.
     Returns:
-        :class:`PolicyValue` with ``value (F, S_1..S_k)``.
+        :class:`PolicyValue` with ``value (F, S_1..S_k)``; ``converged`` is False when the
+        budget ran out (or GMRES stagnated) before ``rtol``.
     """
     problem = make_problem(P, q, boundary, h, lam)
     passive, shape = problem.passive, problem.state_shape
@@ -75,9 +83,11 @@ def evaluate_policy(
 
     apply = evaluation_operator(expect, (n_tasks, *shape), active)
     rtol = DEFAULT_RTOL[q.dtype] if rtol is None else rtol
-    interior_value, matvecs, _ = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
-    # One step of iterative refinement against the exact residual.
-    correction, more, _ = gmres(apply, rhs - apply(interior_value), rtol=1e-3, max_matvecs=max_matvecs)
+    interior_value, matvecs, first = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
+    # One step of iterative refinement against the exact residual; its right-hand side is the
+    # first solve's residual, so the two relative residuals multiply.
+    correction, more, second = gmres(apply, rhs - apply(interior_value), rtol=1e-3, max_matvecs=max_matvecs)
+    linear_residual = float((first * torch.minimum(second, torch.ones_like(second))).max())
     interior_value = interior_value + correction
     value = torch.where(active, interior_value, 0).reshape(n_tasks, *shape)
     value = torch.where(boundary, h, value)
@@ -85,7 +95,7 @@ def evaluate_policy(
     finite = active.reshape(n_tasks, *shape)
     residual_vec = (value - q - problem.lam * kl - expect(torch.where(infinite, 0, value))).abs() / (1 + value.abs())
     residual = float(torch.where(finite, residual_vec, 0).max())
-    return PolicyValue(value, matvecs + more, residual)
+    return PolicyValue(value, matvecs + more, residual, linear_residual, linear_residual <= rtol)
 
 
 def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) -> Tensor:

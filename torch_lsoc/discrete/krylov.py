@@ -26,7 +26,13 @@ from .problem import FirstExitProblem
 
 
 class KrylovRun:
-    """Newton steps from a settled fixed-point iterate; ``error_estimate`` = last step's size."""
+    """Newton steps from a settled fixed-point iterate.
+
+    ``error_estimate`` is the last step's size ``|δ|``, the error of the iterate it corrected when
+    GMRES solved the step exactly. A step GMRES solved only to relative residual ``r`` (its budget
+    ran out, or it stagnated) is off the exact Newton step by about ``r |δ|``, so the estimate is
+    ``|δ| / (1 - r)``: an inexact step never passes for convergence.
+    """
 
     def __init__(self, problem: FirstExitProblem, log_z: Tensor, restart: int):
         self.problem = problem
@@ -42,7 +48,7 @@ class KrylovRun:
         n_tasks = log_z.shape[0]
         active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
         residual = torch.where(active, (bellman_update(problem, log_z) - log_z).reshape(n_tasks, -1), 0)
-        delta, used, _ = gmres(
+        delta, used, linear_residual = gmres(
             evaluation_operator(policy_expectation(log_z, problem.passive)[0], log_z.shape, active),
             residual,
             rtol=rtol,
@@ -55,5 +61,6 @@ class KrylovRun:
         size = float((delta.abs() / (1 + new.abs())).flatten(1).amax(1).max())
         self.log_z = new
         self.history.append(size)
-        self.error_estimate = size
+        r = float(linear_residual.max())
+        self.error_estimate = size / (1 - r) if r < 1 else math.inf
         return size

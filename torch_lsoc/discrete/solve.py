@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -41,8 +42,11 @@ class Solution:
             Bellman step; where the fixed point mixes slowly this does not bound the error).
         error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
             rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
-            Krylov: the size of the last Newton correction).
-        converged: ``error_estimate <= tol``.
+            Krylov: the size of the last Newton correction, enlarged by ``1/(1 - r)`` where its
+            GMRES solve stopped at relative residual ``r``).
+        tol: the tolerance it was judged against.
+        converged: ``error_estimate <= tol``. An unconverged solution is returned, not raised:
+            check this flag before using ``log_z`` (``describe()`` says how far it got).
         method: the method that produced ``log_z`` ("fixed_point" or "krylov").
         history: the change (fixed point) or correction (Krylov) per iteration.
         problem: the validated problem.
@@ -52,6 +56,7 @@ class Solution:
     iterations: int
     residual: float
     error_estimate: float
+    tol: float
     converged: bool
     method: str
     history: list[float] = field(repr=False)
@@ -61,6 +66,24 @@ class Solution:
     def value(self) -> Tensor:
         """``V = -λ log_z``: ``(F, S_1..S_k)``."""
         return -self.problem.lam * self.log_z
+
+    def describe(self) -> str:
+        """How far the solve got, for messages: iterations, method, error estimate against tol."""
+        verdict = "<=" if self.converged else ">"
+        return (
+            f"{self.iterations} iterations ({self.method}), error estimate {self.error_estimate:.3g} {verdict} "
+            f"tol {self.tol:.3g}, residual {self.residual:.3g}"
+        )
+
+
+def check_options(method: str = "auto", tol: float | None = None, max_iter: int = 100_000) -> None:
+    """Validate :func:`solve`'s options before any work (a caller may check a configuration early)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if tol is not None and (isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not 0 < tol < math.inf):
+        raise ValueError(f"tol must be a positive finite number (or None for the dtype's default), got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
 
 
 def solve(
@@ -95,16 +118,12 @@ def solve(
         callback: called as ``callback(iteration, change)`` after every iteration.
 
     Returns:
-        a :class:`Solution`; computed on the inputs' device and dtype.
+        a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
+        not it converged within ``max_iter``: check ``Solution.converged``.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    check_options(method, tol, max_iter)
     problem = make_problem(P, q, boundary, h, lam)
     tol = DEFAULT_TOL[problem.q.dtype] if tol is None else float(tol)
-    if not tol > 0:
-        raise ValueError(f"tol must be positive, got {tol}")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
     notify = callback or (lambda it, change: None)
 
     run = FixedPointRun(problem, allow_unreachable)
@@ -159,6 +178,7 @@ def _finish(log_z, problem, iterations, error_estimate, tol, method, history) ->
         iterations=iterations,
         residual=residual,
         error_estimate=error_estimate,
+        tol=tol,
         converged=error_estimate <= tol,
         method=method,
         history=history,
