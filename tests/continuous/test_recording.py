@@ -194,3 +194,35 @@ def test_kernel_weight_blend_of_recordings_under_their_disturbance_is_the_blend_
     blend = weights[0] * alone[0] + weights[1] * alone[1]
     torch.testing.assert_close(fly(weights.log(), desirability="equal"), blend, rtol=1e-12, atol=1e-12)
     assert (fly(weights.log()) - blend).abs().max() > 1e-3
+
+
+def test_metadata_the_safe_loader_refuses_is_refused_at_save_time(tmp_path):
+    import pathlib
+
+    import numpy as np
+
+    for meta, where in (({"out": pathlib.Path("/x")}, r"meta\['out'\] is a pathlib.PosixPath"),
+                        ({"seed": np.float64(1.0)}, r"meta\['seed'\] is a numpy.float64")):
+        recording = TeamRecording(synthetic().times, synthetic().controls, synthetic().log_z, meta=meta)
+        with pytest.raises(TypeError, match=where + ".*torch.load\\(weights_only=True\\) cannot read back"):
+            recording.save(tmp_path / "r.pt")
+    assert not list(tmp_path.iterdir())
+
+
+def test_mixed_dtypes_are_refused_in_one_line():
+    times = torch.tensor([0.0, 1.0], dtype=F64)
+    with pytest.raises(TypeError, match=r"controls\[1\] is torch.float32 on cpu but times is torch.float64"):
+        TeamRecording(times, {1: torch.zeros(2, 2)}, {1: torch.zeros(2, dtype=F64)})
+    single = TeamRecording(times.float(), {1: torch.zeros(2, 2)}, {1: torch.zeros(2)})
+    double = TeamRecording(times, {1: torch.zeros(2, 2, dtype=F64)}, {1: torch.zeros(2, dtype=F64)})
+    for build in (lambda: RecordedDesirability([double, single], agent=1), lambda: TeamRecording.stack([double, single])):
+        with pytest.raises(TypeError, match="recording 1 is torch.float32 on cpu but recording 0 is torch.float64"):
+            build()
+
+
+def test_truncated_recording_is_one_clear_error(tmp_path):
+    path = tmp_path / "r.pt"
+    synthetic().save(path)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match=f"{path} cannot be read as a team recording"):
+        TeamRecording.load(path)

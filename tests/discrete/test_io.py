@@ -38,3 +38,58 @@ def test_load_rejects_foreign_file(tmp_path):
     torch.save({"format": "something else"}, tmp_path / "x.pt")
     with pytest.raises(ValueError, match="not a torch_lsoc components file"):
         SolvedComponents.load(tmp_path / "x.pt")
+
+
+def _solved(max_iter=100_000):
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=1)
+    return solve(KroneckerPassive(factors), q, boundary, h, method="fixed_point", max_iter=max_iter)
+
+
+def test_metadata_the_safe_loader_refuses_is_refused_at_save_time(tmp_path):
+    import pathlib
+
+    import numpy as np
+
+    sol = _solved()
+    for metadata, where in (({"o": pathlib.Path("/x")}, r"metadata\['o'\] is a pathlib.PosixPath"),
+                            ({"kappa": np.float64(100.0)}, r"metadata\['kappa'\] is a numpy.float64"),
+                            ({"targets": [{1: np.int64(2)}]}, r"metadata\['targets'\]\[0\]\[1\] is a numpy.int64")):
+        with pytest.raises(TypeError, match=where + ".*torch.load\\(weights_only=True\\) cannot read back"):
+            SolvedComponents(sol.problem, sol.log_z, metadata).save(tmp_path / "c.pt")
+    assert not list(tmp_path.iterdir())  # refused before anything was written
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda path: path.write_bytes(b""), "cannot be read as a torch_lsoc components file"),
+        (lambda path: path.write_bytes(path.read_bytes()[:200]), "cannot be read as a torch_lsoc components file"),
+        (lambda path: torch.save([1, 2], path), "is not a torch_lsoc components file"),
+    ],
+)
+def test_empty_truncated_or_foreign_files_are_one_clear_error(tmp_path, damage, message):
+    path = SolvedComponents.from_solution(_solved()).save(tmp_path / "c.pt")
+    damage(path)
+    with pytest.raises(ValueError, match=message):
+        SolvedComponents.load(path)
+
+
+def test_load_checks_log_z_against_its_problem(tmp_path):
+    sol = _solved()
+    for log_z, message in ((sol.log_z[:1], r"log_z must be \(F, \*S\) = \(2, 4, 5\) for its 2 tasks, got \(1, 4, 5\)"),
+                           (sol.log_z.float(), "log_z is torch.float32 but its problem is torch.float64"),
+                           (sol.log_z.index_fill(1, torch.tensor([2]), float("nan")), r"log_z is nan at state \(2, 0\) of task 0")):
+        path = SolvedComponents(sol.problem, log_z).save(tmp_path / "c.pt")
+        with pytest.raises(ValueError, match=message):
+            SolvedComponents.load(path)
+
+
+def test_unconverged_components_load_only_when_allowed(tmp_path):
+    sol = _solved(max_iter=3)
+    assert not sol.converged
+    path = SolvedComponents.from_solution(sol, {"kind": "tasks"}).save(tmp_path / "c.pt")
+    with pytest.raises(ValueError, match=r"solve did not converge \(3 iterations \(fixed_point\), error estimate"):
+        SolvedComponents.load(path)
+    loaded = SolvedComponents.load(path, allow_unconverged=True)
+    assert not loaded.converged and loaded.metadata["kind"] == "tasks" and torch.equal(loaded.log_z, sol.log_z)
+    assert SolvedComponents.load(SolvedComponents.from_solution(_solved()).save(tmp_path / "ok.pt")).converged

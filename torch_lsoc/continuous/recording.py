@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from .._atomic import write_atomic
+from .._safe_load import check_loadable, one_line
 from .estimate import DesirabilityEstimate
 
 
@@ -64,6 +65,30 @@ class TeamRecording:
                 f"plant_noise must be (n, N, nu_a) with n = {n} (with E = {E} episodes: (n, *E, N, nu_a)), "
                 f"got {tuple(self.plant_noise.shape)}"
             )
+        self._check_one_dtype()
+
+    def _tensors(self) -> dict[str, Tensor]:
+        named = {"times": self.times}
+        named.update({f"controls[{a}]": c for a, c in self.controls.items()})
+        named.update({f"log_z[{a}]": v for a, v in self.log_z.items()})
+        if self.plant_noise is not None:
+            named["plant_noise"] = self.plant_noise
+        return named
+
+    def _check_one_dtype(self) -> None:
+        """Every tensor floating, of ``times``' dtype and device (a replay would mix them silently or fail deep inside)."""
+        for name, t in self._tensors().items():
+            if not isinstance(t, Tensor) or not t.is_floating_point():
+                raise TypeError(f"{name} must be a floating tensor, got {getattr(t, 'dtype', type(t).__name__)}")
+            if t.dtype != self.times.dtype or t.device != self.times.device:
+                raise TypeError(
+                    f"{name} is {t.dtype} on {t.device} but times is {self.times.dtype} on {self.times.device}: "
+                    "a recording holds one dtype and device (convert them with .to())"
+                )
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.times.dtype
 
     @property
     def episodes(self) -> tuple[int, ...]:
@@ -79,6 +104,7 @@ class TeamRecording:
         if not recordings:
             raise ValueError("TeamRecording.stack needs at least one recording")
         first = recordings[0]
+        _check_same_dtype(recordings)
         for e, rec in enumerate(recordings):
             if rec.episodes:
                 raise ValueError(f"recording {e} already has episode dimensions {rec.episodes}")
@@ -96,15 +122,40 @@ class TeamRecording:
         )
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``."""
+        """Write atomically: a temporary file in the same folder, flushed to disk, then ``os.replace``.
+
+        Raises ``TypeError`` before writing if ``meta`` (or an agent id) holds anything the safe
+        loader of :meth:`load` cannot read back (a ``pathlib.Path``, a numpy scalar, ...).
+        """
+        check_loadable(self.meta, "meta")
+        check_loadable(list(self.controls), "the agent ids")
         payload = {"times": self.times, "controls": dict(self.controls), "log_z": dict(self.log_z), "meta": dict(self.meta),
                    "plant_noise": self.plant_noise}
         write_atomic(path, lambda fh: torch.save(payload, fh))
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location=None) -> TeamRecording:
-        payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+        """Load what :meth:`save` wrote (safe ``weights_only`` unpickling); ``ValueError`` naming the
+        file when it is empty, truncated or not a recording."""
+        try:
+            payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+        except (FileNotFoundError, PermissionError, IsADirectoryError):
+            raise
+        except Exception as err:  # zip/pickle errors of a truncated, empty or foreign file
+            raise ValueError(f"{path} cannot be read as a team recording ({one_line(err)}): it is empty, truncated or not such a file") from None
+        if not isinstance(payload, dict) or not {"times", "controls", "log_z"} <= set(payload):
+            raise ValueError(f"{path} is not a team recording (it has no times, controls and log_z)")
         return cls(payload["times"], payload["controls"], payload["log_z"], payload.get("meta", {}), payload.get("plant_noise"))
+
+
+def _check_same_dtype(recordings: Sequence[TeamRecording]) -> None:
+    first = recordings[0]
+    for i, rec in enumerate(recordings):
+        if rec.times.dtype != first.times.dtype or rec.times.device != first.times.device:
+            raise TypeError(
+                f"recording {i} is {rec.times.dtype} on {rec.times.device} but recording 0 is {first.times.dtype} on "
+                f"{first.times.device}: record the components with one dtype and device (or convert them)"
+            )
 
 
 class RecordedDesirability:
@@ -138,6 +189,7 @@ class RecordedDesirability:
         if desirability not in ("recorded", "equal"):
             raise ValueError(f"desirability must be 'recorded' or 'equal', got {desirability!r}")
         times = recordings[0].times
+        _check_same_dtype(recordings)
         for f, rec in enumerate(recordings):
             if agent not in rec.controls:
                 raise ValueError(f"recording {f} has no subsystem of agent {agent} (it has {sorted(rec.controls)})")

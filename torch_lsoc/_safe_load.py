@@ -1,0 +1,65 @@
+"""What ``torch.load(weights_only=True)`` reads back: checked before anything is written, so an
+expensive result is never saved in a form its own loader refuses."""
+
+from __future__ import annotations
+
+import io
+
+import torch
+
+# Leaf types the safe unpickler rebuilds as they were (exact types: a numpy float64 is a float
+# subclass, but it pickles as a numpy object the safe loader refuses).
+_KEYS = (str, int, float, bool, type(None))
+_LEAVES = (*_KEYS, torch.Tensor, torch.nn.Parameter, torch.dtype, torch.device, torch.Size)
+_CONTAINERS = (dict, list, tuple)
+_FIX = "store str, int, float, bool, None, tensors, or lists, tuples and dicts of them (e.g. str(path), float(x), x.tolist())"
+
+
+def _type_name(value) -> str:
+    kind = type(value)
+    return f"a {kind.__module__}.{kind.__qualname__}" if kind.__module__ != "builtins" else f"a {kind.__qualname__}"
+
+
+def _first_unsafe(value, where: str) -> tuple[str, str] | None:
+    """``(where, what)`` of the first entry the safe loader would refuse, or None."""
+    kind = type(value)
+    if kind in _LEAVES:
+        return None
+    if kind not in _CONTAINERS:
+        return where, _type_name(value)
+    if kind is dict:
+        for key, item in value.items():
+            if type(key) not in _KEYS:
+                return f"{where} key {key!r}", _type_name(key)
+            found = _first_unsafe(item, f"{where}[{key!r}]")
+            if found:
+                return found
+        return None
+    for i, item in enumerate(value):
+        found = _first_unsafe(item, f"{where}[{i}]")
+        if found:
+            return found
+    return None
+
+
+def check_loadable(value, name: str) -> None:
+    """Raise ``TypeError`` naming the entry of ``value`` that ``torch.load(weights_only=True)``
+    would refuse, before it is saved; ``name`` names ``value`` in the message (e.g. "metadata")."""
+    found = _first_unsafe(value, name)
+    if found is not None:
+        where, what = found
+        raise TypeError(f"{where} is {what}, which torch.load(weights_only=True) cannot read back: {_FIX}")
+    # The walk is a screen; the safe loader itself has the last word (on the small, non-bulk part).
+    buffer = io.BytesIO()
+    torch.save(value, buffer)
+    buffer.seek(0)
+    try:
+        torch.load(buffer, weights_only=True)
+    except Exception as err:  # the safe unpickler's UnpicklingError, or what a broken __reduce__ raises
+        raise TypeError(f"{name} cannot be read back by torch.load(weights_only=True) ({one_line(err)}): {_FIX}") from None
+
+
+def one_line(err: BaseException) -> str:
+    """The first line of an exception's message (loaders' messages run to paragraphs)."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
