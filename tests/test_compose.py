@@ -38,6 +38,16 @@ def test_bad_precision(precision):
         kernel_log_weights(torch.zeros(2, 2), torch.zeros(2), precision)
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_targets_are_refused_not_turned_into_nan_weights(bad):
+    targets = torch.tensor([[2.0, 2.0], [3.0, 3.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"new_target must be finite, got .* at index \(0,\)"):
+        kernel_log_weights(targets, torch.tensor([bad, 3.0], dtype=torch.float64), 1.0)
+    with pytest.raises(ValueError, match=r"component_targets must be finite, got .* at index \(1, 1\)"):
+        kernel_log_weights(targets.index_put((torch.tensor(1), torch.tensor(1)), torch.tensor(bad, dtype=torch.float64)),
+                           torch.tensor([2.0, 3.0], dtype=torch.float64), 1.0)
+
+
 def test_shape_errors():
     with pytest.raises(ValueError, match="new_target"):
         kernel_log_weights(torch.zeros(2, 3), torch.zeros(2), 1.0)

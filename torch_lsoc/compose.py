@@ -29,6 +29,10 @@ def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision)
         raise ValueError(f"component_targets must be (F, d) with F >= 1, got shape {tuple(targets.shape)}")
     if new.shape != targets.shape[1:]:
         raise ValueError(f"new_target must be ({targets.shape[1]},) to match component_targets, got {tuple(new.shape)}")
+    for name, value in (("component_targets", targets), ("new_target", new)):
+        if not bool(torch.isfinite(value).all()):
+            index = tuple(int(i) for i in (~torch.isfinite(value)).nonzero()[0])
+            raise ValueError(f"{name} must be finite, got {value[index].item()} at index {index}")
     prec = torch.as_tensor(precision, dtype=targets.dtype, device=targets.device)
     if prec.ndim not in (0, 1) or (prec.ndim == 1 and prec.shape != new.shape):
         raise ValueError(f"precision must be a scalar or ({new.shape[0]},), got shape {tuple(prec.shape)}")

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from torch_lsoc.compose import compose_final_cost
@@ -52,3 +53,25 @@ def test_quadratic_costs_and_composed_final_cost():
     assert composed(x).shape == (1, 2)
     assert torch.allclose(composed(x)[0], -2.0 * torch.log((lw.exp().unsqueeze(-1) * torch.exp(-h(x) / 2.0)).sum(0)))
     assert torch.allclose(composed(x)[0], compose_final_cost(h(x), lw, 2.0))
+
+
+def test_quadratic_final_cost_forms_cannot_be_confused_when_f_equals_nx():
+    # F = nx = 2: a shared (nx, nx) matrix and an (F, nx) stack of diagonals have one shape.
+    targets = torch.tensor([[1.0, 1.0], [0.0, 0.0]], dtype=F64)
+    x = torch.tensor([[1.0, 2.0], [0.0, -1.0], [3.0, 0.5]], dtype=F64)
+    Q = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=F64)
+    D = torch.tensor([[1.0, 4.0], [2.0, 3.0]], dtype=F64)
+    d = x.unsqueeze(0) - targets[:, None]  # (F, B, nx)
+    shared = QuadraticFinalCost(targets, matrix=Q)(x)
+    torch.testing.assert_close(shared, 0.5 * torch.einsum("fbi,ij,fbj->fb", d, Q, d), rtol=1e-15, atol=0)
+    per_task = QuadraticFinalCost(targets, diagonal=D)(x)
+    torch.testing.assert_close(per_task, 0.5 * (D[:, None] * d**2).sum(-1), rtol=1e-15, atol=0)
+    torch.testing.assert_close(QuadraticFinalCost(targets, diagonal=D[0])(x), 0.5 * (D[0] * d**2).sum(-1), rtol=1e-15, atol=0)
+    stacked = torch.stack([Q, 2 * Q])
+    torch.testing.assert_close(QuadraticFinalCost(targets, matrix=stacked)(x)[1], 2 * shared[1], rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match=r"weight must be a scalar or \(F,\) = \(2,\).*diagonal=.*matrix="):
+        QuadraticFinalCost(targets, Q)
+    with pytest.raises(ValueError, match="exactly one of weight=, diagonal= or matrix="):
+        QuadraticFinalCost(targets, 1.0, matrix=Q)
+    with pytest.raises(ValueError, match=r"matrix must have shape \(2, 2, 2\)"):
+        QuadraticFinalCost(targets, matrix=torch.eye(3, dtype=F64).expand(3, 3, 3))

@@ -107,7 +107,7 @@ class LinearQuadratic:
     def estimator(self, dt, n_rollouts, generator):
         dynamics = LinearSDE(torch.tensor(self.A), torch.tensor(self.B))
         noise = ControlNoise(torch.tensor([self.sigma], dtype=F64), self.lam)
-        final = QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), torch.tensor(self.Qf))
+        final = QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), matrix=torch.tensor(self.Qf))
         return PathIntegralEstimator(dynamics, noise, final, horizon=round(self.T / dt), dt=dt,
                                      n_rollouts=n_rollouts, running_cost=QuadraticCost(torch.tensor(self.Q)), generator=generator)
 
@@ -195,3 +195,32 @@ def test_estimator_follows_the_device_of_its_parts(device):
     log_z = brownian_log_z(X, GOALS, ALPHAS, SIGMA, LAM, TAU)
     # Sampling error only: 5 standard errors.
     assert torch.all((e.log_z.cpu() - log_z).abs() < 5 * log_z_standard_error(e.log_sample_weights.cpu()))
+
+
+class WallFinalCost:
+    """One task whose final cost is ``+inf`` beyond ``x_0 = 5`` (``nan`` beyond 50), 0 elsewhere."""
+
+    n_tasks, nx = 1, 2
+
+    def __call__(self, x):
+        h = torch.where(x[..., 0] > 5, torch.inf, 0.0)
+        return torch.where(x[..., 0] > 50, torch.nan, h).unsqueeze(0)
+
+
+def test_a_state_where_every_rollout_has_infinite_cost_is_named(generator):
+    dynamics, noise = LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.full((2,), 0.1, dtype=F64), LAM)
+    x = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 1.0]], dtype=F64)
+    strict = PathIntegralEstimator(dynamics, noise, WallFinalCost(), horizon=2, dt=0.1, n_rollouts=16, generator=generator)
+    with pytest.raises(ValueError, match=r"every one of the K = 16 rollouts has infinite cost for task 0 at batch index \(1,\)"):
+        strict.estimate(x)
+    with pytest.raises(ValueError, match=r"log Ẑ is NaN for task 0 at batch index \(0,\)"):
+        strict.estimate(torch.tensor([[60.0, 0.0]], dtype=F64))
+    lenient = PathIntegralEstimator(dynamics, noise, WallFinalCost(), horizon=2, dt=0.1, n_rollouts=16, generator=generator,
+                                    allow_unreachable=True)
+    rollouts = lenient.sample(x)
+    e = path_integral_estimate(rollouts, lenient.final_cost, LAM)
+    assert torch.isneginf(e.log_z[0, 1]) and torch.isfinite(e.log_z[0, [0, 2]]).all()
+    # No sample is better than another there: uniform weights, the rollouts' mean control, ESS 0.
+    torch.testing.assert_close(e.control[0, 1], rollouts.controls[0, 1].mean(0), rtol=1e-14, atol=1e-14)
+    assert e.ess[0, 1] == 0 and torch.isfinite(e.control).all() and torch.isfinite(e.log_sample_weights).all()
+    assert torch.isneginf(lenient.estimate(x).log_z[0, 1])

@@ -22,28 +22,49 @@ def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
 class QuadraticFinalCost(TensorHolder):
     """``h^f(x) = ½ (x − g_f)ᵀ Q_f (x − g_f)``: ``(*B, nx) -> (F, *B)``.
 
+    Give ``Q_f`` in exactly one of three forms, each with its own argument so that no shape can
+    be read as another (an ``(F, nx)`` stack of diagonals and a shared ``(nx, nx)`` matrix have
+    the same shape when ``F == nx``):
+
     Args:
         targets: ``(F, nx)`` task targets ``g_f``.
-        weight: ``Q_f`` as a scalar, ``(F,)`` scalars, ``(F, nx)`` diagonals, ``(nx, nx)`` shared
-            or ``(F, nx, nx)``.
+        weight: ``Q_f = w_f I``: a scalar, or ``(F,)`` one per task.
+        diagonal: ``Q_f = diag(d_f)``: ``(nx,)`` shared by the tasks, or ``(F, nx)`` one per task.
+        matrix: ``Q_f``: ``(nx, nx)`` shared by the tasks, or ``(F, nx, nx)`` one per task.
     """
 
-    def __init__(self, targets, weight, *, dtype=None, device=None):
+    def __init__(self, targets, weight=None, *, diagonal=None, matrix=None, dtype=None, device=None):
         self.targets = as_float("targets", targets, dtype, device)
         check_shape("targets", self.targets, (None, None), " (F, nx)")
         check_finite("targets", self.targets)
         self.n_tasks, self.nx = self.targets.shape
-        w = as_float("weight", weight, self.targets.dtype, self.targets.device)
         F, nx = self.n_tasks, self.nx
-        if w.ndim <= 1:
-            check_shape("weight", w.expand(F) if w.ndim == 0 else w, (F,), " (one scalar per task)")
-            w = torch.diag_embed(w.expand(F)[:, None].expand(F, nx))
-        elif w.shape == (F, nx):
+        given = {name: v for name, v in (("weight", weight), ("diagonal", diagonal), ("matrix", matrix)) if v is not None}
+        if len(given) != 1:
+            raise ValueError(f"give Q_f as exactly one of weight=, diagonal= or matrix=, got {sorted(given) or 'none'}")
+        (form, value), = given.items()
+        w = as_float(form, value, self.targets.dtype, self.targets.device)
+        if form == "weight":
+            if w.ndim > 1:
+                raise ValueError(
+                    f"weight must be a scalar or (F,) = ({F},) (Q_f = w_f I), got {tuple(w.shape)}: pass diagonals as "
+                    "diagonal= ((nx,) or (F, nx)) and full matrices as matrix= ((nx, nx) or (F, nx, nx))"
+                )
+            w = w.expand(F) if w.ndim == 0 else w
+            check_shape("weight", w, (F,), " (one scalar per task)")
+            w = torch.diag_embed(w[:, None].expand(F, nx))
+        elif form == "diagonal":
+            if w.ndim not in (1, 2):
+                raise ValueError(f"diagonal must be (nx,) = ({nx},) or (F, nx) = ({F}, {nx}), got {tuple(w.shape)}")
+            w = w.expand(F, nx) if w.ndim == 1 else w
+            check_shape("diagonal", w, (F, nx), f" ((nx,) = ({nx},) shared, or (F, nx) = ({F}, {nx}))")
             w = torch.diag_embed(w)
-        elif w.shape == (nx, nx):
-            w = w.expand(F, nx, nx)
-        check_shape("weight", w, (F, nx, nx), " (scalar, (F,), (F, nx), (nx, nx) or (F, nx, nx))")
-        check_finite("weight", w)
+        else:
+            if w.ndim not in (2, 3):
+                raise ValueError(f"matrix must be (nx, nx) = ({nx}, {nx}) or (F, nx, nx) = ({F}, {nx}, {nx}), got {tuple(w.shape)}")
+            w = w.expand(F, nx, nx) if w.ndim == 2 else w
+            check_shape("matrix", w, (F, nx, nx), f" ((nx, nx) = ({nx}, {nx}) shared, or (F, nx, nx) = ({F}, {nx}, {nx}))")
+        check_finite(form, w)
         self.weight = w
 
     def __call__(self, x: Tensor) -> Tensor:

@@ -35,12 +35,15 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         lam: temperature ``λ``.
     Returns:
         ``log_z (F, *B)``, ``control (F, *B, nu)``, ``ess (F, *B)``,
-        ``control_sequence (F, *B, T, nu)``, ``log_sample_weights (F, *B, K)``.
+        ``control_sequence (F, *B, T, nu)``, ``log_sample_weights (F, *B, K)``. Where every
+        rollout has infinite cost (``log_z = -inf``: no sample says which way is better) the
+        weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
     """
     log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
     n_tasks, batch, K = log_w.shape[0], log_w.shape[1:-1], log_w.shape[-1]
     log_norm = torch.logsumexp(log_w, dim=-1)
-    log_sample_weights = log_w - log_norm.unsqueeze(-1)
+    unreachable = torch.isneginf(log_norm).unsqueeze(-1)
+    log_sample_weights = torch.where(unreachable, -math.log(K), log_w - log_norm.unsqueeze(-1))
     T, nu = rollouts.controls.shape[0], rollouts.controls.shape[-1]
     sequence = torch.einsum(
         "fbk,tbkn->fbtn",
@@ -50,7 +53,7 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
     return DesirabilityEstimate(
         log_z=log_norm - math.log(K),
         control=sequence[..., 0, :],
-        ess=effective_sample_size(log_w),
+        ess=torch.where(unreachable.squeeze(-1), 0.0, effective_sample_size(log_w)),
         control_sequence=sequence,
         log_sample_weights=log_sample_weights,
     )
@@ -66,6 +69,9 @@ class PathIntegralEstimator:
         horizon: steps ``T`` per rollout; dt: step; n_rollouts: ``K``.
         running_cost: ``q(x, t): (*B, nx) -> (*B,)`` shared by the tasks, or ``None``.
         generator: the source of all rollout noise (``None``: torch's global generator).
+        allow_unreachable: accept states from which every rollout has infinite cost
+            (``log Ẑ = -inf``) instead of raising; :func:`path_integral_estimate` says what the
+            estimate is there.
 
     Raises:
         ValueError / TypeError: on a non-positive horizon, dt or ``K``, mismatched dimensions, or
@@ -73,7 +79,8 @@ class PathIntegralEstimator:
     """
 
     def __init__(self, dynamics: ControlAffineSDE, noise: ControlNoise, final_cost, *, horizon: int, dt: float,
-                 n_rollouts: int, running_cost=None, generator: torch.Generator | None = None):
+                 n_rollouts: int, running_cost=None, generator: torch.Generator | None = None,
+                 allow_unreachable: bool = False):
         self.horizon = check_positive_int("horizon", horizon)
         self.dt = check_positive_float("dt", dt)
         self.n_rollouts = check_positive_int("n_rollouts", n_rollouts)
@@ -85,6 +92,7 @@ class PathIntegralEstimator:
         check_compatible(noise=noise, dynamics=dynamics, final_cost=final_cost, running_cost=running_cost)
         self.dynamics, self.noise, self.final_cost, self.running_cost = dynamics, noise, final_cost, running_cost
         self.generator = generator
+        self.allow_unreachable = bool(allow_unreachable)
         self.n_tasks = final_cost.n_tasks
         self.nx, self.nu = dynamics.nx, dynamics.nu
         self._check_cost_shapes()
@@ -145,5 +153,29 @@ class PathIntegralEstimator:
         )
 
     def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, horizon: int | None = None) -> DesirabilityEstimate:
-        """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts."""
-        return path_integral_estimate(self.sample(x, t, proposal, horizon=horizon), self.final_cost, self.noise.lam)
+        """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts.
+
+        Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost returned
+        NaN), or ``-inf`` (every rollout has infinite cost) unless ``allow_unreachable``.
+        """
+        estimate = path_integral_estimate(self.sample(x, t, proposal, horizon=horizon), self.final_cost, self.noise.lam)
+        self._check_log_z(estimate.log_z)
+        return estimate
+
+    def _check_log_z(self, log_z: Tensor) -> None:
+        """``log_z (F, *B)``: NaN is an error; ``-inf`` one unless ``allow_unreachable``."""
+        nan, unreachable = torch.isnan(log_z), torch.isneginf(log_z)
+        if bool(nan.any()):
+            raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost returned NaN on a rollout")
+        if not self.allow_unreachable and bool(unreachable.any()):
+            raise ValueError(
+                f"every one of the K = {self.n_rollouts} rollouts has infinite cost for {_where(unreachable)} (log Ẑ = -inf: "
+                "no sample says which control is better); fix the costs or the state, or pass allow_unreachable=True"
+            )
+
+
+def _where(mask: Tensor) -> str:
+    """The first ``(task, batch index)`` of a ``(F, *B)`` mask, and how many more there are."""
+    task, *state = (int(i) for i in mask.nonzero()[0])
+    more = int(mask.sum()) - 1
+    return f"task {task} at batch index {tuple(state)}" + (f" (and {more} more)" if more else "")

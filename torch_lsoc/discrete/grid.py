@@ -2,10 +2,23 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Iterable
 
 import torch
 from torch import Tensor
+
+
+def _is_integer(value) -> bool:
+    """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
+    if isinstance(value, Tensor) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, numbers.Integral):
+        return True
+    return isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer()
 
 
 class GridWorld:
@@ -17,8 +30,8 @@ class GridWorld:
     """
 
     def __init__(self, rows: int, cols: int, obstacles: Iterable[Iterable[int]] = ()):
-        if rows < 1 or cols < 1:
-            raise ValueError(f"a grid needs rows, cols >= 1, got {rows}×{cols}")
+        if not (_is_integer(rows) and _is_integer(cols)) or rows < 1 or cols < 1:
+            raise ValueError(f"a grid needs integer rows, cols >= 1, got {rows!r}×{cols!r}")
         self.rows, self.cols = int(rows), int(cols)
         self.obstacles = tuple(self.check_cell(c, "obstacle") for c in obstacles)
 
@@ -27,7 +40,12 @@ class GridWorld:
         return self.rows * self.cols
 
     def check_cell(self, cell: Iterable[int], what: str = "cell") -> tuple[int, int]:
-        rc = tuple(int(v) for v in cell)
+        """``(r, c)`` as ints; a cell outside the grid, or not of two integers (``[3.9, 2]`` is not
+        cell ``(3, 2)``), is a ``ValueError``."""
+        values = list(cell)
+        if not all(map(_is_integer, values)):
+            raise ValueError(f"{what} {values} must be two integers (row, col)")
+        rc = tuple(int(v) for v in values)
         if len(rc) != 2 or not (1 <= rc[0] <= self.rows and 1 <= rc[1] <= self.cols):
             raise ValueError(f"{what} {list(cell)} is outside the {self.rows}×{self.cols} grid (rows and columns are 1-based)")
         return rc
