@@ -13,9 +13,16 @@ defaults:
   - continuous/tasks@tasks: new_target
   - experiment: new_target
 
+# Run and sweep folders are unique per run (microseconds and the process id), and a run refuses a
+# folder that holds another run's results (train/common/rundir.py; the callback checks before
+# Hydra writes .hydra/ into it).
 hydra:
   run:
-    dir: outputs/continuous/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/continuous/${name}/${now:%Y-%m-%d_%H-%M-%S.%f}_${pid:}
   sweep:
-    dir: multirun/continuous/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/continuous/${name}/${now:%Y-%m-%d_%H-%M-%S.%f}_${pid:}
     subdir: ${hydra.job.num}
+  callbacks:
+    run_directories:
+      _target_: common.callbacks.RunDirectories
+      entry: continuous

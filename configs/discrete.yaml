@@ -14,9 +14,16 @@ defaults:
   - solver: auto
   - experiment: uav_grid
 
+# Run and sweep folders are unique per run (microseconds and the process id), and a run refuses a
+# folder that holds another run's results (train/common/rundir.py; the callback checks before
+# Hydra writes .hydra/ into it).
 hydra:
   run:
-    dir: outputs/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S.%f}_${pid:}
   sweep:
-    dir: multirun/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/discrete/${name}/${now:%Y-%m-%d_%H-%M-%S.%f}_${pid:}
     subdir: ${hydra.job.num}
+  callbacks:
+    run_directories:
+      _target_: common.callbacks.RunDirectories
+      entry: discrete

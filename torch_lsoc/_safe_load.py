@@ -60,6 +60,6 @@ def check_loadable(value, name: str) -> None:
 
 
 def one_line(err: BaseException) -> str:
-    """The first line of an exception's message (loaders' messages run to paragraphs)."""
+    """The first sentence of an exception's message (loaders' messages run to paragraphs)."""
     lines = str(err).strip().splitlines()
-    return lines[0] if lines else type(err).__name__
+    return lines[0].split(". ")[0].rstrip(".") if lines else type(err).__name__

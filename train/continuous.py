@@ -32,6 +32,7 @@ from common.config import ConfigError, config_errors, instantiate, run_hydra
 from common.logging import TensorboardRun, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure
 from common.results import write_results
+from common.rundir import claimed, identity
 from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -53,6 +54,7 @@ from torch_lsoc.continuous import (
     run_team,
 )
 
+ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 # configs/continuous/ holds this experiment's groups (experiment/ among them, so that
 # `experiment=new_target` works as in train/discrete.py) apart from the discrete ones.
@@ -137,9 +139,15 @@ class Experiment:
         return self.component_targets.shape[0]
 
 
-def shrink(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with :data:`QUICK` applied when ``cfg.quick``."""
+def shrink(cfg: DictConfig, explicit=()) -> DictConfig:
+    """``cfg`` with :data:`QUICK` applied when ``cfg.quick``; a key of :data:`QUICK` also given
+    explicitly (``explicit``: the overridden keys) is a :class:`ConfigError`, not silently replaced."""
     if cfg.quick:
+        clash = [k for k in QUICK if k in set(explicit)]
+        if clash:
+            given = ", ".join(f"{k}={OmegaConf.select(cfg, k)}" for k in clash)
+            sets = ", ".join(f"{k}={QUICK[k]}" for k in clash)
+            raise ConfigError(f"quick: quick=true sets {sets}, and you also gave {given}: drop quick=true or those overrides")
         cfg = cfg.copy()
         with open_dict(cfg):
             for key, value in QUICK.items():
@@ -192,10 +200,23 @@ def build(cfg: DictConfig) -> Experiment:
     for key, value in (("tasks.new", new), ("tasks.goal", goal)):
         if value.shape != (2,):
             raise ConfigError(f"{key} must be [x, y], got {value.tolist()}")
+    for key, value in (("tasks.starts", starts), ("tasks.components", components), ("tasks.new", new), ("tasks.goal", goal)):
+        if not bool(torch.isfinite(value).all()):
+            raise ConfigError(f"{key} must be finite, got {value.tolist()}")
     for key in ("duration", "seeds", "radius", "controller.dt"):
         _positive(cfg, key)
     final_cost = instantiate(cfg.tasks.final_cost, "tasks.final_cost")
     controllers = instantiate(cfg.controller, "controller")
+    for key in ("horizon", "n_rollouts"):
+        value = controllers.keywords.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"controller.{key} must be a positive integer, got {value!r}")
+    disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype)
+    if disturbance.shape != (dynamics.nu,) or not bool(torch.isfinite(disturbance).all()) or bool((disturbance < 0).any()):
+        raise ConfigError(
+            f"disturbance must be the plant's noise on each of the {dynamics.nu} control channels, finite and >= 0 "
+            f"(e.g. [0.05, 0.025]), got {list(cfg.disturbance)}"
+        )
     with config_errors("controller"):
         noise = ControlNoise(torch.tensor(controllers.keywords["noise_sigma"], dtype=dtype), controllers.keywords.get("lam", 1.0))
     dt = float(controllers.keywords["dt"])
@@ -212,10 +233,13 @@ def build(cfg: DictConfig) -> Experiment:
         for name, kernel in kernels.items():
             with config_errors(f"kernels.{name}"):
                 log_weights[name][j] = kernel(component_targets=components.repeat(1, M), new_target=new.repeat(M))
-    disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype)
-    return Experiment(
+    exp = Experiment(
         graph, dynamics, controllers, starts, components, new, running, final, log_weights, noise, disturbance, dt, n_steps
     )
+    with config_errors("controller"):  # every controller built once: whatever the library refuses, refused now
+        exp.controllers(graph, dynamics, running, final, final_time=cfg.duration, noise_sigma=torch.diagonal(noise.sigma),
+                        lam=noise.lam)
+    return exp
 
 
 def team_costs(exp: Experiment, traj: TeamTrajectory, final: dict[int, Any], task: int) -> Tensor:
@@ -297,11 +321,22 @@ def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
     return noise
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``."""
-    cfg = shrink(cfg)
+def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
+    """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``.
+
+    ``explicit``: the keys given on the command line (``quick=true`` refuses to replace them).
+    Everything is checked before ``run_dir`` is claimed (common/rundir.py) and written to;
+    ``results.json`` is written last.
+    """
+    ours = identity(ENTRY, cfg)
+    cfg = shrink(cfg, explicit)
     exp = build(cfg)
-    run_dir = Path(run_dir)
+    with claimed(Path(run_dir), ours):
+        return experiment(exp, cfg, Path(run_dir))
+
+
+def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
+    """The run itself, in its claimed ``run_dir``."""
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
     E, N, K = cfg.seeds, exp.graph.n_agents, exp.controllers.keywords["n_rollouts"]
     x0 = exp.starts.expand(E, N, exp.starts.shape[-1]).clone()
@@ -439,11 +474,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "timings": dict(watch.seconds),
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
     }
-    results_path = write_results(run_dir, results)
     figures = write_figures(exp, cfg, run_dir, board, trajectories, targets_of, modes)
     figures.append(write_success_figure(cfg, run_dir, board, modes, open_loop["new"]["along_track_bound"]))
     log_results(board, results)
     board.close()
+    # Last: a run killed before this line leaves no results.json, so it does not look finished.
+    results_path = write_results(run_dir, results)
     report(results, results_path, figures, board.log_dir)
     return results
 
@@ -524,7 +560,9 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
 
 
 def hydra_task(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir))
+    hydra_cfg = HydraConfig.get()
+    explicit = [word.split("=", 1)[0].lstrip("+~") for word in hydra_cfg.overrides.task]
+    run(cfg, Path(hydra_cfg.runtime.output_dir), explicit)
 
 
 def main() -> None:

@@ -16,7 +16,9 @@ takes a run's saved components and basis instead of solving anything.
 from __future__ import annotations
 
 import json
+import math
 import sys
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -24,10 +26,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, instantiate, run_hydra
+from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra
+from common.convergence import Convergence
 from common.logging import TensorboardRun, run_name, select
+from common.memory import check_fits
 from common.plots import grid_trajectories, grid_values, save_figure
 from common.results import write_results
+from common.rundir import claimed, identity
 from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -48,12 +53,14 @@ from torch_lsoc.discrete import (
     solve_basis,
 )
 from torch_lsoc.discrete.problem import check_lam
-from torch_lsoc.discrete.solve import METHODS
+from torch_lsoc.discrete.solve import METHODS, check_options
 from torch_lsoc.discrete.team import Subsystem, TargetKernel
 
 Cell = tuple[int, int]
+ENTRY = "discrete"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 COMPONENTS_DIR = "components"
+KINDS = {False: "tasks", True: "boundary basis"}  # a components file's metadata["kind"], by is_basis
 # results.json's "timings"; the other phases' times are printed and logged to tensorboard.
 TIMINGS = ("solve_components_s", "compose_s", "resolve_new_s")
 HPARAMS = (
@@ -103,6 +110,10 @@ class DiscreteConfig:
     device: str = "cpu"
     dtype: DType = DType.float64
     compose_from: str | None = None  # a run folder: compose from its saved components, no solving
+    # false: a solve or policy evaluation that did not converge stops the run (one line naming it);
+    # true: keep going, and mark it converged: false in results.json, the components, the report
+    # and tensorboard (composing from such components needs it too).
+    allow_unconverged: bool = False
     heatmap_agent: int = 2  # V heat map over this agent's cells, the rest of its subsystem at their starts
     progress: bool = True  # tqdm bars on stderr
 
@@ -141,8 +152,10 @@ def build(cfg: DictConfig) -> Experiment:
     world = instantiate(cfg.world, "world")
     graph = instantiate(cfg.graph, "graph")
     tasks = OmegaConf.to_container(cfg.tasks)
+    dtype = getattr(torch, cfg.dtype.value)
+    check_memory(world, graph, tasks, dtype, device)
     with config_errors("tasks.goals, cost"):
-        team = GridTeam(world, graph, tasks["goals"], instantiate(cfg.cost, "cost"), getattr(torch, cfg.dtype.value), device)
+        team = GridTeam(world, graph, tasks["goals"], instantiate(cfg.cost, "cost"), dtype, device)
     with config_errors("starts"):
         starts = {a: world.check_cell(c, f"start of agent {a}") for a, c in cfg.starts.items()}
         if sorted(starts) != list(graph.agents):
@@ -157,6 +170,7 @@ def build(cfg: DictConfig) -> Experiment:
         new = team.check_targets(tasks["new"], "tasks.new")
     if not 0 < cfg.tasks.kappa < float("inf"):
         raise ConfigError(f"tasks.kappa must be positive and finite, got {cfg.tasks.kappa}")
+    warn_if_kappa_too_small(team, float(cfg.tasks.kappa))
     with config_errors("lam"):
         lam = check_lam(cfg.lam)
     for key in ("episodes", "max_steps"):
@@ -168,6 +182,12 @@ def build(cfg: DictConfig) -> Experiment:
     solver = instantiate(cfg.solver, "solver")
     if solver.keywords.get("method", "auto") not in METHODS:
         raise ConfigError(f"solver.method must be one of {list(METHODS)}, got {solver.keywords['method']!r}")
+    for key in ("tol", "max_iter"):
+        if key in solver.keywords:
+            try:
+                check_options(**{key: solver.keywords[key]})
+            except ValueError as err:
+                raise ConfigError(f"solver.{err}") from None
     if cfg.compose_from is not None and not (Path(cfg.compose_from) / COMPONENTS_DIR).is_dir():
         raise ConfigError(
             f"compose_from: {cfg.compose_from} has no {COMPONENTS_DIR}/ folder (a run of train/discrete.py saves one)"
@@ -175,12 +195,61 @@ def build(cfg: DictConfig) -> Experiment:
     return Experiment(team, starts, components, new, float(cfg.tasks.kappa), lam, kernel, solver)
 
 
+def check_memory(world, graph, tasks: dict, dtype: torch.dtype, device: torch.device) -> None:
+    """Refuse, before allocating anything, a world whose largest subsystem's solves cannot fit.
+
+    Lower bound: a batched solve of ``n`` tasks holds its final costs, boundary values, iterate and
+    next iterate, ``4n`` joint tensors, and the run keeps the components' and the basis's ``log_z``.
+    """
+    goals = tasks.get("goals") or {}
+    n_tasks = len(tasks.get("components") or []) or 1
+    itemsize = torch.finfo(dtype).bits // 8
+    worst = None
+    for central, members in graph.subsystems().items():
+        joint = (world.rows * world.cols) ** len(members)
+        n_boundary = math.prod(max(1, len(goals.get(a, ()))) for a in members)
+        need = joint * itemsize * (4 * n_boundary + 5 * n_tasks)
+        if worst is None or need > worst[0]:
+            worst = (need, central, members, joint, n_boundary)
+    need, central, members, joint, n_boundary = worst
+    cells = world.rows * world.cols
+    check_fits(
+        "world",
+        need,
+        f"subsystem {central} (agents {', '.join(map(str, members))}) has {cells}^{len(members)} = {joint:.3g} joint states; "
+        f"its solves ({n_tasks} components, a basis of {n_boundary}) in {dtype}",
+        "use a smaller world, or a graph with smaller subsystems",
+        device,
+    )
+
+
+def warn_if_kappa_too_small(team: GridTeam, kappa: float) -> None:
+    """DESIGN §3: κ must exceed a step's running cost, or stopping on a wrong goal cell (κ per
+    cell of distance) is cheaper than the step that would reach the target."""
+    low = {}
+    for j, sub in team.subsystems.items():
+        interior = sub.q[~sub.boundary]
+        if interior.numel() and kappa <= (q_min := interior.min().item()):
+            low[j] = q_min
+    if low:
+        steps = ", ".join(f"{j} (>= {q:.3g})" for j, q in low.items())
+        warnings.warn(
+            ConfigWarning(
+                f"tasks.kappa = {kappa:g} does not exceed one step's running cost in subsystem(s) {steps}: stopping on a "
+                "wrong goal cell then costs less than one more step, so the policies may end on goal cells other than "
+                "their targets; raise tasks.kappa above it"
+            ),
+            stacklevel=2,
+        )
+
+
 class Phases:
     """One computation per subsystem behind a progress bar; a solver's change per iteration goes
-    to tensorboard as ``residual/<phase>/subsystem_<j>``."""
+    to tensorboard as ``residual/<phase>/subsystem_<j>``, and every solve's convergence to
+    ``convergence`` (which stops the run at the first unconverged one unless allowed)."""
 
-    def __init__(self, exp: Experiment, board: TensorboardRun, progress: bool):
-        self.exp, self.board, self.progress = exp, board, progress
+    def __init__(self, exp: Experiment, board: TensorboardRun, progress: bool, convergence: Convergence):
+        self.exp, self.board, self.progress, self.convergence = exp, board, progress, convergence
 
     def each(self, phase: str, compute: Callable[[Subsystem, Callable[[int, float], None]], Any]) -> dict[int, Any]:
         """``{central: compute(subsystem, callback)}``."""
@@ -199,19 +268,41 @@ class Phases:
 
         return callback
 
+    def _checked(self, phase: str, solve: Callable[[Subsystem, Callable], Solution]) -> dict[int, Solution]:
+        def compute(sub: Subsystem, callback) -> Solution:
+            solution = solve(sub, callback)
+            self.convergence.solution(phase.replace(" ", "_"), sub.central, solution)
+            return solution
+
+        return self.each(phase, compute)
+
     def solve(self, phase: str, h: dict[int, Tensor]) -> dict[int, Solution]:
         """The configured solver on final costs ``h[central] (F, *S)`` of every subsystem."""
         exp = self.exp
-        return self.each(
+        return self._checked(
             phase, lambda sub, cb: exp.solver(sub.passive, sub.q, sub.boundary, h[sub.central], exp.lam, callback=cb)
         )
 
     def solve_basis(self) -> dict[int, Solution]:
         exp = self.exp
-        return self.each(
+        return self._checked(
             "boundary basis",
             lambda sub, cb: solve_basis(sub.passive, sub.q, sub.boundary, exp.lam, **exp.solver.keywords, callback=cb),
         )
+
+    def evaluate(self, policy_log_z: dict[int, Tensor], h: dict[int, Tensor]) -> dict[int, Tensor]:
+        """``{central: V (*S)}`` of each subsystem's desirability policy under final cost ``h``, by exact
+        policy evaluation; its linear solve's convergence is checked like a solve's."""
+        exp = self.exp
+
+        def compute(sub: Subsystem, _) -> Tensor:
+            value = evaluate_policy(policy_log_z[sub.central], sub.passive, sub.q, sub.boundary, h[sub.central], exp.lam)
+            detail = f"GMRES relative residual {value.linear_residual:.3g} after {value.matvecs} operator applications"
+            numbers = {"linear_residual": value.linear_residual, "residual": value.residual, "matvecs": value.matvecs}
+            self.convergence.record("policy_evaluation", sub.central, value.converged, detail, numbers, fix="")
+            return value.value[0]
+
+        return self.each("policy evaluation", compute)
 
 
 def component_path(run_dir: Path, central: int, basis: bool) -> Path:
@@ -219,13 +310,13 @@ def component_path(run_dir: Path, central: int, basis: bool) -> Path:
 
 
 def save_solved(exp: Experiment, run_dir: Path, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
+    """Every subsystem's component and basis solutions, with their convergence in the metadata."""
     targets = [{a: list(c[a]) for a in c} for c in exp.components]
     for j, sub in exp.team.subsystems.items():
         meta = {"members": list(sub.members), "kappa": exp.kappa, "targets": targets}
-        SolvedComponents(solved[j].problem, solved[j].log_z, {**meta, "kind": "tasks"}).save(component_path(run_dir, j, False))
-        SolvedComponents(basis[j].problem, basis[j].log_z, {**meta, "kind": "boundary basis"}).save(
-            component_path(run_dir, j, True)
-        )
+        for is_basis, solution in ((False, solved[j]), (True, basis[j])):
+            info = {**meta, "kind": KINDS[is_basis], "converged": bool(solution.converged)}
+            SolvedComponents.from_solution(solution, info).save(component_path(run_dir, j, is_basis))
 
 
 def _close(saved: Tensor, configured: Tensor) -> bool:
@@ -233,34 +324,53 @@ def _close(saved: Tensor, configured: Tensor) -> bool:
     return saved.shape == configured.shape and torch.allclose(saved.to(configured), configured, rtol=1e-6)
 
 
-def load_solved(exp: Experiment, run_dir: Path, h_components: dict[int, Tensor]) -> tuple[dict, dict]:
-    """The component and basis ``log_z`` saved by the run in ``run_dir``, checked to solve the
-    configured problem: ``({central: (F, *S)}, {central: (n_B, *S)})``."""
+def load_solved(
+    exp: Experiment, run_dir: Path, h_components: dict[int, Tensor], convergence: Convergence
+) -> tuple[dict, dict]:
+    """The component and basis ``log_z`` saved by the run in ``run_dir``, checked to be readable,
+    converged (or allowed not to be), and to solve the configured problem:
+    ``({central: (F, *S)}, {central: (n_B, *S)})``."""
     components, basis = {}, {}
     for j, sub in exp.team.subsystems.items():
         for is_basis, out in ((False, components), (True, basis)):
             path = component_path(run_dir, j, is_basis)
             if not path.exists():
                 raise ConfigError(f"compose_from: {path} not found")
-            saved = SolvedComponents.load(path, map_location=sub.q.device)
-            p = saved.problem
-            checks = {
-                "joint state shape": p.state_shape == tuple(sub.q.shape),
-                "passive dynamics (world)": all(
-                    _close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, sub.passive.factors, strict=True)
-                ),
-                "boundary (tasks.goals)": torch.equal(p.boundary, sub.boundary),
-                "running cost (cost, world.obstacles)": _close(p.q, sub.q),
-                "lam": p.lam == exp.lam,
-            }
-            if not is_basis:
-                expected = torch.where(sub.boundary, -h_components[j] / exp.lam, -torch.inf)
-                checks["component final costs (tasks.components, tasks.kappa)"] = _close(p.log_z_boundary, expected)
-            differs = [what for what, same in checks.items() if not same]
+            with config_errors("compose_from"):
+                saved = SolvedComponents.load(path, map_location=sub.q.device, allow_unconverged=True)
+            kind = saved.metadata.get("kind") if isinstance(saved.metadata, dict) else None
+            if kind != KINDS[is_basis]:
+                raise ConfigError(
+                    f"compose_from: {path} holds {kind!r} components where {KINDS[is_basis]!r} ones belong (files swapped or "
+                    f"renamed?); re-run the solving run"
+                )
+            differs = _differs(exp, sub, saved, None if is_basis else h_components[j])
             if differs:
-                raise ConfigError(f"compose_from: {path} solves another problem: its {differs[0]} differs from this config's")
+                raise ConfigError(f"compose_from: {path} solves another problem: its {differs} differs from this config's")
+            detail = f"{saved.metadata.get('solve', 'no solver details saved')}; loaded from {path}"
+            phase = KINDS[is_basis].replace(" ", "_") if is_basis else "components"
+            convergence.record(phase, j, saved.converged, detail, fix="re-solve them (a run without compose_from, with a larger solver.max_iter)")
             out[j] = saved.log_z.to(sub.q)
     return components, basis
+
+
+def _differs(exp: Experiment, sub: Subsystem, saved: SolvedComponents, h_components: Tensor | None) -> str | None:
+    """The first part of the saved problem that is not the configured one (checked in an order
+    where each check can run: a graph of other subsystems has other shapes), or None."""
+    p = saved.problem
+    members = saved.metadata.get("members") if isinstance(saved.metadata, dict) else None
+    checks = [
+        ("subsystem members (graph)", lambda: members is None or list(members) == list(sub.members)),
+        ("joint state shape (graph, world)", lambda: p.state_shape == tuple(sub.q.shape)),
+        ("passive dynamics (world)", lambda: all(_close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, sub.passive.factors, strict=True))),
+        ("boundary (tasks.goals)", lambda: torch.equal(p.boundary, sub.boundary)),
+        ("running cost (cost, world.obstacles)", lambda: _close(p.q, sub.q)),
+        ("lam", lambda: p.lam == exp.lam),
+    ]
+    if h_components is not None:
+        expected = torch.where(sub.boundary, -h_components / exp.lam, -torch.inf)
+        checks.append(("component final costs (tasks.components, tasks.kappa)", lambda: _close(p.log_z_boundary, expected)))
+    return next((what for what, same in checks if not same()), None)
 
 
 def max_abs_finite(a: Tensor, b: Tensor) -> float:
@@ -317,18 +427,35 @@ def simulate(exp: Experiment, cfg: DictConfig, policies: dict[str, Policy]) -> t
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``."""
+    """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``.
+
+    Everything that can be checked is checked before ``run_dir`` is claimed (common/rundir.py)
+    and written to; ``results.json`` is written last.
+    """
     exp = build(cfg)
-    team, lam, run_dir, solving = exp.team, exp.lam, Path(run_dir), cfg.compose_from is None
-    subsystems = team.subsystems
-    h_comp = {j: torch.stack([team.final_cost(j, c, exp.kappa) for c in exp.components]) for j in subsystems}
-    h_new = {j: team.final_cost(j, exp.new, exp.kappa) for j in subsystems}
+    keywords = exp.solver.keywords
+    convergence = Convergence(
+        cfg.allow_unconverged,
+        f"raise solver.max_iter (now {keywords.get('max_iter', 'the default')}) or loosen solver.tol (now {keywords.get('tol') or 'the dtype default'})",
+    )
+    h_comp = {j: torch.stack([exp.team.final_cost(j, c, exp.kappa) for c in exp.components]) for j in exp.team.subsystems}
     watch = Stopwatch()
-    if not solving:  # before anything is written: a mismatch is a configuration error
+    loaded = None
+    if cfg.compose_from is not None:  # before anything is written: a mismatch is a configuration error
         with watch("load_components_s"):
-            components, basis = load_solved(exp, Path(cfg.compose_from), h_comp)
+            loaded = load_solved(exp, Path(cfg.compose_from), h_comp, convergence)
+    with claimed(Path(run_dir), identity(ENTRY, cfg)):
+        return experiment(exp, cfg, Path(run_dir), h_comp, loaded, convergence, watch)
+
+
+def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, h_comp: dict[int, Tensor], loaded: tuple | None,
+               convergence: Convergence, watch: Stopwatch) -> dict:
+    """The run itself, in its claimed ``run_dir``; ``loaded``: the components of ``compose_from``."""
+    team, lam, solving = exp.team, exp.lam, loaded is None
+    subsystems = team.subsystems
+    h_new = {j: team.final_cost(j, exp.new, exp.kappa) for j in subsystems}
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
-    phases = Phases(exp, board, cfg.progress)
+    phases = Phases(exp, board, cfg.progress, convergence)
     if solving:
         with watch("solve_components_s"):
             solved = phases.solve("components", h_comp)
@@ -337,7 +464,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         save_solved(exp, run_dir, solved, solved_basis)
         components = {j: s.log_z for j, s in solved.items()}
         basis = {j: s.log_z for j, s in solved_basis.items()}
-
+    else:
+        components, basis = loaded
     with watch("compose_s"):
         log_w = {j: exp.kernel.log_weights(team, j, exp.components, exp.new) for j in subsystems}
         kernel_lz = {j: compose_log_z(components[j], log_w[j]) for j in subsystems}
@@ -359,12 +487,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         optimum = basis_lz
         direct = {j: compose_basis(basis[j], h_composed[j], s.boundary, lam) for j, s in subsystems.items()}
     with watch("evaluate_s"):
-        on_new = phases.each(
-            "policy evaluation",
-            lambda sub, _: evaluate_policy(
-                kernel_lz[sub.central], sub.passive, sub.q, sub.boundary, h_new[sub.central], lam
-            ).value[0],
-        )
+        on_new = phases.evaluate(kernel_lz, h_new)
 
     subsystem_results = {}
     for j, sub in subsystems.items():
@@ -381,6 +504,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             "V_start_new_optimal": v_opt,
             "V_start_composite_on_new": v_comp,
             "gap": v_comp - v_opt,
+            # The basis composite against the re-solved new task: exact up to the solves' tolerance
+            # (null when composing from saved components: the basis composite is the optimum there).
+            "basis_vs_resolved_max_abs": max_abs_finite(basis_lz[j], optimum[j]) if solving else None,
+            **convergence.of(j),
         }
     policies = {
         f"component_{f + 1}": Policy({j: components[j][f] for j in subsystems}, {j: h_comp[j][f] for j in subsystems}, targets)
@@ -397,15 +524,17 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "subsystems": subsystem_results,
         "episodes": episode_results,
         "timings": {k: watch.seconds.get(k) for k in TIMINGS},
+        "converged": convergence.converged,
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
     }
-    results_path = write_results(run_dir, results)
     heat = {f"component {f + 1}": lz for f, lz in enumerate(components[cfg.heatmap_agent])}
     heat.update({"kernel composite": kernel_lz[cfg.heatmap_agent], "optimum of the new task": optimum[cfg.heatmap_agent]})
     figures = write_figures(exp, cfg, run_dir, board, policies, samples, episode_results, heat)
     log_results(board, results, watch.seconds)
     board.close()
-    report(results, watch.seconds, results_path, figures, board.log_dir, run_dir if solving else None)
+    # Last: a run killed before this line leaves no results.json, so it does not look finished.
+    results_path = write_results(run_dir, results)
+    report(results, watch.seconds, results_path, figures, board.log_dir, run_dir if solving else None, convergence.unconverged())
     return results
 
 
@@ -442,23 +571,27 @@ def log_results(board: TensorboardRun, results: dict, seconds: dict[str, float])
         scalars[f"exactness/subsystem_{j}"] = sub["composite_vs_direct_max_abs"]
         scalars[f"value/subsystem_{j}/new_optimal"] = sub["V_start_new_optimal"]
         scalars[f"value/subsystem_{j}/composite_on_new"] = sub["V_start_composite_on_new"]
+        scalars.update({f"converged/subsystem_{j}/{phase}": float(p["converged"]) for phase, p in sub["phases"].items()})
     for name, summary in results["episodes"].items():
         scalars.update({f"perf/{name}/{k}": summary[k] for k in ("success_rate", "mean_steps", "mean_cost")})
     scalars.update({f"time/{k}": v for k, v in seconds.items()})
     board.scalars(scalars)
-    metrics = {k: v for k, v in scalars.items() if k.startswith(("gap/", "weights/")) or k.endswith("/success_rate")}
+    metrics = {k: v for k, v in scalars.items() if k.startswith(("gap/", "weights/", "converged/")) or k.endswith("/success_rate")}
     board.hparams(select(results["config"], HPARAMS), metrics)
 
 
 def report(
-    results: dict, seconds: dict[str, float], results_path: Path, figures: list[Path], log_dir: Path, solved_in: Path | None
+    results: dict, seconds: dict[str, float], results_path: Path, figures: list[Path], log_dir: Path, solved_in: Path | None,
+    unconverged: list[str] = (),
 ) -> None:
+    for line in unconverged:
+        print(f"NOT CONVERGED (allow_unconverged=true; results.json says converged: false): {line}")
     for j, sub in results["subsystems"].items():
         weights = ", ".join(f"{w:.3f}" for w in sub["weights"])
         print(
             f"subsystem {j} {sub['agents']}: weights ({weights}), gap {sub['gap']:.4g} (composite on the new task "
             f"{sub['V_start_composite_on_new']:.4g}, optimum {sub['V_start_new_optimal']:.4g}), "
-            f"exactness {sub['composite_vs_direct_max_abs']:.1e}"
+            f"exactness {sub['composite_vs_direct_max_abs']:.1e}" + ("" if sub["converged"] else " [NOT CONVERGED]")
         )
     for name, s in results["episodes"].items():
         print(

@@ -5,9 +5,14 @@ chosen quantities against the swept value(s).
     python train/summarize.py multirun/discrete/uav_grid/DATE_TIME
 
 Columns are the flattened numeric leaves of ``results.json`` (``subsystems.2.gap``,
-``episodes.kernel_composite.success_rate``, ...) after the swept overrides; the printed table and
-the plot show the columns whose dotted name contains one of ``--show`` as a component.
-Writes ``summary.csv`` and ``summary.png`` into the sweep folder.
+``episodes.kernel_composite.success_rate``, ...) after the swept configuration keys, whose values
+come from each run's own ``results.json``; the printed table and the plot show the columns whose
+dotted name contains one of ``--show`` as a component. Writes ``summary.csv`` and ``summary.png``
+into the sweep folder.
+
+A sweep with jobs that did not finish (failed, killed, still running: no ``results.json``) is
+summarised as far as it got, its unfinished jobs are named on stderr, and the exit code is 1
+(``--allow-unfinished``: 0). A ``results.json`` that cannot be read is one line, exit code 2.
 """
 
 from __future__ import annotations
@@ -18,9 +23,10 @@ import io
 import sys
 from pathlib import Path
 
-from common.config import EXIT_CONFIG_ERROR
+from common.config import EXIT_CONFIG_ERROR, EXIT_RUN_FAILED
 from common.plots import save_figure, sweep_lines
-from common.results import flatten, load_runs, swept, write_atomic
+from common.results import flatten, load_runs, swept, swept_values, write_atomic
+from common.sweep import unfinished_jobs
 
 DEFAULT_SHOW = ("weights", "gap", "success_rate")
 DEFAULT_SKIP = ("config", "terminal_cells", "timings")
@@ -36,7 +42,7 @@ def table(sweep_dir: Path, skip: tuple[str, ...]) -> tuple[list[str], list[str],
     for run in runs:
         metrics = flatten(run.results, skip=skip)
         columns.update(dict.fromkeys(metrics))
-        rows.append({"run": str(run.path.relative_to(sweep_dir)), **{k: run.overrides.get(k, "") for k in keys}, **metrics})
+        rows.append({"run": str(run.path.relative_to(sweep_dir)), **swept_values(run, keys), **metrics})
     return keys, list(columns), rows
 
 
@@ -80,18 +86,27 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("sweep_dir", type=Path, help="a Hydra multirun folder (or any folder of runs)")
     parser.add_argument("--show", nargs="+", default=list(DEFAULT_SHOW), help="name components of the columns to print and plot")
     parser.add_argument("--skip", nargs="+", default=list(DEFAULT_SKIP), help="results.json subtrees left out of the table")
+    parser.add_argument("--allow-unfinished", action="store_true", help="exit 0 even when some of the sweep's jobs did not finish")
     args = parser.parse_args(argv)
     try:
         keys, columns, rows = table(args.sweep_dir, tuple(args.skip))
-    except FileNotFoundError as err:
+    except (FileNotFoundError, ValueError) as err:
         sys.stderr.write(f"error: {err}\n")
         sys.exit(EXIT_CONFIG_ERROR)
+    unfinished = unfinished_jobs(args.sweep_dir) or []
     show = tuple(args.show)
     write_csv(args.sweep_dir / "summary.csv", ["run", *keys, *columns], rows)
     print_table(["run", *keys, *shown(columns, show)], rows)
     plot(args.sweep_dir / "summary.png", keys, shown(columns, show), rows, show)
     print(f"table: {args.sweep_dir / 'summary.csv'}")
     print(f"plot:  {args.sweep_dir / 'summary.png'}")
+    if unfinished:
+        sys.stderr.write(
+            f"warning: {len(unfinished)} of the sweep's jobs did not finish and are not in the table: "
+            + "; ".join(item.describe() for item in unfinished) + "\n"
+        )
+        if not args.allow_unfinished:
+            sys.exit(EXIT_RUN_FAILED)
 
 
 if __name__ == "__main__":

@@ -19,18 +19,27 @@ from .conftest import CONFIGS, EPISODES, ROOT
 SUBSYSTEM_KEYS = {
     "agents", "n_joint", "n_boundary", "weights", "logz_start_components", "logz_start_composite",
     "composite_vs_direct_max_abs", "V_start_new_optimal", "V_start_composite_on_new", "gap",
+    "basis_vs_resolved_max_abs", "converged", "phases",
 }  # fmt: skip
+SOLVING_PHASES = ["components", "boundary_basis", "resolve_new", "direct_composed", "policy_evaluation"]
 EPISODE_KEYS = {"success_rate", "mean_steps", "mean_cost", "terminal_cells"}
 POLICIES = ["component_1", "component_2", "kernel_composite", "basis_composite", "resolved_new"]
 CELLS_KEY = re.compile(r"^\[(\[\d+,\d+\],)*\[\d+,\d+\]\]$")
 
 
 def check_results(results: dict, policies: list[str], episodes: int) -> None:
-    """The shape of results.json (issue 3) and its consistency checks."""
-    assert set(results) == {"subsystems", "episodes", "timings", "config"}
+    """The shape of results.json and its consistency checks."""
+    assert set(results) == {"subsystems", "episodes", "timings", "converged", "config"}
     assert sorted(results["subsystems"]) == ["1", "2", "3"]
+    assert results["converged"] is True
+    solving = "resolved_new" in policies
     for sub in results["subsystems"].values():
         assert set(sub) == SUBSYSTEM_KEYS
+        # Every iterative result is recorded; compose_from runs load the components instead of solving.
+        assert sub["converged"] is True and all(p["converged"] for p in sub["phases"].values())
+        phases = SOLVING_PHASES if solving else ["components", "boundary_basis", "policy_evaluation"]
+        assert sorted(sub["phases"]) == sorted(phases)
+        assert (sub["basis_vs_resolved_max_abs"] < 1e-8) if solving else sub["basis_vs_resolved_max_abs"] is None
         assert len(sub["weights"]) == len(sub["logz_start_components"]) == 2
         assert math.isclose(sum(sub["weights"]), 1.0, rel_tol=1e-12)
         numbers = [*sub["weights"], *sub["logz_start_components"]] + [sub[k] for k in SUBSYSTEM_KEYS if isinstance(sub[k], float)]

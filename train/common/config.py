@@ -3,33 +3,67 @@
 A run validates its whole configuration before any work; what it cannot run is a
 :class:`ConfigError`. :func:`run_hydra` reports those, and Hydra's own composition errors
 (misspelt keys, unknown options, bad override syntax), as one line on stderr with exit code 2.
+A full disk is one line too (exit code 1). In a sweep (``-m``) a failing job does not stop the
+others: each failure is one line as it happens, and at the end the sweep names its unfinished
+jobs and exits with code 1.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import inspect
 import os
+import signal
 import sys
+import threading
+import traceback
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import OverrideType
 from hydra.errors import HydraException, InstantiationException
+from hydra.types import RunMode
+from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .results import FAILED_NAME, write_atomic
 from .shell import rejoin_overrides
 
 EXIT_CONFIG_ERROR = 2
+EXIT_RUN_FAILED = 1  # a full disk, or sweep jobs that did not finish
 # Lines of Hydra/OmegaConf messages that repeat what the first line says, and where the rest of
 # a message is bookkeeping.
 _NOISE = ("full_key:", "object_type=", "reference_type=", "Set the environment variable HYDRA_FULL_ERROR")
 _TAIL = "Config search path:"
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+# ${pid:} in the default run and sweep folders: with sub-second time, unique per run. Cached like
+# Hydra's ${now:}, so a sweep's jobs (other processes, with the joblib launcher) see the parent's.
+if not OmegaConf.has_resolver("pid"):
+    OmegaConf.register_new_resolver("pid", os.getpid, use_cache=True)
 
 
 class ConfigError(ValueError):
     """A configuration the experiment cannot run; the message names the config key."""
+
+
+class AbortRun(BaseException):
+    """Stops a run from a Hydra callback, before the job writes anything (Hydra's callbacks catch
+    and only warn about an ``Exception``); :func:`run_hydra` reports ``error`` as one line."""
+
+    def __init__(self, error: ConfigError):
+        super().__init__(str(error))
+        self.error = error
+
+
+class ConfigWarning(UserWarning):
+    """A configuration that runs but may not do what was meant; :func:`run_hydra` prints it as one line."""
 
 
 @contextmanager
@@ -81,43 +115,208 @@ def is_override(word: str) -> bool:
         return False
 
 
+def check_overrides(args: list[str]) -> None:
+    """Refuse, before composing, overrides Hydra would apply without effect: ``key={}`` merges an
+    empty dict into the configured one and leaves it as it was."""
+    parser = OverridesParser.create()
+    for word in args:
+        try:
+            override = parser.parse_override(word)
+        except HydraException:
+            continue  # Hydra reports it
+        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD):
+            continue
+        values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        if any(isinstance(v, dict) and not v for v in values):
+            key = override.get_key_element()
+            raise ConfigError(
+                f"{key}: an empty dict {{}} changes nothing (Hydra merges a dict override into the configured value, "
+                f"which stays as it was); give the values, e.g. {key}={{1:[2,3],...}}, or delete the key with ~{key}"
+            )
+
+
+def check_integer_keys(cfg, path: str = "") -> None:
+    """Refuse a dict holding both an integer key and its string twin: ``+cost.1.0.weight=1`` adds
+    the string key '1' beside agent 1 (dotted overrides cannot address integer keys) and is ignored."""
+    node = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
+    if not isinstance(node, (dict, list)):
+        return
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    keys = set(node) if isinstance(node, dict) else set()
+    for key, value in items:
+        where = f"{path}.{key}" if path else str(key)
+        if isinstance(node, dict) and isinstance(key, str) and key.lstrip("-").isdigit() and int(key) in keys:
+            raise ConfigError(
+                f"{where}: {path or 'the config'} has both the integer key {key} and the string key '{key}' (a dotted "
+                f"override such as +{where}...= adds a new string key; it cannot change the integer one): give the "
+                f"whole {path or 'value'} instead, e.g. {path}={{{key}:...}}"
+            )
+        check_integer_keys(value, where)
+
+
+def _integer_key_hint(err: BaseException, args: list[str]) -> str | None:
+    """One line for the composition errors of a dotted override through an integer key (OmegaConf
+    reports them as "Key '1' is not in struct" or with its unformatted "$KEY ($KEY_TYPE)")."""
+    text = one_line(err)
+    if "$KEY" not in text and "is not in struct" not in text:
+        return None
+    for word in args:
+        key = word.split("=", 1)[0].lstrip("+~")
+        parts = key.split(".")
+        digits = [i for i, part in enumerate(parts) if part.isdigit()]
+        if "=" in word and digits and key in text:
+            prefix = ".".join(parts[: digits[0]])
+            return (
+                f"{key}: a dotted override cannot address the integer key {parts[digits[0]]} of {prefix} (OmegaConf "
+                f"keys in a path are strings); give the whole {prefix} instead, e.g. '{prefix}={{{parts[digits[0]]}:...}}' "
+                f"(see its value with --cfg job), or put it in a config file"
+            )
+    return None
+
+
+def _describe(err: BaseException) -> tuple[str, int] | None:
+    """``(one line, exit code)`` for the errors a user fixes from the message; None for the rest (bugs)."""
+    if isinstance(err, ConfigError):
+        return str(err), EXIT_CONFIG_ERROR
+    if isinstance(err, OSError) and err.errno in _DISK_FULL:
+        where = f" writing {err.filename}" if err.filename else ""
+        return (
+            f"the disk is full ({os.strerror(err.errno)}{where}): free space, or point hydra.run.dir / hydra.sweep.dir "
+            "at another disk, and run again; the files already written are whole (they are written atomically)",
+            EXIT_RUN_FAILED,
+        )
+    return None
+
+
+def _terminate(signum, frame) -> None:
+    # SystemExit unwinds like an exception: atomic writers remove their temporary files.
+    raise SystemExit(128 + signum)
+
+
+@contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, ConfigWarning):
+            sys.stderr.write(f"warning: {message}\n")
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+class SweepReport:
+    """What a sweep's jobs did, for the end of :func:`run_hydra`: its folder (set by
+    :class:`common.callbacks.RunDirectories` in the launching process) and the jobs that failed here."""
+
+    sweep_dirs: list[Path] = []
+    failed: dict[int, str] = {}
+
+    @classmethod
+    def reset(cls) -> None:
+        cls.sweep_dirs, cls.failed = [], {}
+
+
+def _job_failed(err: BaseException, message: str | None) -> None:
+    """A sweep job's failure: one line now, ``failed.txt`` in its folder, and the tally."""
+    hydra_cfg = HydraConfig.get()
+    number, overrides = hydra_cfg.job.num, " ".join(hydra_cfg.overrides.task)
+    if message is None:  # not one of ours: the trace is what there is to go on
+        traceback.print_exception(err)
+        message = one_line(err) or type(err).__name__
+    sys.stderr.write(f"error: job {number} ({overrides}): {message}\n")
+    from .rundir import RunDirectoryError  # rundir imports this module
+
+    if not isinstance(err, RunDirectoryError):  # never write into another run's folder
+        write_atomic(Path(hydra_cfg.runtime.output_dir) / FAILED_NAME, message + "\n")
+    SweepReport.failed[number] = message
+
+
+def _report_sweep() -> int:
+    """Name the sweep's unfinished jobs on stderr; the exit code (0 when every job finished)."""
+    from .sweep import unfinished_jobs
+
+    lines = {}
+    for sweep_dir in SweepReport.sweep_dirs:
+        for item in unfinished_jobs(sweep_dir) or []:
+            lines[item.job.number] = item.describe()
+    for number, message in SweepReport.failed.items():
+        lines.setdefault(number, f"job {number} failed: {message}")
+    if not lines:
+        return 0
+    where = ", ".join(map(str, SweepReport.sweep_dirs)) or "the sweep"
+    sys.stderr.write(f"error: {len(lines)} job(s) of {where} did not finish: {'; '.join(lines[n] for n in sorted(lines))}\n")
+    return EXIT_RUN_FAILED
+
+
 def run_hydra(task_function: Callable, *, config_path: str, config_name: str) -> None:
     """Run ``task_function`` as a Hydra app on ``sys.argv``, configuration errors as one line.
 
     A :class:`ConfigError` from the task, and Hydra's own composition errors, go to stderr as one
-    line and exit with code 2 (no traceback). Hydra prints composition errors with a stack trace
-    and exits 1 unless ``HYDRA_FULL_ERROR`` is set, when it raises them: it is set for the call.
-    A user who sets ``HYDRA_FULL_ERROR=1`` gets Hydra's full traces, as usual.
+    line and exit with code 2 (no traceback); a full disk likewise with code 1. Hydra prints
+    composition errors with a stack trace and exits 1 unless ``HYDRA_FULL_ERROR`` is set, when it
+    raises them: it is set for the call. A user who sets ``HYDRA_FULL_ERROR=1`` gets Hydra's full
+    traces, as usual. In a sweep every job runs whatever the others do (see the module doc).
+    SIGTERM ends the process as an exception would (exit code 143), so no temporary file is left.
 
     Args:
         config_path: absolute (the task is wrapped here, so Hydra cannot place a relative one).
     """
     user_wants_traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
 
-    def fail(err: BaseException) -> None:
+    def fail(err: BaseException, line: str | None = None, code: int = EXIT_CONFIG_ERROR) -> None:
         if user_wants_traces:
             raise err
-        sys.stderr.write(f"error: {one_line(err)}\n")
-        sys.exit(EXIT_CONFIG_ERROR)
+        sys.stderr.write(f"error: {line or one_line(err)}\n")
+        sys.exit(code)
 
     @functools.wraps(task_function)
     def task(cfg):
-        # Exiting here, not raising, keeps Hydra from logging the failed job as well.
+        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
         try:
+            check_integer_keys(cfg)
             return task_function(cfg)
-        except ConfigError as err:
-            fail(err)
+        except Exception as err:
+            described = _describe(err)
+            if multirun:
+                _job_failed(err, described and described[0])
+                return None
+            if described is None:
+                raise
+            # Exiting here, not raising, keeps Hydra from logging the failed job as well.
+            fail(err, *described)
 
-    sys.argv = [sys.argv[0], *rejoin_overrides(sys.argv[1:], is_override)]
+    args = rejoin_overrides(sys.argv[1:], is_override)
+    sys.argv = [sys.argv[0], *args]
+    try:
+        check_overrides(args)
+    except ConfigError as err:
+        fail(err)
     app = hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(task)
     previous = os.environ.get("HYDRA_FULL_ERROR")
     os.environ["HYDRA_FULL_ERROR"] = "1"
+    in_main_thread = threading.current_thread() is threading.main_thread()  # signal.signal works there only
+    previous_handler = signal.signal(signal.SIGTERM, _terminate) if in_main_thread else None
+    SweepReport.reset()
     try:
-        app()
+        with _one_line_warnings():
+            app()
+    except AbortRun as stop:  # raised before the job, by the run-directory callback
+        fail(stop.error)
     except (HydraException, OmegaConfBaseException) as err:
-        fail(err)
+        fail(err, _integer_key_hint(err, args))
     finally:
         if previous is None:
             os.environ.pop("HYDRA_FULL_ERROR", None)
         else:
             os.environ["HYDRA_FULL_ERROR"] = previous
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_handler)
+    code = _report_sweep()
+    if code:
+        sys.exit(code)

@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 from torch_lsoc.discrete.io import write_atomic as library_write_atomic
 
 RESULTS_NAME = "results.json"
+FAILED_NAME = "failed.txt"  # a sweep job's one-line error, in its run folder (common.config writes it)
 
 
 def jsonable(value):
@@ -72,18 +73,35 @@ class Run:
     results: dict
     overrides: dict[str, str]
 
+    @property
+    def config(self) -> dict:
+        """The configuration the run recorded in its own ``results.json`` (what it really ran with)."""
+        return self.results.get("config") or {}
+
+
+def read_results(path: Path) -> dict:
+    """``results.json`` at ``path``; a file that is not a JSON object is a ``ValueError`` naming it."""
+    try:
+        results = json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON ({err}): it is truncated or damaged; run that job again or remove it") from None
+    if not isinstance(results, dict):
+        raise ValueError(f"{path} is not a results.json (its JSON is a {type(results).__name__}, not an object)")
+    return results
+
 
 def load_runs(sweep_dir: Path) -> list[Run]:
     """Every run under ``sweep_dir`` that finished (has ``results.json``), in job order.
 
-    Overrides come from Hydra's ``.hydra/overrides.yaml`` beside each ``results.json``.
+    Overrides come from Hydra's ``.hydra/overrides.yaml`` beside each ``results.json``; the values
+    a summary shows come from the run's own ``results.json`` (:func:`swept_values`).
     """
     runs = []
     for results_path in Path(sweep_dir).rglob(RESULTS_NAME):
         overrides_path = results_path.parent / ".hydra" / "overrides.yaml"
         lines = list(OmegaConf.load(overrides_path)) if overrides_path.exists() else []
         overrides = dict(line.split("=", 1) for line in lines if "=" in line)
-        runs.append(Run(results_path.parent, json.loads(results_path.read_text()), overrides))
+        runs.append(Run(results_path.parent, read_results(results_path), overrides))
     return sorted(runs, key=lambda run: _natural_key(run.path.relative_to(sweep_dir)))
 
 
@@ -91,7 +109,25 @@ def _natural_key(path: Path) -> tuple:
     return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in path.parts)
 
 
+def config_leaves(config, prefix: str = "") -> dict[str, str]:
+    """``{"a.b": compact JSON}`` of a recorded configuration; lists are one leaf (``[1,4]``)."""
+    if isinstance(config, Mapping) and config:
+        out = {}
+        for key, value in config.items():
+            out.update(config_leaves(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return {prefix: config if isinstance(config, str) else json.dumps(config, separators=(",", ":"))}
+
+
 def swept(runs: list[Run]) -> list[str]:
-    """The override keys whose values differ between runs, in first-seen order."""
-    keys = list(dict.fromkeys(k for run in runs for k in run.overrides))
-    return [k for k in keys if len({run.overrides.get(k) for run in runs}) > 1]
+    """The configuration keys whose values differ between runs (from each run's own
+    ``results.json``, never from folder names or override files), in first-seen order."""
+    leaves = [config_leaves(run.config) for run in runs]
+    keys = list(dict.fromkeys(k for leaf in leaves for k in leaf))
+    return [k for k in keys if len({leaf.get(k) for leaf in leaves}) > 1]
+
+
+def swept_values(run: Run, keys: list[str]) -> dict[str, str]:
+    """The run's own values of the swept ``keys`` (empty where its configuration has no such key)."""
+    leaves = config_leaves(run.config)
+    return {k: leaves.get(k, "") for k in keys}

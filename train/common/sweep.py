@@ -1,0 +1,100 @@
+"""A Hydra sweep's job list, read back from its folder, and the jobs that did not finish.
+
+Hydra's basic sweeper saves the sweep's configuration as ``multirun.yaml`` and each job's own
+as ``JOB_DIR/.hydra/``; a job finished when its folder holds ``results.json`` (the last file a
+run writes). A job that failed holds ``failed.txt`` with its one-line error instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from .results import FAILED_NAME, RESULTS_NAME
+
+SWEEP_CONFIG = "multirun.yaml"
+BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+
+
+@dataclass(frozen=True)
+class Job:
+    """Job ``number`` of a sweep and its overrides (what Hydra's ``hydra.job.num`` and
+    ``.hydra/overrides.yaml`` say)."""
+
+    number: int
+    overrides: tuple[str, ...]
+
+    def label(self) -> str:
+        return f"job {self.number} ({' '.join(self.overrides)})"
+
+
+@dataclass(frozen=True)
+class Unfinished:
+    """A job without ``results.json``: its folder (None if it never started) and its error, if it recorded one."""
+
+    job: Job
+    path: Path | None
+    error: str | None
+
+    def describe(self) -> str:
+        if self.error:
+            return f"{self.job.label()} failed: {self.error}"
+        if self.path is None:
+            return f"{self.job.label()} never started"
+        return f"{self.job.label()} has no {RESULTS_NAME} (killed, or still running)"
+
+
+def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
+    """Every job the sweep in ``sweep_dir`` launches, in job order; None when ``sweep_dir`` has no
+    ``multirun.yaml`` or its sweeper is not Hydra's basic one (whose expansion this repeats)."""
+    path = Path(sweep_dir) / SWEEP_CONFIG
+    if not path.exists():
+        return None
+    try:
+        config = OmegaConf.load(path)
+        hydra = config.hydra
+        if OmegaConf.select(hydra, "sweeper._target_") != BASIC_SWEEPER:
+            return None
+        params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
+        arguments = [f"{k}={v}" for k, v in params.items()] + list(OmegaConf.to_container(hydra.overrides.task))
+        # The basic sweeper's own expansion (one batch: max_batch_size None), as it launched the jobs.
+        (batch,) = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(arguments), None)
+    except (OmegaConfBaseException, HydraException, AttributeError, ValueError):
+        return None  # e.g. a glob sweep over config groups, which needs Hydra's config loader
+    return [Job(i, tuple(overrides)) for i, overrides in enumerate(batch)]
+
+
+def job_dirs(sweep_dir: Path) -> dict[int, Path]:
+    """``{hydra.job.num: folder}`` of every job that started under ``sweep_dir``."""
+    out = {}
+    for hydra_yaml in Path(sweep_dir).glob("**/.hydra/hydra.yaml"):
+        try:
+            number = OmegaConf.select(OmegaConf.load(hydra_yaml), "hydra.job.num")
+        except OmegaConfBaseException:
+            continue
+        if isinstance(number, int):
+            out[number] = hydra_yaml.parent.parent
+    return out
+
+
+def unfinished_jobs(sweep_dir: Path) -> list[Unfinished] | None:
+    """The sweep's jobs whose folder has no ``results.json``, in job order; None if the job list is unknown."""
+    jobs = sweep_jobs(sweep_dir)
+    if jobs is None:
+        return None
+    dirs = job_dirs(sweep_dir)
+    out = []
+    for job in jobs:
+        path = dirs.get(job.number)
+        if path is not None and (path / RESULTS_NAME).exists():
+            continue
+        failed = path / FAILED_NAME if path is not None else None
+        error = failed.read_text().strip() if failed is not None and failed.exists() else None
+        out.append(Unfinished(job, path, error))
+    return out
