@@ -254,9 +254,9 @@ class Phases:
     def each(self, phase: str, compute: Callable[[Subsystem, Callable[[int, float], None]], Any]) -> dict[int, Any]:
         """``{central: compute(subsystem, callback)}``."""
         out = {}
-        bar = tqdm(self.exp.team.subsystems.items(), desc=phase, disable=not self.progress, file=sys.stderr)
-        for j, sub in bar:
-            out[j] = compute(sub, self._callback(bar, j, f"residual/{phase.replace(' ', '_')}/subsystem_{j}"))
+        with tqdm(self.exp.team.subsystems.items(), desc=phase, disable=not self.progress, file=sys.stderr) as bar:
+            for j, sub in bar:
+                out[j] = compute(sub, self._callback(bar, j, f"residual/{phase.replace(' ', '_')}/subsystem_{j}"))
         return out
 
     def _callback(self, bar: tqdm, central: int, tag: str) -> Callable[[int, float], None]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +15,8 @@ TRAIN = ROOT / "train"
 CONFIGS = ROOT / "configs"
 # Few episodes keep the suite quick; the deterministic results do not depend on them.
 EPISODES = 40
+# tests/train/configs/experiment/tiny.yaml: the discrete experiment on a 3×3 grid (runs in seconds).
+TINY = [f"hydra.searchpath=[file://{ROOT / 'tests' / 'train' / 'configs'}]", "experiment=tiny"]
 
 if str(TRAIN) not in sys.path:
     sys.path.insert(0, str(TRAIN))  # the entry points import their helpers as `common`
@@ -52,3 +55,18 @@ def default_run(discrete, compose_discrete, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("default_run")
     results = discrete.run(compose_discrete(f"episodes={EPISODES}"), run_dir)
     return run_dir, results
+
+
+@pytest.fixture(scope="session")
+def tiny_run(discrete, compose_discrete, tmp_path_factory):
+    """The tiny discrete experiment, solved: ``(run_dir, results)`` (its components compose later)."""
+    run_dir = tmp_path_factory.mktemp("tiny_run")
+    return run_dir, discrete.run(compose_discrete(*TINY), run_dir)
+
+
+def run_entry_point(name: str, *args: str, prelude: str = "", timeout: float = 120) -> subprocess.CompletedProcess:
+    """``python train/<name>.py ARGS`` as a user runs it, after the Python statements ``prelude``
+    (e.g. a patch that fakes a fault); from the repository root."""
+    script = f"import runpy, sys\nsys.path.insert(0, {str(TRAIN)!r})\n{prelude}\nsys.argv = {[str(TRAIN / f'{name}.py'), *args]!r}\n"
+    script += f"runpy.run_path({str(TRAIN / f'{name}.py')!r}, run_name='__main__')\n"
+    return subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=timeout)

@@ -140,19 +140,46 @@ def test_duration_must_be_a_multiple_of_dt(continuous, tmp_path):
     assert not list(tmp_path.iterdir())  # refused before anything is written
 
 
-def test_bad_config_is_one_line_on_the_command_line(tmp_path):
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["kernels.balanced.precision=-1"], "error: kernels.balanced: precision must be finite and positive"),
+        # quick=true sets seeds and controller.horizon itself: given as well, they would be lost.
+        (["seeds=5", "controller.horizon=7"], "error: quick: quick=true sets seeds=2, controller.horizon=3, and you also gave seeds=5, controller.horizon=7"),
+    ],
+)
+def test_bad_config_is_one_line_on_the_command_line(tmp_path, args, message):
     done = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "train" / "continuous.py"),
-            "quick=true",
-            "kernels.balanced.precision=-1",
-            f"hydra.run.dir={tmp_path}",
-        ],
+        [sys.executable, str(ROOT / "train" / "continuous.py"), "quick=true", *args, f"hydra.run.dir={tmp_path}"],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert done.returncode == 2
-    assert done.stderr.startswith("error: kernels.balanced: precision must be finite and positive")
+    assert done.stderr.startswith(message), done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "results.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["quick=false", "controller.horizon=0"], "controller.horizon must be a positive integer, got 0"),
+        (["quick=false", "controller.n_rollouts=0"], "controller.n_rollouts must be a positive integer, got 0"),
+        (["disturbance=[-0.05,0.025]"], r"disturbance must be the plant's noise on each of the 2 control channels, finite and >= 0 .*got \[-0.05, 0.025\]"),
+        (["disturbance=[0.05]"], r"disturbance must be the plant's noise on each of the 2 control channels.*got \[0.05\]"),
+        (["tasks.new=[nan,20]"], r"tasks.new must be finite, got \[nan, 20.0\]"),
+        (["tasks.components=[[35.0,28.0],[inf,14.0]]"], r"tasks.components must be finite"),
+    ],
+)
+def test_configuration_errors_are_raised_before_anything_runs(continuous, tmp_path, overrides, message):
+    with pytest.raises(continuous.ConfigError, match=message):
+        continuous.run(compose_continuous(*overrides), tmp_path)
+    assert not list(tmp_path.iterdir())
+
+
+def test_quick_refuses_to_replace_explicit_keys(continuous, tmp_path):
+    cfg = compose_continuous("controller.horizon=5")
+    with pytest.raises(continuous.ConfigError, match=r"quick=true sets controller.horizon=3, and you also gave controller.horizon=5"):
+        continuous.run(cfg, tmp_path, explicit=["controller.horizon"])
+    assert not list(tmp_path.iterdir())

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 import re
+import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -14,7 +16,9 @@ from hydra.errors import ConfigCompositionException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from .conftest import CONFIGS, EPISODES, ROOT
+from torch_lsoc.discrete import SolvedComponents
+
+from .conftest import CONFIGS, EPISODES, ROOT, TINY, run_entry_point
 
 SUBSYSTEM_KEYS = {
     "agents", "n_joint", "n_boundary", "weights", "logz_start_components", "logz_start_composite",
@@ -164,13 +168,14 @@ def test_every_solver_option_solves_the_components(default_run, discrete, compos
     assert got == pytest.approx(results["subsystems"]["1"]["logz_start_components"], abs=1e-9)
 
 
-def test_issue_overrides_compose(discrete, compose_discrete):
+def test_documented_overrides_compose(discrete, compose_discrete):
     cfg = compose_discrete(
         "lam=0.7", "world.obstacles=[[4,2],[3,4]]", "tasks.kappa=3", "kernel.precision=[1,4]",
         "tasks.new={1:[2,2],2:[2,3],3:[4,5]}", "tasks.components=[{1:[2,2],2:[2,2],3:[4,5]},{1:[3,3],2:[3,3],3:[5,4]}]",
         "seed=1", "episodes=200", "dtype=float32",
     )  # fmt: skip
-    exp = discrete.build(cfg)
+    with pytest.warns(discrete.ConfigWarning, match=r"tasks.kappa = 3 does not exceed one step's running cost in subsystem\(s\) 1 \(>= 6.25\)"):
+        exp = discrete.build(cfg)
     assert exp.lam == 0.7 and exp.kappa == 3 and exp.team.grid.obstacles == ((4, 2), (3, 4))
     assert exp.new == {1: (2, 2), 2: (2, 3), 3: (4, 5)} and exp.team.dtype == torch.float32
     assert exp.kernel.log_weights(exp.team, 1, exp.components, exp.new).exp().tolist() != pytest.approx([0.5, 0.5])
@@ -190,6 +195,12 @@ def test_issue_overrides_compose(discrete, compose_discrete):
         ("graph.edges=[[1,3]]", "graph: the agent graph is disconnected"),
         ("episodes=0", "episodes must be >= 1"),
         ("compose_from=/nonexistent", "compose_from: /nonexistent has no components/ folder"),
+        ("solver.tol=0", r"solver.tol must be a positive finite number \(or None for the dtype's default\), got 0"),
+        ("solver.max_iter=0", "solver.max_iter must be an integer >= 1, got 0"),
+        ("world.rows=5.7", "world: a grid needs integer rows, cols >= 1, got 5.7×5"),
+        ("world.obstacles=[[3.9,2]]", r"world: obstacle \[3.9, 2\] must be two integers \(row, col\)"),
+        ("world={_target_:torch_lsoc.discrete.GridWorld,rows:1000,cols:1000}",
+         r"world: subsystem 2 \(agents 1, 2, 3\) has 1000000\^3 = 1e\+18 joint states; .* need at least [\d.e+]+ PB, and cpu has "),
     ],
 )
 def test_configuration_errors_are_raised_before_anything_runs(discrete, compose_discrete, tmp_path, override, message):
@@ -225,3 +236,111 @@ def test_cli_reports_configuration_errors_in_one_line(args, message, tmp_path):
     assert done.returncode == 2, done.stderr
     assert re.fullmatch(message + r"[^\n]*\n", done.stderr), done.stderr
     assert not Path(tmp_path, "results.json").exists()
+
+
+def test_default_kappa_does_not_warn(discrete, compose_discrete):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", discrete.ConfigWarning)
+        discrete.build(compose_discrete())
+
+
+def test_unconverged_solve_stops_the_run_in_one_line(tmp_path):
+    done = run_entry_point("discrete", *TINY, "solver.max_iter=2", "progress=false", f"hydra.run.dir={tmp_path}")
+    assert done.returncode == 2
+    assert re.fullmatch(
+        r"error: components: subsystem 1 did not converge \(2 iterations \(fixed_point\), error estimate inf > tol 1e-12, "
+        r"residual [^)]*\); raise solver.max_iter \(now 2\) or loosen solver.tol \(now the dtype default\), or pass "
+        r"allow_unconverged=true to keep going with its results marked converged: false\n",
+        done.stderr,
+    ), done.stderr
+    assert not (tmp_path / "results.json").exists() and not (tmp_path / "components").exists()
+
+
+@pytest.mark.filterwarnings("ignore:.*did not converge")
+def test_allow_unconverged_marks_every_result_and_composing_checks_it(discrete, compose_discrete, tmp_path, capsys):
+    unconverged = ("solver.max_iter=2", "allow_unconverged=true")
+    with pytest.warns(discrete.ConfigWarning, match=r"components: subsystem 1 did not converge .* going on"):
+        results = discrete.run(compose_discrete(*TINY, *unconverged), tmp_path / "solved")
+    assert results["converged"] is False
+    for sub in results["subsystems"].values():
+        assert sub["converged"] is False
+        assert not sub["phases"]["components"]["converged"] and sub["phases"]["components"]["iterations"] == 2
+        assert sub["phases"]["policy_evaluation"]["converged"]  # an exact evaluation of whatever policy it got
+    report = capsys.readouterr().out
+    assert "NOT CONVERGED (allow_unconverged=true; results.json says converged: false): components, subsystem 1: 2 iterations" in report
+    assert "[NOT CONVERGED]" in report
+    saved = SolvedComponents.load(tmp_path / "solved" / "components" / "tasks_subsystem_1.pt", allow_unconverged=True)
+    assert saved.converged is False and saved.metadata["converged"] is False and saved.metadata["solve"].startswith("2 iterations")
+    (event_file,) = (tmp_path / "solved").glob("tensorboard/tiny__seed0__*/events.out.tfevents.*")
+    events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
+    assert events.Scalars("converged/subsystem_1/components")[0].value == 0.0
+    assert events.Scalars("converged/subsystem_1/policy_evaluation")[0].value == 1.0
+
+    compose = (f"compose_from={tmp_path / 'solved'}", "episodes=2")
+    with pytest.raises(discrete.ConfigError, match=r"components: subsystem 1 did not converge \(2 iterations .*loaded from .*tasks_subsystem_1.pt\); re-solve them"):
+        discrete.run(compose_discrete(*TINY, *compose), tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()
+    with pytest.warns(discrete.ConfigWarning):
+        again = discrete.run(compose_discrete(*TINY, *compose, "allow_unconverged=true"), tmp_path / "allowed")
+    assert again["converged"] is False and again["subsystems"]["2"]["phases"]["boundary_basis"]["converged"] is False
+
+
+def test_results_json_is_the_last_file_a_run_writes(discrete, compose_discrete, tiny_run, tmp_path, monkeypatch):
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # the run stops while it draws its figures
+
+    monkeypatch.setattr(discrete, "write_figures", killed)
+    with pytest.raises(KeyboardInterrupt):
+        discrete.run(compose_discrete(*TINY, f"compose_from={tiny_run[0]}", "episodes=2"), tmp_path)
+    assert (tmp_path / "tensorboard").exists() and not (tmp_path / "results.json").exists()
+
+
+def _swap(components):
+    tasks, basis = components / "tasks_subsystem_2.pt", components / "basis_subsystem_2.pt"
+    tasks_bytes = tasks.read_bytes()
+    tasks.write_bytes(basis.read_bytes())
+    basis.write_bytes(tasks_bytes)
+
+
+@pytest.mark.parametrize(
+    ("damage", "override", "message"),
+    [
+        (_swap, None, r"tasks_subsystem_2.pt holds 'boundary basis' components where 'tasks' ones belong \(files swapped"),
+        (lambda c: (c / "basis_subsystem_1.pt").write_bytes((c / "basis_subsystem_1.pt").read_bytes()[:300]), None,
+         r"basis_subsystem_1.pt cannot be read as a torch_lsoc components file \(.*\): it is empty, truncated or not such a file"),
+        (lambda c: (c / "tasks_subsystem_3.pt").write_bytes(b""), None, r"tasks_subsystem_3.pt cannot be read as a torch_lsoc components file"),
+        (None, "graph.edges=[[1,2],[1,3]]", r"tasks_subsystem_1.pt solves another problem: its subsystem members \(graph\) differs"),
+    ],
+)
+def test_compose_from_refuses_damaged_swapped_or_foreign_components(discrete, compose_discrete, tiny_run, tmp_path, damage, override, message):
+    saved = tmp_path / "saved"
+    shutil.copytree(tiny_run[0] / "components", saved / "components")
+    if damage is not None:
+        damage(saved / "components")
+    with pytest.raises(discrete.ConfigError, match=f"^compose_from: .*{message}"):
+        discrete.run(compose_discrete(*TINY, f"compose_from={saved}", *([override] if override else [])), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["tasks.new={}"], r"error: tasks.new: an empty dict \{\} changes nothing \(Hydra merges a dict override"),
+        (["cost.1.0.weight=1"], r"error: cost.1.0.weight: a dotted override cannot address the integer key 1 of cost"),
+        (["tasks.new.1=[3,3]"], r"error: tasks.new.1: a dotted override cannot address the integer key 1 of tasks.new"),
+        (["+cost.1.0.weight=1"], r"error: cost.1: cost has both the integer key 1 and the string key '1'"),
+    ],
+)
+def test_overrides_hydra_would_misread_are_one_line(args, message, tmp_path):
+    done = run_entry_point("discrete", *args, f"hydra.run.dir={tmp_path}")
+    assert done.returncode == 2, done.stderr
+    assert re.fullmatch(message + r"[^\n]*\n", done.stderr), done.stderr
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_warnings_and_errors_print_as_one_line_each(tmp_path):
+    done = run_entry_point("discrete", "tasks.kappa=3", "solver.max_iter=0", f"hydra.run.dir={tmp_path}")
+    assert done.returncode == 2
+    warning, error = done.stderr.splitlines()
+    assert warning.startswith("warning: tasks.kappa = 3 does not exceed one step's running cost in subsystem(s) 1 (>= 6.25)")
+    assert error == "error: solver.max_iter must be an integer >= 1, got 0"

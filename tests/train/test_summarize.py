@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import json
+import re
+import shutil
 
 import pytest
 
@@ -58,3 +60,44 @@ def test_summarize_without_runs_is_a_one_line_error(tmp_path, capsys):
         load_entry_point("summarize").main([str(tmp_path)])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err == f"error: no results.json under {tmp_path}\n"
+
+
+@pytest.fixture
+def sweep_copy(sweep, tmp_path):
+    copy = tmp_path / "sweep"
+    shutil.copytree(sweep, copy)
+    return copy
+
+
+def test_summarize_takes_swept_values_from_each_runs_own_results(sweep_copy, capsys):
+    # A folder whose overrides file says another value than the run that wrote its results.json.
+    (sweep_copy / "1" / ".hydra" / "overrides.yaml").write_text("- kernel.precision=[9,9]\n")
+    load_entry_point("summarize").main([str(sweep_copy)])
+    capsys.readouterr()
+    with open(sweep_copy / "summary.csv") as f:
+        assert [row["kernel.precision"] for row in csv.DictReader(f)] == ["[1,1]", "[1,4]"]
+
+
+def test_summarize_names_the_jobs_of_a_half_finished_sweep(sweep_copy, capsys):
+    (sweep_copy / "1" / "results.json").unlink()  # job 1 killed before it finished
+    with pytest.raises(SystemExit) as exit_info:
+        load_entry_point("summarize").main([str(sweep_copy)])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert re.fullmatch(
+        r"warning: 1 of the sweep's jobs did not finish and are not in the table: job 1 \([^)]*kernel.precision=\[1,4\][^)]*\) "
+        r"has no results.json \(killed, or still running\)\n",
+        err,
+    ), err
+    with open(sweep_copy / "summary.csv") as f:
+        assert [row["run"] for row in csv.DictReader(f)] == ["0"]
+
+
+def test_a_truncated_results_json_is_one_line(sweep_copy, capsys):
+    path = sweep_copy / "0" / "results.json"
+    path.write_text(path.read_text()[:100])
+    with pytest.raises(SystemExit) as exit_info:
+        load_entry_point("summarize").main([str(sweep_copy)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(rf"error: {path} is not valid JSON \([^\n]*\): it is truncated or damaged; run that job again or remove it\n", err), err

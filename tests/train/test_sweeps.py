@@ -1,0 +1,62 @@
+"""A sweep with a failing job: the other jobs run, the failure is named, the exit code says so, and
+train/summarize.py names the job missing from its table."""
+
+from __future__ import annotations
+
+import csv
+import re
+
+import pytest
+
+from .conftest import TINY, load_entry_point, run_entry_point
+
+PRECISIONS = ("[1,1]", "[1,-1]", "[1,4]")  # job 1 is refused by the kernel
+
+
+@pytest.fixture(scope="module")
+def failed_sweep(tiny_run, tmp_path_factory):
+    run_dir, _ = tiny_run
+    sweep_dir = tmp_path_factory.mktemp("failed_sweep")
+    done = run_entry_point(
+        "discrete", "-m", *TINY, f"compose_from={run_dir}", f"kernel.precision={','.join(PRECISIONS)}", "episodes=2",
+        "progress=false", f"hydra.sweep.dir={sweep_dir}",
+    )  # fmt: skip
+    return sweep_dir, done
+
+
+def test_a_failing_job_does_not_stop_the_sweep(failed_sweep):
+    sweep_dir, done = failed_sweep
+    assert done.returncode == 1, done.stderr
+    assert sorted(p.parent.name for p in sweep_dir.glob("*/results.json")) == ["0", "2"]
+    lines = done.stderr.splitlines()
+    job = r"job 1 \([^)]*kernel.precision=\[1,-1\][^)]*\)"
+    message = r"kernel: precision must be a positive scalar or a \(row, col\) pair, got \[1.0, -1.0\]"
+    assert re.fullmatch(rf"error: {job}: {message}", lines[0]), done.stderr
+    assert re.fullmatch(rf"error: 1 job\(s\) of {sweep_dir} did not finish: {job} failed: {message}", lines[-1]), done.stderr
+    assert re.fullmatch(message + "\n", (sweep_dir / "1" / "failed.txt").read_text())
+
+
+def test_summarize_names_the_failed_job(failed_sweep, capsys):
+    sweep_dir, _ = failed_sweep
+    summarize = load_entry_point("summarize")
+    with pytest.raises(SystemExit) as exit_info:
+        summarize.main([str(sweep_dir)])
+    assert exit_info.value.code == 1
+    captured = capsys.readouterr()
+    assert re.fullmatch(
+        r"warning: 1 of the sweep's jobs did not finish and are not in the table: job 1 \([^)]*kernel.precision=\[1,-1\][^)]*\) "
+        r"failed: kernel: precision must be[^\n]*\n",
+        captured.err,
+    ), captured.err
+    with open(sweep_dir / "summary.csv") as f:
+        assert [(row["run"], row["kernel.precision"]) for row in csv.DictReader(f)] == [("0", "[1,1]"), ("2", "[1,4]")]
+    summarize.main([str(sweep_dir), "--allow-unfinished"])  # the same table, and exit code 0
+
+
+def test_another_sweep_into_the_same_folder_is_refused(failed_sweep):
+    sweep_dir, _ = failed_sweep
+    before = (sweep_dir / "multirun.yaml").read_text()
+    done = run_entry_point("discrete", "-m", *TINY, "kernel.precision=[1,1],[2,2]", f"hydra.sweep.dir={sweep_dir}")
+    assert done.returncode == 2
+    assert re.fullmatch(rf"error: sweep directory {sweep_dir} holds another sweep \(discrete.py [^\n]*\): give this sweep its own folder[^\n]*\n", done.stderr), done.stderr
+    assert (sweep_dir / "multirun.yaml").read_text() == before
