@@ -24,6 +24,6 @@ def write_atomic(path: str | os.PathLike, write) -> None:
     except BaseException as err:
         if os.path.exists(tmp):
             os.remove(tmp)
-        if isinstance(err, OSError) and err.filename is None:
+        if isinstance(err, OSError) and err.errno is not None and err.filename is None:
             err.filename = str(path)  # a failed write() names no file: say which one it was
         raise

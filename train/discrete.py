@@ -75,6 +75,7 @@ HPARAMS = (
     "world.obstacles",
     "solver.method",
     "compose_from",
+    "allow_unconverged",
 )
 
 

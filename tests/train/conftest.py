@@ -61,7 +61,9 @@ def default_run(discrete, compose_discrete, tmp_path_factory):
 def tiny_run(discrete, compose_discrete, tmp_path_factory):
     """The tiny discrete experiment, solved: ``(run_dir, results)`` (its components compose later)."""
     run_dir = tmp_path_factory.mktemp("tiny_run")
-    return run_dir, discrete.run(compose_discrete(*TINY), run_dir)
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        without_figures(monkeypatch)
+        return run_dir, discrete.run(compose_discrete(*TINY), run_dir)
 
 
 def run_entry_point(name: str, *args: str, prelude: str = "", timeout: float = 120) -> subprocess.CompletedProcess:
@@ -70,3 +72,22 @@ def run_entry_point(name: str, *args: str, prelude: str = "", timeout: float = 1
     script = f"import runpy, sys\nsys.path.insert(0, {str(TRAIN)!r})\n{prelude}\nsys.argv = {[str(TRAIN / f'{name}.py'), *args]!r}\n"
     script += f"runpy.run_path({str(TRAIN / f'{name}.py')!r}, run_name='__main__')\n"
     return subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def main_in_process(name: str, *args: str) -> int:
+    """``train/<name>.py ARGS`` through its ``main()`` in this process (no interpreter start-up);
+    the exit code. Its stdout and stderr go to this process's, for ``capsys``."""
+    module, argv = load_entry_point(name), sys.argv
+    sys.argv = [str(TRAIN / f"{name}.py"), *args]
+    try:
+        module.main()
+    except SystemExit as exit_:
+        return 0 if exit_.code is None else exit_.code
+    finally:
+        sys.argv = argv
+    return 0
+
+
+def without_figures(monkeypatch) -> None:
+    """Skip train/discrete.py's figures (most of a tiny run's time) where they are not under test."""
+    monkeypatch.setattr(load_entry_point("discrete"), "write_figures", lambda *args: [])

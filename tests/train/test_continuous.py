@@ -11,7 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from .conftest import CONFIGS, ROOT, load_entry_point
+from .conftest import CONFIGS, ROOT, load_entry_point, main_in_process
 
 EXPERIMENTS = {"new_target": 2, "final_cost": 3}  # experiment -> number of component tasks
 KERNELS = ("identity", "balanced")
@@ -144,8 +144,6 @@ def test_duration_must_be_a_multiple_of_dt(continuous, tmp_path):
     ("args", "message"),
     [
         (["kernels.balanced.precision=-1"], "error: kernels.balanced: precision must be finite and positive"),
-        # quick=true sets seeds and controller.horizon itself: given as well, they would be lost.
-        (["seeds=5", "controller.horizon=7"], "error: quick: quick=true sets seeds=2, controller.horizon=3, and you also gave seeds=5, controller.horizon=7"),
     ],
 )
 def test_bad_config_is_one_line_on_the_command_line(tmp_path, args, message):
@@ -176,6 +174,16 @@ def test_configuration_errors_are_raised_before_anything_runs(continuous, tmp_pa
     with pytest.raises(continuous.ConfigError, match=message):
         continuous.run(compose_continuous(*overrides), tmp_path)
     assert not list(tmp_path.iterdir())
+
+
+def test_quick_refuses_to_replace_explicit_keys_on_the_command_line(tmp_path, capsys):
+    # quick=true sets seeds and controller.horizon itself: given as well, they would be lost.
+    assert main_in_process("continuous", "quick=true", "seeds=5", "controller.horizon=7", f"hydra.run.dir={tmp_path}") == 2
+    assert capsys.readouterr().err == (
+        "error: quick: quick=true sets seeds=2, controller.horizon=3, and you also gave seeds=5, controller.horizon=7: "
+        "drop quick=true or those overrides\n"
+    )
+    assert not (tmp_path / "run.lock").exists() and not (tmp_path / "results.json").exists()  # refused before it ran
 
 
 def test_quick_refuses_to_replace_explicit_keys(continuous, tmp_path):

@@ -18,7 +18,7 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 
 from torch_lsoc.discrete import SolvedComponents
 
-from .conftest import CONFIGS, EPISODES, ROOT, TINY, run_entry_point
+from .conftest import CONFIGS, EPISODES, ROOT, TINY, main_in_process
 
 SUBSYSTEM_KEYS = {
     "agents", "n_joint", "n_boundary", "weights", "logz_start_components", "logz_start_composite",
@@ -244,20 +244,20 @@ def test_default_kappa_does_not_warn(discrete, compose_discrete):
         discrete.build(compose_discrete())
 
 
-def test_unconverged_solve_stops_the_run_in_one_line(tmp_path):
-    done = run_entry_point("discrete", *TINY, "solver.max_iter=2", "progress=false", f"hydra.run.dir={tmp_path}")
-    assert done.returncode == 2
+def test_unconverged_solve_stops_the_run_in_one_line(tmp_path, capsys):
+    assert main_in_process("discrete", *TINY, "solver.max_iter=2", "progress=false", f"hydra.run.dir={tmp_path}") == 2
     assert re.fullmatch(
         r"error: components: subsystem 1 did not converge \(2 iterations \(fixed_point\), error estimate inf > tol 1e-12, "
         r"residual [^)]*\); raise solver.max_iter \(now 2\) or loosen solver.tol \(now the dtype default\), or pass "
         r"allow_unconverged=true to keep going with its results marked converged: false\n",
-        done.stderr,
-    ), done.stderr
+        stderr := capsys.readouterr().err,
+    ), stderr
     assert not (tmp_path / "results.json").exists() and not (tmp_path / "components").exists()
 
 
 @pytest.mark.filterwarnings("ignore:.*did not converge")
-def test_allow_unconverged_marks_every_result_and_composing_checks_it(discrete, compose_discrete, tmp_path, capsys):
+def test_allow_unconverged_marks_every_result_and_composing_checks_it(discrete, compose_discrete, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(discrete, "write_figures", lambda *args: [])  # figures are not what this is about
     unconverged = ("solver.max_iter=2", "allow_unconverged=true")
     with pytest.warns(discrete.ConfigWarning, match=r"components: subsystem 1 did not converge .* going on"):
         results = discrete.run(compose_discrete(*TINY, *unconverged), tmp_path / "solved")
@@ -331,16 +331,14 @@ def test_compose_from_refuses_damaged_swapped_or_foreign_components(discrete, co
         (["+cost.1.0.weight=1"], r"error: cost.1: cost has both the integer key 1 and the string key '1'"),
     ],
 )
-def test_overrides_hydra_would_misread_are_one_line(args, message, tmp_path):
-    done = run_entry_point("discrete", *args, f"hydra.run.dir={tmp_path}")
-    assert done.returncode == 2, done.stderr
-    assert re.fullmatch(message + r"[^\n]*\n", done.stderr), done.stderr
+def test_overrides_hydra_would_misread_are_one_line(args, message, tmp_path, capsys):
+    assert main_in_process("discrete", *args, f"hydra.run.dir={tmp_path}") == 2
+    assert re.fullmatch(message + r"[^\n]*\n", stderr := capsys.readouterr().err), stderr
     assert not (tmp_path / "results.json").exists()
 
 
-def test_warnings_and_errors_print_as_one_line_each(tmp_path):
-    done = run_entry_point("discrete", "tasks.kappa=3", "solver.max_iter=0", f"hydra.run.dir={tmp_path}")
-    assert done.returncode == 2
-    warning, error = done.stderr.splitlines()
+def test_warnings_and_errors_print_as_one_line_each(tmp_path, capsys):
+    assert main_in_process("discrete", "tasks.kappa=3", "solver.max_iter=0", f"hydra.run.dir={tmp_path}") == 2
+    warning, error = capsys.readouterr().err.splitlines()
     assert warning.startswith("warning: tasks.kappa = 3 does not exceed one step's running cost in subsystem(s) 1 (>= 6.25)")
     assert error == "error: solver.max_iter must be an integer >= 1, got 0"

@@ -3,6 +3,8 @@ and a full disk leave no temporary file and say what happened in one line."""
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import os
 import re
@@ -13,25 +15,24 @@ import sys
 import time
 
 import pytest
+import torch
 from common.rundir import RunDirectoryError, check_run_dir, claimed, identity
 from hydra import compose, initialize_config_dir
 
-from .conftest import CONFIGS, ROOT, TINY, TRAIN, run_entry_point
+from .conftest import CONFIGS, ROOT, TINY, TRAIN, main_in_process, run_entry_point, without_figures
 
-# A torch.save that fails (or is killed) after writing part of a real file; in-memory saves (the
-# save-time check that metadata loads back) are left alone.
-FAULTY_SAVE = """
-import io, os, signal, errno, torch
+# A torch.save killed by SIGTERM after writing part of a real file; in-memory saves (the save-time
+# check that metadata loads back) are left alone.
+KILL_MID_WRITE = """
+import io, os, signal, torch
 _save = torch.save
-def faulty(obj, f, *args, **kwargs):
+def killed(obj, f, *args, **kwargs):
     if isinstance(f, io.BytesIO):
         return _save(obj, f, *args, **kwargs)
     f.write(b"half a file")
-    {fault}
-torch.save = faulty
+    os.kill(os.getpid(), signal.SIGTERM)
+torch.save = killed
 """
-KILL_MID_WRITE = FAULTY_SAVE.format(fault="os.kill(os.getpid(), signal.SIGTERM)")
-DISK_FULL = FAULTY_SAVE.format(fault="raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))")  # as write() raises it
 
 
 def leftovers(run_dir) -> list[str]:
@@ -49,28 +50,28 @@ def test_default_run_and_sweep_folders_are_unique_per_process(discrete):
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    """A finished tiny run from the command line: its folder."""
+    """A finished tiny run of the entry point: its folder."""
     run_dir = tmp_path_factory.mktemp("finished")
-    done = run_entry_point("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}")
-    assert done.returncode == 0, done.stderr
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        without_figures(monkeypatch)
+        assert main_in_process("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}") == 0
     return run_dir
 
 
-def test_another_runs_folder_is_refused_before_hydra_writes_into_it(finished):
+def test_another_runs_folder_is_refused_before_hydra_writes_into_it(finished, capsys):
     overrides, results = (finished / ".hydra" / "overrides.yaml").read_text(), (finished / "results.json").read_bytes()
-    done = run_entry_point("discrete", *TINY, "progress=false", "lam=0.5", f"hydra.run.dir={finished}")
-    assert done.returncode == 2
+    assert main_in_process("discrete", *TINY, "progress=false", "lam=0.5", f"hydra.run.dir={finished}") == 2
     assert re.fullmatch(
         rf"error: run directory {finished} holds the results of another run \(its configuration differs \(lam: 1.0 there, "
         r"0.5 here\)\): give this run its own folder[^\n]*\n",
-        done.stderr,
-    ), done.stderr
+        stderr := capsys.readouterr().err,
+    ), stderr
     # The first run's record of itself is untouched.
     assert (finished / ".hydra" / "overrides.yaml").read_text() == overrides
     assert (finished / "results.json").read_bytes() == results
 
 
-def test_a_killed_rerun_leaves_no_results_and_the_next_one_finishes(finished, tmp_path):
+def test_a_killed_rerun_leaves_no_results_and_the_next_one_finishes(finished, tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
     shutil.copytree(finished, run_dir)
     # An earlier attempt's half-written files, as an atomic writer leaves them when killed by SIGKILL.
@@ -94,8 +95,8 @@ def test_a_killed_rerun_leaves_no_results_and_the_next_one_finishes(finished, tm
     assert rerun.wait(timeout=60) == 128 + signal.SIGTERM, rerun.stderr.read()
     assert not (run_dir / "results.json").exists()  # the old numbers do not sit beside new components
     assert leftovers(run_dir) == []
-    done = run_entry_point("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}")
-    assert done.returncode == 0, done.stderr
+    without_figures(monkeypatch)
+    assert main_in_process("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}") == 0
     assert json.loads((run_dir / "results.json").read_text())["converged"] is True
 
 
@@ -106,14 +107,22 @@ def test_sigterm_mid_write_removes_the_temporary_file(tmp_path):
     assert leftovers(tmp_path) == [] and not (tmp_path / "results.json").exists()
 
 
-def test_a_full_disk_is_one_line(tmp_path):
-    done = run_entry_point("discrete", *TINY, "progress=false", f"hydra.run.dir={tmp_path}", prelude=DISK_FULL)
-    assert done.returncode == 1
+def test_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
+    real_save = torch.save
+
+    def disk_full(obj, f, *args, **kwargs):
+        if isinstance(f, io.BytesIO):
+            return real_save(obj, f, *args, **kwargs)
+        f.write(b"half a file")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as write() raises it: no file name
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    assert main_in_process("discrete", *TINY, "progress=false", f"hydra.run.dir={tmp_path}") == 1
     assert re.fullmatch(
         rf"error: the disk is full \(No space left on device writing {tmp_path}/components/tasks_subsystem_1\.pt\): "
         r"free space[^\n]*\n",
-        done.stderr,
-    ), done.stderr
+        stderr := capsys.readouterr().err,
+    ), stderr
     assert leftovers(tmp_path) == []
 
 

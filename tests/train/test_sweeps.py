@@ -3,41 +3,47 @@ train/summarize.py names the job missing from its table."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import re
 
 import pytest
 
-from .conftest import TINY, load_entry_point, run_entry_point
+from .conftest import TINY, load_entry_point, main_in_process, without_figures
 
 PRECISIONS = ("[1,1]", "[1,-1]", "[1,4]")  # job 1 is refused by the kernel
 
 
 @pytest.fixture(scope="module")
 def failed_sweep(tiny_run, tmp_path_factory):
+    """``(sweep folder, exit code, stderr)`` of a 3-job sweep whose job 1 fails."""
     run_dir, _ = tiny_run
     sweep_dir = tmp_path_factory.mktemp("failed_sweep")
-    done = run_entry_point(
-        "discrete", "-m", *TINY, f"compose_from={run_dir}", f"kernel.precision={','.join(PRECISIONS)}", "episodes=2",
-        "progress=false", f"hydra.sweep.dir={sweep_dir}",
-    )  # fmt: skip
-    return sweep_dir, done
+    stderr = io.StringIO()
+    with pytest.MonkeyPatch.context() as monkeypatch, contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+        without_figures(monkeypatch)
+        code = main_in_process(
+            "discrete", "-m", *TINY, f"compose_from={run_dir}", f"kernel.precision={','.join(PRECISIONS)}", "episodes=2",
+            "progress=false", f"hydra.sweep.dir={sweep_dir}",
+        )  # fmt: skip
+    return sweep_dir, code, stderr.getvalue()
 
 
 def test_a_failing_job_does_not_stop_the_sweep(failed_sweep):
-    sweep_dir, done = failed_sweep
-    assert done.returncode == 1, done.stderr
+    sweep_dir, code, stderr = failed_sweep
+    assert code == 1, stderr
     assert sorted(p.parent.name for p in sweep_dir.glob("*/results.json")) == ["0", "2"]
-    lines = done.stderr.splitlines()
+    lines = stderr.splitlines()
     job = r"job 1 \([^)]*kernel.precision=\[1,-1\][^)]*\)"
     message = r"kernel: precision must be a positive scalar or a \(row, col\) pair, got \[1.0, -1.0\]"
-    assert re.fullmatch(rf"error: {job}: {message}", lines[0]), done.stderr
-    assert re.fullmatch(rf"error: 1 job\(s\) of {sweep_dir} did not finish: {job} failed: {message}", lines[-1]), done.stderr
+    assert re.fullmatch(rf"error: {job}: {message}", lines[0]), stderr
+    assert re.fullmatch(rf"error: 1 job\(s\) of {sweep_dir} did not finish: {job} failed: {message}", lines[-1]), stderr
     assert re.fullmatch(message + "\n", (sweep_dir / "1" / "failed.txt").read_text())
 
 
 def test_summarize_names_the_failed_job(failed_sweep, capsys):
-    sweep_dir, _ = failed_sweep
+    sweep_dir = failed_sweep[0]
     summarize = load_entry_point("summarize")
     with pytest.raises(SystemExit) as exit_info:
         summarize.main([str(sweep_dir)])
@@ -53,10 +59,10 @@ def test_summarize_names_the_failed_job(failed_sweep, capsys):
     summarize.main([str(sweep_dir), "--allow-unfinished"])  # the same table, and exit code 0
 
 
-def test_another_sweep_into_the_same_folder_is_refused(failed_sweep):
-    sweep_dir, _ = failed_sweep
+def test_another_sweep_into_the_same_folder_is_refused(failed_sweep, capsys):
+    sweep_dir = failed_sweep[0]
     before = (sweep_dir / "multirun.yaml").read_text()
-    done = run_entry_point("discrete", "-m", *TINY, "kernel.precision=[1,1],[2,2]", f"hydra.sweep.dir={sweep_dir}")
-    assert done.returncode == 2
-    assert re.fullmatch(rf"error: sweep directory {sweep_dir} holds another sweep \(discrete.py [^\n]*\): give this sweep its own folder[^\n]*\n", done.stderr), done.stderr
+    assert main_in_process("discrete", "-m", *TINY, "kernel.precision=[1,1],[2,2]", f"hydra.sweep.dir={sweep_dir}") == 2
+    stderr = capsys.readouterr().err
+    assert re.fullmatch(rf"error: sweep directory {sweep_dir} holds another sweep \(\S*discrete.py [^\n]*\): give this sweep its own folder[^\n]*\n", stderr), stderr
     assert (sweep_dir / "multirun.yaml").read_text() == before

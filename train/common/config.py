@@ -26,7 +26,6 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
-from hydra.core.override_parser.types import OverrideType
 from hydra.errors import HydraException, InstantiationException
 from hydra.types import RunMode
 from omegaconf import OmegaConf
@@ -34,6 +33,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from .results import FAILED_NAME, write_atomic
 from .shell import rejoin_overrides
+from .sweep import unfinished_jobs
 
 EXIT_CONFIG_ERROR = 2
 EXIT_RUN_FAILED = 1  # a full disk, or sweep jobs that did not finish
@@ -115,65 +115,6 @@ def is_override(word: str) -> bool:
         return False
 
 
-def check_overrides(args: list[str]) -> None:
-    """Refuse, before composing, overrides Hydra would apply without effect: ``key={}`` merges an
-    empty dict into the configured one and leaves it as it was."""
-    parser = OverridesParser.create()
-    for word in args:
-        try:
-            override = parser.parse_override(word)
-        except HydraException:
-            continue  # Hydra reports it
-        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD):
-            continue
-        values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
-        if any(isinstance(v, dict) and not v for v in values):
-            key = override.get_key_element()
-            raise ConfigError(
-                f"{key}: an empty dict {{}} changes nothing (Hydra merges a dict override into the configured value, "
-                f"which stays as it was); give the values, e.g. {key}={{1:[2,3],...}}, or delete the key with ~{key}"
-            )
-
-
-def check_integer_keys(cfg, path: str = "") -> None:
-    """Refuse a dict holding both an integer key and its string twin: ``+cost.1.0.weight=1`` adds
-    the string key '1' beside agent 1 (dotted overrides cannot address integer keys) and is ignored."""
-    node = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
-    if not isinstance(node, (dict, list)):
-        return
-    items = node.items() if isinstance(node, dict) else enumerate(node)
-    keys = set(node) if isinstance(node, dict) else set()
-    for key, value in items:
-        where = f"{path}.{key}" if path else str(key)
-        if isinstance(node, dict) and isinstance(key, str) and key.lstrip("-").isdigit() and int(key) in keys:
-            raise ConfigError(
-                f"{where}: {path or 'the config'} has both the integer key {key} and the string key '{key}' (a dotted "
-                f"override such as +{where}...= adds a new string key; it cannot change the integer one): give the "
-                f"whole {path or 'value'} instead, e.g. {path}={{{key}:...}}"
-            )
-        check_integer_keys(value, where)
-
-
-def _integer_key_hint(err: BaseException, args: list[str]) -> str | None:
-    """One line for the composition errors of a dotted override through an integer key (OmegaConf
-    reports them as "Key '1' is not in struct" or with its unformatted "$KEY ($KEY_TYPE)")."""
-    text = one_line(err)
-    if "$KEY" not in text and "is not in struct" not in text:
-        return None
-    for word in args:
-        key = word.split("=", 1)[0].lstrip("+~")
-        parts = key.split(".")
-        digits = [i for i, part in enumerate(parts) if part.isdigit()]
-        if "=" in word and digits and key in text:
-            prefix = ".".join(parts[: digits[0]])
-            return (
-                f"{key}: a dotted override cannot address the integer key {parts[digits[0]]} of {prefix} (OmegaConf "
-                f"keys in a path are strings); give the whole {prefix} instead, e.g. '{prefix}={{{parts[digits[0]]}:...}}' "
-                f"(see its value with --cfg job), or put it in a config file"
-            )
-    return None
-
-
 def _describe(err: BaseException) -> tuple[str, int] | None:
     """``(one line, exit code)`` for the errors a user fixes from the message; None for the rest (bugs)."""
     if isinstance(err, ConfigError):
@@ -239,8 +180,6 @@ def _job_failed(err: BaseException, message: str | None) -> None:
 
 def _report_sweep() -> int:
     """Name the sweep's unfinished jobs on stderr; the exit code (0 when every job finished)."""
-    from .sweep import unfinished_jobs
-
     lines = {}
     for sweep_dir in SweepReport.sweep_dirs:
         for item in unfinished_jobs(sweep_dir) or []:
@@ -267,6 +206,8 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     Args:
         config_path: absolute (the task is wrapped here, so Hydra cannot place a relative one).
     """
+    from .overrides import check_integer_keys, check_overrides, integer_key_hint  # they import this module
+
     user_wants_traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
 
     def fail(err: BaseException, line: str | None = None, code: int = EXIT_CONFIG_ERROR) -> None:
@@ -309,7 +250,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     except AbortRun as stop:  # raised before the job, by the run-directory callback
         fail(stop.error)
     except (HydraException, OmegaConfBaseException) as err:
-        fail(err, _integer_key_hint(err, args))
+        fail(err, integer_key_hint(err, args))
     finally:
         if previous is None:
             os.environ.pop("HYDRA_FULL_ERROR", None)

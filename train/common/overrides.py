@@ -1,0 +1,74 @@
+"""Overrides Hydra would apply without effect or misread, refused in one line.
+
+``key={}`` merges an empty dict into the configured value (which stays as it was); a dotted key
+through an integer dict key (``cost.1.0.weight=1``) cannot be addressed (OmegaConf's path keys are
+strings), and ``+cost.1...=`` adds a string key '1' beside the integer one, which the run ignores.
+"""
+
+from __future__ import annotations
+
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import OverrideType
+from hydra.errors import HydraException
+from omegaconf import OmegaConf
+
+from .config import ConfigError, one_line
+
+
+def check_overrides(args: list[str]) -> None:
+    """Refuse, before composing, overrides Hydra would apply without effect: ``key={}`` merges an
+    empty dict into the configured one and leaves it as it was."""
+    parser = OverridesParser.create()
+    for word in args:
+        try:
+            override = parser.parse_override(word)
+        except HydraException:
+            continue  # Hydra reports it
+        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD):
+            continue
+        values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        if any(isinstance(v, dict) and not v for v in values):
+            key = override.get_key_element()
+            raise ConfigError(
+                f"{key}: an empty dict {{}} changes nothing (Hydra merges a dict override into the configured value, "
+                f"which stays as it was); give the values, e.g. {key}={{1:[2,3],...}}, or delete the key with ~{key}"
+            )
+
+
+def check_integer_keys(cfg, path: str = "") -> None:
+    """Refuse a dict holding both an integer key and its string twin: ``+cost.1.0.weight=1`` adds
+    the string key '1' beside agent 1 (dotted overrides cannot address integer keys) and is ignored."""
+    node = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
+    if not isinstance(node, (dict, list)):
+        return
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    keys = set(node) if isinstance(node, dict) else set()
+    for key, value in items:
+        where = f"{path}.{key}" if path else str(key)
+        if isinstance(node, dict) and isinstance(key, str) and key.lstrip("-").isdigit() and int(key) in keys:
+            raise ConfigError(
+                f"{where}: {path or 'the config'} has both the integer key {key} and the string key '{key}' (a dotted "
+                f"override such as +{where}...= adds a new string key; it cannot change the integer one): give the "
+                f"whole {path or 'value'} instead, e.g. {path}={{{key}:...}}"
+            )
+        check_integer_keys(value, where)
+
+
+def integer_key_hint(err: BaseException, args: list[str]) -> str | None:
+    """One line for the composition errors of a dotted override through an integer key (OmegaConf
+    reports them as "Key '1' is not in struct" or with its unformatted "$KEY ($KEY_TYPE)")."""
+    text = one_line(err)
+    if "$KEY" not in text and "is not in struct" not in text:
+        return None
+    for word in args:
+        key = word.split("=", 1)[0].lstrip("+~")
+        parts = key.split(".")
+        digits = [i for i, part in enumerate(parts) if part.isdigit()]
+        if "=" in word and digits and key in text:
+            prefix = ".".join(parts[: digits[0]])
+            return (
+                f"{key}: a dotted override cannot address the integer key {parts[digits[0]]} of {prefix} (OmegaConf "
+                f"keys in a path are strings); give the whole {prefix} instead, e.g. '{prefix}={{{parts[digits[0]]}:...}}' "
+                f"(see its value with --cfg job), or put it in a config file"
+            )
+    return None
