@@ -349,8 +349,8 @@ def load_solved(
             if differs:
                 raise ConfigError(f"compose_from: {path} solves another problem: its {differs} differs from this config's")
             detail = f"{saved.metadata.get('solve', 'no solver details saved')}; loaded from {path}"
-            phase = KINDS[is_basis].replace(" ", "_") if is_basis else "components"
-            convergence.record(phase, j, saved.converged, detail, fix="re-solve them (a run without compose_from, with a larger solver.max_iter)")
+            fix = "re-solve them (a run without compose_from, with a larger solver.max_iter)"
+            convergence.record("boundary_basis" if is_basis else "components", j, saved.converged, detail, fix=fix)
             out[j] = saved.log_z.to(sub.q)
     return components, basis
 
@@ -363,7 +363,8 @@ def _differs(exp: Experiment, sub: Subsystem, saved: SolvedComponents, h_compone
     checks = [
         ("subsystem members (graph)", lambda: members is None or list(members) == list(sub.members)),
         ("joint state shape (graph, world)", lambda: p.state_shape == tuple(sub.q.shape)),
-        ("passive dynamics (world)", lambda: all(_close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, sub.passive.factors, strict=True))),
+        ("passive dynamics (world)",
+         lambda: all(_close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, sub.passive.factors, strict=True))),
         ("boundary (tasks.goals)", lambda: torch.equal(p.boundary, sub.boundary)),
         ("running cost (cost, world.obstacles)", lambda: _close(p.q, sub.q)),
         ("lam", lambda: p.lam == exp.lam),
@@ -434,11 +435,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     and written to; ``results.json`` is written last.
     """
     exp = build(cfg)
-    keywords = exp.solver.keywords
-    convergence = Convergence(
-        cfg.allow_unconverged,
-        f"raise solver.max_iter (now {keywords.get('max_iter', 'the default')}) or loosen solver.tol (now {keywords.get('tol') or 'the dtype default'})",
-    )
+    max_iter, tol = exp.solver.keywords.get("max_iter", "the default"), exp.solver.keywords.get("tol") or "the dtype default"
+    convergence = Convergence(cfg.allow_unconverged, f"raise solver.max_iter (now {max_iter}) or loosen solver.tol (now {tol})")
     h_comp = {j: torch.stack([exp.team.final_cost(j, c, exp.kappa) for c in exp.components]) for j in exp.team.subsystems}
     watch = Stopwatch()
     loaded = None

@@ -174,7 +174,10 @@ def _job_failed(err: BaseException, message: str | None) -> None:
     from .rundir import RunDirectoryError  # rundir imports this module
 
     if not isinstance(err, RunDirectoryError):  # never write into another run's folder
-        write_atomic(Path(hydra_cfg.runtime.output_dir) / FAILED_NAME, message + "\n")
+        try:
+            write_atomic(Path(hydra_cfg.runtime.output_dir) / FAILED_NAME, message + "\n")
+        except OSError:
+            pass  # e.g. the disk is full: the tally below still names the job
     SweepReport.failed[number] = message
 
 
@@ -256,8 +259,8 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
             os.environ.pop("HYDRA_FULL_ERROR", None)
         else:
             os.environ["HYDRA_FULL_ERROR"] = previous
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous_handler)
+        if in_main_thread:  # a handler not set from Python reads as None: the default then
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous_handler is None else previous_handler)
     code = _report_sweep()
     if code:
         sys.exit(code)
