@@ -29,11 +29,13 @@ from typing import Any
 
 import torch
 from common.config import ConfigError, config_errors, instantiate, run_hydra
+from common.learned import learned_run_config, load_learned
 from common.logging import TensorboardRun, run_name, select
-from common.plots import mode_bars, plane_trajectories, save_figure
+from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
 from common.results import write_results
 from common.rundir import claimed, identity
 from common.timing import Stopwatch
+from continuous_learned import learned_modes
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
@@ -111,6 +113,8 @@ class ContinuousConfig:
     dtype: DType = DType.float64
     quick: bool = False  # shrink to QUICK (tests, a first look)
     progress: bool = True
+    learned_from: str | None = None  # a train/desirability.py run: add the modes of its learned values
+    sampled: bool = True  # the path-integral modes (false with learned_from: no rollouts at all)
 
 
 ConfigStore.instance().store(name="continuous_schema", node=ContinuousConfig)
@@ -139,9 +143,10 @@ class Experiment:
         return self.component_targets.shape[0]
 
 
-def shrink(cfg: DictConfig, explicit=()) -> DictConfig:
-    """``cfg`` with :data:`QUICK` applied when ``cfg.quick``; a key of :data:`QUICK` also given
+def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfig:
+    """``cfg`` with ``quick`` (default :data:`QUICK`) applied when ``cfg.quick``; a key of it also given
     explicitly (``explicit``: the overridden keys) is a :class:`ConfigError`, not silently replaced."""
+    QUICK = globals()["QUICK"] if quick is None else quick
     if cfg.quick:
         clash = [k for k in QUICK if k in set(explicit)]
         if clash:
@@ -331,11 +336,33 @@ def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
     ours = identity(ENTRY, cfg)
     cfg = shrink(cfg, explicit)
     exp = build(cfg)
+    learned = load_learned_values(exp, cfg)
     with claimed(Path(run_dir), ours):
-        return experiment(exp, cfg, Path(run_dir))
+        return experiment(exp, cfg, Path(run_dir), learned)
 
 
-def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
+def load_learned_values(exp: Experiment, cfg: DictConfig) -> dict | None:
+    """The learned values of ``cfg.learned_from`` (checked to belong to this problem), or ``None``."""
+    if cfg.learned_from is None:
+        if not cfg.sampled:
+            raise ConfigError("sampled: sampled=false leaves no mode to run without learned_from=RUN_DIR")
+        return None
+    run_dir = Path(cfg.learned_from)
+    config = learned_run_config(run_dir)
+    box = config["learned"]["conditioned"]
+    return {"networks": load_learned(run_dir, exp), "conditioned": load_learned(run_dir, exp, conditioned=True),
+            "box": (box["low"], box["high"])}
+
+
+def fresh_plant_noise(exp: Experiment, cfg: DictConfig, episodes: int) -> Tensor:
+    """``(n, E, N, nu_a)`` plant noise of episodes the recordings and training never saw: episode e's
+    own stream, as a one-episode run_team would draw it."""
+    seeds = [cfg.seed * 100_003 + e + 1 for e in range(episodes)]
+    return torch.stack([torch.randn((exp.n_steps, exp.graph.n_agents, exp.dynamics.nu), generator=torch.Generator().manual_seed(s),
+                                    dtype=exp.starts.dtype) for s in seeds], dim=1)
+
+
+def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | None = None) -> dict:
     """The run itself, in its claimed ``run_dir``."""
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
     E, N, K = cfg.seeds, exp.graph.n_agents, exp.controllers.keywords["n_rollouts"]
@@ -384,82 +411,87 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
             )  # fmt: skip
         return traj, time.perf_counter() - start
 
-    n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_WEIGHTS) * len(OFFLINE_DISTURBANCES))
-    bar = tqdm(total=n_modes, desc="modes", disable=not cfg.progress, file=sys.stderr)
-    recordings_dir = run_dir / RECORDINGS_DIR
-    recordings_dir.mkdir(parents=True, exist_ok=True)
-    for f in range(exp.n_tasks):
-        name = f"component_{f + 1}"
-        bar.set_postfix(mode=name)
-        traj, seconds = sampled(name, 1000 * cfg.seed + f, task=f)
-        targets_of[name] = exp.component_targets[f].expand(N, 2)
-        modes[name] = {
-            "task": name,
-            "kernel": None,
-            **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts),
-        }
-        for e in range(E):
-            traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
-        bar.update()
-    # The offline modes read the saved recordings back (seed e's drive episode e, stacked into one run).
-    recordings = [
-        TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
-        for f in range(exp.n_tasks)
-    ]
-    models = {
-        desirability: {j: RecordedDesirability(recordings, j, desirability=desirability) for j in exp.graph.agents}
-        for desirability, _ in OFFLINE_WEIGHTS.values()
-    }
-    fresh_seeds = [cfg.seed * 100_003 + e + 1 for e in range(E)]  # episode e's own stream, as a one-episode run_team would draw it
-    plant_noise = {
-        "recorded": shared_plant_noise(recordings),
-        "fresh": torch.stack(
-            [torch.randn((exp.n_steps, N, exp.dynamics.nu), generator=torch.Generator().manual_seed(s), dtype=x0.dtype)
-             for s in fresh_seeds], dim=1),
-    }  # fmt: skip
+    fresh = fresh_plant_noise(exp, cfg, E)
     new_targets = exp.new_target.expand(N, 2)
-    for kernel, log_w in exp.log_weights.items():
-        composed = {j: ComposedFinalCost(exp.final[j], log_w[j], exp.noise.lam) for j in exp.graph.agents}
-        name = f"online_composite_{kernel}"
-        bar.set_postfix(mode=name)
-        traj, seconds = sampled(name, 1000 * cfg.seed + 999, log_weights=log_w)
-        targets_of[name] = new_targets
-        modes[name] = {
-            "task": "new",
-            "kernel": kernel,
-            **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
+    if cfg.sampled:
+        n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_WEIGHTS) * len(OFFLINE_DISTURBANCES))
+        bar = tqdm(total=n_modes, desc="modes", disable=not cfg.progress, file=sys.stderr)
+        recordings_dir = run_dir / RECORDINGS_DIR
+        recordings_dir.mkdir(parents=True, exist_ok=True)
+        for f in range(exp.n_tasks):
+            name = f"component_{f + 1}"
+            bar.set_postfix(mode=name)
+            traj, seconds = sampled(name, 1000 * cfg.seed + f, task=f)
+            targets_of[name] = exp.component_targets[f].expand(N, 2)
+            modes[name] = {
+                "task": name,
+                "kernel": None,
+                **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts),
+            }
+            for e in range(E):
+                traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
+            bar.update()
+        # The offline modes read the saved recordings back (seed e's drive episode e, stacked into one run).
+        recordings = [
+            TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
+            for f in range(exp.n_tasks)
+        ]
+        models = {
+            desirability: {j: RecordedDesirability(recordings, j, desirability=desirability) for j in exp.graph.agents}
+            for desirability, _ in OFFLINE_WEIGHTS.values()
         }
-        bar.update()
-        for weights, (desirability, suffix) in OFFLINE_WEIGHTS.items():
-            mixing = recorded_mixing(models[desirability], log_w)
-            for disturbance in OFFLINE_DISTURBANCES:
-                name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
-                bar.set_postfix(mode=name)
-                traj, seconds = offline(name, models[desirability], log_w, disturbance)
-                targets_of[name] = new_targets
-                modes[name] = {
-                    "task": "new",
-                    "kernel": kernel,
-                    "disturbance": disturbance,
-                    "offline_weights": weights,
-                    **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-                    "mixing": mixing,
-                }
-                bar.update()
-    for f in range(exp.n_tasks):
-        name = f"replay_component_{f + 1}"
-        bar.set_postfix(mode=name)
-        only = torch.full((exp.n_tasks,), -torch.inf, dtype=exp.starts.dtype).index_fill_(0, torch.tensor([f]), 0.0)
-        traj, seconds = offline(name, models["recorded"], {j: only for j in exp.graph.agents}, "fresh")
-        targets_of[name] = exp.component_targets[f].expand(N, 2)
-        modes[name] = {
-            "task": f"component_{f + 1}",
-            "kernel": None,
-            "disturbance": "fresh",
-            **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, None),
-        }
-        bar.update()
-    bar.close()
+        plant_noise = {"recorded": shared_plant_noise(recordings), "fresh": fresh}
+        for kernel, log_w in exp.log_weights.items():
+            composed = {j: ComposedFinalCost(exp.final[j], log_w[j], exp.noise.lam) for j in exp.graph.agents}
+            name = f"online_composite_{kernel}"
+            bar.set_postfix(mode=name)
+            traj, seconds = sampled(name, 1000 * cfg.seed + 999, log_weights=log_w)
+            targets_of[name] = new_targets
+            modes[name] = {
+                "task": "new",
+                "kernel": kernel,
+                **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
+            }
+            bar.update()
+            for weights, (desirability, suffix) in OFFLINE_WEIGHTS.items():
+                mixing = recorded_mixing(models[desirability], log_w)
+                for disturbance in OFFLINE_DISTURBANCES:
+                    name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
+                    bar.set_postfix(mode=name)
+                    traj, seconds = offline(name, models[desirability], log_w, disturbance)
+                    targets_of[name] = new_targets
+                    modes[name] = {
+                        "task": "new",
+                        "kernel": kernel,
+                        "disturbance": disturbance,
+                        "offline_weights": weights,
+                        **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
+                        "mixing": mixing,
+                    }
+                    bar.update()
+        for f in range(exp.n_tasks):
+            name = f"replay_component_{f + 1}"
+            bar.set_postfix(mode=name)
+            only = torch.full((exp.n_tasks,), -torch.inf, dtype=exp.starts.dtype).index_fill_(0, torch.tensor([f]), 0.0)
+            traj, seconds = offline(name, models["recorded"], {j: only for j in exp.graph.agents}, "fresh")
+            targets_of[name] = exp.component_targets[f].expand(N, 2)
+            modes[name] = {
+                "task": f"component_{f + 1}",
+                "kernel": None,
+                "disturbance": "fresh",
+                **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, None),
+            }
+            bar.update()
+        bar.close()
+    grid = None
+    if learned is not None:
+        found, learned_trajectories, learned_targets, grid = learned_modes(
+            exp, cfg, learned["networks"], learned["conditioned"], learned["box"], x0, fresh,
+            lambda traj, targets, final, task, seconds: summary(
+                exp, traj, targets, team_costs(exp, traj, final, task), seconds, cfg.radius, None))
+        modes.update(found)
+        trajectories.update(learned_trajectories)
+        targets_of.update(learned_targets)
 
     weights = {k: {str(j): w.exp().tolist() for j, w in lw.items()} for k, lw in exp.log_weights.items()}
     open_loop = {
@@ -474,7 +506,11 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
         "timings": dict(watch.seconds),
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
     }
+    if grid is not None:
+        results["learned_conditioned_grid"] = grid
     figures = write_figures(exp, cfg, run_dir, board, trajectories, targets_of, modes)
+    if grid is not None:
+        figures.append(write_grid_figure(cfg, run_dir, board, grid, exp))
     figures.append(write_success_figure(cfg, run_dir, board, modes, open_loop["new"]["along_track_bound"]))
     log_results(board, results)
     board.close()
@@ -497,6 +533,15 @@ def write_figures(exp: Experiment, cfg, run_dir: Path, board: TensorboardRun, tr
         figures.append(save_figure(figure, run_dir / "figures" / f"{name}.png"))
         board.figure(f"trajectories/{name}", figure)
     return figures
+
+
+def write_grid_figure(cfg, run_dir: Path, board: TensorboardRun, grid: dict, exp: Experiment) -> Path:
+    """The target-conditioned value's success at a grid of targets it was not trained on."""
+    figure = success_grid(grid["x"], grid["y"], grid["success_rate"], exp.component_targets.tolist(), exp.new_target.tolist(),
+                          f"{cfg.name}: learned target-conditioned value, success over {cfg.seeds} seeds per target")
+    path = save_figure(figure, run_dir / "figures" / "learned_conditioned_grid.png")
+    board.figure("summary/learned_conditioned_grid", figure)
+    return path
 
 
 def write_success_figure(cfg, run_dir: Path, board: TensorboardRun, modes: dict, bound: float) -> Path:

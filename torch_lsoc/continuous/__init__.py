@@ -11,7 +11,7 @@ from .dynamics import ControlAffineSDE, LinearSDE
 from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
 from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
 from .gradient import GradientDesirability
-from .mpc import ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
+from .mpc import BlendedPolicy, ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
 from .noise import ControlNoise
 from .path_integral import PathIntegralEstimator, path_integral_estimate
 from .recording import RecordedDesirability, TeamRecording
@@ -20,7 +20,7 @@ from .team import TeamDynamics
 from .unicycle import Unicycle
 
 __all__ = [
-    "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
+    "BlendedPolicy", "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
     "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "GradientDesirability", "LinearSDE", "PairDistanceCost",
     "PathIntegralEstimator", "Policy", "PolicyStep", "QuadraticCost", "QuadraticFinalCost",
     "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TargetDistanceFinalCost", "TeamDynamics",

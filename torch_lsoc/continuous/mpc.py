@@ -138,6 +138,27 @@ class ComposedPolicy:
         return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)
 
 
+class BlendedPolicy(ComposedPolicy):
+    """The constant kernel-weight blend ``u = Σ_f w̃_f u^f(x, t)`` of a model's ``F`` feedback controls.
+
+    Unlike :class:`ComposedPolicy` the mixing does not follow the components' desirabilities: it
+    is ``w̃`` at every state and time (with recordings, ``RecordedDesirability(desirability="equal")``
+    in a :class:`ComposedPolicy` gives the same). The step's ``log_z`` is Theorem 2's composite
+    ``logsumexp_f(log w̃_f + log Z^f)`` at the state, the desirability of the composed final cost.
+
+    Args:
+        model: gives ``log_z (F, *B)`` and ``control (F, *B, nu)`` at ``(x, t)``.
+        log_weights: ``(F,)`` log task weights ``log w̃``.
+    """
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        components = self.model.estimate(x, t)
+        weights = torch.softmax(self.log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
+        control = (weights * components.control).sum(0)
+        log_z = compose_estimate(components, self.log_weights).log_z[0]
+        return PolicyStep(control, log_z, None, components)
+
+
 def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
                           horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
                           final_time: float | None = None, warm_start: bool = True,

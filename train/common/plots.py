@@ -187,3 +187,64 @@ def plane_trajectories(
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=len(paths), frameon=False, fontsize=8)
     ax.set_title(title, fontsize=9)
     return figure
+
+
+def loss_curves(losses: Mapping[str, Sequence[float]], title: str = "") -> Figure:
+    """Training losses per optimisation step, one line each, on a log scale."""
+    figure = Figure(figsize=(6.4, 3.8))
+    ax = figure.add_subplot()
+    for name, values in losses.items():
+        ax.plot(np.arange(1, len(values) + 1), values, label=name, linewidth=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    figure.tight_layout()
+    return figure
+
+
+def value_along_path(times: Sequence[float], learned: Sequence[Sequence[float]], sampled: Sequence[Sequence[float]],
+                     title: str = "") -> Figure:
+    """``V`` along a path per task: learned (solid) against sampled (dashed), one colour per task."""
+    figure = Figure(figsize=(6.4, 3.8))
+    ax = figure.add_subplot()
+    for f, (a, b) in enumerate(zip(learned, sampled, strict=True)):
+        ax.plot(times, a, "-", color=f"C{f}", label=f"task {f + 1}: learned")
+        ax.plot(times, b, "--", color=f"C{f}", label=f"task {f + 1}: sampled")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("V")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    figure.tight_layout()
+    return figure
+
+
+def success_grid(xs: Sequence[float], ys: Sequence[float], success: Sequence[Sequence[float]], components: Sequence[Sequence[float]],
+                 new: Sequence[float], title: str = "") -> Figure:
+    """Success rate at a grid of targets (``success[i][k]`` at ``(xs[k], ys[i])``), component targets as
+    squares and the new target as a star."""
+    figure = Figure(figsize=(5.4, 4.2))
+    ax = figure.add_subplot()
+    values = np.asarray(success, dtype=float)
+    dx = (xs[1] - xs[0]) / 2 if len(xs) > 1 else 0.5
+    dy = (ys[1] - ys[0]) / 2 if len(ys) > 1 else 0.5
+    image = ax.imshow(values, origin="lower", cmap="viridis", vmin=0, vmax=1, aspect="auto",
+                      extent=(xs[0] - dx, xs[-1] + dx, ys[0] - dy, ys[-1] + dy))
+    for i, y in enumerate(ys):
+        for k, x in enumerate(xs):
+            ax.text(x, y, f"{values[i, k]:.2f}", ha="center", va="center", fontsize=7, color="w" if values[i, k] < 0.5 else "k")
+    for c in components:
+        ax.plot(*c, "s", color="C1", markersize=9, markeredgecolor="k", label="component target")
+    ax.plot(*new, "*", color="C3", markersize=14, markeredgecolor="k", label="new target")
+    handles, labels = ax.get_legend_handles_labels()
+    unique = dict(zip(labels, handles, strict=True))
+    ax.legend(unique.values(), unique.keys(), fontsize=7, loc="upper left")
+    figure.colorbar(image, ax=ax, label="success rate")
+    ax.set_xlabel("target x (m)")
+    ax.set_ylabel("target y (m)")
+    ax.set_title(title, fontsize=9)
+    figure.tight_layout()
+    return figure

@@ -31,7 +31,7 @@ except ImportError:  # Windows: no flock; the configuration check still holds
 
 LOCK_NAME = "run.lock"
 # What a run leaves in its directory besides Hydra's .hydra/ and log: another run's results.
-RESULT_ENTRIES = (RESULTS_NAME, "components", "recordings", "figures", "tensorboard")
+RESULT_ENTRIES = (RESULTS_NAME, "components", "recordings", "learned", "figures", "tensorboard")
 # Keys that change how a run looks, not what it computes: a re-run may differ in them.
 COSMETIC_KEYS = ("progress",)
 

@@ -3,7 +3,15 @@
 import pytest
 import torch
 
-from torch_lsoc.continuous import ComposedPolicy, ControlNoise, DistanceFinalCost, GradientDesirability, TeamDynamics, Unicycle
+from torch_lsoc.continuous import (
+    BlendedPolicy,
+    ComposedPolicy,
+    ControlNoise,
+    DistanceFinalCost,
+    GradientDesirability,
+    TeamDynamics,
+    Unicycle,
+)
 from torch_lsoc.continuous.learned import LearnedDesirability, ValueNetwork, composite_log_z
 
 F64 = torch.float64
@@ -14,6 +22,7 @@ def team_value():
     torch.manual_seed(0)
     targets = torch.tensor([[[3.0, 2.0], [1.0, 4.0]], [[0.0, -2.0], [2.0, 2.0]]], dtype=F64)
     net = ValueNetwork(DistanceFinalCost(targets, scale=4.0), lam=0.3, t_final=5.0, width=16, dtype=F64)
+    torch.nn.init.normal_(net.mlp.head.weight)  # a non-trivial head, as training would give
     dynamics = TeamDynamics.replicate(Unicycle(), 2)
     noise = ControlNoise(torch.tensor([0.5, 0.2, 0.5, 0.2], dtype=F64), 0.3)
     return net, dynamics, noise
@@ -47,3 +56,14 @@ def test_mismatched_parts_are_refused():
         LearnedDesirability(net, TeamDynamics.replicate(Unicycle(), 3), ControlNoise(torch.ones(6, dtype=F64), 0.3))
     with pytest.raises(ValueError, match=r"log_weights must have shape \(2,\)"):
         composite_log_z(net, torch.zeros(3, dtype=F64))
+
+
+def test_kernel_blend_mixes_the_feedback_controls_with_constant_weights():
+    net, dynamics, noise = team_value()
+    model = LearnedDesirability(net, dynamics, noise)
+    x = torch.randn(6, 8, dtype=F64) + 1
+    log_w = torch.log(torch.tensor([0.3, 0.7], dtype=F64))
+    step = BlendedPolicy(model, log_w).act(x, 2.0)
+    controls = model.estimate(x, 2.0).control
+    torch.testing.assert_close(step.control, 0.3 * controls[0] + 0.7 * controls[1], rtol=1e-14, atol=1e-14)
+    assert not torch.allclose(step.control, ComposedPolicy(model, log_w).act(x, 2.0).control)

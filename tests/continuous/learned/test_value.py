@@ -15,8 +15,9 @@ GOALS = torch.tensor([[1.0, -0.5, 0.0], [-1.0, 1.0, 2.0]], dtype=F64)
 def network(dtype=F64, **kw):
     torch.manual_seed(0)
     net = ValueNetwork(QuadraticFinalCost(GOALS.to(dtype), 1.5), lam=0.5, t_final=2.0, width=16, dtype=dtype, **kw)
-    with torch.no_grad():  # a non-trivial normalisation, as training would fit
-        net.fit_normalisation(torch.randn(100, 3, dtype=dtype) * 2 + 1, torch.randn(100, dtype=dtype) * 3)
+    with torch.no_grad():  # a non-trivial normalisation and head, as training would give
+        torch.nn.init.normal_(net.mlp.head.weight)
+        net.fit_normalisation(torch.randn(100, 3, dtype=dtype) * 2 + 1, torch.randn(100, dtype=dtype) * 3, torch.zeros(100, dtype=dtype))
     return net
 
 
@@ -47,7 +48,7 @@ def test_fitted_normalisation_leaves_constant_coordinates_at_unit_scale():
     net = network()
     states = torch.randn(50, 3, dtype=F64)
     states[:, 1] = 4.0
-    net.fit_normalisation(states, torch.zeros(50, dtype=F64))
+    net.fit_normalisation(states, torch.zeros(50, dtype=F64), torch.zeros(50, dtype=F64))
     assert net.x_scale[1] == 1.0 and net.x_mean[1] == 4.0 and net.value_scale == 1.0
 
 
@@ -69,6 +70,7 @@ def test_conditioned_network_at_fixed_tasks_is_an_f_task_value():
     torch.manual_seed(0)
     family = TargetDistanceFinalCost(2, scale=80.0, dtype=F64)
     net = ConditionedValueNetwork(family, lam=0.0125, t_final=20.0, width=16, dtype=F64)
+    torch.nn.init.normal_(net.mlp.head.weight)
     targets = torch.tensor([[35.0, 28.0] * 2, [35.0, 14.0] * 2], dtype=F64)
     fixed = net.tasks(targets)
     x = torch.randn(5, 8, dtype=F64) * 5 + 20
@@ -91,3 +93,26 @@ def test_target_family_matches_the_fixed_task_final_cost():
     fixed = DistanceFinalCost(targets.unflatten(-1, (3, 2)), 60.0, 1.0, 5.0)
     torch.testing.assert_close(family(x.unsqueeze(0), targets.unsqueeze(1)), fixed(x), rtol=1e-14, atol=1e-12)
     assert not math.isnan(family.tasks(targets)(x).sum().item())
+
+
+def test_an_untrained_network_is_the_final_cost():
+    net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, dtype=F64)
+    x = torch.randn(4, 3, dtype=F64)
+    torch.testing.assert_close(net.value(x, 0.3), net.final_cost(x), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("actuated", [None, [False, True, True]])
+def test_renormalisation_keeps_the_function(actuated):
+    torch.manual_seed(2)
+    net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, actuated=actuated, actuated_scale=0.1,
+                       dtype=F64)
+    torch.nn.init.normal_(net.mlp.head.weight)
+    if net.mlp_unactuated is not None:
+        torch.nn.init.normal_(net.mlp_unactuated.head.weight)
+    x = torch.randn(9, 3, dtype=F64)
+    before = net.value_and_grad(x, 0.7)
+    net.renormalise(torch.randn(200, 3, dtype=F64) * torch.tensor([3.0, 0.2, 1.0], dtype=F64) + 5, torch.tensor(7.0, dtype=F64))
+    after = net.value_and_grad(x, 0.7)
+    assert net.value_scale == 7.0 and abs(net.x_mean[0].item() - 5) < 1
+    for a, b in zip(before, after, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

@@ -8,13 +8,13 @@ from .losses import LOSSES, path_loss, step_terms
 from .mlp import ACTIVATIONS, GradientMLP
 from .model import LearnedDesirability, composite_log_z
 from .paths import TrainingPaths, sample_training_paths
-from .sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts
+from .sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
 from .training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
-from .value import ConditionedValueNetwork, TaskValues, ValueNetwork
+from .value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
 
 __all__ = [
     "ACTIVATIONS", "LOSSES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",
     "LearnedDesirability", "MixedStarts", "TaskValues", "TrainingConfig", "TrainingDiverged", "TrainingHistory",
-    "TrainingPaths", "ValueNetwork", "ValueTrainer", "composite_log_z", "load_value_network", "path_loss",
+    "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "composite_log_z", "load_value_network", "path_loss",
     "problem_fingerprint", "read_checkpoint", "sample_training_paths", "save_checkpoint", "step_terms",
 ]

@@ -63,11 +63,15 @@ def exploration_noise(shape: tuple[int, ...], std: Tensor, rho: float, generator
 
 def sample_training_paths(network, dynamics: ControlAffineSDE, noise: ControlNoise, x0: Tensor, start: Tensor, *,
                           dt: float, n_steps: int, params: Tensor | None, follows: Tensor, exploration: Tensor,
-                          correlation: float, generator: torch.Generator, controlled: bool = True) -> TrainingPaths:
+                          correlation: float, generator: torch.Generator, controlled: bool = True,
+                          control_limit: Tensor | None = None) -> TrainingPaths:
     """Simulate ``B`` paths from ``x0 (B, nx)`` at start steps ``start (B,)``.
 
     Path ``b`` applies task ``follows_b``'s learned control ``σσᵀBᵀ∇log Z_θ`` (``controlled``;
     else none) plus exploration of s.d. ``exploration (nu,)`` and per-step correlation ``correlation``.
+    ``control_limit (nu,)`` bounds the learned part per channel: early in training a network's
+    control can be far too large and throw the paths out of the region of interest, and the
+    identity the losses use holds for the bounded control as for any other.
     """
     B, nu = x0.shape[0], noise.nu
     times = torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device) * dt
@@ -83,6 +87,8 @@ def sample_training_paths(network, dynamics: ControlAffineSDE, noise: ControlNoi
             with torch.no_grad():
                 _, grad_v = network.value_and_grad_unchecked(x, times[n], params)
             u = lsoc_control(-grad_v[follows, rows] / network.lam, x, dynamics, noise)
+            if control_limit is not None:
+                u = torch.maximum(torch.minimum(u, control_limit), -control_limit)
             controls[n] = u + push[n]
         else:
             controls[n] = push[n]

@@ -135,3 +135,37 @@ class BoxTasks(TensorHolder):
     def sample(self, n: int, generator: torch.Generator) -> Tensor:
         u = torch.rand((n, self.low.shape[0]), generator=generator, dtype=self.low.dtype, device=self.low.device)
         return (self.low + u * (self.high - self.low)).repeat(1, self.repeat)
+
+
+class TrajectoryStarts(TensorHolder):
+    """States along reference trajectories (e.g. recorded runs of another controller), perturbed.
+
+    A path starts at a uniformly chosen step ``n`` of a uniformly chosen trajectory, at time
+    ``t_n``, from that state plus ``std ⊙ N(0, I)``.
+
+    Args:
+        states: ``(T+1, E, nx)`` ``E`` trajectories on the time grid ``times (T+1,)``; the last
+            state (at the final time) is never a start.
+        std: ``(nx,)`` perturbation s.d. (a number for every coordinate).
+    """
+
+    def __init__(self, states, times, std=0.0, *, dtype=None, device=None):
+        self.states = as_float("states", states, dtype, device)
+        check_shape("states", self.states, (None, None, None), " (T+1, E, nx)")
+        check_finite("states", self.states)
+        self.times = as_float("times", times, self.states.dtype, self.states.device)
+        check_shape("times", self.times, (self.states.shape[0],), " (T+1,)")
+        if self.states.shape[0] < 2:
+            raise ValueError("states must hold at least two steps (T+1 >= 2)")
+        self.nx = self.states.shape[-1]
+        self.std = as_float("std", std, self.states.dtype, self.states.device).expand(self.nx).clone()
+        if bool((self.std < 0).any()):
+            raise ValueError(f"std must be >= 0, got {self.std.tolist()}")
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        steps, episodes = self.states.shape[0] - 1, self.states.shape[1]
+        device = self.states.device
+        step = torch.randint(0, steps, (n,), generator=generator, device=device)
+        episode = torch.randint(0, episodes, (n,), generator=generator, device=device)
+        z = torch.randn((n, self.nx), generator=generator, dtype=self.states.dtype, device=device)
+        return self.states[step, episode] + z * self.std, self.times[step]

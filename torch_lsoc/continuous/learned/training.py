@@ -40,6 +40,17 @@ class TrainingConfig:
         clip: the gradient-norm clipping threshold.
         exploration: s.d. per control channel of the perturbation added to the learned control
             (a number for every channel); exploration_time: its correlation time (0: white).
+        control_limit: bound per control channel on the learned control in training paths (a number,
+            ``nu`` values or a per-member pattern; ``None``: unbounded). Only the training paths
+            are bounded, never the controls the trained model gives.
+        restarts: the fraction of each batch's paths that start from a state of the previous batch's
+            paths (at that state's step), perturbed by ``restart_noise`` (s.d. per state coordinate:
+            a number, ``nx`` values or a per-member pattern): the start distribution then follows
+            the current policy's own paths, at every time, wherever training takes them.
+        renormalise_every: steps between refits of the input normalisation and value scale to the
+            latest paths (keeping the function, see :meth:`~.value.ValueNetwork.renormalise`; a
+            multiple of ``reuse``; 0: never). The first normalisation comes from paths of an
+            untrained network, which may span a region unlike the trained policy's.
         checkpoint_every: steps between checkpoints (a multiple of ``reuse``; 0: only at the end).
         seed: the random stream of the rollouts.
     """
@@ -54,6 +65,10 @@ class TrainingConfig:
     clip: float = 10.0
     exploration: float | tuple[float, ...] = 0.0
     exploration_time: float = 0.0
+    control_limit: float | tuple[float, ...] | None = None
+    restarts: float = 0.0
+    restart_noise: float | tuple[float, ...] = 0.0
+    renormalise_every: int = 0
     checkpoint_every: int = 0
     seed: int = 0
 
@@ -64,18 +79,22 @@ class TrainingConfig:
             check_positive_float(key, getattr(self, key))
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if not 0 <= self.restarts < 1:
+            raise ValueError(f"restarts must be in [0, 1), got {self.restarts}")
         if not self.exploration_time >= 0:
             raise ValueError(f"exploration_time must be >= 0, got {self.exploration_time}")
+        if self.renormalise_every < 0 or self.renormalise_every % self.reuse:
+            raise ValueError(f"renormalise_every must be a non-negative multiple of reuse = {self.reuse}, got {self.renormalise_every}")
         if self.checkpoint_every < 0 or self.checkpoint_every % self.reuse:
             raise ValueError(f"checkpoint_every must be a non-negative multiple of reuse = {self.reuse}, got {self.checkpoint_every}")
 
 
 def exploration_vector(value, nu: int, like) -> torch.Tensor:
-    """``(nu,)`` exploration s.d.: a number for every channel, ``nu`` values, or one member's
+    """``(nu,)`` per-channel values (exploration s.d., control limits): a number for every channel, ``nu`` values, or one member's
     pattern repeated over the members of a stacked team (a length dividing ``nu``)."""
     std = as_float("exploration", value, like.dtype, like.device).reshape(-1)
     if std.numel() == 0 or nu % std.numel():
-        raise ValueError(f"exploration must be a number, {nu} values, or a per-member pattern whose length divides {nu}; "
+        raise ValueError(f"per-channel values (exploration, control_limit) must be a number, {nu} values, or a per-member pattern whose length divides {nu}; "
                          f"got {std.tolist()}")
     return std.repeat(nu // std.numel())
 
@@ -104,12 +123,19 @@ class ValueTrainer:
         starts: where training paths start (:mod:`.sampling`).
         config: :class:`TrainingConfig`.
         tasks: for a conditioned network, the distribution of task parameters.
+        normalise_from: states ``(*, nx)`` spanning the region the value is wanted on; the inputs
+            are normalised from them (the value scale still from a first batch of paths). ``None``:
+            from the first batch of uncontrolled paths, which may be much narrower than the region
+            the controlled paths reach (a narrow input scale makes ``∇V`` over-sensitive).
+        value_scale: the typical size of the value (what the network's output is scaled by). ``None``:
+            the RMS of the costs of a first batch of uncontrolled paths, which overstates it where
+            the uncontrolled system pays a large final cost that control avoids.
         checkpoint: a file to write the training state to (and resume from when it exists).
         callback: ``callback(step, record)`` after every step, ``record`` a dict of the step's numbers.
     """
 
     def __init__(self, network, dynamics, noise, running_cost, starts, config: TrainingConfig, *, tasks=None,
-                 checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
+                 normalise_from=None, value_scale: float | None = None, checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
         if abs(noise.lam - network.lam) > 1e-12 * network.lam:
             raise ValueError(f"noise.lam = {noise.lam} differs from the network's lam = {network.lam}")
         if dynamics.nx != network.nx or noise.nu != dynamics.nu:
@@ -129,7 +155,17 @@ class ValueTrainer:
         self.exploration = exploration_vector(config.exploration, noise.nu, network)
         if bool((self.exploration < 0).any()):
             raise ValueError(f"exploration must be >= 0, got {self.exploration.tolist()}")
+        self.control_limit = None if config.control_limit is None else exploration_vector(config.control_limit, noise.nu, network)
+        if self.control_limit is not None and not bool((self.control_limit > 0).all()):
+            raise ValueError(f"control_limit must be positive, got {self.control_limit.tolist()}")
+        self.restart_noise = exploration_vector(config.restart_noise, network.nx, network)
         self.correlation = math.exp(-config.dt / config.exploration_time) if config.exploration_time > 0 else 0.0
+        if normalise_from is not None:
+            check_compatible(network=network, normalise_from=normalise_from)
+            if normalise_from.shape[-1] != network.nx:
+                raise ValueError(f"normalise_from must be (*, nx) with nx = {network.nx}, got {tuple(normalise_from.shape)}")
+        self.normalise_from = normalise_from
+        self.value_scale = None if value_scale is None else check_positive_float("value_scale", value_scale)
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.callback = callback
         self.generator = torch.Generator(device=network.device).manual_seed(config.seed)
@@ -138,6 +174,7 @@ class ValueTrainer:
         self.history = TrainingHistory()
         self.step = 0
         self.fitted = False
+        self.previous: TrainingPaths | None = None
 
     def sample(self, controlled: bool = True) -> TrainingPaths:
         """A batch of training paths under the current network (``controlled``) or exploration alone."""
@@ -145,24 +182,56 @@ class ValueTrainer:
         x0, t0 = self.starts.sample(cfg.paths, self.generator)
         check_compatible(network=net, starts=x0)
         start = torch.round(t0 / cfg.dt).long().clamp(0, self.n_steps - 1)
+        if controlled and cfg.restarts and self.previous is not None:
+            x0, start = self.restart(x0, start)
         params = None if self.tasks is None else self.tasks.sample(cfg.paths, self.generator)
         follows = torch.arange(cfg.paths, device=x0.device) % net.n_tasks
         return sample_training_paths(
             net, self.dynamics, self.noise, x0, start, dt=cfg.dt, n_steps=self.n_steps, params=params, follows=follows,
-            exploration=self.exploration, correlation=self.correlation, generator=self.generator, controlled=controlled)
+            exploration=self.exploration, correlation=self.correlation, generator=self.generator, controlled=controlled,
+            control_limit=self.control_limit)
+
+    def restart(self, x0, start):
+        """Replace a ``restarts`` fraction of the starts by perturbed states of the previous batch."""
+        prev, n = self.previous, x0.shape[0]
+        g, device = self.generator, x0.device
+        chosen = torch.rand(n, generator=g, device=device) < self.config.restarts
+        path = torch.randint(0, n, (n,), generator=g, device=device)
+        # A step uniform over the chosen path's active steps (its start .. N-1).
+        first = prev.start[path]
+        step = first + (torch.rand(n, generator=g, device=device) * (self.n_steps - first)).long()
+        perturbed = prev.states[step, path] + torch.randn(x0.shape, generator=g, dtype=x0.dtype, device=device) * self.restart_noise
+        return torch.where(chosen.unsqueeze(-1), perturbed, x0), torch.where(chosen, step, start)
 
     def fit_normalisation(self) -> None:
         """Normalise the network's inputs and value scale from a first batch of uncontrolled paths."""
         paths = self.sample(controlled=False)
         with torch.no_grad():
             _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
-            # Cost to go from each path's start, minus the final cost there: what the network adds to h.
+            # Cost to go from each path's start (of an uncontrolled path: a scale, not the value).
             rows = torch.arange(paths.start.shape[0], device=paths.start.device)
             start_states = paths.states[paths.start, rows]
-            spread = final + increments.sum(1) - self.network.final_value(start_states, paths.params)
+            cost_to_go = final + increments.sum(1)
+            final_at_start = self.network.final_value(start_states, paths.params)
         active = torch.cat((paths.active, paths.active[-1:]), 0)
-        self.network.fit_normalisation(paths.states[active], spread, paths.params)
+        states = paths.states[active] if self.normalise_from is None else self.normalise_from
+        self.network.fit_normalisation(states, cost_to_go, final_at_start, paths.params)
+        if self.value_scale is not None:
+            self.network.value_scale.fill_(self.value_scale)
         self.fitted = True
+
+    def renormalise(self, paths: TrainingPaths) -> None:
+        """Refit the network's normalisation to ``paths`` (states and cost-to-go scale), keeping its function."""
+        with torch.no_grad():
+            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+            to_go = final.unsqueeze(1) + increments.flip(1).cumsum(1).flip(1)  # (F, N, B)
+            if self.network.final_blend is None:
+                to_go = to_go - self.network.final_value(paths.states[:-1], None if paths.params is None else paths.params.unsqueeze(0))
+            spread = to_go[:, paths.active].pow(2).mean().sqrt()
+        active = torch.cat((paths.active, paths.active[-1:]), 0)
+        scale = spread if self.value_scale is None and bool(torch.isfinite(spread)) and spread > 1e-8 else None
+        for param in self.network.renormalise(paths.states[active], scale):
+            self.optimizer.state.pop(param, None)
 
     def loss(self, paths: TrainingPaths):
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
@@ -172,6 +241,8 @@ class ValueTrainer:
         return {
             "step": self.step, "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict(),
             "generator": self.generator.get_state(), "history": asdict(self.history), "config": asdict(self.config),
+            # The restarts of the next batch come from the last one: part of the state, for exact resumption.
+            "previous": None if self.previous is None else {"states": self.previous.states, "start": self.previous.start},
         }
 
     def save(self) -> None:
@@ -202,6 +273,11 @@ class ValueTrainer:
         self.generator.set_state(training["generator"])
         self.history = TrainingHistory(**training["history"])
         self.step = int(training["step"])
+        if training.get("previous") is not None:
+            prev = training["previous"]
+            states = prev["states"].to(self.network.device)
+            self.previous = TrainingPaths(states, states[1:, :, :self.noise.nu], states[1:, :, :self.noise.nu], states[:, 0, 0],
+                                          prev["start"].to(self.network.device), None, prev["start"])
         self.fitted = True
         return True
 
@@ -221,7 +297,9 @@ class ValueTrainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc="training", disable=not progress, file=sys.stderr)
         while self.step < cfg.steps:
             if paths is None or self.step % cfg.reuse == 0:
-                paths = self.sample()
+                paths = self.previous = self.sample()
+                if cfg.renormalise_every and self.step and self.step % cfg.renormalise_every == 0:
+                    self.renormalise(paths)
             loss, per_task = self.loss(paths)
             self.optimizer.zero_grad(set_to_none=True)
             if torch.isfinite(loss):
