@@ -1,0 +1,252 @@
+"""Bench: learned values against closed forms, and a learned control step against a path-integral update.
+
+One JSON line. Closed forms (DESIGN §4), each trained from scratch on the path loss:
+(a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
+    (σ = λ = α = 1, T = 1), starts ``x0 ~ N(0, I)``;
+(b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
+    ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
+    solution (RK4 on a fine grid) is the oracle;
+(c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
+    goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
+For each: the relative L2 error of the learned control along the learned policy's own paths, the
+RMS error of ``V`` over the RMS of ``V`` on those paths, the closed-loop cost against the optimal
+policy's under the same noise (ratio of means, paired bootstrap 95 % CI), and the training time.
+(d) speed: one learned control step for all ``F`` tasks and the Theorem 2 composite for 20 episodes
+    against one path-integral update at train/continuous.py's default controller (K = 64, the
+    whole 100-step window), both on subsystem {1, 2, 3} of the paper's Example 2; median times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import time
+
+import torch
+
+from torch_lsoc.continuous import (
+    ComposedPolicy,
+    ControlNoise,
+    DistanceFinalCost,
+    GoalDistanceCost,
+    LinearSDE,
+    PairDistanceCost,
+    PathIntegralEstimator,
+    QuadraticCost,
+    QuadraticFinalCost,
+    RecedingHorizonController,
+    SumCost,
+    TeamDynamics,
+    Unicycle,
+)
+from torch_lsoc.continuous.learned import (
+    GaussianStarts,
+    LearnedDesirability,
+    TrainingConfig,
+    ValueNetwork,
+    ValueTrainer,
+    composite_log_z,
+)
+
+F32 = torch.float32
+
+
+class Brownian:
+    """``dx = σ dw``, ``h^f = (α/2)‖x − g_f‖²``: ``V^f = λ[(n/2) log(1 + ασ²τ/λ) + α‖x − g_f‖²/(2(λ + ασ²τ))]``."""
+
+    def __init__(self, n: int, goals=None, sigma=1.0, lam=1.0, alpha=1.0, t_final=1.0):
+        self.n, self.sigma, self.lam, self.alpha, self.t_final = n, sigma, lam, alpha, t_final
+        self.goals = torch.zeros(1, n) if goals is None else torch.as_tensor(goals, dtype=torch.float64)
+        self.dynamics = LinearSDE.brownian(n, dtype=F32)
+        self.noise = ControlNoise(torch.full((n,), sigma, dtype=F32), lam)
+        self.final_cost = QuadraticFinalCost(self.goals.to(F32), alpha)
+        self.running_cost = None
+
+    def value(self, x, t):  # (F, *B), float64
+        s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
+        d = x.unsqueeze(0) - self.goals.reshape(-1, *(1,) * (x.ndim - 1), self.n)
+        return self.lam * (0.5 * self.n * math.log(s / self.lam) + self.alpha * d.pow(2).sum(-1) / (2 * s))
+
+    def control(self, x, t):  # (F, *B, n)
+        s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
+        return -(self.sigma**2) * self.alpha * (x.unsqueeze(0) - self.goals.reshape(-1, *(1,) * (x.ndim - 1), self.n)) / s
+
+    def step(self, x, u, dt, z):
+        return x + u * dt + self.sigma * math.sqrt(dt) * z
+
+
+class Riccati:
+    """``dx = Ax dt + B(u dt + σ dw)``, ``q = ½xᵀQx``, ``h = ½xᵀQ_f x``: ``V = ½xᵀP(t)x + c(t)`` by RK4."""
+
+    def __init__(self, t_final=2.0, grid=20_000):
+        d = torch.float64
+        self.A = torch.tensor([[0.0, 1.0], [-1.0, -0.5]], dtype=d)
+        self.B = torch.tensor([[0.0], [1.0]], dtype=d)
+        self.sigma, self.lam, self.t_final, self.n = 1.0, 1.0, t_final, 2
+        self.Q, self.Qf = torch.eye(2, dtype=d), 5 * torch.eye(2, dtype=d)
+        self.dynamics = LinearSDE(self.A.to(F32), self.B.to(F32))
+        self.noise = ControlNoise(torch.tensor([self.sigma], dtype=F32), self.lam)
+        self.final_cost = QuadraticFinalCost(torch.zeros(1, 2, dtype=F32), matrix=self.Qf.to(F32))
+        self.running_cost = QuadraticCost(self.Q.to(F32))
+        R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
+        S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
+        f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
+        h = t_final / grid
+        P, c = self.Qf.clone(), 0.0
+        Ps, cs = [P], [c]
+        for _ in range(grid):  # backwards in time from P(T) = Q_f
+            k1 = f(P)
+            k2 = f(P + h / 2 * k1)
+            k3 = f(P + h / 2 * k2)
+            k4 = f(P + h * k3)
+            P_next = P + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            c += h * 0.25 * (torch.trace(noise @ P) + torch.trace(noise @ P_next)).item()  # −ċ = ½ tr(BσσᵀBᵀP)
+            P = P_next
+            Ps.append(P)
+            cs.append(c)
+        self.P, self.c, self.grid = torch.stack(Ps[::-1]), torch.tensor(cs[::-1], dtype=d), grid
+
+    def _at(self, t):
+        i = min(self.grid, max(0, round(t / self.t_final * self.grid)))
+        return self.P[i], self.c[i]
+
+    def value(self, x, t):
+        P, c = self._at(t)
+        return (0.5 * ((x @ P) * x).sum(-1) + c).unsqueeze(0)
+
+    def control(self, x, t):
+        P, _ = self._at(t)
+        return (-(x @ P @ self.B) * self.sigma**2 / self.lam).unsqueeze(0)
+
+    def step(self, x, u, dt, z):
+        return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
+
+
+def train(problem, steps: int, width: int, paths: int, dt: float, reuse: int, seed: int = 0):
+    torch.manual_seed(seed)
+    network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32)
+    starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.9 * problem.t_final, dtype=F32)
+    config = TrainingConfig(steps=steps, paths=paths, reuse=reuse, dt=dt, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
+    trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
+    start = time.perf_counter()
+    history = trainer.train()
+    return network, time.perf_counter() - start, sum(history.loss[-20:]) / 20
+
+
+def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, seed: int = 5, log_weights=None) -> dict:
+    """Errors of ``policy_control(x, t) -> (u (B, nu), V (B,))`` along its own paths, and its cost
+    against the optimal policy's under the same noise. With ``log_weights``, the oracle is the
+    composite of ``problem``'s tasks."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(episodes, problem.n, generator=g, dtype=torch.float64)
+    x_opt = x.clone()
+    cost, cost_opt = torch.zeros(episodes, dtype=torch.float64), torch.zeros(episodes, dtype=torch.float64)
+    num = den = v_num = v_den = 0.0
+    R = problem.lam / problem.sigma**2
+    q = (lambda y: 0.5 * ((y @ problem.Q) * y).sum(-1)) if isinstance(problem, Riccati) else (lambda y: 0.0 * y[..., 0])
+
+    def oracle(y, t):
+        v, u = problem.value(y, t), problem.control(y, t)
+        if log_weights is None:
+            return u[0], v[0]
+        w = torch.softmax(log_weights.reshape(-1, 1) - v / problem.lam, 0)  # W_f = softmax(log w̃_f + log Z^f)
+        return (w.unsqueeze(-1) * u).sum(0), -problem.lam * torch.logsumexp(log_weights.reshape(-1, 1) - v / problem.lam, 0)
+
+    for k in range(round(problem.t_final / dt)):
+        t = k * dt
+        u, v = policy_control(x.float(), t)
+        u, v = u.double(), v.double()
+        u_star, v_star = oracle(x, t)
+        num, den = num + (u - u_star).pow(2).sum().item(), den + u_star.pow(2).sum().item()
+        v_num, v_den = v_num + (v - v_star).pow(2).sum().item(), v_den + v_star.pow(2).sum().item()
+        u_opt = oracle(x_opt, t)[0]
+        cost += (q(x) + 0.5 * R * u.pow(2).sum(-1)) * dt
+        cost_opt += (q(x_opt) + 0.5 * R * u_opt.pow(2).sum(-1)) * dt
+        z = torch.randn(x.shape[0], problem.noise.nu, generator=g, dtype=torch.float64)
+        x, x_opt = problem.step(x, u, dt, z), problem.step(x_opt, u_opt, dt, z)
+    final = lambda y: -problem.lam * torch.logsumexp(  # noqa: E731  the (composite) final cost
+        (torch.zeros(1, dtype=torch.float64) if log_weights is None else log_weights).reshape(-1, 1)
+        - problem.value(y, problem.t_final) / problem.lam, 0)
+    cost, cost_opt = cost + final(x), cost_opt + final(x_opt)
+    ratios = []
+    for b in range(200):
+        i = torch.randint(0, episodes, (episodes,), generator=torch.Generator().manual_seed(b))
+        ratios.append((cost[i].mean() / cost_opt[i].mean()).item())
+    ratios.sort()
+    return {"control_rel_l2": math.sqrt(num / den), "value_rel_rms": math.sqrt(v_num / v_den),
+            "cost_ratio": (cost.mean() / cost_opt.mean()).item(), "cost_ratio_ci95": [ratios[4], ratios[-5]]}
+
+
+def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
+    network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
+    model = LearnedDesirability(network, problem.dynamics, problem.noise)
+
+    def control(x, t):
+        e = model.estimate(x, t)
+        return e.control[0], -problem.lam * e.log_z[0]
+
+    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, "final_loss": loss}}
+
+
+def mixture(steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
+    problem = Brownian(2, goals=[[1.0, 0.5], [-1.0, -0.5]])
+    network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
+    log_w = torch.log(torch.tensor([0.5, 0.5]))
+    policy = ComposedPolicy(LearnedDesirability(network, problem.dynamics, problem.noise), log_w)
+    composite = composite_log_z(network, log_w)
+
+    def control(x, t):
+        return policy.act(x, t).control, -problem.lam * composite(x, t)[0].detach()
+
+    return {"mixture_2d": {**evaluate(problem, control, log_weights=log_w.double()), "train_s": seconds, "steps": steps,
+                           "final_loss": loss}}
+
+
+def speed(repeats: int) -> dict:
+    """One learned step (F = 2 heads and their composite, 20 episodes) vs one path-integral update (K = 64, T = 100)."""
+    d = torch.float32
+    team = TeamDynamics.replicate(Unicycle(), 3)
+    noise = ControlNoise(torch.tensor([0.05, 0.025] * 3, dtype=d), 0.0125)
+    q = SumCost(GoalDistanceCost(3, [1], [(35.0, 20.0)], 0.9, dtype=d), PairDistanceCost(3, [[1, 0]], 1.5, dtype=d))
+    h = DistanceFinalCost(torch.tensor([[35.0, 28.0], [35.0, 14.0]], dtype=d).unsqueeze(1).expand(2, 3, 2), scale=80.0)
+    x = torch.tensor([10, 10, 0.3, 0, 10, 30, 0.3, 0, 10, 20, 0.3, 0], dtype=d).expand(20, 12).clone()
+    network = ValueNetwork(h, lam=0.0125, t_final=20.0, width=128, dtype=d)
+    learned = ComposedPolicy(LearnedDesirability(network, team, noise), torch.log(torch.tensor([0.5, 0.5])))
+    sampled = RecedingHorizonController(PathIntegralEstimator(team, noise, h, horizon=100, dt=0.2, n_rollouts=64, running_cost=q,
+                                                              generator=torch.Generator().manual_seed(0)), log_weights=torch.log(torch.tensor([0.5, 0.5])))
+
+    def median(fn):
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+
+    learned_s = median(lambda: learned.act(x, 0.0))
+    sampled_s = median(lambda: (sampled.reset(), sampled.act(x, 0.0)))
+    return {"speed": {"learned_step_s": learned_s, "path_integral_update_s": sampled_s, "ratio": sampled_s / learned_s,
+                      "episodes": 20, "K": 64, "horizon": 100}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a smoke run: tiny schedules, no accuracy claims")
+    args = parser.parse_args()
+    q = args.quick
+    out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
+    out.update(closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
+    out.update(closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
+    out.update(closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05, 1 if q else 4))
+    out.update(closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
+    out.update(mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
+    out.update(speed(3 if q else 10))
+    out["machine"]["load_1min_end"] = os.getloadavg()[0]
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

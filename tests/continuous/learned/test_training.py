@@ -1,0 +1,131 @@
+"""Training a learned value: it learns a closed form, resumes exactly, and fails loudly."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticCost, QuadraticFinalCost
+from torch_lsoc.continuous.learned import (
+    GaussianStarts,
+    LearnedDesirability,
+    TrainingConfig,
+    TrainingDiverged,
+    ValueNetwork,
+    ValueTrainer,
+    read_checkpoint,
+)
+
+from ..oracles import F64, brownian_control
+
+SIGMA, LAM, ALPHA, T = 1.0, 1.0, 1.0, 1.0
+
+
+def brownian(n=1, dtype=F64, seed=0):
+    torch.manual_seed(seed)
+    dynamics = LinearSDE.brownian(n, dtype=dtype)
+    noise = ControlNoise(torch.full((n,), SIGMA, dtype=dtype), LAM)
+    network = ValueNetwork(QuadraticFinalCost(torch.zeros(1, n, dtype=dtype), ALPHA), lam=LAM, t_final=T, width=32, dtype=dtype)
+    starts = GaussianStarts(torch.zeros(n), torch.ones(n), latest=0.9, dtype=dtype)
+    return network, dynamics, noise, starts
+
+
+def control_error(network, dynamics, noise, n=1, episodes=500, dt=0.02, seed=5):
+    """Relative L2 error of the learned control against the closed form, along the learned policy's own paths."""
+    g = torch.Generator().manual_seed(seed)
+    model = LearnedDesirability(network, dynamics, noise)
+    x = torch.randn(episodes, n, generator=g, dtype=network.dtype)
+    num = den = 0.0
+    for k in range(round(T / dt)):
+        u = model.estimate(x, k * dt).control[0]
+        exact = brownian_control(x, torch.zeros(n, dtype=x.dtype), ALPHA, SIGMA, LAM, T - k * dt)
+        num, den = num + (u - exact).pow(2).sum().item(), den + exact.pow(2).sum().item()
+        x = x + u * dt + SIGMA * math.sqrt(dt) * torch.randn(x.shape, generator=g, dtype=x.dtype)
+    return math.sqrt(num / den)
+
+
+def test_learns_the_brownian_control():
+    """A short schedule on 1-D Brownian motion: 10 % bounds what 300 steps reach (longer schedules
+    and the tighter targets are bench/learned.py's)."""
+    network, dynamics, noise, starts = brownian()
+    untrained = control_error(network, dynamics, noise)
+    config = TrainingConfig(steps=300, paths=64, dt=0.05, lr=3e-3, lr_final=1e-4, clip=100.0)
+    ValueTrainer(network, dynamics, noise, None, starts, config).train()
+    assert untrained > 0.3
+    assert control_error(network, dynamics, noise) < 0.10
+
+
+def test_a_killed_run_resumes_to_the_same_network(tmp_path):
+    config = TrainingConfig(steps=12, paths=16, reuse=2, dt=0.1, checkpoint_every=4, restarts=0.5, restart_noise=0.1, exploration=0.2)
+    whole, dynamics, noise, starts = brownian(n=2)
+    ValueTrainer(whole, dynamics, noise, None, starts, config, checkpoint=tmp_path / "whole.pt").train()
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_step_9(step, record):
+        if step == 9:
+            raise Killed
+
+    part, *_ = brownian(n=2)
+    with pytest.raises(Killed):
+        ValueTrainer(part, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt", callback=kill_at_step_9).train()
+    assert read_checkpoint(tmp_path / "part.pt")["training"]["step"] == 8  # the last checkpoint before the kill
+    fresh, *_ = brownian(n=2, seed=99)  # another initialisation: everything comes from the checkpoint
+    trainer = ValueTrainer(fresh, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt")
+    history = trainer.train()
+    assert len(history.loss) == 12
+    for (name, a), b in zip(whole.state_dict().items(), fresh.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+
+
+def test_a_checkpoint_is_never_half_written(tmp_path, monkeypatch):
+    network, dynamics, noise, starts = brownian()
+    path = tmp_path / "value.pt"
+    trainer = ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(steps=4, paths=8, dt=0.25), checkpoint=path)
+    trainer.train()
+    good = path.read_bytes()
+
+    def killed_mid_write(obj, f, *args, **kwargs):
+        f.write(b"half a checkpoint")
+        raise KeyboardInterrupt  # what SIGINT does in the middle of torch.save
+
+    monkeypatch.setattr(torch, "save", killed_mid_write)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.save()
+    assert path.read_bytes() == good
+    assert [p.name for p in tmp_path.iterdir()] == ["value.pt"]  # no temporary file left behind
+
+
+def test_a_non_finite_loss_stops_with_the_step_and_keeps_the_last_checkpoint(tmp_path):
+    network, dynamics, noise, starts = brownian()
+
+    class Exploding(QuadraticCost):
+        calls = 0
+
+        def __call__(self, x, t=0.0):
+            Exploding.calls += 1
+            value = super().__call__(x, t)
+            return value * math.inf if Exploding.calls > 6 else value
+
+    cost = Exploding(torch.eye(1, dtype=F64))
+    config = TrainingConfig(steps=10, paths=8, dt=0.25, checkpoint_every=2)
+    path = tmp_path / "value.pt"
+    with pytest.raises(TrainingDiverged, match=r"non-finite at step \d+ .* keeps the last good state"):
+        ValueTrainer(network, dynamics, noise, cost, starts, config, checkpoint=path).train()
+    payload = read_checkpoint(path)
+    assert all(bool(torch.isfinite(v).all()) for v in payload["state_dict"].values())
+
+
+def test_bad_configurations_are_refused_before_work():
+    network, dynamics, noise, starts = brownian()
+    for kwargs, message in [({"steps": 0}, "steps must be a positive integer"), ({"loss": "l2"}, "loss must be one of"),
+                            ({"reuse": 3, "checkpoint_every": 4}, "multiple of reuse"), ({"restarts": 1.0}, r"restarts must be in \[0, 1\)")]:
+        with pytest.raises(ValueError, match=message):
+            TrainingConfig(**kwargs)
+    with pytest.raises(ValueError, match="must be a positive multiple of dt"):
+        ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(dt=0.3))
+    with pytest.raises(ValueError, match="noise.lam = 2.0 differs"):
+        ValueTrainer(network, dynamics, ControlNoise(torch.ones(1, dtype=F64), 2.0), None, starts, TrainingConfig())
+    with pytest.raises(ValueError, match="per-channel values"):
+        ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(exploration=(0.1, 0.2)))
