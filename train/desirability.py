@@ -58,7 +58,7 @@ SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 # quick=true: a few seconds, whatever the experiment (tests, a first look).
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3,
          "learned.training.steps": 8, "learned.training.paths": 16, "learned.training.checkpoint_every": 4,
-         "learned.starts.reference_episodes": 1, "learned.network.width": 16}
+         "learned.starts.reference_episodes": 1, "learned.network.width": 16, "learned.training.dt": 0.2}
 REGION_SAMPLES = 4096
 
 
@@ -94,28 +94,44 @@ def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
 
 
 def starts_for(exp: Experiment, cfg: DictConfig, j: int, references: list[TeamTrajectory]):
-    """Training starts of subsystem ``j``: reference states of every task, perturbed, and the episode's start."""
+    """Training starts of subsystem ``j``: the episode's start (perturbed), the region box at random
+    times, and reference states of every task (perturbed), in the configured shares."""
     members = exp.graph.subsystems()[j]
     M = len(members)
     states = torch.cat([r.subsystem_states(j) for r in references], dim=1)  # (T+1, F·E, nx_j)
     s = cfg.learned.starts
-    reference = TrajectoryStarts(states, references[0].times, member_pattern(s.reference_noise, M, states, "learned.starts.reference_noise"))
+    shares = {"from_start": s.from_start, "from_region": s.from_region}
+    for key, share in shares.items():
+        if not 0 <= share <= 1:
+            raise ConfigError(f"learned.starts.{key} must be in [0, 1], got {share}")
+    if s.from_start + s.from_region > 1:
+        raise ConfigError(f"learned.starts.from_start + from_region must be at most 1, got {s.from_start} + {s.from_region}")
     start = exp.starts[[a - 1 for a in members]].flatten()
-    at_start = GaussianStarts(start, member_pattern(s.start_noise, M, states, "learned.starts.start_noise"))
-    if not 0 <= s.from_start <= 1:
-        raise ConfigError(f"learned.starts.from_start must be in [0, 1], got {s.from_start}")
-    return MixedStarts([reference, at_start], [1 - s.from_start, s.from_start])
+    parts = {
+        "start": (GaussianStarts(start, member_pattern(s.start_noise, M, states, "learned.starts.start_noise")), s.from_start),
+        "region": (region_box(exp, cfg, j, latest=s.region_latest * cfg.duration), s.from_region),
+        "reference": (TrajectoryStarts(states, references[0].times, member_pattern(s.reference_noise, M, states, "learned.starts.reference_noise")),
+                      1 - s.from_start - s.from_region),
+    }
+    used = [(part, share) for part, share in parts.values() if share > 0]
+    return MixedStarts([p for p, _ in used], [w for _, w in used])
 
 
-def region_states(exp: Experiment, cfg: DictConfig, j: int) -> Tensor:
-    """States uniform in the configured region box, repeated over the members: the normalisation."""
+def region_box(exp: Experiment, cfg: DictConfig, j: int, latest: float = 0.0) -> BoxStarts:
+    """The configured region box, repeated over the members of subsystem ``j``, with start times in ``[0, latest]``."""
     M = len(exp.graph.subsystems()[j])
     like = exp.starts.new_empty(M * exp.dynamics.nx)
     low = member_pattern(cfg.learned.region.low, M, like, "learned.region.low")
     high = member_pattern(cfg.learned.region.high, M, like, "learned.region.high")
+    if not 0 <= latest < cfg.duration:
+        raise ConfigError(f"learned.starts.region_latest must be in [0, 1) (a share of the duration), got {latest / cfg.duration}")
     with config_errors("learned.region"):
-        box = BoxStarts(low, high)
-    return box.sample(REGION_SAMPLES, torch.Generator().manual_seed(0))[0]
+        return BoxStarts(low, high, latest=latest, dtype=like.dtype)
+
+
+def region_states(exp: Experiment, cfg: DictConfig, j: int) -> Tensor:
+    """States uniform in the configured region box, repeated over the members: the normalisation."""
+    return region_box(exp, cfg, j).sample(REGION_SAMPLES, torch.Generator().manual_seed(0))[0]
 
 
 def conditioned_wanted(exp: Experiment, cfg: DictConfig) -> bool:

@@ -1,34 +1,60 @@
 """The paper's experiments on their defaults, one after another (README's main job).
 
-    python train/paper.py            # discrete uav_grid, continuous new_target and final_cost
+    python train/paper.py                  # discrete; then per continuous example: learned values, closed loop
     python train/paper.py --only discrete
+    python train/paper.py --no-learned     # the continuous examples without the learned values
 
 Each experiment is its own Hydra run (its own run directory, results.json, figures and
-tensorboard logs); this script only runs them in turn and stops at the first failure.
+tensorboard logs); this script only runs them in turn and stops at the first failure. Per
+continuous example, train/desirability.py first trains the learned values on a short schedule
+(MAIN_JOB_SCHEDULE; the documented full schedule is configs/continuous/learned/paper.yaml's) into
+outputs/paper/<stamp>/desirability_<example>, and train/continuous.py then runs every mode,
+the learned ones included, with ``learned_from=`` that run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-EXPERIMENTS = {
-    "discrete": [HERE / "discrete.py"],
-    "continuous_new_target": [HERE / "continuous.py", "experiment=new_target"],
-    "continuous_final_cost": [HERE / "continuous.py", "experiment=final_cost"],
-}
+EXAMPLES = ("new_target", "final_cost")
+EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in ("desirability", "continuous"))]
+# A few minutes on 2 CPU cores for both examples; the results of the full schedule are in docs/learned_experiment.md.
+MAIN_JOB_SCHEDULE = ["learned.training.steps=300", "learned.training.checkpoint_every=100"]
+
+
+def commands(stamp: str, learned: bool) -> dict[str, list[str]]:
+    """Each experiment's command line; the learned run of an example lands where its closed loop reads it."""
+    out = {"discrete": [str(HERE / "discrete.py")]}
+    for name in EXAMPLES:
+        learned_dir = HERE.parent / "outputs" / "paper" / stamp / f"desirability_{name}"
+        out[f"desirability_{name}"] = [str(HERE / "desirability.py"), f"experiment={name}", f"hydra.run.dir={learned_dir}", *MAIN_JOB_SCHEDULE]
+        out[f"continuous_{name}"] = [str(HERE / "continuous.py"), f"experiment={name}", *([f"learned_from={learned_dir}"] if learned else [])]
+    return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=sorted(EXPERIMENTS), action="append", help="run only these (repeatable)")
+    parser.add_argument("--only", choices=EXPERIMENTS, action="append", help="run only these (repeatable)")
+    parser.add_argument("--no-learned", action="store_true", help="skip the learned values (desirability_* runs and learned modes)")
     args = parser.parse_args()
-    for name in args.only or EXPERIMENTS:
+    stamp = f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{os.getpid()}"
+    chosen = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
+    if not args.no_learned:
+        missing = [f"desirability_{n}" for n in EXAMPLES if f"continuous_{n}" in chosen and f"desirability_{n}" not in chosen]
+        if missing:
+            parser.error(f"the learned modes of a continuous example need its learned run: add --only {' --only '.join(missing)}, or --no-learned")
+    steps = commands(stamp, learned=not args.no_learned)
+    for name in chosen:
+        if args.no_learned and name.startswith("desirability_"):
+            continue
         print(f"\n=== {name} ===", flush=True)
-        done = subprocess.run([sys.executable, *map(str, EXPERIMENTS[name])])
+        done = subprocess.run([sys.executable, *steps[name]])
         if done.returncode:
             print(f"{name} failed with exit code {done.returncode}", file=sys.stderr)
             return done.returncode

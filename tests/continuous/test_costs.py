@@ -14,7 +14,9 @@ from torch_lsoc.continuous import (
     QuadraticCost,
     QuadraticFinalCost,
     SumCost,
+    TargetDistanceFinalCost,
 )
+from torch_lsoc.continuous.gradient import task_gradients
 
 from .oracles import F64
 
@@ -40,6 +42,23 @@ def test_distance_final_cost_per_task_and_member():
         d = (p - targets[f]).norm(dim=-1)
         expected = ((h.scale[f] / 2) * (d - 1.0) + h.bonus[f]).sum()
         assert torch.allclose(out[f], expected.expand(5))
+
+
+def test_distance_final_costs_closed_form_gradients_match_autograd():
+    """The closed-form ``∇h`` equals autograd's to float64 rounding, also on a target (both 0 there)."""
+    targets = torch.tensor([[[35.0, 28.0]] * 3, [[10.0, 10.0], [35.0, 14.0], [13.0, 24.0]]], dtype=F64)
+    h = DistanceFinalCost(targets, scale=torch.tensor([2.0, 4.0], dtype=F64), offset=1.0, bonus=torch.tensor([0.0, 3.0], dtype=F64))
+    x = torch.cat([X, X + torch.randn(4, 12, generator=torch.Generator().manual_seed(0), dtype=F64)])  # row 0: members 1, 3 on task 2's targets
+    value, grad = h.value_and_grad(x)
+    expected_value, expected_grad = task_gradients(h, x, 2)
+    assert torch.allclose(value, expected_value, rtol=0, atol=1e-12)
+    assert torch.allclose(grad, expected_grad, rtol=0, atol=1e-12)
+    assert torch.equal(grad[1, 0, :2], torch.zeros(2, dtype=F64))
+    family = TargetDistanceFinalCost(3, scale=4.0, offset=1.0, bonus=3.0, dtype=F64)
+    params = targets[1].flatten().expand(5, 6)
+    value, grad = family.value_and_grad(x, params)
+    assert torch.allclose(value, expected_value[1], rtol=0, atol=1e-12)
+    assert torch.allclose(grad, expected_grad[1], rtol=0, atol=1e-12)
 
 
 def test_quadratic_costs_and_composed_final_cost():

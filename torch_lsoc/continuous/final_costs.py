@@ -19,6 +19,13 @@ def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
     return as_vector(name, value, n, like, " (one per task)")
 
 
+def _place_positions(grad_positions: Tensor, nx_member: int, position_dims: slice) -> Tensor:
+    """``(*B, M, 2)`` gradients of the members' positions -> ``(*B, M*nx_member)`` with zeros elsewhere."""
+    out = grad_positions.new_zeros(*grad_positions.shape[:-1], nx_member)
+    out[..., position_dims] = grad_positions
+    return out.flatten(-2)
+
+
 class QuadraticFinalCost(TensorHolder):
     """``h^f(x) = ½ (x − g_f)ᵀ Q_f (x − g_f)``: ``(*B, nx) -> (F, *B)``.
 
@@ -106,6 +113,17 @@ class DistanceFinalCost(TensorHolder):
         per_member = 0.5 * self.scale.reshape(*shape, 1) * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)
         return per_member.sum(-1)
 
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``h (F, *B)`` and ``∇h (F, *B, nx)`` in closed form (``0`` on a target, as autograd gives)."""
+        lead = x.ndim - 1
+        shape = (self.n_tasks,) + (1,) * lead
+        offset = member_positions(x, self.n_members, self.nx_member, self.position_dims).unsqueeze(0) - self.targets.reshape(*shape, self.n_members, 2)
+        distance = torch.linalg.vector_norm(offset, dim=-1)
+        half = 0.5 * self.scale.reshape(*shape, 1)
+        h = (half * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)).sum(-1)
+        return h, _place_positions(half.unsqueeze(-1) * offset / distance.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1),
+                                   self.nx_member, self.position_dims)
+
 
 class ComposedFinalCost(TensorHolder):
     """Theorem 2's composite ``h = −λ log Σ_f w̃_f exp(−h^f/λ)`` of an ``F``-task final cost: ``(*B, nx) -> (1, *B)``.
@@ -156,6 +174,14 @@ class TargetDistanceFinalCost(TensorHolder):
         p = member_positions(x, self.n_members, self.nx_member, self.position_dims)
         distance = torch.linalg.vector_norm(p - params.unflatten(-1, (self.n_members, 2)), dim=-1)
         return (0.5 * self.scale * (distance - self.offset) + self.bonus).sum(-1)
+
+    def value_and_grad(self, x: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
+        """``h (*B)`` and ``∇_x h (*B, nx)`` in closed form (``0`` on a target, as autograd gives)."""
+        offset = member_positions(x, self.n_members, self.nx_member, self.position_dims) - params.unflatten(-1, (self.n_members, 2))
+        distance = torch.linalg.vector_norm(offset, dim=-1)
+        h = (0.5 * self.scale * (distance - self.offset) + self.bonus).sum(-1)
+        unit = offset / distance.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
+        return h, _place_positions(0.5 * self.scale * unit, self.nx_member, self.position_dims)
 
     def tasks(self, params: Tensor) -> DistanceFinalCost:
         """The ``F``-task final cost at targets ``params (F, 2M)``."""

@@ -3,22 +3,24 @@
 #   (unactuated) and a part of every coordinate scaled by actuated_scale (speed and heading set
 #   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.value).
 # training: torch_lsoc.continuous.learned.TrainingConfig (path loss, Adam, cosine schedule).
-# starts: where training paths start: states of `reference_episodes` path-integral runs of every
-#   component task (at random steps, perturbed by reference_noise per member coordinate), and the
-#   episode's start states (perturbed by start_noise) with probability from_start.
+# starts: where training paths start: the episode's start states (perturbed by start_noise) with
+#   probability from_start; states uniform in the region box at times uniform in
+#   [0, region_latest·t_f] with probability from_region; else states of `reference_episodes`
+#   path-integral runs of every component task (at random steps, perturbed by reference_noise per
+#   member coordinate). The reference runs are also what the learned V is validated against.
 # region: the box (per member: x, y, v, φ) the inputs are normalised over.
 network:
-  width: 128
+  width: 64
   depth: 2
   activation: silu
   actuated_scale: 0.01
   final_blend: null
 training:
   _target_: torch_lsoc.continuous.learned.TrainingConfig
-  steps: 1500
+  steps: 900
   paths: 128
   reuse: 4
-  dt: 0.2
+  dt: 0.4
   loss: path
   lr: 1.0e-3
   lr_final: 1.0e-5
@@ -26,16 +28,18 @@ training:
   exploration: [0.3, 0.1]
   exploration_time: 2.0
   control_limit: [3.0, 1.5]
-  restarts: 0.3
-  restart_noise: [1.0, 1.0, 0.2, 0.2]
+  restarts: 0.5
+  restart_noise: [1.0, 1.0, 0.1, 0.1]
   renormalise_every: 0
   checkpoint_every: 100
   seed: 0
 starts:
   reference_episodes: 4
   reference_noise: [1.0, 1.0, 0.2, 0.2]
-  from_start: 0.2
+  from_start: 0.5
   start_noise: [1.0, 1.0, 0.1, 0.1]
+  from_region: 0.5
+  region_latest: 0.9
 region:
   low: [5.0, 5.0, 0.0, -1.0]
   high: [40.0, 35.0, 3.0, 1.7]

@@ -210,7 +210,9 @@ class ValueNetwork(_LearnedValue):
         return self.final_cost(x)
 
     def final_value_and_grad(self, x: Tensor, params: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``h (F, *B)`` and ``∇h (F, *B, nx)`` (no parameter gradient)."""
+        """``h (F, *B)`` and ``∇h (F, *B, nx)`` (no parameter gradient): the final cost's closed form where it has one."""
+        if hasattr(self.final_cost, "value_and_grad"):
+            return self.final_cost.value_and_grad(x)
         return task_gradients(self.final_cost, x, self.n_tasks)
 
     def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor | None = None, grad: bool = True):
@@ -258,7 +260,10 @@ class ConditionedValueNetwork(_LearnedValue):
         return self.final_cost(x, params).unsqueeze(0)
 
     def final_value_and_grad(self, x: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
-        """``h (1, *B)`` and ``∇h (1, *B, nx)``."""
+        """``h (1, *B)`` and ``∇h (1, *B, nx)``: the final cost's closed form where it has one."""
+        if hasattr(self.final_cost, "value_and_grad"):
+            h, dh = self.final_cost.value_and_grad(x, params)
+            return h.unsqueeze(0), dh.unsqueeze(0)
         with torch.enable_grad():
             xg = x.detach().requires_grad_(True)
             h = self.final_cost(xg, params)

@@ -1,0 +1,83 @@
+"""train/desirability.py and the learned modes of train/continuous.py, shrunk (quick=true) and run; errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from .conftest import CONFIGS, load_entry_point
+
+LEARNED_MODES = ["learned_component_1", "learned_component_2", "learned_composite_identity", "learned_blend_identity",
+                 "learned_composite_balanced", "learned_blend_balanced", "learned_conditioned"]
+
+
+def compose_entry(name: str, *overrides: str):
+    entry_point = load_entry_point(name)
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose(name, overrides=[entry_point.SEARCH_PATH, "progress=false", "quick=true", *overrides])
+
+
+@pytest.fixture(scope="module")
+def learned_run(tmp_path_factory):
+    """A quick learned run of Example 2: ``(run_dir, results)``."""
+    run_dir = tmp_path_factory.mktemp("learned")
+    return run_dir, load_entry_point("desirability").run(compose_entry("desirability"), run_dir)
+
+
+def test_learned_run_writes_checkpoints_results_figures_and_tensorboard(learned_run):
+    run_dir, results = learned_run
+    tags = [f"subsystem_{j}" for j in (1, 2, 3)] + [f"conditioned_subsystem_{j}" for j in (1, 2, 3)]
+    assert list(results["subsystems"]) == tags and results["conditioned"] is True
+    for tag, entry in results["subsystems"].items():
+        assert (run_dir / "learned" / f"{tag}.pt").is_file() and entry["checkpoint"].endswith(f"{tag}.pt")
+        assert entry["steps"] == 8 and entry["train_s"] > 0 and len(entry["final_loss_per_task"]) == (1 if "conditioned" in tag else 2)
+        if not tag.startswith("conditioned"):  # validated against the reference path-integral runs, one number per task
+            assert len(entry["V_rel_rms"]) == len(entry["control_rel_l2"]) == 2
+    assert json.loads((run_dir / "results.json").read_text())["subsystems"].keys() == results["subsystems"].keys()
+    figures = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
+    assert figures == ["losses.png", "value_subsystem_1.png", "value_subsystem_2.png", "value_subsystem_3.png"]
+    assert list((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
+
+
+def test_learned_modes_run_from_the_checkpoints_alone(learned_run, tmp_path):
+    """sampled=false: the learned modes only, nothing trained and no rollout sampled."""
+    run_dir, _ = learned_run
+    results = load_entry_point("continuous").run(compose_entry("continuous", f"learned_from={run_dir}", "sampled=false"), tmp_path)
+    assert list(results["modes"]) == LEARNED_MODES
+    for mode in results["modes"].values():
+        assert mode["disturbance"] == "fresh" and mode["mean_ess"] is None and mode["rollouts_per_s"] is None
+        assert 0 <= mode["success_rate"] <= 1 and mode["seeds"] == 2
+    grid = results["learned_conditioned_grid"]
+    assert len(grid["success_rate"]) == len(grid["y"]) and all(len(row) == len(grid["x"]) for row in grid["success_rate"])
+    assert (tmp_path / "figures" / "learned_conditioned_grid.png").is_file()
+
+
+def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
+    run_dir, _ = learned_run
+    continuous = load_entry_point("continuous")
+    with pytest.raises(continuous.ConfigError, match="learned_from"):
+        continuous.run(compose_entry("continuous", "experiment=final_cost", f"learned_from={run_dir}", "sampled=false"), tmp_path)
+
+
+@pytest.mark.parametrize(("overrides", "message"), [
+    (["learned.starts.from_start=0.7", "learned.starts.from_region=0.5"], "from_start \\+ from_region"),
+    (["learned.starts.from_region=1.5"], "from_region must be in"),
+    (["learned.starts.region_latest=1.0"], "region_latest"),
+    (["learned.region.low=[5.0, 5.0]"], "learned.region.low"),
+])  # fmt: skip
+def test_bad_learned_settings_are_one_clear_error(tmp_path, overrides, message):
+    desirability = load_entry_point("desirability")
+    with pytest.raises(desirability.ConfigError, match=message):
+        desirability.run(compose_entry("desirability", *overrides), tmp_path)
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_main_job_trains_each_example_before_its_closed_loop():
+    paper = load_entry_point("paper")
+    steps = paper.commands("stamp", learned=True)
+    assert paper.EXPERIMENTS.index("desirability_new_target") < paper.EXPERIMENTS.index("continuous_new_target")
+    learned_dir = next(word.split("=", 1)[1] for word in steps["desirability_new_target"] if word.startswith("hydra.run.dir="))
+    assert f"learned_from={learned_dir}" in steps["continuous_new_target"]
+    assert not any(word.startswith("learned_from=") for word in paper.commands("stamp", learned=False)["continuous_final_cost"])
