@@ -28,6 +28,7 @@ training:
   exploration: [0.3, 0.1]
   exploration_time: 2.0
   control_limit: [3.0, 1.5]
+  own_paths: true
   restarts: 0.5
   restart_noise: [1.0, 1.0, 0.1, 0.1]
   renormalise_every: 0

@@ -58,3 +58,19 @@ def test_log_variance_loss_is_blind_to_a_shift_in_time_alone():
     shifted = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T, shift=lambda x, t: (T - t) * torch.ones(2, *x.shape[:-1], dtype=F64))
     assert abs(loss("log_variance", shifted, batch) - loss("log_variance", truth, batch)) < 1e-12
     assert loss("path", shifted, batch) > 10 * loss("path", truth, batch)
+
+
+def test_a_per_task_mask_takes_each_tasks_part_on_its_own_paths():
+    """``active (F, N, B)``: task f's part equals the loss of task f on the sub-batch of paths that follow it."""
+    batch = paths(0.05, n_paths=400)
+    wrong = BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T, shift=lambda x, t: (T - t) * x[..., 0].expand(2, *x.shape[:-1]))
+    value, increments, final = step_terms(wrong, DYNAMICS, NOISE, None, batch)
+    own = batch.follows == torch.arange(2).unsqueeze(1)  # (F, B)
+    for kind in ("path", "log_variance", "one_step"):
+        _, per_task = path_loss(kind, value, increments, final, batch.active.unsqueeze(0) & own.unsqueeze(1), wrong.value_scale)
+        for f in range(2):
+            keep = own[f]
+            _, alone = path_loss(kind, value[:, :, keep], increments[:, :, keep], final[:, keep], batch.active[:, keep], wrong.value_scale)
+            assert torch.allclose(per_task[f], alone[f], rtol=1e-12, atol=0)
+        _, every = path_loss(kind, value, increments, final, batch.active, wrong.value_scale)
+        assert not torch.allclose(per_task, every, rtol=1e-3)  # the mask matters

@@ -56,9 +56,10 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
 
 
 def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, active: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
-    """The loss and its per-task parts ``(F,)``, from :func:`step_terms`; ``active (N, B)``."""
-    weight = active.to(value.dtype)
-    count = weight.sum()
+    """The loss and its per-task parts ``(F,)``, from :func:`step_terms`; ``active (N, B)`` or, to take
+    each task's part on its own paths only, ``(F, N, B)``."""
+    weight = active.to(value.dtype).expand(value.shape)
+    count = weight.sum((1, 2)).clamp_min(1)
     if kind == "one_step":
         following = torch.cat((value[:, 1:], final.unsqueeze(1)), dim=1)
         residual = following + increments - value
@@ -69,7 +70,7 @@ def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, activ
         if kind == "path":
             per_task = (residual.pow(2) * weight).sum((1, 2)) / count
         else:
-            n_paths = weight.sum(1)  # (N,) active paths per step
+            n_paths = weight.sum(2)  # (F, N) active paths per step
             mean = (residual * weight).sum(2) / n_paths.clamp_min(1)
             variance = ((residual - mean.unsqueeze(-1)).pow(2) * weight).sum(2)
             per_task = variance.sum(1) / count

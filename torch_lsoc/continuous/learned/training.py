@@ -40,6 +40,9 @@ class TrainingConfig:
         clip: the gradient-norm clipping threshold.
         exploration: s.d. per control channel of the perturbation added to the learned control
             (a number for every channel); exploration_time: its correlation time (0: white).
+        own_paths: with ``F > 1`` heads, each head's loss is taken on the paths that follow its own
+            control only (on-policy; the others' paths may lie where the head's task never goes and,
+            measured on the paper's Example 2, spoil the heads); ``False``: every head on every path.
         control_limit: bound per control channel on the learned control in training paths (a number,
             ``nu`` values or a per-member pattern; ``None``: unbounded). Only the training paths
             are bounded, never the controls the trained model gives.
@@ -66,6 +69,7 @@ class TrainingConfig:
     exploration: float | tuple[float, ...] = 0.0
     exploration_time: float = 0.0
     control_limit: float | tuple[float, ...] | None = None
+    own_paths: bool = True
     restarts: float = 0.0
     restart_noise: float | tuple[float, ...] = 0.0
     renormalise_every: int = 0
@@ -235,7 +239,11 @@ class ValueTrainer:
 
     def loss(self, paths: TrainingPaths):
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
-        return path_loss(self.config.loss, value, increments, final, paths.active, self.network.value_scale)
+        active = paths.active
+        if self.config.own_paths and self.network.n_tasks > 1:
+            own = paths.follows == torch.arange(self.network.n_tasks, device=active.device).unsqueeze(1)  # (F, B)
+            active = active.unsqueeze(0) & own.unsqueeze(1)
+        return path_loss(self.config.loss, value, increments, final, active, self.network.value_scale)
 
     def state(self) -> dict:
         return {
