@@ -48,6 +48,7 @@ from torch_lsoc.continuous.learned import (
     TrainingConfig,
     ValueNetwork,
     ValueTrainer,
+    actuated_coordinates,
     composite_log_z,
 )
 
@@ -206,14 +207,15 @@ def mixture(steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
 
 
 def speed(repeats: int) -> dict:
-    """One learned step (F = 2 heads and their composite, 20 episodes) vs one path-integral update (K = 64, T = 100)."""
+    """One learned step (F = 2 heads and their composite, 20 episodes; the experiment's network: width 64, the actuated split)
+    vs one path-integral update (K = 64, T = 100)."""
     d = torch.float32
     team = TeamDynamics.replicate(Unicycle(), 3)
     noise = ControlNoise(torch.tensor([0.05, 0.025] * 3, dtype=d), 0.0125)
     q = SumCost(GoalDistanceCost(3, [1], [(35.0, 20.0)], 0.9, dtype=d), PairDistanceCost(3, [[1, 0]], 1.5, dtype=d))
     h = DistanceFinalCost(torch.tensor([[35.0, 28.0], [35.0, 14.0]], dtype=d).unsqueeze(1).expand(2, 3, 2), scale=80.0)
     x = torch.tensor([10, 10, 0.3, 0, 10, 30, 0.3, 0, 10, 20, 0.3, 0], dtype=d).expand(20, 12).clone()
-    network = ValueNetwork(h, lam=0.0125, t_final=20.0, width=128, dtype=d)
+    network = ValueNetwork(h, lam=0.0125, t_final=20.0, width=64, dtype=d, actuated=actuated_coordinates(team, x[:1]), actuated_scale=0.01)  # the experiment's network
     learned = ComposedPolicy(LearnedDesirability(network, team, noise), torch.log(torch.tensor([0.5, 0.5])))
     sampled = RecedingHorizonController(PathIntegralEstimator(team, noise, h, horizon=100, dt=0.2, n_rollouts=64, running_cost=q,
                                                               generator=torch.Generator().manual_seed(0)), log_weights=torch.log(torch.tensor([0.5, 0.5])))

@@ -29,8 +29,8 @@ training:
   exploration_time: 2.0
   control_limit: [3.0, 1.5]
   own_paths: true
-  restarts: 0.5
-  restart_noise: [1.0, 1.0, 0.1, 0.1]
+  restarts: 0.3
+  restart_noise: [1.0, 1.0, 0.2, 0.2]
   renormalise_every: 0
   checkpoint_every: 100
   seed: 0
