@@ -23,6 +23,7 @@ import json
 import math
 import os
 import statistics
+import sys
 import time
 
 import torch
@@ -182,6 +183,7 @@ def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, se
 
 
 def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
+    print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
     network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
@@ -194,6 +196,7 @@ def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: floa
 
 def mixture(steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
     problem = Brownian(2, goals=[[1.0, 0.5], [-1.0, -0.5]])
+    print(f"mixture_2d: training {steps} steps", file=sys.stderr, flush=True)
     network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
     log_w = torch.log(torch.tensor([0.5, 0.5]))
     policy = ComposedPolicy(LearnedDesirability(network, problem.dynamics, problem.noise), log_w)

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, instantiate, run_hydra
+from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra
 from common.learned import learned_run_config, load_learned
-from common.logging import TensorboardRun, run_name, select
+from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
 from common.results import write_results
 from common.rundir import claimed, identity
@@ -599,15 +599,11 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
             f"{ref['straight_line_success']:.2f}; along-track error s.d. {ref['along_track_sd']:.2f}, "
             f"all agents' along-track errors inside the radius {ref['along_track_bound']:.2f}"
         )
-    print(f"results:     {results_path}")
-    print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
-    print(f"tensorboard: tensorboard --logdir {log_dir.parent}")
+    print_outputs(results_path, figures, log_dir)
 
 
 def hydra_task(cfg: DictConfig) -> None:
-    hydra_cfg = HydraConfig.get()
-    explicit = [word.split("=", 1)[0].lstrip("+~") for word in hydra_cfg.overrides.task]
-    run(cfg, Path(hydra_cfg.runtime.output_dir), explicit)
+    run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys())
 
 
 def main() -> None:

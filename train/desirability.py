@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, instantiate, run_hydra
+from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra
 from common.learned import checkpoint_path, subsystem_models, target_family
-from common.logging import TensorboardRun, run_name
+from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, value_along_path
 from common.results import write_results
 from common.rundir import claimed, identity
@@ -258,16 +258,12 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
             valid = (f", V vs sampled (rel. RMS) {', '.join(f'{v:.3f}' for v in e['V_rel_rms'])}, control vs sampled (rel. L2) "
                      f"{', '.join(f'{v:.3f}' for v in e['control_rel_l2'])}")
         print(f"{tag}: {e['steps']} steps in {e['train_s']:.1f} s, final loss {e['final_loss']:.3g}{valid}")
-    print(f"results:     {results_path}")
-    print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
-    print(f"tensorboard: tensorboard --logdir {log_dir.parent}")
+    print_outputs(results_path, figures, log_dir)
     print(f"learned:     {run_dir / 'learned'} (use: python train/continuous.py learned_from={run_dir})")
 
 
 def hydra_task(cfg: DictConfig) -> None:
-    hydra_cfg = HydraConfig.get()
-    explicit = [word.split("=", 1)[0].lstrip("+~") for word in hydra_cfg.overrides.task]
-    run(cfg, Path(hydra_cfg.runtime.output_dir), explicit)
+    run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys())
 
 
 def main() -> None:

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra
 from common.convergence import Convergence
-from common.logging import TensorboardRun, run_name, select
+from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.memory import check_fits
 from common.plots import grid_trajectories, grid_values, save_figure
 from common.results import write_results
@@ -598,9 +598,7 @@ def report(
             f"most frequent end {next(iter(s['terminal_cells']))}"
         )
     print("timings: " + ", ".join(f"{k} {v:.3f}" for k, v in seconds.items()))
-    print(f"results:     {results_path}")
-    print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
-    print(f"tensorboard: tensorboard --logdir {log_dir.parent}")
+    print_outputs(results_path, figures, log_dir)
     if solved_in is not None:
         print(
             f"components:  {solved_in / COMPONENTS_DIR} (compose later: python train/discrete.py compose_from={solved_in} tasks.new=...)"

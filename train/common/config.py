@@ -264,3 +264,8 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     code = _report_sweep()
     if code:
         sys.exit(code)
+
+
+def explicit_keys() -> list[str]:
+    """The config keys given on the command line of the running Hydra job (``+key``/``~key`` as ``key``)."""
+    return [word.split("=", 1)[0].lstrip("+~") for word in HydraConfig.get().overrides.task]

@@ -68,3 +68,10 @@ class TensorboardRun:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def print_outputs(results_path: Path, figures: Sequence[Path], log_dir: Path) -> None:
+    """Where a run's results.json, figures and tensorboard logs went (every entry point's last lines)."""
+    print(f"results:     {results_path}")
+    print(f"figures:     {results_path.parent / 'figures'} ({len(figures)} PNGs)")
+    print(f"tensorboard: tensorboard --logdir {log_dir.parent}")

@@ -196,13 +196,7 @@ def loss_curves(losses: Mapping[str, Sequence[float]], title: str = "") -> Figur
     for name, values in losses.items():
         ax.plot(np.arange(1, len(values) + 1), values, label=name, linewidth=1)
     ax.set_yscale("log")
-    ax.set_xlabel("optimisation step")
-    ax.set_ylabel("loss")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
-    figure.tight_layout()
-    return figure
+    return _line_plot_done(figure, ax, "optimisation step", "loss", title)
 
 
 def value_along_path(times: Sequence[float], learned: Sequence[Sequence[float]], sampled: Sequence[Sequence[float]],
@@ -213,8 +207,13 @@ def value_along_path(times: Sequence[float], learned: Sequence[Sequence[float]],
     for f, (a, b) in enumerate(zip(learned, sampled, strict=True)):
         ax.plot(times, a, "-", color=f"C{f}", label=f"task {f + 1}: learned")
         ax.plot(times, b, "--", color=f"C{f}", label=f"task {f + 1}: sampled")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("V")
+    return _line_plot_done(figure, ax, "t (s)", "V", title)
+
+
+def _line_plot_done(figure: Figure, ax, xlabel: str, ylabel: str, title: str) -> Figure:
+    """Labels, grid, legend and title of a one-axes line plot."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
