@@ -267,7 +267,7 @@ def hydra_task(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    sys.argv.insert(1, SEARCH_PATH)
+    sys.argv.append(SEARCH_PATH)  # last: Hydra's flags (-m, --cfg) may only precede the overrides
     run_hydra(hydra_task, config_path=str(CONFIGS), config_name="desirability")
 
 

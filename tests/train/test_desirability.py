@@ -7,7 +7,7 @@ import json
 import pytest
 from hydra import compose, initialize_config_dir
 
-from .conftest import CONFIGS, load_entry_point
+from .conftest import CONFIGS, load_entry_point, main_in_process
 
 LEARNED_MODES = ["learned_component_1", "learned_component_2", "learned_composite_identity", "learned_blend_identity",
                  "learned_composite_balanced", "learned_blend_balanced", "learned_conditioned"]
@@ -52,6 +52,18 @@ def test_learned_modes_run_from_the_checkpoints_alone(learned_run, tmp_path):
     grid = results["learned_conditioned_grid"]
     assert len(grid["success_rate"]) == len(grid["y"]) and all(len(row) == len(grid["x"]) for row in grid["success_rate"])
     assert (tmp_path / "figures" / "learned_conditioned_grid.png").is_file()
+
+
+def test_a_sweep_of_the_learned_modes_reads_the_checkpoints_only(learned_run, tmp_path):
+    """``-m`` through main(): Hydra's flags come first on the command line, the search path last."""
+    run_dir, _ = learned_run
+    code = main_in_process("continuous", "-m", "quick=true", "progress=false", f"learned_from={run_dir}", "sampled=false",
+                           "kernels.balanced.precision=0.001,0.02", f"hydra.sweep.dir={tmp_path}")
+    assert code == 0
+    jobs = [json.loads((tmp_path / str(n) / "results.json").read_text()) for n in (0, 1)]
+    assert [job["config"]["kernels"]["balanced"]["precision"] for job in jobs] == [0.001, 0.02]
+    assert all(list(job["modes"]) == LEARNED_MODES for job in jobs)
+    assert jobs[0]["weights"]["balanced"] != jobs[1]["weights"]["balanced"]
 
 
 def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
