@@ -5,8 +5,9 @@
     python train/desirability.py learned.training.steps=3000 learned.network.width=256
     python train/continuous.py learned_from=RUN_DIR       # the closed-loop modes of the learned values
 
-One run: a few path-integral episodes of every component task (the reference: where training
-paths start, and the sampled ``V = −λ log Ẑ`` the learned one is compared with); then per
+One run: a few path-integral episodes of every component task (the reference: the sampled
+``V = −λ log Ẑ`` the learned one is compared with, and where a share of the training paths may
+start, ``learned.starts``); then per
 subsystem ``j`` one :class:`~torch_lsoc.continuous.learned.ValueNetwork` with a head per
 component task, trained on the path loss from the library's own rollouts, and (where the tasks
 differ in their targets only) one target-conditioned network trained over a box of targets.

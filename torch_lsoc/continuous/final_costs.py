@@ -19,11 +19,16 @@ def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
     return as_vector(name, value, n, like, " (one per task)")
 
 
-def _place_positions(grad_positions: Tensor, nx_member: int, position_dims: slice) -> Tensor:
-    """``(*B, M, 2)`` gradients of the members' positions -> ``(*B, M*nx_member)`` with zeros elsewhere."""
-    out = grad_positions.new_zeros(*grad_positions.shape[:-1], nx_member)
-    out[..., position_dims] = grad_positions
-    return out.flatten(-2)
+def _distance_cost_and_grad(offset: Tensor, scale: Tensor, c: Tensor, bonus: Tensor, nx_member: int, position_dims: slice) -> tuple[Tensor, Tensor]:
+    """``Σ_m [(d/2)(‖o_m‖ − c) + α]`` of member offsets ``o (*B, M, 2)`` from their targets, and its
+    gradient in the stacked state ``(*B, M*nx_member)`` (zeros off the positions; ``0`` on a target,
+    as autograd gives). ``scale``, ``c``, ``bonus`` broadcast against ``(*B, M)``."""
+    distance = torch.linalg.vector_norm(offset, dim=-1)
+    h = (0.5 * scale * (distance - c) + bonus).sum(-1)
+    unit = offset / distance.clamp_min(torch.finfo(offset.dtype).tiny).unsqueeze(-1)
+    grad = offset.new_zeros(*offset.shape[:-1], nx_member)
+    grad[..., position_dims] = (0.5 * scale).unsqueeze(-1) * unit
+    return h, grad.flatten(-2)
 
 
 class QuadraticFinalCost(TensorHolder):
@@ -115,14 +120,10 @@ class DistanceFinalCost(TensorHolder):
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``h (F, *B)`` and ``∇h (F, *B, nx)`` in closed form (``0`` on a target, as autograd gives)."""
-        lead = x.ndim - 1
-        shape = (self.n_tasks,) + (1,) * lead
+        shape = (self.n_tasks,) + (1,) * (x.ndim - 1)
         offset = member_positions(x, self.n_members, self.nx_member, self.position_dims).unsqueeze(0) - self.targets.reshape(*shape, self.n_members, 2)
-        distance = torch.linalg.vector_norm(offset, dim=-1)
-        half = 0.5 * self.scale.reshape(*shape, 1)
-        h = (half * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)).sum(-1)
-        return h, _place_positions(half.unsqueeze(-1) * offset / distance.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1),
-                                   self.nx_member, self.position_dims)
+        return _distance_cost_and_grad(offset, self.scale.reshape(*shape, 1), self.offset.reshape(*shape, 1), self.bonus.reshape(*shape, 1),
+                                       self.nx_member, self.position_dims)
 
 
 class ComposedFinalCost(TensorHolder):
@@ -178,10 +179,7 @@ class TargetDistanceFinalCost(TensorHolder):
     def value_and_grad(self, x: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
         """``h (*B)`` and ``∇_x h (*B, nx)`` in closed form (``0`` on a target, as autograd gives)."""
         offset = member_positions(x, self.n_members, self.nx_member, self.position_dims) - params.unflatten(-1, (self.n_members, 2))
-        distance = torch.linalg.vector_norm(offset, dim=-1)
-        h = (0.5 * self.scale * (distance - self.offset) + self.bonus).sum(-1)
-        unit = offset / distance.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
-        return h, _place_positions(0.5 * self.scale * unit, self.nx_member, self.position_dims)
+        return _distance_cost_and_grad(offset, self.scale, self.offset, self.bonus, self.nx_member, self.position_dims)
 
     def tasks(self, params: Tensor) -> DistanceFinalCost:
         """The ``F``-task final cost at targets ``params (F, 2M)``."""
