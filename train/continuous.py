@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra
+from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import learned_run_config, load_learned
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
@@ -115,6 +115,9 @@ class ContinuousConfig:
     progress: bool = True
     learned_from: str | None = None  # a train/desirability.py run: add the modes of its learned values
     sampled: bool = True  # the path-integral modes (false with learned_from: no rollouts at all)
+    # The number the task returns (an Optuna sweep maximises it): a dotted results.json key, `*`
+    # summing over a level (common.results.objective); by default the balanced online composite's success.
+    objective: str = "modes.online_composite_balanced.success_rate"
 
 
 ConfigStore.instance().store(name="continuous_schema", node=ContinuousConfig)
@@ -602,8 +605,9 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
     print_outputs(results_path, figures, log_dir)
 
 
-def hydra_task(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys())
+def hydra_task(cfg: DictConfig) -> float:
+    """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
+    return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys()), cfg.objective)
 
 
 def main() -> None:

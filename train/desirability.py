@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra
+from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import checkpoint_path, subsystem_models, target_family
 from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, value_along_path
@@ -68,6 +68,7 @@ class DesirabilityConfig(ContinuousConfig):
     """Schema of configs/desirability.yaml: the continuous experiment's problem plus ``learned``."""
 
     learned: Any = MISSING  # {network, training (TrainingConfig node), starts, region, conditioned}
+    objective: str = "subsystems.*.final_loss"  # what the task returns: the final training losses, summed
 
 
 ConfigStore.instance().store(name="desirability_schema", node=DesirabilityConfig)
@@ -263,8 +264,9 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
     print(f"learned:     {run_dir / 'learned'} (use: python train/continuous.py learned_from={run_dir})")
 
 
-def hydra_task(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys())
+def hydra_task(cfg: DictConfig) -> float:
+    """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
+    return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys()), cfg.objective)
 
 
 def main() -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra
+from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra, task_objective
 from common.convergence import Convergence
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.memory import check_fits
@@ -117,6 +117,9 @@ class DiscreteConfig:
     allow_unconverged: bool = False
     heatmap_agent: int = 2  # V heat map over this agent's cells, the rest of its subsystem at their starts
     progress: bool = True  # tqdm bars on stderr
+    # The number the task returns (an Optuna sweep minimises it): a dotted results.json key, `*`
+    # summing over a level (common.results.objective); by default the composite's total optimality gap.
+    objective: str = "subsystems.*.gap"
 
 
 ConfigStore.instance().store(name="discrete_schema", node=DiscreteConfig)
@@ -605,8 +608,9 @@ def report(
         )
 
 
-def hydra_task(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir))
+def hydra_task(cfg: DictConfig) -> float:
+    """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
+    return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir)), cfg.objective)
 
 
 def main() -> None:

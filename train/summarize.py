@@ -10,6 +10,11 @@ come from each run's own ``results.json``; the printed table and the plot show t
 dotted name contains one of ``--show`` as a component. Writes ``summary.csv`` and ``summary.png``
 into the sweep folder.
 
+Every run whose configuration names an ``objective`` (the number its task returns) gets an
+``objective`` column. An Optuna sweep (``-m hydra/sweeper=discrete_precision``) also prints its
+best trial and plots every trial's objective and parameters (``trials.png``). Sweeps from every
+launcher read alike (basic, joblib, Ray, submitit: the folders are the same).
+
 A sweep with jobs that did not finish (failed, killed, still running: no ``results.json``) is
 summarised as far as it got, its unfinished jobs are named on stderr, and the exit code is 1
 (``--allow-unfinished``: 0). A ``results.json`` that cannot be read is one line, exit code 2.
@@ -24,11 +29,11 @@ import sys
 from pathlib import Path
 
 from common.config import EXIT_CONFIG_ERROR, EXIT_RUN_FAILED
-from common.plots import save_figure, sweep_lines
-from common.results import flatten, load_runs, swept, swept_values, write_atomic
-from common.sweep import unfinished_jobs
+from common.plots import save_figure, sweep_lines, trials_figure
+from common.results import flatten, load_runs, objective, swept, swept_values, write_atomic
+from common.sweep import optuna_best, unfinished_jobs
 
-DEFAULT_SHOW = ("weights", "gap", "success_rate")
+DEFAULT_SHOW = ("objective", "weights", "gap", "success_rate")
 DEFAULT_SKIP = ("config", "terminal_cells", "timings")
 
 
@@ -41,9 +46,44 @@ def table(sweep_dir: Path, skip: tuple[str, ...]) -> tuple[list[str], list[str],
     rows, columns = [], {}
     for run in runs:
         metrics = flatten(run.results, skip=skip)
+        if "objective" in run.config:
+            metrics = {"objective": run_objective(run.results, run.config["objective"]), **metrics}
         columns.update(dict.fromkeys(metrics))
         rows.append({"run": str(run.path.relative_to(sweep_dir)), **swept_values(run, keys), **metrics})
     return keys, list(columns), rows
+
+
+def run_objective(results: dict, key: str) -> float:
+    """The objective the run's task returned (NaN where its results do not hold it)."""
+    try:
+        return objective(results, key)
+    except ValueError:
+        return float("nan")
+
+
+def report_best(sweep_dir: Path, rows: list[dict]) -> None:
+    """An Optuna sweep's best trial (its ``optimization_results.yaml``) and ``trials.png``: each
+    trial's objective, and against each searched parameter (the values its own overrides gave)."""
+    best = optuna_best(sweep_dir)
+    if best is None:
+        return
+    searched = {str(k): v for k, v in best["best_params"].items()}
+    overrides = {str(run.path.relative_to(sweep_dir)): run.overrides for run in load_runs(sweep_dir)}
+    trials = [row for row in rows if row["run"].isdigit()]
+    found = [row["run"] for row in trials if all(overrides[row["run"]].get(k) == str(v) for k, v in searched.items())]
+    params = ", ".join(f"{k}={v}" for k, v in searched.items())
+    print(f"best trial: {found[0] if found else '(its folder is missing)'} ({params}), objective {best['best_value']:.6g}")
+    values = {k: [_number(overrides[row["run"]].get(k)) for row in trials] for k in searched}
+    figure = trials_figure([int(row["run"]) for row in trials], [row.get("objective", float("nan")) for row in trials],
+                           {k: v for k, v in values.items() if all(x is not None for x in v)})
+    print(f"trials:      {save_figure(figure, sweep_dir / 'trials.png')}")
+
+
+def _number(text) -> float | None:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return None
 
 
 def shown(columns: list[str], show: tuple[str, ...]) -> list[str]:
@@ -100,6 +140,11 @@ def main(argv: list[str] | None = None) -> None:
     plot(args.sweep_dir / "summary.png", keys, shown(columns, show), rows, show)
     print(f"table: {args.sweep_dir / 'summary.csv'}")
     print(f"plot:  {args.sweep_dir / 'summary.png'}")
+    try:
+        report_best(args.sweep_dir, rows)
+    except ValueError as err:
+        sys.stderr.write(f"error: {err}\n")
+        sys.exit(EXIT_CONFIG_ERROR)
     if unfinished:
         sys.stderr.write(
             f"warning: {len(unfinished)} of the sweep's jobs did not finish and are not in the table: "

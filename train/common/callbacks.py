@@ -13,9 +13,13 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import AbortRun, SweepReport
+from .config import AbortRun, ConfigError, SweepReport
 from .rundir import RunDirectoryError, check_run_dir, identity
 from .sweep import SWEEP_CONFIG
+
+
+# Launcher keys without which a sweep cannot be submitted (Slurm's partition: `sinfo` lists them).
+REQUIRED = {"hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher": ("partition",)}
 
 
 def task_config(config: DictConfig) -> DictConfig:
@@ -44,6 +48,12 @@ class RunDirectories(Callback):
             raise AbortRun(err) from None
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        unset = [key for key in REQUIRED.get(str(config.hydra.launcher.get("_target_")), ()) if config.hydra.launcher.get(key) is None]
+        if unset:  # before any job is submitted
+            raise AbortRun(ConfigError(
+                f"hydra.launcher: {', '.join(unset)} must be set for this launcher: give "
+                + " ".join(f"hydra.launcher.{key}=..." for key in unset) + " on the command line (configs/hydra/launcher/)"
+            ))
         sweep_dir = Path(str(config.hydra.sweep.dir))
         saved = sweep_dir / SWEEP_CONFIG
         if saved.exists():

@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import functools
 import inspect
+import math
 import os
 import signal
 import sys
@@ -31,11 +32,12 @@ from hydra.types import RunMode
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .results import FAILED_NAME, write_atomic
+from .results import FAILED_NAME, objective, write_atomic
 from .shell import rejoin_overrides
 from .sweep import unfinished_jobs
 
 EXIT_CONFIG_ERROR = 2
+TRAIN_DIR = str(Path(__file__).resolve().parent.parent)  # train/: where the entry points and common/ live
 EXIT_RUN_FAILED = 1  # a full disk, or sweep jobs that did not finish
 # Lines of Hydra/OmegaConf messages that repeat what the first line says, and where the rest of
 # a message is bookkeeping.
@@ -229,7 +231,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
             described = _describe(err)
             if multirun:
                 _job_failed(err, described and described[0])
-                return None
+                return math.nan  # a sweeper that optimises the return value records the trial as failed
             if described is None:
                 raise
             # Exiting here, not raising, keeps Hydra from logging the failed job as well.
@@ -237,6 +239,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
 
     args = rejoin_overrides(sys.argv[1:], is_override)
     sys.argv = [sys.argv[0], *args]
+    _export_train_path()
     try:
         check_overrides(args)
     except ConfigError as err:
@@ -264,6 +267,27 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     code = _report_sweep()
     if code:
         sys.exit(code)
+
+
+def _export_train_path() -> None:
+    """Put train/ on ``PYTHONPATH`` for the processes a launcher starts (submitit, a local Ray).
+
+    Those launchers pickle the task function and unpickle it in a new interpreter, where it
+    imports ``common`` as the entry point did; the entry point found it beside itself, a new
+    process finds it only on ``PYTHONPATH``. (A Ray cluster started beforehand gets it from the
+    launcher config's ``runtime_env``.)
+    """
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if TRAIN_DIR not in paths:
+        os.environ["PYTHONPATH"] = os.pathsep.join([TRAIN_DIR, *paths])
+
+
+def task_objective(results: dict, key: str) -> float:
+    """:func:`common.results.objective` of a finished run; a key that names nothing is a :class:`ConfigError`."""
+    try:
+        return objective(results, key)
+    except ValueError as err:
+        raise ConfigError(f"{err} (results.json is written; set objective=KEY to one of its numbers)") from None
 
 
 def explicit_keys() -> list[str]:

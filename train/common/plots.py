@@ -131,6 +131,23 @@ def sweep_lines(labels: Sequence[str], panels: Mapping[str, Mapping[str, Sequenc
     return figure
 
 
+def trials_figure(trials: Sequence[int], objective: Sequence[float], params: Mapping[str, Sequence[float]]) -> Figure:
+    """A search's objective by trial, then against each numeric parameter (one panel each)."""
+    figure = Figure(figsize=(4.5 * (1 + len(params)), 3.6))
+    axes = figure.subplots(1, 1 + len(params), squeeze=False)[0]
+    axes[0].plot(trials, objective, "o", color="C0")
+    axes[0].set_xlabel("trial")
+    for ax, (name, values) in zip(axes[1:], params.items(), strict=True):
+        ax.plot(values, objective, "o", color="C1")
+        ax.set_xscale("log" if min(values) > 0 and max(values) / min(values) > 20 else "linear")
+        ax.set_xlabel(name)
+    for ax in axes:
+        ax.set_ylabel("objective")
+        ax.grid(alpha=0.3)
+    figure.tight_layout()
+    return figure
+
+
 def mode_bars(values: Mapping[str, float], xlabel: str, lines: Mapping[str, float] | None = None, title: str = "",
               xlim: tuple[float, float] | None = None) -> Figure:
     """One horizontal bar per mode (first at the top), with dashed vertical reference ``lines`` ``{label: x}``."""

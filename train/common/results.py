@@ -131,3 +131,35 @@ def swept_values(run: Run, keys: list[str]) -> dict[str, str]:
     """The run's own values of the swept ``keys`` (empty where its configuration has no such key)."""
     leaves = config_leaves(run.config)
     return {k: leaves.get(k, "") for k in keys}
+
+
+def objective(results: Mapping, key: str) -> float:
+    """The number a sweeper optimises: the value at dotted ``key`` in a run's ``results.json``.
+
+    A ``*`` part matches every key at that level and the matched values are summed
+    (``subsystems.*.gap``: the gap summed over subsystems). A key that names nothing numeric is a
+    ``ValueError`` naming the keys there; a ``null`` (a non-finite number, see :func:`jsonable`) is NaN.
+    """
+    values = _objective_values(jsonable(results), key.split("."), key)
+    return math.fsum(values)
+
+
+def _objective_values(tree, parts: list[str], key: str) -> list[float]:
+    if not parts:
+        if tree is None:
+            return [math.nan]
+        if isinstance(tree, (int, float)) and not isinstance(tree, bool):
+            return [float(tree)]
+        raise ValueError(f"objective: {key!r} names a {type(tree).__name__}, not a number, in results.json")
+    head, rest = parts[0], parts[1:]
+    if isinstance(tree, list):
+        tree = {str(i): v for i, v in enumerate(tree)}
+    if not isinstance(tree, Mapping):
+        raise ValueError(f"objective: {key!r} goes below a number in results.json at {head!r}")
+    if head == "*":
+        if not tree:
+            raise ValueError(f"objective: {key!r}: '*' matches nothing in results.json (an empty subtree)")
+        return [v for child in tree.values() for v in _objective_values(child, rest, key)]
+    if head not in tree:
+        raise ValueError(f"objective: {key!r} names nothing in results.json: no {head!r} among {sorted(tree)}")
+    return _objective_values(tree[head], rest, key)

@@ -1,8 +1,12 @@
 """A Hydra sweep's job list, read back from its folder, and the jobs that did not finish.
 
-Hydra's basic sweeper saves the sweep's configuration as ``multirun.yaml`` and each job's own
-as ``JOB_DIR/.hydra/``; a job finished when its folder holds ``results.json`` (the last file a
-run writes). A job that failed holds ``failed.txt`` with its one-line error instead.
+Hydra saves the sweep's configuration as ``multirun.yaml`` and each job's own as
+``JOB_DIR/.hydra/``, whatever the launcher (basic, joblib, Ray, submitit: they only change where
+a job runs); a job finished when its folder holds ``results.json`` (the last file a run writes).
+A job that failed holds ``failed.txt`` with its one-line error instead. The basic sweeper's jobs
+are its expansion of the overrides; the Optuna sweeper's are its ``n_trials`` trials, whose
+overrides only the trials' own folders know, and it writes the best one to
+``optimization_results.yaml``.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from .results import FAILED_NAME, RESULTS_NAME
 
 SWEEP_CONFIG = "multirun.yaml"
 BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+OPTUNA_SWEEPER = "hydra_plugins.hydra_optuna_sweeper.optuna_sweeper.OptunaSweeper"
+OPTUNA_RESULTS = "optimization_results.yaml"
 
 
 @dataclass(frozen=True)
@@ -52,14 +58,18 @@ class Unfinished:
 
 def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
     """Every job the sweep in ``sweep_dir`` launches, in job order; None when ``sweep_dir`` has no
-    ``multirun.yaml`` or its sweeper is not Hydra's basic one (whose expansion this repeats)."""
+    ``multirun.yaml`` or its sweeper is neither Hydra's basic one (whose expansion this repeats)
+    nor the Optuna sweeper."""
     path = Path(sweep_dir) / SWEEP_CONFIG
     if not path.exists():
         return None
     try:
         config = OmegaConf.load(path)
         hydra = config.hydra
-        if OmegaConf.select(hydra, "sweeper._target_") != BASIC_SWEEPER:
+        sweeper = OmegaConf.select(hydra, "sweeper._target_")
+        if sweeper == OPTUNA_SWEEPER:
+            return _trials(sweep_dir, int(hydra.sweeper.n_trials))
+        if sweeper != BASIC_SWEEPER:
             return None
         params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
         arguments = [f"{k}={v}" for k, v in params.items()] + list(OmegaConf.to_container(hydra.overrides.task))
@@ -68,6 +78,31 @@ def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
     except (OmegaConfBaseException, HydraException, AttributeError, ValueError):
         return None  # e.g. a glob sweep over config groups, which needs Hydra's config loader
     return [Job(i, tuple(overrides)) for i, overrides in enumerate(batch)]
+
+
+def _trials(sweep_dir: Path, n_trials: int) -> list[Job]:
+    """The Optuna sweep's trials 0..n_trials-1, with the overrides of those that started."""
+    dirs = job_dirs(sweep_dir)
+    jobs = []
+    for number in range(n_trials):
+        overrides_path = dirs[number] / ".hydra" / "overrides.yaml" if number in dirs else None
+        overrides = OmegaConf.load(overrides_path) if overrides_path is not None and overrides_path.exists() else [f"trial {number}"]
+        jobs.append(Job(number, tuple(str(o) for o in overrides)))
+    return jobs
+
+
+def optuna_best(sweep_dir: Path) -> dict | None:
+    """``{"best_params": {...}, "best_value": x}`` of a finished Optuna sweep; None for any other folder."""
+    path = Path(sweep_dir) / OPTUNA_RESULTS
+    if not path.exists():
+        return None
+    try:
+        best = OmegaConf.to_container(OmegaConf.load(path))
+    except OmegaConfBaseException as err:
+        raise ValueError(f"{path} cannot be read ({err}): the sweep was interrupted while writing it") from None
+    if not isinstance(best, dict) or "best_value" not in best:
+        raise ValueError(f"{path} is not an Optuna sweep's result (no best_value)")
+    return best
 
 
 def job_dirs(sweep_dir: Path) -> dict[int, Path]:
