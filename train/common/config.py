@@ -231,7 +231,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
             described = _describe(err)
             if multirun:
                 _job_failed(err, described and described[0])
-                return math.nan  # a sweeper that optimises the return value records the trial as failed
+                return None  # the Optuna sweeper records a trial that returns no number as failed, and goes on
             if described is None:
                 raise
             # Exiting here, not raising, keeps Hydra from logging the failed job as well.
@@ -285,9 +285,12 @@ def _export_train_path() -> None:
 def task_objective(results: dict, key: str) -> float:
     """:func:`common.results.objective` of a finished run; a key that names nothing is a :class:`ConfigError`."""
     try:
-        return objective(results, key)
+        value = objective(results, key)
     except ValueError as err:
         raise ConfigError(f"{err} (results.json is written; set objective=KEY to one of its numbers)") from None
+    if not math.isfinite(value):  # a sweeper cannot rank it: the trial fails, with this line
+        raise ConfigError(f"objective: {key} is {value} in this run's results.json (written), which no search can rank")
+    return value
 
 
 def explicit_keys() -> list[str]:

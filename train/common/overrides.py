@@ -24,8 +24,8 @@ def check_overrides(args: list[str]) -> None:
             override = parser.parse_override(word)
         except HydraException:
             continue  # Hydra reports it
-        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD):
-            continue
+        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD) or override.is_interval_sweep():
+            continue  # an interval (an Optuna search range) holds no values to check
         values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
         if any(isinstance(v, dict) and not v for v in values):
             key = override.get_key_element()

@@ -1,12 +1,12 @@
 """A Hydra sweep's job list, read back from its folder, and the jobs that did not finish.
 
-Hydra saves the sweep's configuration as ``multirun.yaml`` and each job's own as
-``JOB_DIR/.hydra/``, whatever the launcher (basic, joblib, Ray, submitit: they only change where
+Hydra's basic sweeper saves the sweep's configuration as ``multirun.yaml``, and every job its own
+as ``JOB_DIR/.hydra/``, whatever the launcher (basic, joblib, Ray, submitit: they only change where
 a job runs); a job finished when its folder holds ``results.json`` (the last file a run writes).
 A job that failed holds ``failed.txt`` with its one-line error instead. The basic sweeper's jobs
 are its expansion of the overrides; the Optuna sweeper's are its ``n_trials`` trials, whose
-overrides only the trials' own folders know, and it writes the best one to
-``optimization_results.yaml``.
+overrides only the trials' own folders know (it writes no ``multirun.yaml``), and it writes the
+best one to ``optimization_results.yaml``.
 """
 
 from __future__ import annotations
@@ -61,8 +61,10 @@ def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
     ``multirun.yaml`` or its sweeper is neither Hydra's basic one (whose expansion this repeats)
     nor the Optuna sweeper."""
     path = Path(sweep_dir) / SWEEP_CONFIG
-    if not path.exists():
-        return None
+    if not path.exists():  # the Optuna sweeper writes none: each trial's own hydra.yaml names it
+        path = next(Path(sweep_dir).glob("*/.hydra/hydra.yaml"), None)
+        if path is None:
+            return None
     try:
         config = OmegaConf.load(path)
         hydra = config.hydra

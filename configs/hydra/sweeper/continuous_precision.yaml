@@ -8,6 +8,8 @@ defaults:
 direction: maximize
 n_trials: 8
 n_jobs: 1
+# A trial that fails (its one line is in its folder's failed.txt) is recorded as failed; the search goes on.
+max_failure_rate: 1.0
 study_name: continuous_precision
 sampler:
   seed: 0

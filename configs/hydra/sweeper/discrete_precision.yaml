@@ -8,6 +8,8 @@ defaults:
 direction: minimize
 n_trials: 12
 n_jobs: 1
+# A trial that fails (its one line is in its folder's failed.txt) is recorded as failed; the search goes on.
+max_failure_rate: 1.0
 study_name: discrete_precision
 sampler:
   seed: 0
