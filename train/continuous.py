@@ -28,12 +28,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
+from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective, usable_device
 from common.learned import learned_run_config, load_learned
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
 from common.results import write_results
 from common.rundir import claimed, identity
+from common.streams import one_hot_log_weights, stream
 from common.timing import Stopwatch
 from continuous_learned import learned_modes
 from hydra.core.config_store import ConfigStore
@@ -110,6 +111,9 @@ class ContinuousConfig:
     seed: int = 0  # plant disturbance and controller noise streams
     disturbance: list[float] = field(default_factory=lambda: [0.05, 0.025])  # the plant's (σ, ν)
     radius: float = 2.5  # success: every agent within this of its target at t_f
+    # Every tensor of the run is made on this device; its random streams too (torch.Generator(device)),
+    # so a run on another device draws other noise than the CPU's.
+    device: str = "cpu"
     dtype: DType = DType.float64
     quick: bool = False  # shrink to QUICK (tests, a first look)
     progress: bool = True
@@ -192,19 +196,19 @@ def running_costs(cfg: DictConfig, graph: AgentGraph, starts: Tensor, goal: Tens
 
 def build(cfg: DictConfig) -> Experiment:
     """Instantiate and validate the configuration; raises :class:`ConfigError` naming the key."""
-    dtype = getattr(torch, cfg.dtype.value)
+    device, dtype = usable_device(cfg.device), getattr(torch, cfg.dtype.value)
     graph = instantiate(cfg.graph, "graph")
     dynamics = instantiate(cfg.dynamics, "dynamics")
     tasks = OmegaConf.to_container(cfg.tasks)
-    starts = torch.tensor(tasks["starts"], dtype=dtype)
+    starts = torch.tensor(tasks["starts"], dtype=dtype, device=device)
     if starts.shape != (graph.n_agents, dynamics.nx):
         raise ConfigError(
             f"tasks.starts must be one ({dynamics.nx},) state per agent: ({graph.n_agents}, {dynamics.nx}), got {tuple(starts.shape)}"
         )
-    components = torch.tensor(tasks["components"], dtype=dtype)
+    components = torch.tensor(tasks["components"], dtype=dtype, device=device)
     if components.ndim != 2 or components.shape[1] != 2 or components.shape[0] == 0:
         raise ConfigError(f"tasks.components must be [[x, y], ...] with at least one target, got {tasks['components']}")
-    new, goal = torch.tensor(tasks["new"], dtype=dtype), torch.tensor(tasks["goal"], dtype=dtype)
+    new, goal = torch.tensor(tasks["new"], dtype=dtype, device=device), torch.tensor(tasks["goal"], dtype=dtype, device=device)
     for key, value in (("tasks.new", new), ("tasks.goal", goal)):
         if value.shape != (2,):
             raise ConfigError(f"{key} must be [x, y], got {value.tolist()}")
@@ -219,14 +223,14 @@ def build(cfg: DictConfig) -> Experiment:
         value = controllers.keywords.get(key)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"controller.{key} must be a positive integer, got {value!r}")
-    disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype)
+    disturbance = torch.tensor(list(cfg.disturbance), dtype=dtype, device=device)
     if disturbance.shape != (dynamics.nu,) or not bool(torch.isfinite(disturbance).all()) or bool((disturbance < 0).any()):
         raise ConfigError(
             f"disturbance must be the plant's noise on each of the {dynamics.nu} control channels, finite and >= 0 "
             f"(e.g. [0.05, 0.025]), got {list(cfg.disturbance)}"
         )
     with config_errors("controller"):
-        noise = ControlNoise(torch.tensor(controllers.keywords["noise_sigma"], dtype=dtype), controllers.keywords.get("lam", 1.0))
+        noise = ControlNoise(torch.tensor(controllers.keywords["noise_sigma"], dtype=dtype, device=device), controllers.keywords.get("lam", 1.0))
     dt = float(controllers.keywords["dt"])
     n_steps = round(cfg.duration / dt)
     if n_steps < 1 or abs(n_steps * dt - cfg.duration) > 1e-9 * cfg.duration:
@@ -308,7 +312,7 @@ def open_loop_reference(exp: Experiment, targets: Tensor, duration: float, radiu
     offset = targets - start
     heading = torch.atan2(offset[:, 1], offset[:, 0])
     x = torch.cat((start, (offset.norm(dim=-1) / duration)[:, None], heading[:, None]), dim=-1).expand(episodes, -1, -1)
-    noise = torch.randn((exp.n_steps, *x.shape[:-1], exp.dynamics.nu), generator=torch.Generator().manual_seed(seed), dtype=x.dtype)
+    noise = torch.randn((exp.n_steps, *x.shape[:-1], exp.dynamics.nu), generator=stream(seed, x.device), dtype=x.dtype, device=x.device)
     push = noise * exp.disturbance / math.sqrt(exp.dt)
     for n in range(exp.n_steps):
         x = euler_maruyama_step(exp.dynamics, x, n * exp.dt, push[n], exp.dt)
@@ -361,8 +365,8 @@ def fresh_plant_noise(exp: Experiment, cfg: DictConfig, episodes: int) -> Tensor
     """``(n, E, N, nu_a)`` plant noise of episodes the recordings and training never saw: episode e's
     own stream, as a one-episode run_team would draw it."""
     seeds = [cfg.seed * 100_003 + e + 1 for e in range(episodes)]
-    return torch.stack([torch.randn((exp.n_steps, exp.graph.n_agents, exp.dynamics.nu), generator=torch.Generator().manual_seed(s),
-                                    dtype=exp.starts.dtype) for s in seeds], dim=1)
+    return torch.stack([torch.randn((exp.n_steps, exp.graph.n_agents, exp.dynamics.nu), generator=stream(s, exp.starts.device),
+                                    dtype=exp.starts.dtype, device=exp.starts.device) for s in seeds], dim=1)
 
 
 def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | None = None) -> dict:
@@ -383,7 +387,7 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | 
             final_time=cfg.duration,
             noise_sigma=torch.diagonal(exp.noise.sigma),
             lam=exp.noise.lam,
-            generator=torch.Generator().manual_seed(controller_seed),
+            generator=stream(controller_seed, exp.starts.device),
             **kwargs,
         )
         start = time.perf_counter()
@@ -396,7 +400,7 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | 
                 dt=exp.dt,
                 n_steps=exp.n_steps,
                 disturbance=exp.disturbance,
-                generator=torch.Generator().manual_seed(cfg.seed),
+                generator=stream(cfg.seed, exp.starts.device),
             )
         trajectories[name] = traj
         return traj, time.perf_counter() - start
@@ -436,7 +440,7 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | 
             bar.update()
         # The offline modes read the saved recordings back (seed e's drive episode e, stacked into one run).
         recordings = [
-            TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt") for e in range(E)])
+            TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt", map_location=exp.starts.device) for e in range(E)])
             for f in range(exp.n_tasks)
         ]
         models = {
@@ -475,7 +479,7 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | 
         for f in range(exp.n_tasks):
             name = f"replay_component_{f + 1}"
             bar.set_postfix(mode=name)
-            only = torch.full((exp.n_tasks,), -torch.inf, dtype=exp.starts.dtype).index_fill_(0, torch.tensor([f]), 0.0)
+            only = one_hot_log_weights(exp.n_tasks, f, exp.starts)
             traj, seconds = offline(name, models["recorded"], {j: only for j in exp.graph.agents}, "fresh")
             targets_of[name] = exp.component_targets[f].expand(N, 2)
             modes[name] = {
@@ -605,7 +609,7 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
     print_outputs(results_path, figures, log_dir)
 
 
-def hydra_task(cfg: DictConfig) -> float:
+def hydra_task(cfg: DictConfig) -> float | None:
     """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
     return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys()), cfg.objective)
 

@@ -16,16 +16,13 @@ import time
 
 import torch
 from common.learned import subsystem_models
+from common.streams import one_hot_log_weights
 from torch import Tensor
 
 from torch_lsoc.continuous import BlendedPolicy, ComposedFinalCost, ComposedPolicy, run_team
 from torch_lsoc.continuous.learned import LearnedDesirability
 
 GRID = (4, 5)  # targets (columns in x, rows in y) of the conditioned grid
-
-
-def one_hot_log_weights(n_tasks: int, f: int, like: Tensor) -> Tensor:
-    return torch.full((n_tasks,), -torch.inf, dtype=like.dtype).index_fill_(0, torch.tensor([f]), 0.0)
 
 
 def learned_modes(exp, cfg, networks: dict, conditioned: dict | None, box, x0: Tensor, plant_noise: Tensor, summarise) -> tuple[dict, dict, dict, dict | None]:
@@ -61,7 +58,7 @@ def learned_modes(exp, cfg, networks: dict, conditioned: dict | None, box, x0: T
             out = {}
             for j, members in exp.graph.subsystems().items():
                 task = conditioned[j].tasks(target.repeat(len(members)).unsqueeze(0))
-                out[j] = ComposedPolicy(LearnedDesirability(task, *models[j]), torch.zeros(1, dtype=target.dtype))
+                out[j] = ComposedPolicy(LearnedDesirability(task, *models[j]), torch.zeros(1, dtype=target.dtype, device=target.device))
             return out
 
         new_final = {j: conditioned[j].final_cost.tasks(exp.new_target.repeat(len(m)).unsqueeze(0))
@@ -75,8 +72,8 @@ def learned_modes(exp, cfg, networks: dict, conditioned: dict | None, box, x0: T
 def conditioned_grid(exp, cfg, box, policies_for, x0: Tensor, plant_noise: Tensor) -> dict:
     """Success of the target-conditioned value at a grid of targets inside its training box ``(low, high)``."""
     low, high = box
-    xs = torch.linspace(low[0], high[0], GRID[0], dtype=x0.dtype)
-    ys = torch.linspace(low[1], high[1], GRID[1], dtype=x0.dtype)
+    xs = torch.linspace(low[0], high[0], GRID[0], dtype=x0.dtype, device=x0.device)
+    ys = torch.linspace(low[1], high[1], GRID[1], dtype=x0.dtype, device=x0.device)
     success = []
     for y in ys:
         row = []

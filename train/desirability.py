@@ -32,6 +32,7 @@ from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, value_along_path
 from common.results import write_results
 from common.rundir import claimed, identity
+from common.streams import stream
 from common.timing import Stopwatch
 from continuous import CONFIGS, ContinuousConfig, Experiment, build, shrink
 from hydra.core.config_store import ConfigStore
@@ -81,15 +82,15 @@ def reference_runs(exp: Experiment, cfg: DictConfig, episodes: int) -> list[Team
     for f in range(exp.n_tasks):
         controllers = exp.controllers(
             exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration, noise_sigma=torch.diagonal(exp.noise.sigma),
-            lam=exp.noise.lam, generator=torch.Generator().manual_seed(7000 + 1000 * cfg.seed + f), task=f)
+            lam=exp.noise.lam, generator=stream(7000 + 1000 * cfg.seed + f, exp.starts.device), task=f)
         runs.append(run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
-                             generator=torch.Generator().manual_seed(8000 + 1000 * cfg.seed + f)))
+                             generator=stream(8000 + 1000 * cfg.seed + f, exp.starts.device)))
     return runs
 
 
 def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
     """A per-member pattern of state values repeated over the members of a subsystem."""
-    out = torch.tensor(list(values), dtype=like.dtype)
+    out = torch.tensor(list(values), dtype=like.dtype, device=like.device)
     if out.shape != (like.shape[-1] // n_members,):
         raise ConfigError(f"{key} must give one value per member state coordinate ({like.shape[-1] // n_members}), got {list(values)}")
     return out.repeat(n_members)
@@ -128,12 +129,12 @@ def region_box(exp: Experiment, cfg: DictConfig, j: int, latest: float = 0.0) ->
     if not 0 <= latest < cfg.duration:
         raise ConfigError(f"learned.starts.region_latest must be in [0, 1) (a share of the duration), got {latest / cfg.duration}")
     with config_errors("learned.region"):
-        return BoxStarts(low, high, latest=latest, dtype=like.dtype)
+        return BoxStarts(low, high, latest=latest, dtype=like.dtype, device=like.device)
 
 
 def region_states(exp: Experiment, cfg: DictConfig, j: int) -> Tensor:
     """States uniform in the configured region box, repeated over the members: the normalisation."""
-    return region_box(exp, cfg, j).sample(REGION_SAMPLES, torch.Generator().manual_seed(0))[0]
+    return region_box(exp, cfg, j).sample(REGION_SAMPLES, stream(0, exp.starts.device))[0]
 
 
 def conditioned_wanted(exp: Experiment, cfg: DictConfig) -> bool:
@@ -151,14 +152,14 @@ def train_subsystem(exp, cfg, j, references, run_dir, board, conditioned: bool):
     torch.manual_seed(cfg.learned.training.seed + 100 * j + (50 if conditioned else 0))
     with config_errors("learned.network"):
         network = kind(final, lam=exp.noise.lam, t_final=cfg.duration, actuated=actuated_coordinates(dynamics, probe),
-                       dtype=exp.starts.dtype, **net_cfg)
+                       dtype=exp.starts.dtype, device=exp.starts.device, **net_cfg)
     with config_errors("learned.training"):
         training = instantiate(cfg.learned.training, "learned.training")
     tasks = None
     if conditioned:
         c = cfg.learned.conditioned
         with config_errors("learned.conditioned"):
-            tasks = BoxTasks(c.low, c.high, repeat=len(exp.graph.subsystems()[j]), dtype=exp.starts.dtype)
+            tasks = BoxTasks(c.low, c.high, repeat=len(exp.graph.subsystems()[j]), dtype=exp.starts.dtype, device=exp.starts.device)
     tag = f"{'conditioned_' if conditioned else ''}subsystem_{j}"
 
     def log(step: int, record: dict) -> None:
@@ -264,7 +265,7 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
     print(f"learned:     {run_dir / 'learned'} (use: python train/continuous.py learned_from={run_dir})")
 
 
-def hydra_task(cfg: DictConfig) -> float:
+def hydra_task(cfg: DictConfig) -> float | None:
     """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
     return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir), explicit_keys()), cfg.objective)
 

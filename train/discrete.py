@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra, task_objective
+from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra, task_objective, usable_device
 from common.convergence import Convergence
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.memory import check_fits
@@ -149,10 +149,7 @@ class Experiment:
 
 def build(cfg: DictConfig) -> Experiment:
     """Instantiate and validate the configuration; raises :class:`ConfigError` naming the key."""
-    try:
-        device = torch.empty(0, device=cfg.device).device
-    except Exception as err:  # RuntimeError or AssertionError, depending on the device
-        raise ConfigError(f"device: {cfg.device!r} is not usable here ({str(err).splitlines()[0]})") from None
+    device = usable_device(cfg.device)
     world = instantiate(cfg.world, "world")
     graph = instantiate(cfg.graph, "graph")
     tasks = OmegaConf.to_container(cfg.tasks)
@@ -608,7 +605,7 @@ def report(
         )
 
 
-def hydra_task(cfg: DictConfig) -> float:
+def hydra_task(cfg: DictConfig) -> float | None:
     """One run into Hydra's output folder; returns ``cfg.objective`` of its results (what a sweeper optimises)."""
     return task_objective(run(cfg, Path(HydraConfig.get().runtime.output_dir)), cfg.objective)
 

@@ -3,6 +3,7 @@
     python train/paper.py                  # discrete; then per continuous example: learned values, closed loop
     python train/paper.py --only discrete
     python train/paper.py --no-learned     # the continuous examples without the learned values
+    python train/paper.py device=cuda      # KEY=VALUE: an override for every experiment (device, dtype, seed, ...)
 
 Each experiment is its own Hydra run (its own run directory, results.json, figures and
 tensorboard logs); this script only runs them in turn and stops at the first failure. Per
@@ -29,28 +30,33 @@ EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in (
 MAIN_JOB_SCHEDULE = ["learned.training.steps=200", "learned.training.checkpoint_every=100", "learned.starts.reference_episodes=1"]
 
 
-def commands(stamp: str, learned: bool) -> dict[str, list[str]]:
-    """Each experiment's command line; the learned run of an example lands where its closed loop reads it."""
+def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:
+    """Each experiment's command line, ``overrides`` last; the learned run of an example lands where
+    its closed loop reads it."""
     out = {"discrete": [str(HERE / "discrete.py")]}
     for name in EXAMPLES:
         learned_dir = HERE.parent / "outputs" / "paper" / stamp / f"desirability_{name}"
         out[f"desirability_{name}"] = [str(HERE / "desirability.py"), f"experiment={name}", f"hydra.run.dir={learned_dir}", *MAIN_JOB_SCHEDULE]
         out[f"continuous_{name}"] = [str(HERE / "continuous.py"), f"experiment={name}", *([f"learned_from={learned_dir}"] if learned else [])]
-    return out
+    return {name: [*line, *overrides] for name, line in out.items()}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=EXPERIMENTS, action="append", help="run only these (repeatable)")
     parser.add_argument("--no-learned", action="store_true", help="skip the learned values (desirability_* runs and learned modes)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="Hydra overrides for every experiment, e.g. device=cuda dtype=float32")
     args = parser.parse_args()
+    bad = [word for word in args.overrides if "=" not in word or word.startswith("-")]
+    if bad:
+        parser.error(f"overrides must be KEY=VALUE, got {' '.join(bad)}")
     stamp = f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{os.getpid()}"
     chosen = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
     if not args.no_learned:
         missing = [f"desirability_{n}" for n in EXAMPLES if f"continuous_{n}" in chosen and f"desirability_{n}" not in chosen]
         if missing:
             parser.error(f"the learned modes of a continuous example need its learned run: add --only {' --only '.join(missing)}, or --no-learned")
-    steps = commands(stamp, learned=not args.no_learned)
+    steps = commands(stamp, learned=not args.no_learned, overrides=args.overrides)
     for name in chosen:
         if args.no_learned and name.startswith("desirability_"):
             continue

@@ -17,7 +17,6 @@ from .config import AbortRun, ConfigError, SweepReport
 from .rundir import RunDirectoryError, check_run_dir, identity
 from .sweep import SWEEP_CONFIG
 
-
 # Launcher keys without which a sweep cannot be submitted (Slurm's partition: `sinfo` lists them).
 REQUIRED = {"hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher": ("partition",)}
 

@@ -282,15 +282,33 @@ def _export_train_path() -> None:
         os.environ["PYTHONPATH"] = os.pathsep.join([TRAIN_DIR, *paths])
 
 
-def task_objective(results: dict, key: str) -> float:
-    """:func:`common.results.objective` of a finished run; a key that names nothing is a :class:`ConfigError`."""
+def task_objective(results: dict, key: str) -> float | None:
+    """:func:`common.results.objective` of a finished run, what its task returns to the sweeper.
+
+    Where ``key`` names no number of these results (e.g. the default names a mode this run left
+    out), or the number is not finite, a one-line warning says so and the task returns None: the
+    run itself is fine and its results.json is written; an Optuna search records the trial as failed.
+    """
     try:
         value = objective(results, key)
     except ValueError as err:
-        raise ConfigError(f"{err} (results.json is written; set objective=KEY to one of its numbers)") from None
-    if not math.isfinite(value):  # a sweeper cannot rank it: the trial fails, with this line
-        raise ConfigError(f"objective: {key} is {value} in this run's results.json (written), which no search can rank")
+        warnings.warn(f"{err}: the task returns no objective (set objective=KEY to one of its numbers)", ConfigWarning, stacklevel=2)
+        return None
+    if not math.isfinite(value):
+        warnings.warn(f"objective: {key} is {value} in this run's results.json, which no search can rank: the task returns none",
+                      ConfigWarning, stacklevel=2)
+        return None
     return value
+
+
+def usable_device(name: str):
+    """``torch.device(name)`` where a tensor can be made on it; else a :class:`ConfigError` naming ``device``."""
+    import torch  # here: the config helpers load without torch
+
+    try:
+        return torch.empty(0, device=name).device
+    except Exception as err:  # RuntimeError or AssertionError, depending on the device
+        raise ConfigError(f"device: {name!r} is not usable here ({str(err).splitlines()[0]})") from None
 
 
 def explicit_keys() -> list[str]:

@@ -72,7 +72,7 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
             raise ConfigError(f"learned_from: {path} not found (train/desirability.py writes it)")
         final = target_family(exp.final[j]) if conditioned else exp.final[j]
         try:
-            out[j] = load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=exp.running[j])
+            out[j] = load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=exp.running[j], device=exp.starts.device)
         except (ValueError, FileNotFoundError) as err:
             raise ConfigError(f"learned_from: {err}") from None
     return out
