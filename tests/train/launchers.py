@@ -11,9 +11,11 @@ from .conftest import TINY
 
 # Four jobs that differ in the kernel (their weights and gaps differ), each with its own episodes.
 SWEEP = [*TINY, "kernel=row_column", "kernel.precision=[1,1],[1,4],[4,1],[0.5,2]", "episodes=8", "progress=false"]
-# Deterministic values agree to this (the same float64 solves in another process); integers,
-# strings and success rates (the same seeded episodes) exactly.
+# Deterministic values agree to this (the same float64 solves in another process, maybe with
+# another thread count); integers, strings and success rates (the same seeded episodes) exactly.
 RTOL = 1e-12
+# Printed summaries of numbers compared above (a GMRES residual near 1e-19 differs in its digits).
+SUMMARIES = ("detail",)
 
 
 def job_results(sweep_dir: Path) -> dict[int, dict]:
@@ -31,7 +33,7 @@ def differences(a, b, where: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         if a.keys() != b.keys():
             return [f"{where}: keys {sorted(a)} != {sorted(b)}"]
-        return [d for k in a for d in differences(a[k], b[k], f"{where}.{k}")]
+        return [d for k in a if k not in SUMMARIES for d in differences(a[k], b[k], f"{where}.{k}")]
     if isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             return [f"{where}: length {len(a)} != {len(b)}"]

@@ -1,7 +1,8 @@
 # Optuna search of the continuous experiment's balanced kernel: the precision that maximises the
-# balanced online composite's success rate (the task's objective,
-# modes.online_composite_balanced.success_rate). Needs the search extra.
-#   python train/continuous.py -m hydra/sweeper=continuous_precision experiment=new_target
+# success of Example 2's offline composite with those kernel weights (under the disturbance its
+# recordings were made under: 95 % at P = 0.005, see docs/continuous_experiment.md). Needs the
+# search extra. objective=KEY on the command line optimises another number of results.json.
+#   python train/continuous.py -m hydra/sweeper=continuous_precision
 #   python train/summarize.py multirun/continuous/new_target/DATE_TIME
 defaults:
   - optuna
@@ -14,4 +15,5 @@ study_name: continuous_precision
 sampler:
   seed: 0
 params:
+  objective: modes.offline_composite_balanced_kernel_weights_recorded_disturbance.success_rate
   kernels.balanced.precision: tag(log, interval(0.0005, 1.0))
