@@ -93,3 +93,9 @@ def test_main_job_trains_each_example_before_its_closed_loop():
     learned_dir = next(word.split("=", 1)[1] for word in steps["desirability_new_target"] if word.startswith("hydra.run.dir="))
     assert f"learned_from={learned_dir}" in steps["continuous_new_target"]
     assert not any(word.startswith("learned_from=") for word in paper.commands("stamp", learned=False)["continuous_final_cost"])
+
+
+def test_main_job_passes_overrides_to_every_experiment():
+    steps = load_entry_point("paper").commands("stamp", learned=True, overrides=["device=cuda", "dtype=float32"])
+    assert set(steps) == set(load_entry_point("paper").EXPERIMENTS)
+    assert all(line[-2:] == ["device=cuda", "dtype=float32"] for line in steps.values())

@@ -1,6 +1,7 @@
-"""Sweeps through Hydra's other launchers give the basic launcher's results, job by job: submitit's
-local executor (each job a new process, as on Slurm) and a Ray cluster on this machine; the Slurm
-config composes and names what it needs. train/summarize.py reads those sweeps alike."""
+"""Sweeps through Hydra's other launchers give the basic launcher's results, job by job: joblib's
+local processes, submitit's local executor (each job a new process, as on Slurm) and a Ray
+cluster on this machine; the Slurm config composes and names what it needs. train/summarize.py
+reads those sweeps alike."""
 
 from __future__ import annotations
 
@@ -43,6 +44,15 @@ def test_submitit_local_sweep_equals_the_basic_sweep(basic_sweep, tmp_path):
     done = run_entry_point("discrete", "-m", "hydra/launcher=submitit_local", *SWEEP, f"hydra.sweep.dir={sweep_dir}", timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert (sweep_dir / ".submitit").is_dir()  # the jobs really went through submitit
+    assert_same_sweep(basic_sweep, sweep_dir)
+    assert summarized(sweep_dir).count("\n") == summarized(basic_sweep).count("\n")
+
+
+def test_joblib_sweep_equals_the_basic_sweep(basic_sweep, tmp_path):
+    sweep_dir = tmp_path / "joblib"
+    done = run_entry_point("discrete", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", *SWEEP, f"hydra.sweep.dir={sweep_dir}",
+                           timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
     assert_same_sweep(basic_sweep, sweep_dir)
     assert summarized(sweep_dir).count("\n") == summarized(basic_sweep).count("\n")
 

@@ -16,4 +16,5 @@ sampler:
   seed: 0
 params:
   objective: modes.offline_composite_balanced_kernel_weights_recorded_disturbance.success_rate
-  kernels.balanced.precision: tag(log, interval(0.0005, 1.0))
+  # Above about 0.03 the weights are all but one-hot (P = 1 gives (e^-42, 1)), and the composite is a component.
+  kernels.balanced.precision: tag(log, interval(0.0005, 0.05))
