@@ -14,10 +14,12 @@ from .policy import JointControl, composite_joint_control, joint_control, local_
 from .problem import FirstExitProblem, make_problem
 from .simulate import SubsystemPolicy, TeamEpisodes, simulate_team
 from .solve import Solution, solve
+from .stencil import GridStencil
 from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem
 
 __all__ = [
     "FirstExitProblem",
+    "GridStencil",
     "GridTeam",
     "GridWorld",
     "JointControl",

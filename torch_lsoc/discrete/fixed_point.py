@@ -1,8 +1,9 @@
 """The paper's iterative solver of the linear Bellman equation, in log space.
 
-``log_z ← -q/λ + log G[Z]`` on the interior, ``-h/λ`` on the boundary, from ``-inf`` (so the
-iterates rise monotonically to the solution and a state turns finite exactly when a finite exit
-becomes reachable in that many steps). Convergence is judged per state in log space.
+``log_z ← -q/λ + log G[Z]`` on the interior, ``-h/λ`` on the boundary, by default from ``-inf``
+(so the iterates rise monotonically to the solution and a state turns finite exactly when a
+finite exit becomes reachable in that many steps), or from a given start (see :func:`.solve`).
+Convergence is judged per state in log space.
 """
 
 from __future__ import annotations
@@ -12,26 +13,38 @@ import math
 import torch
 from torch import Tensor
 
-from .operator import log_passive_apply
+from .operator import Buffers, log_passive_apply
 from .problem import FirstExitProblem, format_state
 
 # Successive-change ratios kept to estimate the contraction rate ρ (their max: conservative).
 RATE_WINDOW = 3
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
+# Elements per block of the change reduction on CPU (its temporaries stay in cache).
+CHANGE_BLOCK = 1 << 16
 
 
-def bellman_update(problem: FirstExitProblem, log_z: Tensor) -> Tensor:
-    """One application of the log-space Bellman operator ``T``: ``(F, *S) -> (F, *S)``."""
-    interior_value = log_passive_apply(log_z, problem.passive).add_(problem.neg_q_over_lam)
-    return torch.where(problem.boundary, problem.log_z_boundary, interior_value)
+def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
+    """One application of the log-space Bellman operator ``T``: ``(F, *S) -> (F, *S)``, a new tensor."""
+    new = log_passive_apply(log_z, problem.passive, buffers).add_(problem.neg_q_over_lam)
+    flat = new.view(new.shape[0], -1)
+    flat.index_copy_(1, problem.boundary_index, problem.boundary_log_z)
+    return new
 
 
 def relative_change(new: Tensor, old: Tensor) -> Tensor:
-    """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state just turned finite."""
-    # In place, few passes (this runs every sweep on the whole log_z): -inf - -inf = NaN -> 0.
-    diff = (new - old).abs_().div_(new.abs().add_(1))
-    return torch.nan_to_num_(diff, nan=0.0, posinf=math.inf).flatten(1).amax(1)
+    """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
+    ``0`` where it stayed ``-inf``."""
+    a, b = new.reshape(new.shape[0], -1), old.reshape(old.shape[0], -1)
+    step = CHANGE_BLOCK // a.shape[0] if new.device.type == "cpu" else a.shape[1]
+    out = a.new_zeros(a.shape[0])
+    for j in range(0, a.shape[1], max(1, step)):
+        x, y = a[:, j : j + step], b[:, j : j + step]
+        diff = (x - y).abs_().div_(x.abs().add_(1))
+        # NaN: both -inf (no change), or new = -inf next to a finite old one (a change).
+        diff = torch.where(torch.isnan(diff), torch.where(torch.isfinite(y), math.inf, 0.0), diff)
+        torch.maximum(out, diff.amax(1), out=out)
+    return out
 
 
 def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
@@ -49,10 +62,13 @@ def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
 class FixedPointRun:
     """Iterates ``T`` and keeps the bookkeeping (history, rate estimate, error estimate)."""
 
-    def __init__(self, problem: FirstExitProblem, allow_unreachable: bool):
+    def __init__(self, problem: FirstExitProblem, allow_unreachable: bool, init: Tensor | None = None):
         self.problem = problem
         self.allow_unreachable = allow_unreachable
-        self.log_z = problem.log_z_boundary.clone()
+        # A given start has had its unreachable states checked and set to -inf already.
+        self.checked = init is not None
+        self.log_z = problem.log_z_boundary.clone() if init is None else init
+        self.buffers = Buffers()
         self.history: list[float] = []
         self.ratios: list[float] = []
         self.settled = False  # the set of finite states has stopped growing
@@ -80,12 +96,13 @@ class FixedPointRun:
         return self.since_best >= STAGNATION
 
     def step(self) -> float:
-        new = bellman_update(self.problem, self.log_z)
+        new = bellman_update(self.problem, self.log_z, self.buffers)
         delta = float(relative_change(new, self.log_z).max())
+        self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):
             self.settled = True
-            if not self.allow_unreachable:
+            if not (self.allow_unreachable or self.checked):
                 raise_if_unreachable(self.problem, new)
         if self.settled and self.history and math.isfinite(self.history[-1]) and self.history[-1] > 0:
             self.ratios.append(delta / self.history[-1])

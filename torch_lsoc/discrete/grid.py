@@ -9,6 +9,8 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
+from .stencil import GridStencil
+
 
 def _is_integer(value) -> bool:
     """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
@@ -77,3 +79,7 @@ class GridWorld:
         dist = (coords[:, None, :] - coords[None, :, :]).abs().sum(-1)
         adjacent = (dist <= 1).to(dtype)
         return adjacent / adjacent.sum(1, keepdim=True)
+
+    def wind_factor(self, dtype=torch.float64, device=None) -> GridStencil:
+        """The wind as a :class:`GridStencil`: its mode products are 5 shifted multiply-adds."""
+        return GridStencil(self.wind(dtype, device), self.rows, self.cols)

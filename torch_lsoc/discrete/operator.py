@@ -11,6 +11,12 @@ fast path and repairs it where it could be inexact:
   states are recomputed as a logsumexp gathered over their own successors, which is exact per
   state (or set to ``-inf`` where no successor is finite). Above that threshold a term floored
   at ``e^-700`` (f32: ``e^-80``) is < e⁻¹⁰⁰ (f32: e⁻²⁰) of the sum.
+
+A :class:`GridStencil` factor takes the same two paths with its 5 shifted multiply-adds, block
+by block (whole fibres, a few hundred kB at a time on CPU, so that the passes of a block run in
+cache), and repairs a block by the exact logsumexp over its 5 shifted terms only where the block
+has a small sum. Its full-size outputs come from a :class:`Buffers` pool that a solver keeps
+across sweeps (a fresh multi-MB tensor per mode costs page faults on every sweep).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import torch
 from torch import Tensor
 
 from .passive import KroneckerPassive, PassiveFactor
+from .stencil import GridStencil
 
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
 # product to about 8 bytes × this in float64, whatever the joint state size.
@@ -31,6 +38,32 @@ SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
 # Above this fraction of states to repair, one chunked gathered pass over all states is cheaper.
 REPAIR_ALL_FRACTION = 0.05
 EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
+# Elements of one stencil block on CPU (whole fibres): its e, sum and scratch stay in the L2/L3
+# caches. On other devices a block is the whole tensor (a per-block check would be a sync).
+STENCIL_BLOCK = 1 << 16
+# Full-size tensors a Buffers pool keeps for reuse.
+POOL_SIZE = 4
+
+
+class Buffers:
+    """A pool of full-size scratch tensors, reused across mode products and sweeps.
+
+    ``take(like)`` returns a contiguous tensor shaped like ``like`` (a pooled one if it fits);
+    ``give(t)`` hands one back: its owner must not read it afterwards.
+    """
+
+    def __init__(self):
+        self.free: list[Tensor] = []
+
+    def take(self, like: Tensor) -> Tensor:
+        for i, t in enumerate(self.free):
+            if t.shape == like.shape and t.dtype == like.dtype and t.device == like.device:
+                return self.free.pop(i)
+        return torch.empty(like.shape, dtype=like.dtype, device=like.device)
+
+    def give(self, t: Tensor) -> None:
+        if len(self.free) < POOL_SIZE:
+            self.free.append(t)
 
 
 def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
@@ -109,14 +142,50 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     return out.view(shape)
 
 
-def log_passive_apply(log_v: Tensor, passive: KroneckerPassive) -> Tensor:
+def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tensor) -> Tensor:
+    """:func:`log_apply_factor` for a stencil factor, written into ``out`` (shaped like ``log_v``)."""
+    shape, n = log_v.shape, factor.n_states
+    pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
+    v, o = log_v.reshape(pre, n, post), out.view(pre, n, post)
+    block = STENCIL_BLOCK if log_v.device.type == "cpu" else v.numel()
+    rows = max(1, block // (n * post))
+    width = post if rows > 1 else max(1, min(post, block // n))
+    size = min(rows, pre) * n * width
+    scratch = v.new_empty(3, size)
+    floor, safe_sum = EXP_FLOOR[log_v.dtype], math.exp(SAFE_LOG_SUM[log_v.dtype])
+    for i in range(0, pre, rows):
+        for j in range(0, post, width):
+            vb, ob = v[i : i + rows, :, j : j + width], o[i : i + rows, :, j : j + width]
+            e, s, t = (buf[: vb.numel()].view(vb.shape) for buf in scratch)
+            shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
+            torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
+            factor.linear_product(e, s)
+            if bool(s.amin() < safe_sum):
+                unsafe = s < safe_sum
+                torch.add(s.log_(), shift, out=ob)
+                torch.where(unsafe, factor.log_product(vb, e, s, t), ob, out=ob)
+            else:
+                torch.add(s.log_(), shift, out=ob)
+    return out
+
+
+def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None) -> Tensor:
     """``log G[exp(log_v)]`` over the trailing ``k`` state dims of ``log_v (*B, S_1..S_k)``.
 
-    Memory stays O(size of log_v) plus bounded chunks.
+    Memory stays O(size of log_v) plus bounded chunks. The result is a new tensor (taken from
+    ``buffers`` if given; intermediate ones go back there).
     """
     k = len(passive.factors)
     lead = log_v.ndim - k
+    buffers = Buffers() if buffers is None else buffers
+    owned = None
     for a, factor in enumerate(passive.factors):
-        dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
-        log_v = log_apply_factor(log_v, factor, lead + a, dense)
+        if isinstance(factor, GridStencil):
+            out = stencil_apply_factor(log_v, factor, lead + a, buffers.take(log_v))
+        else:
+            dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
+            out = log_apply_factor(log_v, factor, lead + a, dense)
+        if owned is not None:
+            buffers.give(owned)
+        log_v = owned = out
     return log_v

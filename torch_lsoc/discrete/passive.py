@@ -77,7 +77,7 @@ class PassiveFactor:
 
     def to(self, device=None, dtype=None) -> PassiveFactor:
         """A copy on another device and/or dtype."""
-        clone = object.__new__(PassiveFactor)
+        clone = object.__new__(type(self))
         clone.__dict__.update(self.__dict__)
         clone._dense = None
         clone.log_p = self.log_p.to(device=device, dtype=dtype)

@@ -69,6 +69,16 @@ class FirstExitProblem:
         """``-q/λ``, computed once (every sweep adds it)."""
         return -self.q / self.lam
 
+    @functools.cached_property
+    def boundary_index(self) -> Tensor:
+        """``(n_B,)`` flat indices of the boundary states."""
+        return self.boundary.reshape(-1).nonzero().squeeze(1)
+
+    @functools.cached_property
+    def boundary_log_z(self) -> Tensor:
+        """``(F, n_B)`` ``-h/λ`` on the boundary states, in ``boundary_index`` order."""
+        return self.log_z_boundary.reshape(self.n_tasks, -1).index_select(1, self.boundary_index)
+
 
 def check_lam(lam) -> float:
     lam = float(lam)

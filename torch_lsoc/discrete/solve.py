@@ -13,6 +13,7 @@ from torch import Tensor
 from .fixed_point import FixedPointRun, bellman_update, relative_change
 from .krylov import KrylovRun
 from .problem import FirstExitProblem, make_problem
+from .start import warm_start
 
 DEFAULT_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
 METHODS = ("auto", "fixed_point", "krylov")
@@ -98,6 +99,7 @@ def solve(
     method: str = "auto",
     allow_unreachable: bool = False,
     callback: Callable[[int, float], None] | None = None,
+    init: Tensor | None = None,
 ) -> Solution:
     """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
 
@@ -116,6 +118,20 @@ def solve(
         allow_unreachable: accept interior states with no reachable finite exit (``log_z = -inf``)
             instead of raising.
         callback: called as ``callback(iteration, change)`` after every iteration.
+        init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
+            e.g. an earlier solution of a nearby problem); default: ``-inf`` everywhere.
+
+    Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
+    once no state turns finite any more cannot exit: that is the unreachable-state check. A
+    given ``init`` replaces both. The reachable set is computed first, exactly, from the support
+    of ``P`` (bool masks; a few passes per step of the longest shortest path to an exit);
+    unreachable interior states raise (or, with ``allow_unreachable``, start and stay at
+    ``-inf``); boundary states start at ``-h/λ``. Monotonicity then holds only if ``init`` is a
+    sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``); otherwise the iterates may
+    fall at some states, and nothing relies on them rising: the fixed point on the reachable
+    states is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)``
+    uses the contraction measured on this run (infinite while states still turn finite). Krylov
+    (Newton) steps need no sub-solution: by convexity of ``T`` every Newton iterate is one.
 
     Returns:
         a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
@@ -126,7 +142,8 @@ def solve(
     tol = DEFAULT_TOL[problem.q.dtype] if tol is None else float(tol)
     notify = callback or (lambda it, change: None)
 
-    run = FixedPointRun(problem, allow_unreachable)
+    start = None if init is None else warm_start(problem, init, allow_unreachable)
+    run = FixedPointRun(problem, allow_unreachable, start)
     use_krylov = method == "krylov"
     while True:
         if len(run.history) >= max_iter:

@@ -16,7 +16,7 @@ from torch import Tensor
 from ..compose import kernel_log_weights
 from ..graph import AgentGraph
 from .grid import GridWorld
-from .passive import KroneckerPassive, PassiveFactor
+from .passive import KroneckerPassive
 
 
 def member_view(values: Tensor, position: int, k: int) -> Tensor:
@@ -118,7 +118,7 @@ class GridTeam:
             if missing or extra:
                 raise ValueError(f"{what} must be given for agents {list(graph.agents)}: missing {missing}, unknown {extra}")
         self.goals = goals
-        factor = PassiveFactor(grid.wind(dtype, device))
+        factor = grid.wind_factor(dtype, device)
         self.subsystems: dict[int, Subsystem] = {}
         for central, members in graph.subsystems().items():
             k = len(members)

@@ -1,0 +1,107 @@
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.discrete import GridStencil, GridWorld, KroneckerPassive, PassiveFactor, solve
+from torch_lsoc.discrete.operator import log_passive_apply
+
+from .oracles import direct_log_z
+from .test_passive import _dense_reference
+
+
+def blocked_wind(rows, cols, blocked, dtype=torch.float64):
+    """Wind that never enters the ``blocked`` cells (0-based flat indices), with a per-cell bias
+    so that weights differ across cells and moves; blocked cells only stay."""
+    grid = GridWorld(rows, cols)
+    P = grid.wind(dtype).clone()
+    g = torch.Generator().manual_seed(rows * 31 + cols)
+    P = P * (1 + torch.rand(P.shape, generator=g, dtype=dtype))
+    P[:, blocked] = 0
+    P[blocked, :] = 0
+    P[blocked, blocked] = 1
+    return P / P.sum(1, keepdim=True)
+
+
+def test_stencil_keeps_the_matrix_and_its_weights():
+    P = blocked_wind(4, 5, [6, 13])
+    factor = GridStencil(P, 4, 5)
+    torch.testing.assert_close(factor.dense(), P, rtol=1e-15, atol=0)
+    assert factor.weights.shape == (5, 20, 1)
+    assert factor.weights[:, 6].squeeze(-1).tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]  # blocked: stays
+    assert factor.weights[1, 0].item() == 0 and factor.weights[3, 0].item() == 0  # corner: no up, no left
+    assert torch.isneginf(factor.log_weights[1, 0]).all()
+    moved = factor.to(dtype=torch.float32)
+    assert isinstance(moved, GridStencil) and moved.weights.dtype == torch.float32
+
+
+@pytest.mark.parametrize("rows, cols", [(4, 5), (1, 6), (6, 1), (3, 3)])
+def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, cols):
+    # Blocks of a few fibres, so that one product spans many blocks, some repaired, some not.
+    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_BLOCK", 64)
+    n = rows * cols
+    blocked = [n // 2] if n > 3 else []
+    K = KroneckerPassive([GridStencil(blocked_wind(rows, cols, blocked), rows, cols), torch.eye(3, dtype=torch.float64)[[1, 2, 0]],
+                          GridStencil(GridWorld(rows, cols).wind(), rows, cols)])
+    g = torch.Generator().manual_seed(n)
+    # Values spanning 10⁵ in log (fibres whose shift underflows) and -inf entries, including
+    # whole fibres and states whose every successor is -inf.
+    log_v = torch.randn(2, n, 3, n, generator=g, dtype=torch.float64) * 10
+    log_v[0, 0, 1, :] -= 1e5
+    log_v[0, :, 2, 0] -= 1e5
+    log_v[1, :, 0, min(1, n - 1)] = -math.inf
+    log_v[1, n - 1] = -math.inf
+    log_v[0, :, :, blocked] = -math.inf
+    out = log_passive_apply(log_v.to(device), K.to(device)).cpu()
+    ref = _dense_reference(log_v, K)
+    finite = torch.isfinite(ref)
+    assert torch.equal(finite, torch.isfinite(out))
+    # Round-off of a few operations on values up to 1e5 in magnitude.
+    torch.testing.assert_close(out[finite], ref[finite], rtol=1e-13, atol=1e-12)
+
+
+def test_stencil_float32_far_states():
+    wind = GridWorld(5, 5).wind(torch.float32)
+    K = KroneckerPassive([GridStencil(wind, 5, 5)] * 2)
+    log_v = torch.zeros(1, 25, 25)
+    log_v[0, :, 12] = -1e5
+    log_v[0, 12, :] = -2e5
+    out = log_passive_apply(log_v, K)
+    assert torch.isfinite(out).all()
+    ref = _dense_reference(log_v.double(), K.to(dtype=torch.float64))
+    torch.testing.assert_close(out.double(), ref, rtol=1e-6, atol=1e-5)
+
+
+def test_stencil_solve_matches_dense_direct_solve():
+    P = blocked_wind(3, 4, [5])
+    K = KroneckerPassive([GridStencil(P, 3, 4), GridStencil(GridWorld(3, 4).wind(), 3, 4)])
+    g = torch.Generator().manual_seed(2)
+    q = torch.rand(12, 12, generator=g, dtype=torch.float64) * 2
+    boundary = torch.zeros(12, 12, dtype=torch.bool)
+    boundary[0, :] = True
+    boundary[:, 11] = True
+    h = torch.rand(3, 12, 12, generator=g, dtype=torch.float64) * 5
+    # Agent 1 on the blocked cell 5 stays there: it exits only where cell 5 is a boundary state.
+    ref = direct_log_z(K.dense(), q, boundary, h)
+    sol = solve(K, q, boundary, h)
+    assert sol.converged
+    # The solver's tolerance is 1e-12 relative in log space; |log_z| < 40 here.
+    torch.testing.assert_close(sol.log_z, ref, rtol=0, atol=1e-10)
+
+
+def test_grid_wind_factor_is_a_stencil():
+    grid = GridWorld(5, 6)
+    factor = grid.wind_factor()
+    assert isinstance(factor, GridStencil) and (factor.rows, factor.cols) == (5, 6)
+    torch.testing.assert_close(factor.dense(), grid.wind(), rtol=0, atol=0)
+
+
+def test_stencil_rejects_other_moves():
+    P = GridWorld(3, 3).wind().clone()
+    P[0] = 0
+    P[0, 8] = 1  # corner to the opposite corner
+    with pytest.raises(ValueError, match=r"P\[0, 8\] = 1 moves cell \(0, 0\) to \(2, 2\).*use PassiveFactor"):
+        GridStencil(P, 3, 3)
+    PassiveFactor(P)  # a general factor takes it
+    with pytest.raises(ValueError, match="a 2×4 grid has 8 cells"):
+        GridStencil(GridWorld(3, 3).wind(), 2, 4)
