@@ -20,8 +20,6 @@ from .problem import FirstExitProblem, format_state
 RATE_WINDOW = 3
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
-# Elements per block of the change reduction on CPU (its temporaries stay in cache).
-CHANGE_BLOCK = 1 << 16
 
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
@@ -32,19 +30,19 @@ def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | 
     return new
 
 
-def relative_change(new: Tensor, old: Tensor) -> Tensor:
+def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None) -> Tensor:
     """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
     ``0`` where it stayed ``-inf``."""
-    a, b = new.reshape(new.shape[0], -1), old.reshape(old.shape[0], -1)
-    step = CHANGE_BLOCK // a.shape[0] if new.device.type == "cpu" else a.shape[1]
-    out = a.new_zeros(a.shape[0])
-    for j in range(0, a.shape[1], max(1, step)):
-        x, y = a[:, j : j + step], b[:, j : j + step]
-        diff = (x - y).abs_().div_(x.abs().add_(1))
-        # NaN: both -inf (no change), or new = -inf next to a finite old one (a change).
-        diff = torch.where(torch.isnan(diff), torch.where(torch.isfinite(y), math.inf, 0.0), diff)
-        torch.maximum(out, diff.amax(1), out=out)
-    return out
+    # Few whole-tensor passes into reused buffers (this runs every sweep on the whole log_z).
+    buffers = Buffers() if buffers is None else buffers
+    diff, denominator = buffers.take(new), buffers.take(new)
+    torch.sub(new, old, out=diff).abs_().div_(torch.abs(new, out=denominator).add_(1))
+    out = torch.nan_to_num_(diff, nan=0.0, posinf=math.inf).flatten(1).amax(1)
+    buffers.give(diff)
+    buffers.give(denominator)
+    # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
+    fell = torch.isneginf(new) & torch.isfinite(old)
+    return torch.where(fell.flatten(1).any(1), math.inf, out)
 
 
 def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
@@ -97,7 +95,7 @@ class FixedPointRun:
 
     def step(self) -> float:
         new = bellman_update(self.problem, self.log_z, self.buffers)
-        delta = float(relative_change(new, self.log_z).max())
+        delta = float(relative_change(new, self.log_z, self.buffers).max())
         self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):

@@ -38,11 +38,20 @@ SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
 # Above this fraction of states to repair, one chunked gathered pass over all states is cheaper.
 REPAIR_ALL_FRACTION = 0.05
 EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
-# Elements of one stencil block on CPU (whole fibres): its e, sum and scratch stay in the L2/L3
-# caches. On other devices a block is the whole tensor (a per-block check would be a sync).
-STENCIL_BLOCK = 1 << 16
+# Elements of one block of the per-mode stencil path on CPU (whole fibres): a block is repaired
+# only if it has a small sum. Not smaller: on a busy 2-core machine every op's parallel region
+# can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
+# 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
+STENCIL_BLOCK = 1 << 20
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
+# The joint fast path shifts once per task, for all modes (one exp and one log per state, not one
+# per mode): a term floored at e^FLOOR stays a normal number after k ≤ 4 factors of weights
+# ≥ 1/5, and is < e^-100 (f32: e^-20) of any sum above e^SAFE; a smaller sum sends the whole
+# product to the per-mode path. After m failures in a row it is skipped for 2^m - 1 calls.
+JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
+JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
+JOINT_MAX_SKIP = 63
 
 
 class Buffers:
@@ -54,6 +63,8 @@ class Buffers:
 
     def __init__(self):
         self.free: list[Tensor] = []
+        self.joint_misses = 0  # consecutive failures of the joint fast path
+        self.joint_skip = 0  # calls left that go straight to the per-mode path
 
     def take(self, like: Tensor) -> Tensor:
         for i, t in enumerate(self.free):
@@ -142,42 +153,88 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     return out.view(shape)
 
 
+def _blocks(v: Tensor) -> tuple[int, list[tuple[slice, slice]]]:
+    """Blocks of whole fibres of ``v (pre, S, post)``: their size and ``(pre, post)`` slices."""
+    pre, n, post = v.shape
+    block = STENCIL_BLOCK if v.device.type == "cpu" else v.numel()
+    rows = max(1, block // (n * post))
+    width = post if rows > 1 else max(1, min(post, block // n))
+    slices = [(slice(i, i + rows), slice(j, j + width)) for i in range(0, pre, rows) for j in range(0, post, width)]
+    return min(rows, pre) * n * width, slices
+
+
 def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tensor) -> Tensor:
     """:func:`log_apply_factor` for a stencil factor, written into ``out`` (shaped like ``log_v``)."""
     shape, n = log_v.shape, factor.n_states
     pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
     v, o = log_v.reshape(pre, n, post), out.view(pre, n, post)
-    block = STENCIL_BLOCK if log_v.device.type == "cpu" else v.numel()
-    rows = max(1, block // (n * post))
-    width = post if rows > 1 else max(1, min(post, block // n))
-    size = min(rows, pre) * n * width
+    size, blocks = _blocks(v)
     scratch = v.new_empty(3, size)
     floor, safe_sum = EXP_FLOOR[log_v.dtype], math.exp(SAFE_LOG_SUM[log_v.dtype])
-    for i in range(0, pre, rows):
-        for j in range(0, post, width):
-            vb, ob = v[i : i + rows, :, j : j + width], o[i : i + rows, :, j : j + width]
-            e, s, t = (buf[: vb.numel()].view(vb.shape) for buf in scratch)
-            shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
-            torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
-            factor.linear_product(e, s)
-            if bool(s.amin() < safe_sum):
-                unsafe = s < safe_sum
-                torch.add(s.log_(), shift, out=ob)
-                torch.where(unsafe, factor.log_product(vb, e, s, t), ob, out=ob)
-            else:
-                torch.add(s.log_(), shift, out=ob)
+    for i, j in blocks:
+        vb, ob = v[i, :, j], o[i, :, j]
+        e, s, t = (buf[: vb.numel()].view(vb.shape) for buf in scratch)
+        shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
+        torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
+        factor.linear_product(e, s)
+        if bool(s.amin() < safe_sum):
+            unsafe = s < safe_sum
+            torch.add(s.log_(), shift, out=ob)
+            torch.where(unsafe, factor.log_product(vb, e, s, t), ob, out=ob)
+        else:
+            torch.add(s.log_(), shift, out=ob)
     return out
+
+
+def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buffers) -> Tensor:
+    """``Σ_ȳ p̄(ȳ|x̄) e(ȳ)`` mode by mode in linear space; ``e`` (owned) goes back to ``buffers``."""
+    shape = e.shape
+    for a, factor in enumerate(passive.factors):
+        dim, n = lead + a, factor.n_states
+        pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
+        if isinstance(factor, GridStencil):
+            out = factor.linear_product(e.view(pre, n, post), buffers.take(e).view(pre, n, post)).view(shape)
+        else:
+            dense = factor.dense() if n <= DENSE_MAX_STATES else None
+            out = _linear_product(factor, e.view(pre, n, post), dense).view(shape)
+        buffers.give(e)
+        e = out
+    return e
+
+
+def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
+    """The fast path with one shift per leading index for the whole joint product; ``None``
+    where some sum is too small to trust (the caller then takes the per-mode path)."""
+    lead = log_v.ndim - len(passive.factors)
+    shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
+    shift = torch.nan_to_num_(shift, neginf=0.0)
+    e = torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]).exp_()
+    linear_sum = _joint_linear(e, passive, lead, buffers)
+    if bool(linear_sum.amin() < math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])):
+        buffers.give(linear_sum)
+        return None
+    return linear_sum.log_().add_(shift)
 
 
 def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None) -> Tensor:
     """``log G[exp(log_v)]`` over the trailing ``k`` state dims of ``log_v (*B, S_1..S_k)``.
 
     Memory stays O(size of log_v) plus bounded chunks. The result is a new tensor (taken from
-    ``buffers`` if given; intermediate ones go back there).
+    ``buffers`` if given; intermediate ones go back there). ``buffers`` also remembers how the
+    joint fast path fared, so that a solver stops trying it on problems where it keeps failing.
     """
+    buffers = Buffers() if buffers is None else buffers
+    if buffers.joint_skip == 0:
+        out = _joint_apply(log_v, passive, buffers)
+        if out is not None:
+            buffers.joint_misses = 0
+            return out
+        buffers.joint_misses += 1
+        buffers.joint_skip = min(JOINT_MAX_SKIP, 2**buffers.joint_misses - 1)
+    else:
+        buffers.joint_skip -= 1
     k = len(passive.factors)
     lead = log_v.ndim - k
-    buffers = Buffers() if buffers is None else buffers
     owned = None
     for a, factor in enumerate(passive.factors):
         if isinstance(factor, GridStencil):

@@ -99,7 +99,7 @@ def solve(
     method: str = "auto",
     allow_unreachable: bool = False,
     callback: Callable[[int, float], None] | None = None,
-    init: Tensor | None = None,
+    init: Tensor | str | None = None,
 ) -> Solution:
     """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
 
@@ -119,7 +119,8 @@ def solve(
             instead of raising.
         callback: called as ``callback(iteration, change)`` after every iteration.
         init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
-            e.g. an earlier solution of a nearby problem); default: ``-inf`` everywhere.
+            e.g. an earlier solution of a nearby problem); ``"above"``: every task's largest
+            boundary ``-h/λ`` everywhere; default: ``-inf`` everywhere.
 
     Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
     once no state turns finite any more cannot exit: that is the unreachable-state check. A
@@ -127,7 +128,8 @@ def solve(
     of ``P`` (bool masks; a few passes per step of the longest shortest path to an exit);
     unreachable interior states raise (or, with ``allow_unreachable``, start and stay at
     ``-inf``); boundary states start at ``-h/λ``. Monotonicity then holds only if ``init`` is a
-    sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``); otherwise the iterates may
+    sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``) or a super-solution
+    (``T(init) <= init``, e.g. ``"above"``: they fall); otherwise the iterates may
     fall at some states, and nothing relies on them rising: the fixed point on the reachable
     states is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)``
     uses the contraction measured on this run (infinite while states still turn finite). Krylov

@@ -15,25 +15,8 @@ import torch
 from torch import Tensor
 
 from .fixed_point import raise_if_unreachable
-from .passive import KroneckerPassive, PassiveFactor
 from .problem import FirstExitProblem, check_like, format_state
-from .stencil import GridStencil, _shifted
-
-
-def _any_successor(mask: Tensor, factor: PassiveFactor, dim: int) -> Tensor:
-    """``out[.., x, ..] = any_{x' ∈ succ(x)} mask[.., x', ..]`` along ``dim`` of a bool mask."""
-    shape, n = mask.shape, factor.n_states
-    m = mask.reshape(math.prod(shape[:dim]), n, -1)
-    if isinstance(factor, GridStencil):
-        allowed = factor.weights > 0
-        out = m & allowed[0]
-        for d, offset in factor.moves:
-            dst, src = _shifted(offset, n)
-            out[:, dst] |= m[:, src] & allowed[d, dst]
-        return out.view(shape)
-    valid = torch.isfinite(factor.log_p).unsqueeze(-1)  # (S, D, 1)
-    gathered = m.index_select(1, factor.successors.reshape(-1)).view(m.shape[0], n, factor.max_successors, -1)
-    return (gathered & valid).any(2).view(shape)
+from .support import successor_in
 
 
 def reachable(problem: FirstExitProblem) -> Tensor:
@@ -44,23 +27,25 @@ def reachable(problem: FirstExitProblem) -> Tensor:
     mask = patterns.reshape((-1, *shape))
     interior = problem.interior
     while True:
-        grown = mask | (interior & _successor_in(mask, passive))
+        grown = mask | (interior & successor_in(mask, passive))
         if torch.equal(grown, mask):
             return mask[which]
         mask = grown
 
 
-def _successor_in(mask: Tensor, passive: KroneckerPassive) -> Tensor:
-    lead = mask.ndim - len(passive.factors)
-    for a, factor in enumerate(passive.factors):
-        mask = _any_successor(mask, factor, lead + a)
-    return mask
-
-
-def warm_start(problem: FirstExitProblem, init: Tensor, allow_unreachable: bool) -> Tensor:
+def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable: bool) -> Tensor:
     """The first iterate from a user's ``init (F, S_1..S_k)`` or ``(S_1..S_k)``: ``-h/λ`` on the
-    boundary, ``init`` on the interior states that can exit, ``-inf`` on those that cannot."""
+    boundary, ``init`` on the interior states that can exit, ``-inf`` on those that cannot.
+
+    ``init="above"``: every task's largest ``-h/λ`` on its boundary, a super-solution
+    (``T(c) = c - q/λ <= c`` on the interior), so the iterates fall monotonically.
+    """
     shape = problem.state_shape
+    if isinstance(init, str):
+        if init != "above":
+            raise ValueError(f"init must be a tensor or 'above', got {init!r}")
+        lead = (-1,) + (1,) * len(shape)
+        init = problem.boundary_log_z.amax(1).reshape(lead).expand(problem.log_z_boundary.shape)
     if not isinstance(init, Tensor):
         raise TypeError(f"init must be a torch.Tensor, got {type(init).__name__}")
     check_like(init, "init", problem.q.dtype, problem.q.device)

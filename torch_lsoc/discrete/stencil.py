@@ -22,7 +22,7 @@ from .passive import PassiveFactor
 MOVES = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
 
 
-def _shifted(offset: int, n: int) -> tuple[slice, slice]:
+def shifted(offset: int, n: int) -> tuple[slice, slice]:
     """``(out, src)`` slices along an axis of length ``n`` such that ``out`` position ``x`` reads
     ``src`` position ``x + offset``."""
     if offset >= 0:
@@ -85,7 +85,7 @@ class GridStencil(PassiveFactor):
         n = self.n_states
         torch.mul(e, self.weights[0], out=out)
         for d, offset in self.moves:
-            dst, src = _shifted(offset, n)
+            dst, src = shifted(offset, n)
             out[:, dst].addcmul_(e[:, src], self.weights[d, dst])
         return out
 
@@ -97,13 +97,13 @@ class GridStencil(PassiveFactor):
         lw = self.log_weights
         torch.add(v, lw[0], out=m)
         for d, offset in self.moves:
-            dst, src = _shifted(offset, n)
+            dst, src = shifted(offset, n)
             torch.add(v[:, src], lw[d, dst], out=t[:, dst])
             torch.maximum(m[:, dst], t[:, dst], out=m[:, dst])
         torch.nan_to_num_(m, neginf=0.0)  # no finite term: any finite shift gives exp(-inf) = 0
         torch.add(v, lw[0], out=out).sub_(m).exp_()
         for d, offset in self.moves:
-            dst, src = _shifted(offset, n)
+            dst, src = shifted(offset, n)
             tt = torch.add(v[:, src], lw[d, dst], out=t[:, dst]).sub_(m[:, dst]).exp_()
             out[:, dst].add_(tt)
         return out.log_().add_(m)
