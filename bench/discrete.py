@@ -12,14 +12,22 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
 2. direct: SuperLU (``splu``) of ``(I - D P_II) z_I = D P_IB z_B``, one task, in a child process
    capped at ``DIRECT_CAP_S``; past the cap it is re-run on the paper's subsystem {1, 2} instead
    and the JSON says so. Ratio against ours on the same task (F = 1) and against ours batched F = 2.
-3. scale: 4 agents on 7×7 (5.76 M joint states), wind, q = 1 per agent + 10 per pair on one cell,
-   every agent's goal cells the 4 corners, F = 4 tasks (all agents to corner f, κ = 100); built by
-   broadcasting, solved in a child process whose ``ru_maxrss`` is its peak memory.
+3. scale: 4 agents on 7×7 (5.76 M joint states), wind, q = 4 per joint state + 10 per pair on one
+   cell, every agent's goal cells the 4 corners, F = 4 tasks (all agents to corner f, κ = 100);
+   built by broadcasting, solved in a child process whose ``ru_maxrss`` is its peak memory, from
+   the default start and from ``init="above"``, in float64 and in float32 (its ``log_z`` compared
+   with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
+   states), F = 2, the same costs.
+1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the
+   boundary) in one ``solve`` against F = 1 (the first of them): time per task.
+1c. factors: the paper's subsystem solved with its grid stencils (what GridTeam builds) and with
+   the same matrices as general factors (PassiveFactor: dense matmul mode products).
 4. slow: 2 agents on 12×12, q = 0.05 per joint state, goals the corners, F = 4 corner tasks:
    iterations and time (best of 2, interleaved) of each method, and how far their ``log_z`` are
    apart (relative to 1 + |log_z|, the solver's own measure).
 
-``--quick``: 2 repeats, sections 2 and 3 skipped, section 4 once on 8×8 with F = 2 (a smoke test).
+``--quick``: 2 repeats, sections 2 and 3 skipped, F = 16 in 1b, section 4 once on 8×8 with F = 2
+(a smoke test).
 """
 
 from __future__ import annotations
@@ -29,9 +37,11 @@ import functools
 import json
 import math
 import operator
+import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -52,7 +62,7 @@ BASELINE_TOL = 1e-10
 OURS_TOL = 1e-13
 COMPARED_ABOVE = -700.0
 DIRECT_CAP_S = 330
-SCALE_LIMIT_S = 600
+SCALE_LIMIT_S = 900
 
 
 def timed(fn) -> tuple[float, object]:
@@ -94,13 +104,13 @@ def paper_subsystem(central: int):
     return sub.passive, sub.q, sub.boundary, h
 
 
-def corner_problem(size: int, n_agents: int, q_state: float, q_same_cell: float, n_tasks: int):
+def corner_problem(size: int, n_agents: int, q_state: float, q_same_cell: float, n_tasks: int, dtype=F64):
     """``n_agents`` on a ``size×size`` wind grid, every agent's goals the 4 corners, task f: all
     agents to corner f. q = ``q_state`` per joint state + ``q_same_cell`` per pair on one cell.
     Everything by broadcasting over ``(S,)*k``; nothing joint is materialised but q, boundary, h.
     """
     grid = GridWorld(size, size)
-    passive = KroneckerPassive([PassiveFactor(grid.wind(F64))] * n_agents)
+    passive = KroneckerPassive([grid.wind_factor(dtype)] * n_agents)
     cells = torch.arange(grid.n_cells)
 
     def along(values, axis):
@@ -112,7 +122,7 @@ def corner_problem(size: int, n_agents: int, q_state: float, q_same_cell: float,
     for a in range(n_agents):
         for b in range(a + 1, n_agents):
             q = q + q_same_cell * (along(cells, a) == along(cells, b)).to(F64)
-    q = q.expand((grid.n_cells,) * n_agents).contiguous()
+    q = q.expand((grid.n_cells,) * n_agents).to(dtype).contiguous()
     corners = [(1, 1), (1, size), (size, 1), (size, size)]
     is_corner = torch.zeros(grid.n_cells, dtype=torch.bool)
     is_corner[[grid.index(c) for c in corners]] = True
@@ -120,13 +130,34 @@ def corner_problem(size: int, n_agents: int, q_state: float, q_same_cell: float,
     coords = grid.coordinates(F64)
     dist = torch.stack([(coords - coords.new_tensor(c)).abs().sum(1) for c in corners[:n_tasks]])  # (F, S)
     h = sum(dist.reshape((n_tasks,) + (1,) * a + (-1,) + (1,) * (n_agents - 1 - a)) for a in range(n_agents))
-    return passive, q, boundary, KAPPA * h.expand((n_tasks,) + q.shape).contiguous()
+    return passive, q, boundary, KAPPA * h.expand((n_tasks,) + q.shape).to(dtype).contiguous()
 
 
 def max_diff(ours: np.ndarray, theirs: np.ndarray) -> float:
     """``max |ours - theirs|`` over states where ours ``log_z > -700`` (inf if theirs is not finite there)."""
     compared = ours > COMPARED_ABOVE
     return float(np.abs(ours[compared] - theirs[compared]).max())
+
+
+def rel_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``max |a - b| / (1 + |b|)`` (0 where both are -inf), the solver's own measure."""
+    d = (a.double() - b).abs() / (1 + b.abs())
+    return float(torch.nan_to_num(d, nan=0.0).max())
+
+
+def batch_section(n_tasks: int, repeats: int) -> dict:
+    passive, q, boundary, _ = paper_subsystem(2)
+    g = torch.Generator().manual_seed(0)
+    h = torch.rand((n_tasks, *q.shape), generator=g, dtype=F64) * KAPPA
+    solve(passive, q, boundary, h[:1])  # warm-up
+    times, sols = interleaved_best(
+        {"F1": lambda: solve(passive, q, boundary, h[:1]), "batch": lambda: solve(passive, q, boundary, h)}, repeats
+    )
+    per_task = times["batch"] / n_tasks
+    return {"F": n_tasks, "time_s": {"F1": times["F1"], f"F{n_tasks}": times["batch"], "per_task_batched": per_task},
+            "ratio_F1_over_per_task_batched": times["F1"] / per_task,
+            "iterations": {"F1": sols["F1"].iterations, "batch": sols["batch"].iterations},
+            "max_rel_log_z_diff_task0": rel_diff(sols["batch"].log_z[:1], sols["F1"].log_z)}
 
 
 def scaled_system(passive, q, boundary):
@@ -155,6 +186,10 @@ def paper_section(repeats: int) -> dict:
     torch.set_num_threads(1)
     one_thread, _ = best_time(ours("auto"), repeats)
     torch.set_num_threads(2)
+    general = KroneckerPassive([PassiveFactor(f.dense()) for f in passive.factors])
+    factor_times, factor_sols = interleaved_best(
+        {"stencil": ours("auto"), "general": lambda: solve(general, q, boundary, h, tol=OURS_TOL)}, repeats
+    )
     auto, fixed = results["auto"], results["fixed_point"]
     base_log_z = np.stack([lz for lz, _ in results["baseline"]])
     ours_log_z = auto.log_z.numpy().reshape(base_log_z.shape)
@@ -172,6 +207,9 @@ def paper_section(repeats: int) -> dict:
         "max_abs_log_z_diff_vs_baseline": max_diff(ours_log_z, base_log_z),
         "max_abs_log_z_diff_fixed_point_vs_baseline": max_diff(fixed.log_z.numpy().reshape(base_log_z.shape), base_log_z),
         "compared_states_per_task": int((ours_log_z > COMPARED_ABOVE).sum(1).min()),
+        "factors": {"stencil_s": factor_times["stencil"], "general_s": factor_times["general"],
+                    "ratio_general_over_stencil": factor_times["general"] / factor_times["stencil"],
+                    "max_rel_log_z_diff": rel_diff(factor_sols["stencil"].log_z, factor_sols["general"].log_z)},
         "materialised_matrix": {"nnz_interior_rows": system.p_ii.nnz + system.p_ib.nnz, "build_s": build_s},
     }
 
@@ -211,25 +249,46 @@ def rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9  # ru_maxrss is KiB on Linux
 
 
-def scale_child() -> dict:
-    """Section 3 body in a fresh process: its peak RSS is this workload's (torch runtime included)."""
+def scale_child(agents: int, size: int, n_tasks: int, dtype_name: str, init: str, reference: str) -> dict:
+    """Section 3 body in a fresh process: its peak RSS is this workload's (torch runtime included).
+
+    ``reference``: a file to save float64's ``log_z`` to, or to compare float32's with.
+    """
+    dtype = getattr(torch, dtype_name)
     rss_start = rss_gb()
     start = time.perf_counter()
-    passive, q, boundary, h = corner_problem(7, 4, q_state=4.0, q_same_cell=10.0, n_tasks=4)
+    passive, q, boundary, h = corner_problem(size, agents, q_state=4.0, q_same_cell=10.0, n_tasks=n_tasks, dtype=dtype)
     build_s = time.perf_counter() - start
     rss_built = rss_gb()
     start = time.perf_counter()
-    sol = solve(passive, q, boundary, h)
+    sol = solve(passive, q, boundary, h, init=None if init == "minus_inf" else init)
     solve_s = time.perf_counter() - start
-    return {
+    out = {
+        "agents": agents, "grid": f"{size}x{size}", "dtype": dtype_name, "init": init,
         "joint_states": passive.n_states, "boundary_states": int(boundary.sum()), "F": h.shape[0],
         "solve_s": solve_s, "build_s": build_s, "iterations": sol.iterations, "method": sol.method,
-        "converged": sol.converged, "error_estimate": sol.error_estimate,
+        "converged": sol.converged, "error_estimate": sol.error_estimate, "tol": sol.tol,
+        "finite": bool(torch.isfinite(sol.log_z).all()),
         "peak_rss_gb": rss_gb(), "rss_after_import_gb": rss_start, "rss_after_build_gb": rss_built,
         "inputs_gb": (q.nbytes + boundary.nbytes + h.nbytes) / 1e9, "log_z_gb": sol.log_z.nbytes / 1e9,
         "materialised_csr_gb": materialised_bytes(passive) / 1e9,
-        "targets": {"solve_s": 60, "peak_rss_gb": 4},
     }
+    if reference and dtype == F64:
+        torch.save(sol.log_z, reference)
+    elif reference:
+        out["max_rel_log_z_diff_vs_float64"] = rel_diff(sol.log_z, torch.load(reference))
+    return out
+
+
+def scale_section(star: bool) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        reference = os.path.join(tmp, "log_z_float64.pt")
+        out = {name: run_child(["scale", "4", "7", "4", dtype, init, reference], SCALE_LIMIT_S)
+               for name, dtype, init in (("float64", "float64", "minus_inf"), ("float64_above", "float64", "above"),
+                                         ("float32", "float32", "minus_inf"))}
+        if star:
+            out["star_5_agents_5x5_float64"] = run_child(["scale", "5", "5", "2", "float64", "minus_inf", ""], SCALE_LIMIT_S)
+    return out
 
 
 def slow_section(quick: bool) -> dict:
@@ -260,21 +319,29 @@ def run_child(args: list[str], timeout: float) -> dict:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="2 repeats; skip the direct solve and the scale case")
+    parser.add_argument("--star", action="store_true", help="also solve 5 agents on 5x5 (9.77 M joint states)")
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(2)
     if args.child:
         kind = args.child[0]
-        print(json.dumps(direct_child(int(args.child[1])) if kind == "direct" else scale_child()))
+        if kind == "direct":
+            print(json.dumps(direct_child(int(args.child[1]))))
+        else:
+            agents, size, n_tasks, dtype, init, *reference = args.child[1:]
+            print(json.dumps(scale_child(int(agents), int(size), int(n_tasks), dtype, init, reference[0] if reference else "")))
         return
     quick = args.quick
     result = {"bench": "discrete", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(),
               "torch": torch.__version__}
+    result["load_avg_1_5_15_min_start"] = os.getloadavg()
     result["paper_3_agents"] = paper_section(repeats=2 if quick else 7)
+    result["batch"] = batch_section(16 if quick else 64, repeats=2 if quick else 3)
     if not quick:
         result["direct"] = direct_section()
-        result["scale_4_agents_7x7"] = run_child(["scale"], SCALE_LIMIT_S)
+        result["scale_4_agents_7x7"] = scale_section(args.star)
     result["slow_mixing"] = slow_section(quick)
+    result["load_avg_1_5_15_min_end"] = os.getloadavg()
     print(json.dumps(result))
 
 

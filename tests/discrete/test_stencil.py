@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from torch_lsoc.discrete import GridStencil, GridWorld, KroneckerPassive, PassiveFactor, solve
-from torch_lsoc.discrete.operator import log_passive_apply
+from torch_lsoc.discrete.operator import Buffers, log_passive_apply
 
-from .oracles import direct_log_z
+from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team
 from .test_passive import _dense_reference
 
 
@@ -105,3 +105,38 @@ def test_stencil_rejects_other_moves():
     PassiveFactor(P)  # a general factor takes it
     with pytest.raises(ValueError, match="a 2×4 grid has 8 cells"):
         GridStencil(GridWorld(3, 3).wind(), 2, 4)
+
+
+@pytest.mark.parametrize("stencil", [True, False])
+def test_joint_fast_path_matches_dense_logsumexp(stencil):
+    # Values within a few hundred of each other: one shift per task serves all modes.
+    wind = GridWorld(3, 4).wind()
+    factors = [GridStencil(blocked_wind(3, 4, [5]), 3, 4), GridStencil(wind, 3, 4)] if stencil else [PassiveFactor(wind)] * 2
+    K = KroneckerPassive(factors + [torch.eye(3, dtype=torch.float64)[[1, 2, 0]]])
+    g = torch.Generator().manual_seed(4)
+    log_v = torch.randn(3, 12, 12, 3, generator=g, dtype=torch.float64) * 100
+    log_v[2] -= 1e4  # each task has its own shift
+    buffers = Buffers()
+    out = log_passive_apply(log_v, K, buffers)
+    assert buffers.joint_misses == 0
+    ref = _dense_reference(log_v, K)
+    torch.testing.assert_close(out, ref, rtol=1e-14, atol=1e-12)
+    # Spread past the safe range: the per-mode path takes over, and is exact too.
+    log_v[1, 0, 0, 0] += 2000
+    out = log_passive_apply(log_v, K, buffers)
+    assert buffers.joint_misses == 1
+    torch.testing.assert_close(out, _dense_reference(log_v, K), rtol=1e-13, atol=1e-12)
+
+
+def test_team_solves_unchanged_against_general_factors():
+    # GridTeam builds stencil factors; the same subsystems with general factors take the
+    # gathered/dense per-mode paths of PassiveFactor. Both stop at 1e-12 relative in log space.
+    team = paper_team()
+    for central, sub in team.subsystems.items():
+        h = torch.stack([team.final_cost(central, c, 100.0) for c in PAPER_COMPONENTS])
+        assert all(isinstance(f, GridStencil) for f in sub.passive.factors)
+        general = KroneckerPassive([PassiveFactor(f.dense()) for f in sub.passive.factors])
+        ours, before = solve(sub.passive, sub.q, sub.boundary, h), solve(general, sub.q, sub.boundary, h)
+        assert ours.converged and before.converged
+        rel = ((ours.log_z - before.log_z).abs() / (1 + before.log_z.abs())).max().item()
+        assert rel < 1e-10, (central, rel)

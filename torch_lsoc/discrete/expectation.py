@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .operator import log_passive_apply
+from .operator import Buffers, log_passive_apply
 from .passive import KroneckerPassive
 
 
@@ -19,23 +19,25 @@ def log_gain(log_z: Tensor, passive: KroneckerPassive) -> Tensor:
     return log_passive_apply(log_z, passive)
 
 
-def policy_expectation(potential: Tensor, passive: KroneckerPassive):
+def policy_expectation(potential: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None):
     """``g ↦ E_u[g]`` for ``u ∝ p̄ exp(potential)``; ``potential, g: (F, S_1..S_k)``.
 
     A ``g`` with negative entries is shifted by ``c = max(-g)`` per task so one positive mode
     product serves (``E[g] = E[g + c] - c``, since ``u`` sums to one; absolute error
     ``~ eps · c``); a non-negative ``g`` (a cost-to-go) is not shifted and keeps full relative
     precision.
-    ``g`` is not read where ``potential = -inf`` (``u = 0`` there).
+    ``g`` is not read where ``potential = -inf`` (``u = 0`` there). ``buffers``: a pool that
+    every product of the returned function shares (see :func:`.log_passive_apply`).
     """
-    normaliser = log_gain(potential, passive)
+    buffers = Buffers() if buffers is None else buffers
+    normaliser = log_passive_apply(potential, passive, buffers)
     reachable = torch.isfinite(potential)
     lead = (-1,) + (1,) * (potential.ndim - 1)
 
     def expect(g: Tensor) -> Tensor:
         g = torch.where(reachable, g, 0)
         shift = (-g).clamp_min(0).flatten(1).amax(1).reshape(lead)
-        mapped = (log_passive_apply(potential + (g + shift).log(), passive) - normaliser).exp()
+        mapped = (log_passive_apply(potential + (g + shift).log(), passive, buffers) - normaliser).exp()
         return mapped - shift
 
     return expect, normaliser

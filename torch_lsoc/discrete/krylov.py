@@ -22,6 +22,7 @@ from torch import Tensor
 from .expectation import evaluation_operator, policy_expectation
 from .fixed_point import bellman_update
 from .gmres import gmres
+from .operator import Buffers
 from .problem import FirstExitProblem
 
 
@@ -41,15 +42,16 @@ class KrylovRun:
         self.matvecs = 0
         self.history: list[float] = []
         self.error_estimate = math.inf
+        self.buffers = Buffers()
 
     def step(self, rtol: float, max_matvecs: int) -> float:
         """One Newton step; returns its relative size (the error of the previous iterate)."""
         problem, log_z = self.problem, self.log_z
         n_tasks = log_z.shape[0]
         active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
-        residual = torch.where(active, (bellman_update(problem, log_z) - log_z).reshape(n_tasks, -1), 0)
+        residual = torch.where(active, (bellman_update(problem, log_z, self.buffers) - log_z).reshape(n_tasks, -1), 0)
         delta, used, linear_residual = gmres(
-            evaluation_operator(policy_expectation(log_z, problem.passive)[0], log_z.shape, active),
+            evaluation_operator(policy_expectation(log_z, problem.passive, self.buffers)[0], log_z.shape, active),
             residual,
             rtol=rtol,
             restart=self.restart,

@@ -60,5 +60,5 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     can_exit = reachable(problem)
     start = torch.where(can_exit, init, -math.inf)
     if not allow_unreachable:
-        raise_if_unreachable(problem, start.expand(problem.log_z_boundary.shape))
+        raise_if_unreachable(problem, torch.where(can_exit, 0.0, -math.inf))
     return torch.where(problem.boundary, problem.log_z_boundary, start).contiguous()

@@ -1,0 +1,97 @@
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.discrete import KroneckerPassive, solve
+from torch_lsoc.discrete.fixed_point import relative_change
+from torch_lsoc.discrete.problem import make_problem
+from torch_lsoc.discrete.start import reachable
+
+from .oracles import direct_log_z, random_problem
+
+
+def _problem():
+    factors, q, boundary, h = random_problem((4, 3, 5), seed=5)
+    K = KroneckerPassive(factors)
+    return K, q, boundary, h, direct_log_z(K.dense(), q, boundary, h)
+
+
+@pytest.mark.parametrize("start", ["above", "perturbed", "partly -inf", "far below"])
+def test_warm_starts_reach_the_direct_solve(start):
+    K, q, boundary, h, ref = _problem()
+    g = torch.Generator().manual_seed(1)
+    init = {
+        "above": "above",
+        "perturbed": ref + torch.randn(ref.shape, generator=g, dtype=ref.dtype),  # neither sub- nor super-solution
+        "partly -inf": torch.where(torch.rand(ref.shape, generator=g) < 0.5, ref, -math.inf),
+        "far below": torch.full(ref.shape[1:], -1e3, dtype=ref.dtype),  # one start for every task
+    }[start]
+    for method in ("fixed_point", "krylov"):
+        sol = solve(K, q, boundary, h, init=init, method=method)
+        assert sol.converged
+        # Tolerance 1e-12 relative in log space; |log_z| < 30 here.
+        torch.testing.assert_close(sol.log_z, ref, rtol=0, atol=1e-10)
+
+
+def test_start_from_the_solution_stops_at_once():
+    K, q, boundary, h, ref = _problem()
+    cold, warm = solve(K, q, boundary, h), solve(K, q, boundary, h, init=ref)
+    assert warm.converged and warm.iterations < cold.iterations / 3
+
+
+def test_above_falls_monotonically():
+    K, q, boundary, h, _ = _problem()
+    seen = []
+    sol = solve(K, q, boundary, h, init="above", method="fixed_point", callback=lambda it, c: seen.append(c))
+    assert sol.converged
+    lam_iterates = [solve(K, q, boundary, h, init="above", method="fixed_point", max_iter=n).log_z for n in (1, 2, 3, 6)]
+    for a, b in zip(lam_iterates, lam_iterates[1:], strict=False):
+        assert bool((b <= a).all())
+
+
+def test_reachable_set_and_unreachable_starts():
+    # State 0 only loops to itself at cost 0: every constant is a fixed point there, so only
+    # the reachability check can tell that it cannot exit.
+    P = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    q, boundary = torch.tensor([0.0, 1.0, 1.0], dtype=torch.float64), torch.tensor([False, False, True])
+    h = torch.zeros(3, dtype=torch.float64)
+    assert reachable(make_problem(P, q, boundary, h)).tolist() == [[False, True, True]]
+    with pytest.raises(ValueError, match="interior state 0 .* cannot reach"):
+        solve(P, q, boundary, h, init=torch.zeros(3, dtype=torch.float64))
+    sol = solve(P, q, boundary, h, init=torch.zeros(3, dtype=torch.float64), allow_unreachable=True)
+    assert sol.converged and sol.log_z[0, 0] == -math.inf
+    # Z_1 = e^-1 (Z_1 + 1) / 2: the solver's tolerance is 1e-12 relative, |log_z| < 2.
+    assert sol.log_z[0, 1].item() == pytest.approx(math.log(0.5 / (math.e - 0.5)), abs=1e-10)
+
+
+def test_forbidden_exits_per_task_in_the_reachable_set():
+    P = torch.tensor([[0.5, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    boundary = torch.tensor([False, True, True])
+    h = torch.tensor([[0.0, math.inf, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    q = torch.ones(3, dtype=torch.float64)
+    assert reachable(make_problem(P, q, boundary, h)).tolist() == [[False, False, True], [True, True, True]]
+
+
+def test_change_counts_a_state_that_falls_to_minus_inf():
+    old = torch.tensor([[0.0, -math.inf, -1.0]], dtype=torch.float64)
+    assert relative_change(torch.tensor([[0.0, -math.inf, -1.0]], dtype=torch.float64), old).item() == 0
+    assert relative_change(torch.tensor([[0.0, -math.inf, -math.inf]], dtype=torch.float64), old).item() == math.inf
+    assert relative_change(torch.tensor([[0.0, 2.0, -1.0]], dtype=torch.float64), old).item() == math.inf
+
+
+@pytest.mark.parametrize(
+    "init, error, message",
+    [
+        (torch.zeros(2, 3, 3, dtype=torch.float64), ValueError, r"init must be \(1, \*\(3,\)\) or \(3,\)"),
+        (torch.tensor([0.0, math.nan, 0.0], dtype=torch.float64), ValueError, "NaN or \\+inf at state 1"),
+        (torch.tensor([0.0, math.inf, 0.0], dtype=torch.float64), ValueError, "NaN or \\+inf"),
+        (torch.zeros(3), TypeError, "init is torch.float32"),
+        ("below", ValueError, "init must be a tensor or 'above'"),
+        ([0.0, 0.0, 0.0], TypeError, "init must be a torch.Tensor"),
+    ],
+)
+def test_bad_starts(init, error, message):
+    P = torch.tensor([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    with pytest.raises(error, match=message):
+        solve(P, torch.zeros(3, dtype=torch.float64), torch.tensor([False, True, True]), torch.zeros(3, dtype=torch.float64), init=init)
