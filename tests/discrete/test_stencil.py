@@ -116,13 +116,14 @@ def test_joint_fast_path_matches_dense_logsumexp(stencil):
     g = torch.Generator().manual_seed(4)
     log_v = torch.randn(3, 12, 12, 3, generator=g, dtype=torch.float64) * 100
     log_v[2] -= 1e4  # each task has its own shift
+    log_v[1, :, :, 0] = -math.inf  # states with no finite successor are exact too
     buffers = Buffers()
     out = log_passive_apply(log_v, K, buffers)
     assert buffers.joint_misses == 0
     ref = _dense_reference(log_v, K)
     torch.testing.assert_close(out, ref, rtol=1e-14, atol=1e-12)
     # Spread past the safe range: the per-mode path takes over, and is exact too.
-    log_v[1, 0, 0, 0] += 2000
+    log_v[1, 0, 0, 1] += 2000
     out = log_passive_apply(log_v, K, buffers)
     assert buffers.joint_misses == 1
     torch.testing.assert_close(out, _dense_reference(log_v, K), rtol=1e-13, atol=1e-12)

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from .passive import KroneckerPassive, PassiveFactor
 from .stencil import GridStencil
+from .support import successor_in
 
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
 # product to about 8 bytes × this in float64, whatever the joint state size.
@@ -210,10 +211,16 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     shift = torch.nan_to_num_(shift, neginf=0.0)
     e = torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]).exp_()
     linear_sum = _joint_linear(e, passive, lead, buffers)
-    if bool(linear_sum.amin() < math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])):
+    safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
+    if not bool(linear_sum.amin() < safe_sum):
+        return linear_sum.log_().add_(shift)
+    # A small sum is exact where no joint successor is finite (-inf, e.g. not yet reached from
+    # a start at -inf): only the others need the per-mode path.
+    unsafe = linear_sum < safe_sum
+    if bool((unsafe & successor_in(torch.isfinite(log_v), passive)).any()):
         buffers.give(linear_sum)
         return None
-    return linear_sum.log_().add_(shift)
+    return linear_sum.log_().add_(shift).masked_fill_(unsafe, -math.inf)
 
 
 def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None) -> Tensor:
