@@ -15,8 +15,8 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
 3. scale: 4 agents on 7×7 (5.76 M joint states), wind, q = 4 per joint state + 10 per pair on one
    cell, every agent's goal cells the 4 corners, F = 4 tasks (all agents to corner f, κ = 100);
    built by broadcasting, solved in a child process whose ``ru_maxrss`` is its peak memory, from
-   the default start and from ``init="above"``, in float64 and in float32 (its ``log_z`` compared
-   with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
+   the default start and from ``init="above"`` in float64, and from ``init="above"`` in float32
+   (its ``log_z`` compared with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
    states), F = 2, the same costs.
 1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the
    boundary) in one ``solve`` against F = 1 (the first of them): time per task.
@@ -285,9 +285,9 @@ def scale_section(star: bool) -> dict:
         reference = os.path.join(tmp, "log_z_float64.pt")
         out = {name: run_child(["scale", "4", "7", "4", dtype, init, reference], SCALE_LIMIT_S)
                for name, dtype, init in (("float64", "float64", "minus_inf"), ("float64_above", "float64", "above"),
-                                         ("float32", "float32", "minus_inf"))}
+                                         ("float32_above", "float32", "above"))}
         if star:
-            out["star_5_agents_5x5_float64"] = run_child(["scale", "5", "5", "2", "float64", "minus_inf", ""], SCALE_LIMIT_S)
+            out["star_5_agents_5x5_float64"] = run_child(["scale", "5", "5", "2", "float64", "above", ""], SCALE_LIMIT_S)
     return out
 
 

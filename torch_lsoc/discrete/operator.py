@@ -28,7 +28,7 @@ from torch import Tensor
 
 from .passive import KroneckerPassive, PassiveFactor
 from .stencil import GridStencil
-from .support import successor_in
+from .support import any_successor, successor_in
 
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
 # product to about 8 bytes × this in float64, whatever the joint state size.
@@ -44,6 +44,11 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 # can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
 # 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
 STENCIL_BLOCK = 1 << 20
+# Below this many elements a stencil factor with at most DENSE_MAX_STATES states is applied like a
+# general one (one dense matmul beats 5 shifted ops where per-op overhead dominates; measured on
+# the paper's subsystem, 31 250 elements: 1.3 ms against 2.2 ms per sweep; on 4 agents × 7×7,
+# 23 M elements, the stencil is 1.35× faster than the matmul).
+STENCIL_MIN_ELEMENTS = 1 << 20
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
 # The joint fast path shifts once per task, for all modes (one exp and one log per state, not one
@@ -178,13 +183,21 @@ def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tens
         shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
         torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
         factor.linear_product(e, s)
-        if bool(s.amin() < safe_sum):
-            unsafe = s < safe_sum
-            torch.add(s.log_(), shift, out=ob)
-            torch.where(unsafe, factor.log_product(vb, e, s, t), ob, out=ob)
-        else:
-            torch.add(s.log_(), shift, out=ob)
+        small = bool(s.amin() < safe_sum)
+        unsafe = s < safe_sum if small else None
+        torch.add(s.log_(), shift, out=ob)
+        if small:
+            # As in the general path: most small sums are states with no finite successor yet.
+            reached = any_successor(torch.isfinite(vb), factor, 1)
+            ob.masked_fill_(unsafe & ~reached, -math.inf)
+            repair = unsafe & reached
+            if bool(repair.any()):
+                torch.where(repair, factor.log_product(vb, e, s, t), ob, out=ob)
     return out
+
+
+def _use_stencil(factor: PassiveFactor, v: Tensor) -> bool:
+    return isinstance(factor, GridStencil) and (v.numel() >= STENCIL_MIN_ELEMENTS or factor.n_states > DENSE_MAX_STATES)
 
 
 def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buffers) -> Tensor:
@@ -193,7 +206,7 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
     for a, factor in enumerate(passive.factors):
         dim, n = lead + a, factor.n_states
         pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
-        if isinstance(factor, GridStencil):
+        if _use_stencil(factor, e):
             out = factor.linear_product(e.view(pre, n, post), buffers.take(e).view(pre, n, post)).view(shape)
         else:
             dense = factor.dense() if n <= DENSE_MAX_STATES else None
@@ -244,7 +257,7 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     lead = log_v.ndim - k
     owned = None
     for a, factor in enumerate(passive.factors):
-        if isinstance(factor, GridStencil):
+        if _use_stencil(factor, log_v):
             out = stencil_apply_factor(log_v, factor, lead + a, buffers.take(log_v))
         else:
             dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
