@@ -41,13 +41,11 @@ def test_start_from_the_solution_stops_at_once():
 
 
 def test_above_falls_monotonically():
-    K, q, boundary, h, _ = _problem()
-    seen = []
-    sol = solve(K, q, boundary, h, init="above", method="fixed_point", callback=lambda it, c: seen.append(c))
-    assert sol.converged
-    lam_iterates = [solve(K, q, boundary, h, init="above", method="fixed_point", max_iter=n).log_z for n in (1, 2, 3, 6)]
-    for a, b in zip(lam_iterates, lam_iterates[1:], strict=False):
-        assert bool((b <= a).all())
+    K, q, boundary, h, ref = _problem()
+    iterates = [solve(K, q, boundary, h, init="above", method="fixed_point", max_iter=n).log_z for n in (1, 2, 3, 6)]
+    for earlier, later in zip(iterates, iterates[1:], strict=False):
+        assert bool((later <= earlier).all())
+    assert bool((iterates[-1] >= ref - 1e-12).all())  # a super-solution stays above the solution
 
 
 def test_reachable_set_and_unreachable_starts():

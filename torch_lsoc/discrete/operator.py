@@ -1,22 +1,24 @@
 """Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``.
 
-Mode by mode (one member agent's ``(S_a, S_a)`` factor at a time). Each mode product takes a
-fast path and repairs it where it could be inexact:
+Joint fast path first: shift ``log_v`` once per task (its max), ``exp`` (floored at ``e^-650``;
+f32 ``e^-78``), apply every member's factor in linear space (a dense matmul, a gathered sum, or
+for a :class:`GridStencil` on large tensors 5 shifted multiply-adds), ``log``, unshift: one exp
+and one log per state and product. A floored term adds at most ``e^-650`` to a sum, so wherever
+the sum is above ``e^-550`` (f32: ``e^-58``) the result is exact to ``e^-100`` (f32: ``e^-20``)
+relative; a smaller sum is exact only where no joint successor is finite (``-inf``). Anywhere
+else the product is recomputed mode by mode (one member's factor at a time):
 
 - fast: shift every fibre (the ``S_a`` states that differ only in this member) by its max,
-  ``exp``, multiply by the factor in linear space (dense matmul for small factors, a gathered sum
-  over the successor lists otherwise), ``log``, unshift: one exp and one log per state.
+  ``exp``, multiply by the factor in linear space, ``log``, unshift.
 - exact: where the linear sum fell below ``e^-600`` (float64; ``e^-60`` float32) the shift may
   have underflowed a successor that matters (a fibre can span 10⁵ in log: DESIGN §1), so those
-  states are recomputed as a logsumexp gathered over their own successors, which is exact per
-  state (or set to ``-inf`` where no successor is finite). Above that threshold a term floored
-  at ``e^-700`` (f32: ``e^-80``) is < e⁻¹⁰⁰ (f32: e⁻²⁰) of the sum.
+  states are recomputed as a logsumexp over their own successors (gathered; for a stencil the 5
+  shifted terms, block by block), which is exact per state, or set to ``-inf`` where no
+  successor is finite. Above that threshold a term floored at ``e^-700`` (f32: ``e^-80``) is
+  < e⁻¹⁰⁰ (f32: e⁻²⁰) of the sum.
 
-A :class:`GridStencil` factor takes the same two paths with its 5 shifted multiply-adds, block
-by block (whole fibres, a few hundred kB at a time on CPU, so that the passes of a block run in
-cache), and repairs a block by the exact logsumexp over its 5 shifted terms only where the block
-has a small sum. Its full-size outputs come from a :class:`Buffers` pool that a solver keeps
-across sweeps (a fresh multi-MB tensor per mode costs page faults on every sweep).
+Full-size outputs come from a :class:`Buffers` pool that a solver keeps across sweeps (a fresh
+multi-MB tensor per mode costs page faults on every sweep).
 """
 
 from __future__ import annotations
@@ -51,10 +53,9 @@ STENCIL_BLOCK = 1 << 20
 STENCIL_MIN_ELEMENTS = 1 << 20
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
-# The joint fast path shifts once per task, for all modes (one exp and one log per state, not one
-# per mode): a term floored at e^FLOOR stays a normal number after k ≤ 4 factors of weights
-# ≥ 1/5, and is < e^-100 (f32: e^-20) of any sum above e^SAFE; a smaller sum sends the whole
-# product to the per-mode path. After m failures in a row it is skipped for 2^m - 1 calls.
+# The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
+# factors of small weights before a floored term turns subnormal (slow, and negligible anyway).
+# After m failures in a row the joint path is skipped for 2^m - 1 calls (at most JOINT_MAX_SKIP).
 JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
 JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
 JOINT_MAX_SKIP = 63

@@ -129,11 +129,12 @@ def solve(
     unreachable interior states raise (or, with ``allow_unreachable``, start and stay at
     ``-inf``); boundary states start at ``-h/λ``. Monotonicity then holds only if ``init`` is a
     sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``) or a super-solution
-    (``T(init) <= init``, e.g. ``"above"``: they fall); otherwise the iterates may
-    fall at some states, and nothing relies on them rising: the fixed point on the reachable
-    states is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)``
-    uses the contraction measured on this run (infinite while states still turn finite). Krylov
-    (Newton) steps need no sub-solution: by convexity of ``T`` every Newton iterate is one.
+    (``T(init) <= init``, e.g. ``"above"``: they fall); otherwise they may rise at some states
+    and fall at others, and nothing relies on either: the fixed point on the reachable states
+    is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)`` uses the
+    contraction measured on this run (infinite while states still turn finite or ``-inf``).
+    Krylov (Newton) steps need no sub-solution to start from: by convexity of ``T`` every
+    Newton iterate after the first is one, and they rise from there.
 
     Returns:
         a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
