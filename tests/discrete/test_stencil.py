@@ -41,6 +41,7 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
     # stencil products at any size.
     monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_BLOCK", 64)
     monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", 0)
+    monkeypatch.setattr("torch_lsoc.discrete.operator.DENSE_MAX_STATES", 0)
     n = rows * cols
     blocked = [n // 2] if n > 3 else []
     K = KroneckerPassive([GridStencil(blocked_wind(rows, cols, blocked), rows, cols), torch.eye(3, dtype=torch.float64)[[1, 2, 0]],
@@ -64,6 +65,7 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
 
 def test_stencil_float32_far_states(monkeypatch):
     monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", 0)
+    monkeypatch.setattr("torch_lsoc.discrete.operator.DENSE_MAX_STATES", 0)
     wind = GridWorld(5, 5).wind(torch.float32)
     K = KroneckerPassive([GridStencil(wind, 5, 5)] * 2)
     log_v = torch.zeros(1, 25, 25)

@@ -46,10 +46,13 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 # can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
 # 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
 STENCIL_BLOCK = 1 << 20
-# Below this many elements a stencil factor with at most DENSE_MAX_STATES states is applied like a
-# general one (one dense matmul beats 5 shifted ops where per-op overhead dominates; measured on
-# the paper's subsystem, 31 250 elements: 1.3 ms against 2.2 ms per sweep; on 4 agents × 7×7,
-# 23 M elements, the stencil is 1.35× faster than the matmul).
+# On the per-mode path a stencil factor with at most DENSE_MAX_STATES states is applied like a
+# general one: on 4 agents × 7×7 from -inf, where the early sweeps repair most states, the whole
+# solve took 463 s with the stencil's blockwise repair against 314 s for the gathered repair
+# without a joint path (both under load). On the joint path too, below this many elements: one
+# dense matmul beats 5 shifted ops where per-op overhead dominates (the paper's subsystem,
+# 31 250 elements: 1.3 ms against 2.2 ms per sweep; on 4 agents × 7×7, 23 M elements, the
+# stencil is 1.35× faster than the matmul).
 STENCIL_MIN_ELEMENTS = 1 << 20
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
@@ -258,7 +261,7 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     lead = log_v.ndim - k
     owned = None
     for a, factor in enumerate(passive.factors):
-        if _use_stencil(factor, log_v):
+        if isinstance(factor, GridStencil) and factor.n_states > DENSE_MAX_STATES:
             out = stencil_apply_factor(log_v, factor, lead + a, buffers.take(log_v))
         else:
             dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
