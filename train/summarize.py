@@ -30,16 +30,16 @@ from pathlib import Path
 
 from common.config import EXIT_CONFIG_ERROR, EXIT_RUN_FAILED
 from common.plots import save_figure, sweep_lines, trials_figure
-from common.results import flatten, load_runs, objective, swept, swept_values, write_atomic
+from common.results import Run, flatten, load_runs, objective, swept, swept_values, write_atomic
 from common.sweep import optuna_best, unfinished_jobs
 
 DEFAULT_SHOW = ("objective", "weights", "gap", "success_rate")
 DEFAULT_SKIP = ("config", "terminal_cells", "timings")
 
 
-def table(sweep_dir: Path, skip: tuple[str, ...]) -> tuple[list[str], list[str], list[dict]]:
-    """``(swept keys, metric columns, rows)``; a row maps ``run``, the swept keys and the metrics."""
-    runs = load_runs(sweep_dir)
+def table(sweep_dir: Path, runs: list[Run], skip: tuple[str, ...]) -> tuple[list[str], list[str], list[dict]]:
+    """``(swept keys, metric columns, rows)`` of the sweep's finished ``runs``; a row maps ``run``,
+    the swept keys and the metrics."""
     if not runs:
         raise FileNotFoundError(f"no results.json under {sweep_dir}")
     keys = swept(runs)
@@ -61,14 +61,14 @@ def run_objective(results: dict, key: str) -> float:
         return float("nan")
 
 
-def report_best(sweep_dir: Path, rows: list[dict]) -> None:
+def report_best(sweep_dir: Path, runs: list[Run], rows: list[dict]) -> None:
     """An Optuna sweep's best trial (its ``optimization_results.yaml``) and ``trials.png``: each
     trial's objective, and against each searched parameter (the values its own overrides gave)."""
     best = optuna_best(sweep_dir)
     if best is None:
         return
     searched = {str(k): v for k, v in best["best_params"].items()}
-    overrides = {str(run.path.relative_to(sweep_dir)): run.overrides for run in load_runs(sweep_dir)}
+    overrides = {str(run.path.relative_to(sweep_dir)): run.overrides for run in runs}
     trials = [row for row in rows if row["run"].isdigit()]
     found = [row["run"] for row in trials if all(overrides[row["run"]].get(k) == str(v) for k, v in searched.items())]
     params = ", ".join(f"{k}={v}" for k, v in searched.items())
@@ -129,7 +129,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--allow-unfinished", action="store_true", help="exit 0 even when some of the sweep's jobs did not finish")
     args = parser.parse_args(argv)
     try:
-        keys, columns, rows = table(args.sweep_dir, tuple(args.skip))
+        runs = load_runs(args.sweep_dir)
+        keys, columns, rows = table(args.sweep_dir, runs, tuple(args.skip))
     except (FileNotFoundError, ValueError) as err:
         sys.stderr.write(f"error: {err}\n")
         sys.exit(EXIT_CONFIG_ERROR)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"table: {args.sweep_dir / 'summary.csv'}")
     print(f"plot:  {args.sweep_dir / 'summary.png'}")
     try:
-        report_best(args.sweep_dir, rows)
+        report_best(args.sweep_dir, runs, rows)
     except ValueError as err:
         sys.stderr.write(f"error: {err}\n")
         sys.exit(EXIT_CONFIG_ERROR)

@@ -1,19 +1,12 @@
 """bench/discrete.py --quick runs and prints one JSON line with every section it measures."""
 
-import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from .conftest import quick_json_line
 
 
 def test_quick_bench_prints_one_json_line():
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "discrete.py"), "--quick"], capture_output=True, text=True, timeout=600, check=True)
-    lines = done.stdout.strip().splitlines()
-    assert len(lines) == 1
-    out = json.loads(lines[0])
+    out = quick_json_line("discrete")
     assert out["quick"] is True and len(out["load_avg_1_5_15_min_start"]) == 3
     paper = out["paper_3_agents"]
     assert paper["ratio_baseline_over_ours_auto"] > 0

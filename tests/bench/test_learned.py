@@ -1,19 +1,12 @@
 """bench/learned.py --quick runs and prints one JSON line with every measurement (no accuracy claims)."""
 
-import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from .conftest import quick_json_line
 
 
 def test_quick_bench_prints_one_json_line_of_every_measurement():
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "learned.py"), "--quick"], capture_output=True, text=True, timeout=600, check=True)
-    lines = done.stdout.strip().splitlines()
-    assert len(lines) == 1
-    out = json.loads(lines[0])
+    out = quick_json_line("learned")
     assert out["machine"]["quick"] is True
     for name in ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d"):
         entry = out[name]

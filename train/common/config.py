@@ -37,8 +37,8 @@ from .shell import rejoin_overrides
 from .sweep import unfinished_jobs
 
 EXIT_CONFIG_ERROR = 2
-TRAIN_DIR = str(Path(__file__).resolve().parent.parent)  # train/: where the entry points and common/ live
 EXIT_RUN_FAILED = 1  # a full disk, or sweep jobs that did not finish
+TRAIN_DIR = str(Path(__file__).resolve().parent.parent)  # train/: where the entry points and common/ live
 # Lines of Hydra/OmegaConf messages that repeat what the first line says, and where the rest of
 # a message is bookkeeping.
 _NOISE = ("full_key:", "object_type=", "reference_type=", "Set the environment variable HYDRA_FULL_ERROR")
