@@ -60,7 +60,8 @@ SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 # quick=true: a few seconds, whatever the experiment (tests, a first look).
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3,
          "learned.training.steps": 8, "learned.training.paths": 16, "learned.training.checkpoint_every": 4,
-         "learned.starts.reference_episodes": 1, "learned.network.width": 16, "learned.training.dt": 0.2}
+         "learned.starts.reference_episodes": 1, "learned.network.width": 16, "learned.training.dt": 0.2,
+         "learned.training.relative_entropy_steps": 4, "learned.training.relative_entropy_paths": 16}
 REGION_SAMPLES = 4096
 
 
@@ -96,6 +97,14 @@ def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
     return out.repeat(n_members)
 
 
+def episode_starts(exp: Experiment, cfg: DictConfig, j: int) -> GaussianStarts:
+    """Subsystem ``j``'s members at the episode's start, perturbed by ``learned.starts.start_noise``, at ``t = 0``:
+    where the closed loop of the experiment starts (and the relative-entropy phase's paths)."""
+    members = exp.graph.subsystems()[j]
+    start = exp.starts[[a - 1 for a in members]].flatten()
+    return GaussianStarts(start, member_pattern(cfg.learned.starts.start_noise, len(members), start, "learned.starts.start_noise"))
+
+
 def starts_for(exp: Experiment, cfg: DictConfig, j: int, references: list[TeamTrajectory]):
     """Training starts of subsystem ``j``: the episode's start (perturbed), the region box at random
     times, and reference states of every task (perturbed), in the configured shares."""
@@ -109,9 +118,8 @@ def starts_for(exp: Experiment, cfg: DictConfig, j: int, references: list[TeamTr
             raise ConfigError(f"learned.starts.{key} must be in [0, 1], got {share}")
     if s.from_start + s.from_region > 1:
         raise ConfigError(f"learned.starts.from_start + from_region must be at most 1, got {s.from_start} + {s.from_region}")
-    start = exp.starts[[a - 1 for a in members]].flatten()
     parts = {
-        "start": (GaussianStarts(start, member_pattern(s.start_noise, M, states, "learned.starts.start_noise")), s.from_start),
+        "start": (episode_starts(exp, cfg, j), s.from_start),
         "region": (region_box(exp, cfg, j, latest=s.region_latest * cfg.duration), s.from_region),
         "reference": (TrajectoryStarts(states, references[0].times, member_pattern(s.reference_noise, M, states, "learned.starts.reference_noise")),
                       1 - s.from_start - s.from_region),
@@ -164,13 +172,14 @@ def train_subsystem(exp, cfg, j, references, run_dir, board, conditioned: bool):
 
     def log(step: int, record: dict) -> None:
         board.scalars({f"loss/{tag}": record["loss"], f"lr/{tag}": record["lr"], f"grad_norm/{tag}": record["grad_norm"],
-                       **{f"loss/{tag}/task_{f + 1}": v for f, v in enumerate(record["per_task"])}}, step)
+                       **{f"loss/{tag}/task_{f + 1}": v for f, v in enumerate(record["per_task"])},
+                       **({f"relative_entropy/{tag}": record["relative_entropy"]} if "relative_entropy" in record else {})}, step)
 
     with config_errors("learned"):
         trainer = ValueTrainer(network, dynamics, noise, exp.running[j], starts_for(exp, cfg, j, references), training, tasks=tasks,
-                               normalise_from=region_states(exp, cfg, j), checkpoint=checkpoint_path(run_dir, j, conditioned),
+                               normalise_from=region_states(exp, cfg, j), closed_loop_starts=episode_starts(exp, cfg, j), checkpoint=checkpoint_path(run_dir, j, conditioned),
                                callback=log)
-    print(f"training {tag} ({training.steps} steps)", file=sys.stderr, flush=True)
+    print(f"training {tag} ({training.steps} steps, then {training.relative_entropy_steps} relative-entropy steps)", file=sys.stderr, flush=True)
     try:
         history = trainer.train(progress=cfg.progress)
     except TrainingDiverged as err:

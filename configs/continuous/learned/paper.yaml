@@ -2,7 +2,9 @@
 # network: one trunk with F heads per subsystem; the value splits into a part of the positions
 #   (unactuated) and a part of every coordinate scaled by actuated_scale (speed and heading set
 #   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.value).
-# training: torch_lsoc.continuous.learned.TrainingConfig (path loss, Adam, cosine schedule).
+# training: torch_lsoc.continuous.learned.TrainingConfig (path loss, Adam, cosine schedule), then
+#   relative_entropy_steps of the closed loop's own cost from the episode's start (perturbed by
+#   starts.start_noise), each on relative_entropy_paths new paths.
 # starts: where training paths start: the episode's start states (perturbed by start_noise) with
 #   probability from_start; states uniform in the region box at times uniform in
 #   [0, region_latest·t_f] with probability from_region; else states of `reference_episodes`
@@ -32,6 +34,9 @@ training:
   restarts: 0.3
   restart_noise: [1.0, 1.0, 0.2, 0.2]
   renormalise_every: 0
+  relative_entropy_steps: 200
+  relative_entropy_paths: 128
+  relative_entropy_lr: 1.0e-3
   checkpoint_every: 100
   seed: 0
 starts:

@@ -8,6 +8,7 @@ from .losses import LOSSES, path_loss, step_terms
 from .mlp import ACTIVATIONS, GradientMLP
 from .model import LearnedDesirability, composite_log_z
 from .paths import TrainingPaths, sample_training_paths
+from .relative_entropy import closed_loop_costs, relative_entropy_loss
 from .sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
 from .training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
 from .value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
@@ -15,6 +16,6 @@ from .value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_c
 __all__ = [
     "ACTIVATIONS", "LOSSES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",
     "LearnedDesirability", "MixedStarts", "TaskValues", "TrainingConfig", "TrainingDiverged", "TrainingHistory",
-    "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "composite_log_z", "load_value_network", "path_loss",
-    "problem_fingerprint", "read_checkpoint", "sample_training_paths", "save_checkpoint", "step_terms",
+    "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "closed_loop_costs", "composite_log_z", "load_value_network", "path_loss",
+    "problem_fingerprint", "read_checkpoint", "relative_entropy_loss", "sample_training_paths", "save_checkpoint", "step_terms",
 ]

@@ -3,7 +3,10 @@
 The only Python loops are over optimisation steps and (inside the rollouts) time steps. Every
 ``reuse`` optimisation steps a new batch of paths is simulated under the current network's
 control plus exploration (:mod:`.paths`); each step minimises a path-space loss (:mod:`.losses`)
-with Adam, a cosine learning-rate schedule and gradient-norm clipping. With a checkpoint path,
+with Adam, a cosine learning-rate schedule and gradient-norm clipping. Then, with
+``relative_entropy_steps``, a second phase minimises the closed loop's own expected cost (the
+relative-entropy loss, :mod:`.relative_entropy`, plus the path loss on the same paths) with a fresh
+Adam and its own cosine schedule. With a checkpoint path,
 the whole training state is written atomically every ``checkpoint_every`` steps and at the end,
 and a trainer given an existing checkpoint resumes from it: on the same device the resumed run
 reproduces the uninterrupted one exactly (the random stream is part of the state).
@@ -19,12 +22,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from .._validate import as_float, check_compatible, check_positive_float, check_positive_int
 from .checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
 from .losses import LOSSES, path_loss, step_terms
 from .paths import TrainingPaths, sample_training_paths
+from .relative_entropy import closed_loop_costs, relative_entropy_loss
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,12 @@ class TrainingConfig:
             latest paths (keeping the function, see :meth:`~.value.ValueNetwork.renormalise`; a
             multiple of ``reuse``; 0: never). The first normalisation comes from paths of an
             untrained network, which may span a region unlike the trained policy's.
+        relative_entropy_steps: optimisation steps of the second phase (0: none), each on
+            ``relative_entropy_paths`` new closed-loop paths (no exploration, no control limit),
+            Adam from ``relative_entropy_lr`` decayed by a cosine to ``lr_final``. On the paper's
+            near-deterministic examples the residual loss alone leaves controls that miss the
+            targets by metres; this phase corrects them where the closed loop goes (the docs give
+            the measurements).
         checkpoint_every: steps between checkpoints (a multiple of ``reuse``; 0: only at the end).
         seed: the random stream of the rollouts.
     """
@@ -73,13 +84,18 @@ class TrainingConfig:
     restarts: float = 0.0
     restart_noise: float | tuple[float, ...] = 0.0
     renormalise_every: int = 0
+    relative_entropy_steps: int = 0
+    relative_entropy_paths: int = 128
+    relative_entropy_lr: float = 1e-3
     checkpoint_every: int = 0
     seed: int = 0
 
     def __post_init__(self):
-        for key in ("steps", "paths", "reuse"):
+        for key in ("steps", "paths", "reuse", "relative_entropy_paths"):
             check_positive_int(key, getattr(self, key))
-        for key in ("dt", "lr", "lr_final", "clip"):
+        if isinstance(self.relative_entropy_steps, bool) or not isinstance(self.relative_entropy_steps, int) or self.relative_entropy_steps < 0:
+            raise ValueError(f"relative_entropy_steps must be a non-negative integer, got {self.relative_entropy_steps!r}")
+        for key in ("dt", "lr", "lr_final", "clip", "relative_entropy_lr"):
             check_positive_float(key, getattr(self, key))
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
@@ -109,12 +125,14 @@ class TrainingDiverged(RuntimeError):
 
 @dataclass
 class TrainingHistory:
-    """Per optimisation step: the loss, its per-task parts, the learning rate and the gradient norm."""
+    """Per optimisation step: the loss, its per-task parts, the learning rate and the gradient norm;
+    per step of the second phase its relative-entropy part (the closed loop's mean cost / value scale)."""
 
     loss: list[float] = field(default_factory=list)
     per_task: list[list[float]] = field(default_factory=list)
     lr: list[float] = field(default_factory=list)
     grad_norm: list[float] = field(default_factory=list)
+    relative_entropy: list[float] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -134,18 +152,21 @@ class ValueTrainer:
         value_scale: the typical size of the value (what the network's output is scaled by). ``None``:
             the RMS of the costs of a first batch of uncontrolled paths, which overstates it where
             the uncontrolled system pays a large final cost that control avoids.
+        closed_loop_starts: where the second phase's closed-loop paths start (``None``: ``starts``).
         checkpoint: a file to write the training state to (and resume from when it exists).
         callback: ``callback(step, record)`` after every step, ``record`` a dict of the step's numbers.
     """
 
     def __init__(self, network, dynamics, noise, running_cost, starts, config: TrainingConfig, *, tasks=None,
-                 normalise_from=None, value_scale: float | None = None, checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
+                 normalise_from=None, value_scale: float | None = None, closed_loop_starts=None, checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
         if abs(noise.lam - network.lam) > 1e-12 * network.lam:
             raise ValueError(f"noise.lam = {noise.lam} differs from the network's lam = {network.lam}")
         if dynamics.nx != network.nx or noise.nu != dynamics.nu:
             raise ValueError(f"dimensions differ: network nx = {network.nx}, dynamics (nx, nu) = ({dynamics.nx}, {dynamics.nu}), noise nu = {noise.nu}")
-        if starts.nx != network.nx:
-            raise ValueError(f"starts give nx = {starts.nx} states, the network takes nx = {network.nx}")
+        closed_loop_starts = starts if closed_loop_starts is None else closed_loop_starts
+        for name, part in (("starts", starts), ("closed_loop_starts", closed_loop_starts)):
+            if part.nx != network.nx:
+                raise ValueError(f"{name} give nx = {part.nx} states, the network takes nx = {network.nx}")
         if network.n_params and tasks is None:
             raise ValueError("a conditioned network needs tasks= (a distribution of task parameters)")
         if tasks is not None and tasks.n_params != network.n_params:
@@ -155,7 +176,7 @@ class ValueTrainer:
         if self.n_steps < 1 or abs(self.n_steps * config.dt - network.t_final) > 1e-9 * network.t_final:
             raise ValueError(f"t_final = {network.t_final} must be a positive multiple of dt = {config.dt}")
         self.network, self.dynamics, self.noise, self.running_cost = network, dynamics, noise, running_cost
-        self.starts, self.tasks, self.config = starts, tasks, config
+        self.starts, self.closed_loop_starts, self.tasks, self.config = starts, closed_loop_starts, tasks, config
         self.exploration = exploration_vector(config.exploration, noise.nu, network)
         if bool((self.exploration < 0).any()):
             raise ValueError(f"exploration must be >= 0, got {self.exploration.tolist()}")
@@ -176,24 +197,50 @@ class ValueTrainer:
         self.optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
         self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=config.steps, eta_min=config.lr_final)
         self.history = TrainingHistory()
+        self.phase = 1
         self.step = 0
         self.fitted = False
         self.previous: TrainingPaths | None = None
 
+    def draw(self, starts, n: int) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """``n`` start states, start steps, task parameters (or ``None``) and the task each path follows."""
+        x0, t0 = starts.sample(n, self.generator)
+        check_compatible(network=self.network, starts=x0)
+        start = torch.round(t0 / self.config.dt).long().clamp(0, self.n_steps - 1)
+        params = None if self.tasks is None else self.tasks.sample(n, self.generator)
+        return x0, start, params, torch.arange(n, device=x0.device) % self.network.n_tasks
+
     def sample(self, controlled: bool = True) -> TrainingPaths:
         """A batch of training paths under the current network (``controlled``) or exploration alone."""
         cfg, net = self.config, self.network
-        x0, t0 = self.starts.sample(cfg.paths, self.generator)
-        check_compatible(network=net, starts=x0)
-        start = torch.round(t0 / cfg.dt).long().clamp(0, self.n_steps - 1)
+        x0, start, params, follows = self.draw(self.starts, cfg.paths)
         if controlled and cfg.restarts and self.previous is not None:
             x0, start = self.restart(x0, start)
-        params = None if self.tasks is None else self.tasks.sample(cfg.paths, self.generator)
-        follows = torch.arange(cfg.paths, device=x0.device) % net.n_tasks
         return sample_training_paths(
             net, self.dynamics, self.noise, x0, start, dt=cfg.dt, n_steps=self.n_steps, params=params, follows=follows,
             exploration=self.exploration, correlation=self.correlation, generator=self.generator, controlled=controlled,
             control_limit=self.control_limit)
+
+    def closed_loop(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The second phase's loss on a new batch of closed-loop paths: relative entropy plus the
+        residual loss on the same (detached) paths. Returns ``(loss, residual part, its per-task
+        parts)``; the relative-entropy part is appended to the history."""
+        cfg, net = self.config, self.network
+        x0, start, params, follows = self.draw(self.closed_loop_starts, cfg.relative_entropy_paths)
+        cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0, start, dt=cfg.dt,
+                                        n_steps=self.n_steps, params=params, follows=follows, generator=self.generator)
+        entropy, entropy_per_task = relative_entropy_loss(cost, follows, net.n_tasks, net.value_scale)
+        residual, residual_per_task = self.loss(paths)
+        self.history.relative_entropy.append(entropy.item())
+        del entropy_per_task
+        return entropy + residual, residual.detach(), residual_per_task
+
+    def start_phase_two(self) -> None:
+        """A fresh Adam and cosine schedule for the relative-entropy phase."""
+        cfg = self.config
+        self.optimizer = torch.optim.Adam(self.network.parameters(), lr=cfg.relative_entropy_lr)
+        self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=cfg.relative_entropy_steps, eta_min=cfg.lr_final)
+        self.phase = 2
 
     def restart(self, x0, start):
         """Replace a ``restarts`` fraction of the starts by perturbed states of the previous batch."""
@@ -247,7 +294,7 @@ class ValueTrainer:
 
     def state(self) -> dict:
         return {
-            "step": self.step, "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict(),
+            "step": self.step, "phase": self.phase, "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict(),
             "generator": self.generator.get_state(), "history": asdict(self.history), "config": asdict(self.config),
             # The restarts of the next batch come from the last one: part of the state, for exact resumption.
             "previous": None if self.previous is None else {"states": self.previous.states, "start": self.previous.start},
@@ -268,7 +315,8 @@ class ValueTrainer:
             raise ValueError(f"{self.checkpoint} holds a network without training state: it cannot be resumed")
         saved = {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
         if saved != asdict(self.config):
-            changed = sorted(k for k in saved if saved[k] != asdict(self.config).get(k))
+            ours = asdict(self.config)
+            changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
             raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
                              "resume with the same one or start a new checkpoint")
         self.network.load_state_dict(payload["state_dict"])
@@ -276,6 +324,8 @@ class ValueTrainer:
             self.network, self.dynamics, self.noise, self.running_cost), self.network.dtype)
         if differs is not None:
             raise ValueError(f"{self.checkpoint} was trained for another problem: its {differs}")
+        if int(training.get("phase", 1)) == 2:
+            self.start_phase_two()
         self.optimizer.load_state_dict(training["optimizer"])
         self.schedule.load_state_dict(training["schedule"])
         self.generator.set_state(training["generator"])
@@ -290,7 +340,7 @@ class ValueTrainer:
         return True
 
     def train(self, progress: bool = False) -> TrainingHistory:
-        """Run (or resume) training to ``config.steps``; returns the history.
+        """Run (or resume) training to ``config.steps + config.relative_entropy_steps``; returns the history.
 
         Raises:
             TrainingDiverged: when the loss or its gradient is not finite (the checkpoint keeps
@@ -302,13 +352,20 @@ class ValueTrainer:
             self.fit_normalisation()
         started = time.perf_counter()
         paths = None
-        bar = tqdm(total=cfg.steps, initial=self.step, desc="training", disable=not progress, file=sys.stderr)
-        while self.step < cfg.steps:
-            if paths is None or self.step % cfg.reuse == 0:
-                paths = self.previous = self.sample()
-                if cfg.renormalise_every and self.step and self.step % cfg.renormalise_every == 0:
-                    self.renormalise(paths)
-            loss, per_task = self.loss(paths)
+        total = cfg.steps + cfg.relative_entropy_steps
+        bar = tqdm(total=total, initial=self.step, desc="training", disable=not progress, file=sys.stderr)
+        while self.step < total:
+            if self.phase == 1 and self.step >= cfg.steps:
+                self.start_phase_two()
+            if self.phase == 2:
+                loss, residual, per_task = self.closed_loop()
+            else:
+                if paths is None or self.step % cfg.reuse == 0:
+                    paths = self.previous = self.sample()
+                    if cfg.renormalise_every and self.step and self.step % cfg.renormalise_every == 0:
+                        self.renormalise(paths)
+                loss, per_task = self.loss(paths)
+                residual = loss.detach()
             self.optimizer.zero_grad(set_to_none=True)
             if torch.isfinite(loss):
                 loss.backward()
@@ -317,13 +374,16 @@ class ValueTrainer:
                 bad = [f + 1 for f in (~torch.isfinite(per_task)).nonzero().flatten().tolist()]
                 kept = f"; the checkpoint {self.checkpoint} keeps the last good state" if self.checkpoint else ""
                 raise TrainingDiverged(
-                    f"the {cfg.loss} loss became non-finite at step {self.step + 1} (loss {loss.item()}, gradient norm "
+                    f"the {cfg.loss if self.phase == 1 else 'relative-entropy'} loss became non-finite at step {self.step + 1} (loss {loss.item()}, gradient norm "
                     f"{grad_norm.item()}, tasks {bad or 'all finite: the gradient'}){kept}; lower lr or clip")
             self.optimizer.step()
             self.schedule.step()
             self.step += 1
-            record = {"loss": loss.item(), "per_task": per_task.tolist(), "lr": self.schedule.get_last_lr()[0],
+            # The residual loss in both phases (the second also minimises the relative entropy, recorded apart).
+            record = {"loss": residual.item(), "per_task": per_task.tolist(), "lr": self.schedule.get_last_lr()[0],
                       "grad_norm": grad_norm.item()}
+            if self.phase == 2:
+                record["relative_entropy"] = self.history.relative_entropy[-1]
             for key in ("loss", "per_task", "lr", "grad_norm"):
                 getattr(self.history, key).append(record[key])
             if self.callback is not None:
