@@ -235,6 +235,10 @@ def train_all(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
                 "train_s": history.seconds, "wall_s": wall, "steps": len(history.loss),
                 "final_loss": sum(history.loss[-20:]) / len(history.loss[-20:]),
                 "final_loss_per_task": [sum(v) / len(history.per_task[-20:]) for v in zip(*history.per_task[-20:], strict=True)],
+                "relative_entropy_steps": len(history.relative_entropy),
+                # The closed loop's mean cost over the value scale, last 20 steps of the second phase.
+                "final_relative_entropy": (sum(history.relative_entropy[-20:]) / len(history.relative_entropy[-20:])
+                                           if history.relative_entropy else None),
                 "value_scale": network.value_scale.item(), "checkpoint": str(checkpoint_path(run_dir, j, conditioned)),
             }
             if not conditioned:

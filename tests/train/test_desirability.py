@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -32,7 +33,8 @@ def test_learned_run_writes_checkpoints_results_figures_and_tensorboard(learned_
     assert list(results["subsystems"]) == tags and results["conditioned"] is True
     for tag, entry in results["subsystems"].items():
         assert (run_dir / "learned" / f"{tag}.pt").is_file() and entry["checkpoint"].endswith(f"{tag}.pt")
-        assert entry["steps"] == 8 and entry["train_s"] > 0 and len(entry["final_loss_per_task"]) == (1 if "conditioned" in tag else 2)
+        assert entry["steps"] == 12 and entry["relative_entropy_steps"] == 4 and math.isfinite(entry["final_relative_entropy"])
+        assert entry["train_s"] > 0 and len(entry["final_loss_per_task"]) == (1 if "conditioned" in tag else 2)
         if not tag.startswith("conditioned"):  # validated against the reference path-integral runs, one number per task
             assert len(entry["V_rel_rms"]) == len(entry["control_rel_l2"]) == 2
     assert json.loads((run_dir / "results.json").read_text())["subsystems"].keys() == results["subsystems"].keys()
