@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticFinalCost
-from torch_lsoc.continuous.learned import TrainingConfig, ValueTrainer, closed_loop_costs, read_checkpoint, relative_entropy_loss
+from torch_lsoc.continuous.learned import TrainingConfig, ValueTrainer, closed_loop_costs, relative_entropy_loss
 
 from ..oracles import F64, brownian_log_z
-from .test_training import ALPHA, LAM, SIGMA, T, brownian, control_error
+from .test_training import ALPHA, LAM, SIGMA, T, brownian, control_error, kill_and_resume
 
 
 class ExactBrownianValue:
@@ -85,26 +85,9 @@ def test_the_second_phase_corrects_a_wrong_control():
 
 def test_a_run_killed_in_the_second_phase_resumes_to_the_same_network(tmp_path):
     config = TrainingConfig(steps=6, paths=16, reuse=2, dt=0.1, checkpoint_every=2, relative_entropy_steps=6, relative_entropy_paths=16)
-    whole, dynamics, noise, starts = brownian(n=2)
-    ValueTrainer(whole, dynamics, noise, None, starts, config, checkpoint=tmp_path / "whole.pt").train()
-
-    class Killed(Exception):
-        pass
-
-    def kill_at_step_9(step, record):
-        if step == 9:
-            raise Killed
-
-    part, *_ = brownian(n=2)
-    with pytest.raises(Killed):
-        ValueTrainer(part, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt", callback=kill_at_step_9).train()
-    saved = read_checkpoint(tmp_path / "part.pt")["training"]
+    saved, history = kill_and_resume(config, tmp_path, kill_step=9)
     assert (saved["step"], saved["phase"]) == (8, 2)
-    fresh, *_ = brownian(n=2, seed=99)
-    history = ValueTrainer(fresh, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt").train()
     assert len(history.loss) == 12 and len(history.relative_entropy) == 6
-    for (name, a), b in zip(whole.state_dict().items(), fresh.state_dict().values(), strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
 
 
 @pytest.mark.parametrize("bad", [{"relative_entropy_steps": -1}, {"relative_entropy_steps": 1.5}, {"relative_entropy_paths": 0},

@@ -55,28 +55,36 @@ def test_learns_the_brownian_control():
     assert control_error(network, dynamics, noise) < 0.10
 
 
-def test_a_killed_run_resumes_to_the_same_network(tmp_path):
-    config = TrainingConfig(steps=12, paths=16, reuse=2, dt=0.1, checkpoint_every=4, restarts=0.5, restart_noise=0.1, exploration=0.2)
+def kill_and_resume(config: TrainingConfig, tmp_path, kill_step: int):
+    """Train 2-D Brownian values once uninterrupted and once killed after ``kill_step`` steps, then
+    resumed from the checkpoint into another initialisation; the resumed one must equal the
+    uninterrupted one exactly. Returns the training state at the kill and the resumed history."""
     whole, dynamics, noise, starts = brownian(n=2)
     ValueTrainer(whole, dynamics, noise, None, starts, config, checkpoint=tmp_path / "whole.pt").train()
 
     class Killed(Exception):
         pass
 
-    def kill_at_step_9(step, record):
-        if step == 9:
+    def kill(step, record):
+        if step == kill_step:
             raise Killed
 
     part, *_ = brownian(n=2)
     with pytest.raises(Killed):
-        ValueTrainer(part, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt", callback=kill_at_step_9).train()
-    assert read_checkpoint(tmp_path / "part.pt")["training"]["step"] == 8  # the last checkpoint before the kill
+        ValueTrainer(part, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt", callback=kill).train()
+    saved = read_checkpoint(tmp_path / "part.pt")["training"]
     fresh, *_ = brownian(n=2, seed=99)  # another initialisation: everything comes from the checkpoint
-    trainer = ValueTrainer(fresh, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt")
-    history = trainer.train()
-    assert len(history.loss) == 12
+    history = ValueTrainer(fresh, dynamics, noise, None, starts, config, checkpoint=tmp_path / "part.pt").train()
     for (name, a), b in zip(whole.state_dict().items(), fresh.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    return saved, history
+
+
+def test_a_killed_run_resumes_to_the_same_network(tmp_path):
+    config = TrainingConfig(steps=12, paths=16, reuse=2, dt=0.1, checkpoint_every=4, restarts=0.5, restart_noise=0.1, exploration=0.2)
+    saved, history = kill_and_resume(config, tmp_path, kill_step=9)
+    assert saved["step"] == 8  # the last checkpoint before the kill
+    assert len(history.loss) == 12
 
 
 def test_a_checkpoint_is_never_half_written(tmp_path, monkeypatch):
