@@ -101,3 +101,13 @@ def test_main_job_passes_overrides_to_every_experiment():
     steps = load_entry_point("paper").commands("stamp", learned=True, overrides=["device=cuda", "dtype=float32"])
     assert set(steps) == set(load_entry_point("paper").EXPERIMENTS)
     assert all(line[-2:] == ["device=cuda", "dtype=float32"] for line in steps.values())
+
+
+@pytest.mark.parametrize("example", ["new_target", "final_cost"])
+def test_main_job_schedule_is_a_valid_training_config(example):
+    """The main job's short schedule composes and passes TrainingConfig's checks (it only runs in the main job)."""
+    paper, desirability = load_entry_point("paper"), load_entry_point("desirability")
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose("desirability", overrides=[desirability.SEARCH_PATH, f"experiment={example}", *paper.MAIN_JOB_SCHEDULE])
+    training = desirability.instantiate(cfg.learned.training, "learned.training")
+    assert (training.steps, training.relative_entropy_steps) == (200, 50)
