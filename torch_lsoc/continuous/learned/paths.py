@@ -48,6 +48,11 @@ class TrainingPaths:
         return steps.unsqueeze(1) >= self.start.unsqueeze(0)
 
 
+def own_paths(follows: Tensor, n_tasks: int) -> Tensor:
+    """``(F, B)``: path ``b`` follows task ``f``'s control."""
+    return follows == torch.arange(n_tasks, device=follows.device).unsqueeze(1)
+
+
 def exploration_noise(shape: tuple[int, ...], std: Tensor, rho: float, generator: torch.Generator, like: Tensor) -> Tensor:
     """``(N, B, nu)`` stationary AR(1) perturbations with per-channel s.d. ``std`` and correlation ``ρ`` per step."""
     xi = torch.randn(shape, generator=generator, dtype=like.dtype, device=like.device) * std

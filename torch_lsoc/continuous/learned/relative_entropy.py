@@ -21,7 +21,7 @@ from ..dynamics import ControlAffineSDE
 from ..gradient import lsoc_control
 from ..noise import ControlNoise
 from ..rollout import euler_maruyama_step
-from .paths import TrainingPaths
+from .paths import TrainingPaths, own_paths
 
 
 def closed_loop_costs(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, x0: Tensor, start: Tensor, *,
@@ -60,6 +60,6 @@ def closed_loop_costs(network, dynamics: ControlAffineSDE, noise: ControlNoise, 
 def relative_entropy_loss(cost: Tensor, follows: Tensor, n_tasks: int, scale: Tensor) -> tuple[Tensor, Tensor]:
     """The loss and its per-task parts ``(F,)``: each task's mean path cost over the paths that follow
     it, divided by the network's value scale (so its size means the same at any ``λ``)."""
-    own = (follows == torch.arange(n_tasks, device=follows.device).unsqueeze(1)).to(cost.dtype)  # (F, B)
+    own = own_paths(follows, n_tasks).to(cost.dtype)
     per_task = (own * cost).sum(1) / own.sum(1).clamp_min(1) / scale
     return per_task.sum(), per_task.detach()

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from .._validate import as_float, check_compatible, check_positive_float, check_positive_int
 from .checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
 from .losses import LOSSES, path_loss, step_terms
-from .paths import TrainingPaths, sample_training_paths
+from .paths import TrainingPaths, own_paths, sample_training_paths
 from .relative_entropy import closed_loop_costs, relative_entropy_loss
 
 
@@ -229,10 +229,9 @@ class ValueTrainer:
         x0, start, params, follows = self.draw(self.closed_loop_starts, cfg.relative_entropy_paths)
         cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0, start, dt=cfg.dt,
                                         n_steps=self.n_steps, params=params, follows=follows, generator=self.generator)
-        entropy, entropy_per_task = relative_entropy_loss(cost, follows, net.n_tasks, net.value_scale)
+        entropy, _ = relative_entropy_loss(cost, follows, net.n_tasks, net.value_scale)
         residual, residual_per_task = self.loss(paths)
         self.history.relative_entropy.append(entropy.item())
-        del entropy_per_task
         return entropy + residual, residual.detach(), residual_per_task
 
     def start_phase_two(self) -> None:
@@ -288,8 +287,7 @@ class ValueTrainer:
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
         active = paths.active
         if self.config.own_paths and self.network.n_tasks > 1:
-            own = paths.follows == torch.arange(self.network.n_tasks, device=active.device).unsqueeze(1)  # (F, B)
-            active = active.unsqueeze(0) & own.unsqueeze(1)
+            active = active.unsqueeze(0) & own_paths(paths.follows, self.network.n_tasks).unsqueeze(1)
         return path_loss(self.config.loss, value, increments, final, active, self.network.value_scale)
 
     def state(self) -> dict:
