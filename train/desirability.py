@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
-from common.learned import checkpoint_path, subsystem_models, target_family
+from common.learned import checkpoint_path, member_pattern, subsystem_models, target_family
 from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, value_along_path
 from common.results import write_results
@@ -35,6 +35,7 @@ from common.rundir import claimed, identity
 from common.streams import stream
 from common.timing import Stopwatch
 from continuous import CONFIGS, ContinuousConfig, Experiment, build, shrink
+from desirability_team import check_team, team_rounds, team_training
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -61,7 +62,9 @@ SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3,
          "learned.training.steps": 8, "learned.training.paths": 16, "learned.training.checkpoint_every": 4,
          "learned.starts.reference_episodes": 1, "learned.network.width": 16, "learned.training.dt": 0.2,
-         "learned.training.relative_entropy_steps": 4, "learned.training.relative_entropy_paths": 16}
+         "learned.training.relative_entropy_steps": 4, "learned.training.relative_entropy_paths": 16,
+         "learned.team.rounds": 1, "learned.team.episodes": 2, "learned.team.targets": 2, "learned.team.steps": 4,
+         "learned.team.relative_entropy_steps": 4}
 REGION_SAMPLES = 4096
 
 
@@ -87,14 +90,6 @@ def reference_runs(exp: Experiment, cfg: DictConfig, episodes: int) -> list[Team
         runs.append(run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
                              generator=stream(8000 + 1000 * cfg.seed + f, exp.starts.device)))
     return runs
-
-
-def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
-    """A per-member pattern of state values repeated over the members of a subsystem."""
-    out = torch.tensor(list(values), dtype=like.dtype, device=like.device)
-    if out.shape != (like.shape[-1] // n_members,):
-        raise ConfigError(f"{key} must give one value per member state coordinate ({like.shape[-1] // n_members}), got {list(values)}")
-    return out.repeat(n_members)
 
 
 def episode_starts(exp: Experiment, cfg: DictConfig, j: int) -> GaussianStarts:
@@ -151,18 +146,31 @@ def conditioned_wanted(exp: Experiment, cfg: DictConfig) -> bool:
     return bool(cfg.learned.conditioned.enabled) and targets_differ and all(target_family(f) is not None for f in exp.final.values())
 
 
-def train_subsystem(exp, cfg, j, references, run_dir, board, conditioned: bool):
-    """Train (or resume) subsystem ``j``'s network; ``(network, history)``."""
-    dynamics, noise = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
+def new_network(exp: Experiment, cfg: DictConfig, j: int, conditioned: bool):
+    """Subsystem ``j``'s untrained network (seeded per subsystem and kind)."""
+    dynamics, _ = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
     net_cfg = OmegaConf.to_container(cfg.learned.network)
     probe = exp.starts.new_ones(1, dynamics.nx)
     kind, final = (ConditionedValueNetwork, target_family(exp.final[j])) if conditioned else (ValueNetwork, exp.final[j])
     torch.manual_seed(cfg.learned.training.seed + 100 * j + (50 if conditioned else 0))
     with config_errors("learned.network"):
-        network = kind(final, lam=exp.noise.lam, t_final=cfg.duration, actuated=actuated_coordinates(dynamics, probe),
-                       dtype=exp.starts.dtype, device=exp.starts.device, **net_cfg)
+        return kind(final, lam=exp.noise.lam, t_final=cfg.duration, actuated=actuated_coordinates(dynamics, probe),
+                    dtype=exp.starts.dtype, device=exp.starts.device, **net_cfg)
+
+
+def train_subsystem(exp, cfg, j, run_dir, board, conditioned: bool, starts, closed_loop_starts, network=None, team_round: int = 0,
+                    step_offset: int = 0):
+    """Train (or resume) subsystem ``j``'s network; ``(network, history)``. ``network=None``: a new
+    one, normalised over the region box; else ``network`` trained further (round ``team_round`` on
+    the team's states, :mod:`desirability_team`), its normalisation kept."""
+    dynamics, noise = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
+    fresh = network is None
+    network = new_network(exp, cfg, j, conditioned) if fresh else network
     with config_errors("learned.training"):
         training = instantiate(cfg.learned.training, "learned.training")
+    if team_round:
+        with config_errors("learned.team"):
+            training = team_training(training, cfg.learned.team, team_round)
     tasks = None
     if conditioned:
         c = cfg.learned.conditioned
@@ -173,18 +181,36 @@ def train_subsystem(exp, cfg, j, references, run_dir, board, conditioned: bool):
     def log(step: int, record: dict) -> None:
         board.scalars({f"loss/{tag}": record["loss"], f"lr/{tag}": record["lr"], f"grad_norm/{tag}": record["grad_norm"],
                        **{f"loss/{tag}/task_{f + 1}": v for f, v in enumerate(record["per_task"])},
-                       **({f"relative_entropy/{tag}": record["relative_entropy"]} if "relative_entropy" in record else {})}, step)
+                       **({f"relative_entropy/{tag}": record["relative_entropy"]} if "relative_entropy" in record else {})},
+                      step_offset + step)
 
     with config_errors("learned"):
-        trainer = ValueTrainer(network, dynamics, noise, exp.running[j], starts_for(exp, cfg, j, references), training, tasks=tasks,
-                               normalise_from=region_states(exp, cfg, j), closed_loop_starts=episode_starts(exp, cfg, j), checkpoint=checkpoint_path(run_dir, j, conditioned),
+        trainer = ValueTrainer(network, dynamics, noise, exp.running[j], starts, training, tasks=tasks,
+                               normalise_from=region_states(exp, cfg, j) if fresh else None, normalised=not fresh,
+                               closed_loop_starts=closed_loop_starts, checkpoint=checkpoint_path(run_dir, j, conditioned, team_round),
                                callback=log)
-    print(f"training {tag} ({training.steps} steps, then {training.relative_entropy_steps} relative-entropy steps)", file=sys.stderr, flush=True)
+    stage = f" (team round {team_round})" if team_round else ""
+    print(f"training {tag}{stage} ({training.steps} steps, then {training.relative_entropy_steps} relative-entropy steps)",
+          file=sys.stderr, flush=True)
     try:
         history = trainer.train(progress=cfg.progress)
     except TrainingDiverged as err:
-        raise ConfigError(f"learned.training: {tag}: {err}") from None
+        raise ConfigError(f"learned.training: {tag}{stage}: {err}") from None
     return network, history
+
+
+def stage_summary(history) -> dict:
+    """One training stage's final numbers: the mean of its last 20 steps."""
+    tail, entropy = history.loss[-20:], history.relative_entropy[-20:]
+    return {"final_loss": sum(tail) / len(tail),
+            "final_loss_per_task": [sum(v) / len(history.per_task[-20:]) for v in zip(*history.per_task[-20:], strict=True)],
+            # The closed loop's mean cost over the value scale.
+            "final_relative_entropy": sum(entropy) / len(entropy) if entropy else None}
+
+
+def team_rounds_wanted(cfg: DictConfig) -> bool:
+    team = cfg.learned.get("team")
+    return team is not None and team.rounds > 0
 
 
 def along_reference(exp: Experiment, network, j: int, references: list[TeamTrajectory]) -> dict:
@@ -213,6 +239,8 @@ def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
     exp = build(cfg)
     if not exp.graph.subsystems():
         raise ConfigError("graph: no subsystems")
+    if cfg.learned.get("team") is not None:
+        check_team(cfg.learned.team, exp.dynamics.nx)
     with claimed(Path(run_dir), ours):
         return train_all(exp, cfg, Path(run_dir))
 
@@ -222,24 +250,39 @@ def train_all(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
     watch = Stopwatch()
     with watch("reference_s"):
         references = reference_runs(exp, cfg, cfg.learned.starts.reference_episodes)
-    subsystems, figures, histories = {}, [], {}
+    subsystems, figures, histories, team = {}, [], {}, {}
     kinds = [False] + ([True] if conditioned_wanted(exp, cfg) else [])
     for conditioned in kinds:
+        kind = "conditioned" if conditioned else "components"
+        networks, stages, first_starts = {}, {}, {}
+        for j in exp.graph.agents:
+            start = time.perf_counter()
+            first_starts[j] = starts_for(exp, cfg, j, references)
+            networks[j], history = train_subsystem(exp, cfg, j, run_dir, board, conditioned, first_starts[j], episode_starts(exp, cfg, j))
+            stages[j] = [(history, time.perf_counter() - start)]
+
+        def train(j, starts, closed_loop_starts, network, team_round, conditioned=conditioned, stages=stages):
+            start, offset = time.perf_counter(), sum(len(h.loss) for h, _ in stages[j])
+            out = train_subsystem(exp, cfg, j, run_dir, board, conditioned, starts, closed_loop_starts, network, team_round, offset)
+            stages[j].append((out[1], time.perf_counter() - start))
+            return out
+
+        if team_rounds_wanted(cfg):
+            rounds = team_rounds(exp, cfg, networks, conditioned, first_starts, train, board, kind)
+            team[kind] = {"success": rounds["success"], "seconds": rounds["seconds"]}
         for j in exp.graph.agents:
             tag = f"{'conditioned_' if conditioned else ''}subsystem_{j}"
-            start = time.perf_counter()
-            network, history = train_subsystem(exp, cfg, j, references, run_dir, board, conditioned)
-            wall = time.perf_counter() - start
-            histories[tag] = history
+            network, (history, _), last = networks[j], stages[j][0], stages[j][-1][0]
+            histories[tag] = [v for h, _ in stages[j] for v in h.loss]
             entry = {
-                "train_s": history.seconds, "wall_s": wall, "steps": len(history.loss),
-                "final_loss": sum(history.loss[-20:]) / len(history.loss[-20:]),
-                "final_loss_per_task": [sum(v) / len(history.per_task[-20:]) for v in zip(*history.per_task[-20:], strict=True)],
+                "train_s": sum(h.seconds for h, _ in stages[j]), "wall_s": sum(w for _, w in stages[j]), "steps": len(history.loss),
                 "relative_entropy_steps": len(history.relative_entropy),
-                # The closed loop's mean cost over the value scale, last 20 steps of the second phase.
-                "final_relative_entropy": (sum(history.relative_entropy[-20:]) / len(history.relative_entropy[-20:])
-                                           if history.relative_entropy else None),
-                "value_scale": network.value_scale.item(), "checkpoint": str(checkpoint_path(run_dir, j, conditioned)),
+                # The final network's: the last 20 steps of its last stage (the first training or the last team round).
+                **stage_summary(last),
+                "team_rounds": [{"steps": len(h.loss), "relative_entropy_steps": len(h.relative_entropy), "train_s": h.seconds,
+                                 **stage_summary(h)} for h, _ in stages[j][1:]],
+                "value_scale": network.value_scale.item(),
+                "checkpoint": str(checkpoint_path(run_dir, j, conditioned, len(stages[j]) - 1)),
             }
             if not conditioned:
                 validation = along_reference(exp, network, j, references)
@@ -249,12 +292,14 @@ def train_all(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
                 figures.append(save_figure(figure, run_dir / "figures" / f"value_{tag}.png"))
                 board.figure(f"value/{tag}", figure)
             subsystems[tag] = entry
-    figure = loss_curves({tag: h.loss for tag, h in histories.items()}, f"{cfg.name}: path loss / value scale²")
+    figure = loss_curves(histories, f"{cfg.name}: path loss / value scale²")
     figures.append(save_figure(figure, run_dir / "figures" / "losses.png"))
     board.figure("summary/losses", figure)
     results = {
         "subsystems": subsystems,
         "conditioned": kinds[-1],
+        # Per kind: each round's team success per task (or drawn target) before its training, and after the last.
+        "team": team,
         "reference": {"episodes": cfg.learned.starts.reference_episodes, "seconds": watch.seconds["reference_s"]},
         "timings": {"reference_s": watch.seconds["reference_s"], "train_s": sum(e["train_s"] for e in subsystems.values())},
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),

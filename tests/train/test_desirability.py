@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from .conftest import CONFIGS, load_entry_point, main_in_process
@@ -37,6 +38,12 @@ def test_learned_run_writes_checkpoints_results_figures_and_tensorboard(learned_
         assert entry["train_s"] > 0 and len(entry["final_loss_per_task"]) == (1 if "conditioned" in tag else 2)
         if not tag.startswith("conditioned"):  # validated against the reference path-integral runs, one number per task
             assert len(entry["V_rel_rms"]) == len(entry["control_rel_l2"]) == 2
+        # One round on the team's own closed loop (quick: 4 + 4 steps); its networks are the run's.
+        assert [(r["steps"], r["relative_entropy_steps"]) for r in entry["team_rounds"]] == [(8, 4)]
+        assert (run_dir / "learned" / "team_round_1" / f"{tag}.pt").is_file() and "team_round_1" in entry["checkpoint"]
+    # Team success before the round and after it: per component task, or per drawn target.
+    assert [len(r) for r in results["team"]["components"]["success"]] == [2, 2]
+    assert [len(r) for r in results["team"]["conditioned"]["success"]] == [2, 2]
     assert json.loads((run_dir / "results.json").read_text())["subsystems"].keys() == results["subsystems"].keys()
     figures = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
     assert figures == ["losses.png", "value_subsystem_1.png", "value_subsystem_2.png", "value_subsystem_3.png"]
@@ -68,6 +75,22 @@ def test_a_sweep_of_the_learned_modes_reads_the_checkpoints_only(learned_run, tm
     assert jobs[0]["weights"]["balanced"] != jobs[1]["weights"]["balanced"]
 
 
+def test_learned_from_reads_the_last_rounds_networks(learned_run):
+    from common.learned import load_learned
+
+    run_dir, _ = learned_run
+    continuous = load_entry_point("continuous")
+    exp = continuous.build(continuous.shrink(compose_entry("continuous"), ()))
+    for conditioned in (False, True):
+        networks = load_learned(run_dir, exp, conditioned=conditioned)
+        for j, network in networks.items():
+            prefix = "conditioned_" if conditioned else ""
+            saved = torch.load(run_dir / "learned" / "team_round_1" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
+            first = torch.load(run_dir / "learned" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
+            assert all(torch.equal(v, saved[k]) for k, v in network.state_dict().items())
+            assert not all(torch.equal(v, first[k]) for k, v in network.state_dict().items())  # the round trained
+
+
 def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
     run_dir, _ = learned_run
     continuous = load_entry_point("continuous")
@@ -80,6 +103,10 @@ def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
     (["learned.starts.from_region=1.5"], "from_region must be in"),
     (["learned.starts.region_latest=1.0"], "region_latest"),
     (["learned.region.low=[5.0, 5.0]"], "learned.region.low"),
+    (["learned.team.closed_loop_noise=[1.0, -1.0, 0.0, 0.0]"], "learned.team.closed_loop_noise must give"),
+    (["learned.team.lr=0"], "learned.team.lr must be positive"),
+    (["learned.team.share=1.5"], "learned.team.share must be in"),
+    (["learned.team.noise=[1.0]"], "learned.team.noise"),
 ])  # fmt: skip
 def test_bad_learned_settings_are_one_clear_error(tmp_path, overrides, message):
     desirability = load_entry_point("desirability")

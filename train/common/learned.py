@@ -2,7 +2,8 @@
 
 A run of train/desirability.py writes ``learned/subsystem_<j>.pt`` (the ``F`` component heads of
 subsystem ``j``) and, where trained, ``learned/conditioned_subsystem_<j>.pt`` (one target-conditioned
-head). Loading checks each checkpoint against the configured problem (the library's fingerprint),
+head); with ``learned.team.rounds = R`` the networks after each round on the team's own closed
+loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s. Loading checks each checkpoint against the configured problem (the library's fingerprint),
 so ``learned_from=`` another problem's run is one clear line.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from torch_lsoc.continuous import ControlNoise, DistanceFinalCost, TargetDistanceFinalCost, TeamDynamics
 from torch_lsoc.continuous.learned import load_value_network
@@ -21,8 +23,13 @@ from .results import RESULTS_NAME, read_results
 LEARNED_DIR = "learned"
 
 
-def checkpoint_path(run_dir: Path, central: int, conditioned: bool = False) -> Path:
-    return Path(run_dir) / LEARNED_DIR / f"{'conditioned_' if conditioned else ''}subsystem_{central}.pt"
+def checkpoint_path(run_dir: Path, central: int, conditioned: bool = False, team_round: int = 0) -> Path:
+    """Subsystem ``central``'s checkpoint after the first training (``team_round=0``) or after round
+    ``team_round`` on the team's own closed loop (``learned/team_round_<r>/``)."""
+    folder = Path(run_dir) / LEARNED_DIR
+    if team_round:
+        folder = folder / f"team_round_{team_round}"
+    return folder / f"{'conditioned_' if conditioned else ''}subsystem_{central}.pt"
 
 
 def subsystem_models(graph, dynamics, noise: ControlNoise) -> dict[int, tuple[TeamDynamics, ControlNoise]]:
@@ -30,6 +37,14 @@ def subsystem_models(graph, dynamics, noise: ControlNoise) -> dict[int, tuple[Te
     sigma = torch.diagonal(noise.sigma)
     return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(sigma.repeat(len(m)), noise.lam))
             for j, m in graph.subsystems().items()}
+
+
+def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
+    """A per-member pattern of state values repeated over the members of a subsystem."""
+    out = torch.tensor(list(values), dtype=like.dtype, device=like.device)
+    if out.shape != (like.shape[-1] // n_members,):
+        raise ConfigError(f"{key} must give one value per member state coordinate ({like.shape[-1] // n_members}), got {list(values)}")
+    return out.repeat(n_members)
 
 
 def target_family(final_cost: DistanceFinalCost) -> TargetDistanceFinalCost | None:
@@ -63,9 +78,10 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
     Raises :class:`ConfigError` naming the file and what differs.
     """
     models = subsystem_models(exp.graph, exp.dynamics, exp.noise)
+    rounds = int(learned_run_config(run_dir)["learned"].get("team", {}).get("rounds", 0))  # the networks of the last round
     out = {}
     for j, (dynamics, noise) in models.items():
-        path = checkpoint_path(run_dir, j, conditioned)
+        path = checkpoint_path(run_dir, j, conditioned, rounds)
         if not path.exists():
             if conditioned:
                 return None

@@ -10,6 +10,12 @@
 #   [0, region_latest·t_f] with probability from_region; else states of `reference_episodes`
 #   path-integral runs of every component task (at random steps, perturbed by reference_noise per
 #   member coordinate). The reference runs are also what the learned V is validated against.
+# team: rounds of further training on each subsystem's joint states along the team's own closed
+#   loop, where every agent follows its own subsystem's network (train/desirability_team.py): per
+#   round, `episodes` team runs of every component task (of `targets` targets drawn from the
+#   conditioned box for the conditioned networks), then `steps` path-loss steps from the states of
+#   every round's runs so far (perturbed by `noise`; a `share` of the starts, the rest as `starts`)
+#   and `relative_entropy_steps` closed-loop steps from them (perturbed by `closed_loop_noise`), at lr.
 # region: the box (per member: x, y, v, φ) the inputs are normalised over.
 network:
   width: 64
@@ -46,6 +52,16 @@ starts:
   start_noise: [1.0, 1.0, 0.1, 0.1]
   from_region: 0.5
   region_latest: 0.9
+team:
+  rounds: 2
+  episodes: 32
+  targets: 8
+  steps: 100
+  relative_entropy_steps: 50
+  lr: 3.0e-4
+  share: 1.0
+  noise: [1.0, 1.0, 0.2, 0.2]
+  closed_loop_noise: [0.5, 0.5, 0.1, 0.1]
 region:
   low: [5.0, 5.0, 0.0, -1.0]
   high: [40.0, 35.0, 3.0, 1.7]

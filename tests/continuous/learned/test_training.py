@@ -137,3 +137,20 @@ def test_bad_configurations_are_refused_before_work():
         ValueTrainer(network, dynamics, ControlNoise(torch.ones(1, dtype=F64), 2.0), None, starts, TrainingConfig())
     with pytest.raises(ValueError, match="per-channel values"):
         ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(exploration=(0.1, 0.2)))
+
+
+def test_a_trained_network_trained_further_keeps_its_normalisation():
+    """normalised=True: the second training starts from the first one's function, normalisation
+    and value scale (a refit would move the inputs' scale and so every weight's meaning)."""
+    network, dynamics, noise, starts = brownian()
+    config = TrainingConfig(steps=20, paths=64, dt=0.05)
+    ValueTrainer(network, dynamics, noise, None, starts, config).train()
+    buffers = {name: b.clone() for name, b in network.named_buffers()}
+    narrow = GaussianStarts(torch.full((1,), 3.0), torch.full((1,), 0.1), dtype=F64)  # unlike the first starts
+    ValueTrainer(network, dynamics, noise, None, narrow, TrainingConfig(steps=4, paths=64, dt=0.05, seed=1), normalised=True).train()
+    assert all(torch.equal(buffers[name], b) for name, b in network.named_buffers())
+    fresh, *_ = brownian()
+    ValueTrainer(fresh, dynamics, noise, None, narrow, TrainingConfig(steps=4, paths=64, dt=0.05, seed=1)).train()
+    assert not torch.equal(dict(fresh.named_buffers())["x_mean"], buffers["x_mean"])  # what normalised=True avoids
+    with pytest.raises(ValueError, match="normalised=True keeps"):
+        ValueTrainer(network, dynamics, noise, None, narrow, config, normalised=True, value_scale=2.0)

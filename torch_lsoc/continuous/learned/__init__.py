@@ -10,12 +10,13 @@ from .model import LearnedDesirability, composite_log_z
 from .paths import TrainingPaths, sample_training_paths
 from .relative_entropy import closed_loop_costs, relative_entropy_loss
 from .sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
+from .team import component_team_runs, team_starts
 from .training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
 from .value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
 
 __all__ = [
     "ACTIVATIONS", "LOSSES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",
     "LearnedDesirability", "MixedStarts", "TaskValues", "TrainingConfig", "TrainingDiverged", "TrainingHistory",
-    "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "closed_loop_costs", "composite_log_z", "load_value_network", "path_loss",
-    "problem_fingerprint", "read_checkpoint", "relative_entropy_loss", "sample_training_paths", "save_checkpoint", "step_terms",
+    "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "closed_loop_costs", "component_team_runs", "composite_log_z", "load_value_network", "path_loss",
+    "problem_fingerprint", "read_checkpoint", "relative_entropy_loss", "sample_training_paths", "save_checkpoint", "step_terms", "team_starts",
 ]

@@ -153,12 +153,16 @@ class ValueTrainer:
             the RMS of the costs of a first batch of uncontrolled paths, which overstates it where
             the uncontrolled system pays a large final cost that control avoids.
         closed_loop_starts: where the second phase's closed-loop paths start (``None``: ``starts``).
+        normalised: ``True`` keeps the network's input normalisation and value scale as they are
+            (a trained network trained further, e.g. on states of a team's closed loop); ``False``
+            fits them first (``normalise_from``, ``value_scale``).
         checkpoint: a file to write the training state to (and resume from when it exists).
         callback: ``callback(step, record)`` after every step, ``record`` a dict of the step's numbers.
     """
 
     def __init__(self, network, dynamics, noise, running_cost, starts, config: TrainingConfig, *, tasks=None,
-                 normalise_from=None, value_scale: float | None = None, closed_loop_starts=None, checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
+                 normalise_from=None, value_scale: float | None = None, closed_loop_starts=None, normalised: bool = False,
+                 checkpoint: str | Path | None = None, callback: Callable[[int, dict], None] | None = None):
         if abs(noise.lam - network.lam) > 1e-12 * network.lam:
             raise ValueError(f"noise.lam = {noise.lam} differs from the network's lam = {network.lam}")
         if dynamics.nx != network.nx or noise.nu != dynamics.nu:
@@ -189,6 +193,8 @@ class ValueTrainer:
             check_compatible(network=network, normalise_from=normalise_from)
             if normalise_from.shape[-1] != network.nx:
                 raise ValueError(f"normalise_from must be (*, nx) with nx = {network.nx}, got {tuple(normalise_from.shape)}")
+        if normalised and (normalise_from is not None or value_scale is not None):
+            raise ValueError("normalised=True keeps the network's normalisation: normalise_from and value_scale would not be used")
         self.normalise_from = normalise_from
         self.value_scale = None if value_scale is None else check_positive_float("value_scale", value_scale)
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
@@ -199,7 +205,7 @@ class ValueTrainer:
         self.history = TrainingHistory()
         self.phase = 1
         self.step = 0
-        self.fitted = False
+        self.fitted = bool(normalised)
         self.previous: TrainingPaths | None = None
 
     def draw(self, starts, n: int) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
