@@ -196,6 +196,8 @@ def train_subsystem(exp, cfg, j, run_dir, board, conditioned: bool, starts, clos
         history = trainer.train(progress=cfg.progress)
     except TrainingDiverged as err:
         raise ConfigError(f"learned.training: {tag}{stage}: {err}") from None
+    except ValueError as err:  # a checkpoint in the run directory that is not this run's
+        raise ConfigError(f"learned: {tag}{stage}: {err}") from None
     return network, history
 
 

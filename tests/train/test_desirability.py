@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -73,6 +74,25 @@ def test_a_sweep_of_the_learned_modes_reads_the_checkpoints_only(learned_run, tm
     assert [job["config"]["kernels"]["balanced"]["precision"] for job in jobs] == [0.001, 0.02]
     assert all(list(job["modes"]) == LEARNED_MODES for job in jobs)
     assert jobs[0]["weights"]["balanced"] != jobs[1]["weights"]["balanced"]
+
+
+def test_a_run_started_again_in_its_folder_resumes_every_stage_from_its_checkpoints(learned_run, tmp_path, monkeypatch):
+    """The same configuration in the same folder (a re-run after a kill) trains nothing again:
+    every stage's checkpoint is complete, so the numbers and the team runs come out the same."""
+    from torch_lsoc.continuous.learned import ValueTrainer
+
+    run_dir, first = learned_run
+    again = tmp_path / "again"
+    shutil.copytree(run_dir, again)
+
+    def no_step(*_):
+        raise AssertionError("a finished stage was trained again")
+
+    monkeypatch.setattr(ValueTrainer, "loss", no_step)
+    results = load_entry_point("desirability").run(compose_entry("desirability"), again)
+    for tag, entry in first["subsystems"].items():
+        assert results["subsystems"][tag]["final_loss"] == entry["final_loss"]
+    assert results["team"]["components"]["success"] == first["team"]["components"]["success"]
 
 
 def test_learned_from_reads_the_last_rounds_networks(learned_run):

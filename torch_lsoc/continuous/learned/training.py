@@ -91,6 +91,12 @@ class TrainingConfig:
     seed: int = 0
 
     def __post_init__(self):
+        # Sequences as tuples of floats, whatever they came as (a list, a Hydra ListConfig): the
+        # configuration a checkpoint records then compares equal to the same one given again.
+        for key in ("exploration", "control_limit", "restart_noise"):
+            value = getattr(self, key)
+            if value is not None and not isinstance(value, (int, float)):
+                object.__setattr__(self, key, tuple(float(v) for v in value))
         for key in ("steps", "paths", "reuse", "relative_entropy_paths"):
             check_positive_int(key, getattr(self, key))
         if isinstance(self.relative_entropy_steps, bool) or not isinstance(self.relative_entropy_steps, int) or self.relative_entropy_steps < 0:
