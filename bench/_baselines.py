@@ -1,6 +1,6 @@
 """Classic solvers that bench/discrete.py times against: they work on the materialised joint matrix.
 
-Both work in linear space on the scaled system of DESIGN §1, one task at a time, in numpy/scipy
+Both work in linear space on the scaled system of docs/math.md §1, one task at a time, in numpy/scipy
 (scipy's sparse matvec and SuperLU run on one thread whatever torch's thread count).
 """
 

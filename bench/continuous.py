@@ -1,6 +1,6 @@
 """Bench: torch_lsoc's continuous path-integral control vs pytorch-mppi, side by side, one JSON line.
 
-Workload: the control update of subsystem {1, 2, 3} of the paper's Example 2 (DESIGN §3): three
+Workload: the control update of subsystem {1, 2, 3} of the paper's Example 2 (docs/continuous_experiment.md): three
 unicycles stacked into a 12-dimensional joint state with a 6-dimensional control, the paper's
 running cost of agent 2 and the paper's final cost, same K, horizon, dt, λ and model noise on both
 sides. pytorch-mppi (pip ``pytorch-mppi``) gets the same Euler–Maruyama dynamics

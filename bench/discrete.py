@@ -3,7 +3,7 @@
 float64, torch on 2 threads; scipy's sparse matvec and SuperLU are single-threaded (numpy's
 elementwise ops too), so the baselines use one core: that is how they run, not a handicap we add.
 
-1. paper: the paper's subsystem {1, 2, 3} (DESIGN §3: 15 625 joint states, 27 boundary states)
+1. paper: the paper's subsystem {1, 2, 3} (docs/discrete_experiment.md: 15 625 joint states, 27 boundary states)
    with its 2 component tasks (κ = 100). Ours: one ``solve`` batched over F = 2 (method "auto" and
    "fixed_point"). Baseline: Z-iteration ``z_I ← D (P_II z_I + P_IB z_B)``, ``D = e^{-q_I/λ}``, in
    numpy on the materialised scipy CSR matrix, one task at a time, from ``z_I = 0`` until every state

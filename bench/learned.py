@@ -1,6 +1,6 @@
 """Bench: learned values against closed forms, and a learned control step against a path-integral update.
 
-One JSON line. Closed forms (DESIGN §4), each trained from scratch on the path loss:
+One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss:
 (a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
     (σ = λ = α = 1, T = 1), starts ``x0 ~ N(0, I)``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,

@@ -1,4 +1,4 @@
-# train/continuous.py: the paper's continuous examples (DESIGN §3). Each group builds library
+# train/continuous.py: the paper's continuous examples (docs/continuous_experiment.md). Each group builds library
 # objects from `_target_` nodes; an experiment (configs/experiment/{new_target,final_cost}.yaml)
 # picks the tasks and sets the rest. Keys, types and defaults of everything else are the
 # structured config `ContinuousConfig` in train/continuous.py. See it all: --cfg job

@@ -1,4 +1,4 @@
-# train/discrete.py: the discrete LSOC experiment (DESIGN §3). Each group builds one library
+# train/discrete.py: the discrete LSOC experiment (docs/discrete_experiment.md). Each group builds one library
 # object from a `_target_` node; an experiment picks the groups and sets the rest. Keys, types and
 # defaults of everything else (lam, seed, episodes, ...) are the structured config
 # `DiscreteConfig` in train/discrete.py: a misspelt key or a wrong type fails at composition.

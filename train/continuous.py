@@ -1,4 +1,4 @@
-"""The paper's continuous multi-UAV examples end to end (DESIGN §3; configs/continuous.yaml).
+"""The paper's continuous multi-UAV examples end to end (docs/continuous_experiment.md; configs/continuous.yaml).
 
     python train/continuous.py                          # experiment=new_target (paper Example 2)
     python train/continuous.py experiment=final_cost    # paper Example 1
@@ -61,7 +61,6 @@ ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 # configs/continuous/ holds this experiment's groups (experiment/ among them, so that
 # `experiment=new_target` works as in train/discrete.py) apart from the discrete ones.
-SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 RECORDINGS_DIR = "recordings"
 # The offline composite runs under a fresh plant disturbance (a new execution) and under the one
 # its recordings were made under (the same simulated episode: what open-loop replay can do at best).
@@ -615,7 +614,6 @@ def hydra_task(cfg: DictConfig) -> float | None:
 
 
 def main() -> None:
-    sys.argv.append(SEARCH_PATH)  # last: Hydra's flags (-m, --cfg) may only precede the overrides
     run_hydra(hydra_task, config_path=str(CONFIGS), config_name="continuous")
 
 

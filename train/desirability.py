@@ -57,7 +57,6 @@ from torch_lsoc.continuous.learned import (
 )
 
 ENTRY = "desirability"
-SEARCH_PATH = f"hydra.searchpath=[file://{CONFIGS / 'continuous'}]"
 # quick=true: a few seconds, whatever the experiment (tests, a first look).
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3,
          "learned.training.steps": 8, "learned.training.paths": 16, "learned.training.checkpoint_every": 4,
@@ -331,7 +330,6 @@ def hydra_task(cfg: DictConfig) -> float | None:
 
 
 def main() -> None:
-    sys.argv.append(SEARCH_PATH)  # last: Hydra's flags (-m, --cfg) may only precede the overrides
     run_hydra(hydra_task, config_path=str(CONFIGS), config_name="desirability")
 
 

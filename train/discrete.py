@@ -1,4 +1,4 @@
-"""The paper's discrete multi-UAV experiment end to end (DESIGN §3; configs/discrete.yaml).
+"""The paper's discrete multi-UAV experiment end to end (docs/discrete_experiment.md; configs/discrete.yaml).
 
     python train/discrete.py                                  # experiment=uav_grid
     python train/discrete.py kernel.precision=[1,4] episodes=200
@@ -225,7 +225,7 @@ def check_memory(world, graph, tasks: dict, dtype: torch.dtype, device: torch.de
 
 
 def warn_if_kappa_too_small(team: GridTeam, kappa: float) -> None:
-    """DESIGN §3: κ must exceed a step's running cost, or stopping on a wrong goal cell (κ per
+    """docs/discrete_experiment.md: κ must exceed a step's running cost, or stopping on a wrong goal cell (κ per
     cell of distance) is cheaper than the step that would reach the target."""
     low = {}
     for j, sub in team.subsystems.items():

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's discrete experiment: 3 UAVs on the 5×5 grid (DESIGN §3), the default of
+# The paper's discrete experiment: 3 UAVs on the 5×5 grid (docs/discrete_experiment.md), the default of
 # train/discrete.py. Override any part, e.g. `kernel.precision=[1,4]` or `tasks.kappa=3`.
 defaults:
   - override /world: paper_5x5

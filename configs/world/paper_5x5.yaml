@@ -1,4 +1,4 @@
-# The paper's 5×5 grid (DESIGN §3): cells [row, col], 1-based. The passive "wind" moves uniformly
+# The paper's 5×5 grid (docs/discrete_experiment.md): cells [row, col], 1-based. The passive "wind" moves uniformly
 # to the cell itself or one of its 4-neighbours inside the grid (GridWorld.wind).
 _target_: torch_lsoc.discrete.GridWorld
 rows: 5

@@ -1,4 +1,4 @@
-"""Closed-form oracles (DESIGN §4) and sampling-error helpers for the continuous-time tests."""
+"""Closed-form oracles (docs/math.md §2) and sampling-error helpers for the continuous-time tests."""
 
 
 import torch
@@ -7,14 +7,14 @@ F64 = torch.float64
 
 
 def brownian_log_z(x, goal, alpha, sigma, lam, tau):
-    """DESIGN §4: ``log Z`` of ``dx = σ dw`` in R^n with ``h = (α/2)‖x − g‖²``, ``τ = T − t``."""
+    """docs/math.md §2: ``log Z`` of ``dx = σ dw`` in R^n with ``h = (α/2)‖x − g‖²``, ``τ = T − t``."""
     n = x.shape[-1]
     s = lam + alpha * sigma**2 * tau
     return -(n / 2) * torch.log(torch.as_tensor(s / lam, dtype=x.dtype)) - alpha * ((x - goal) ** 2).sum(-1) / (2 * s)
 
 
 def brownian_control(x, goal, alpha, sigma, lam, tau):
-    """DESIGN §4: ``u* = −σ²α(x − g)/(λ + ασ²τ)``."""
+    """docs/math.md §2: ``u* = −σ²α(x − g)/(λ + ασ²τ)``."""
     return -(sigma**2) * alpha * (x - goal) / (lam + alpha * sigma**2 * tau)
 
 
@@ -35,7 +35,7 @@ def control_standard_error(log_sample_weights, first_controls, control):
 
 
 class BrownianValue:
-    """The closed-form ``V = −λ log Z`` of Brownian motion with quadratic final costs (DESIGN §4),
+    """The closed-form ``V = −λ log Z`` of Brownian motion with quadratic final costs (docs/math.md §2),
     with the interface the learned-value losses and rollouts call (a stand-in for a trained network).
 
     ``goals (F, n)``, ``alphas (F,)``; ``shift(x, t)`` optionally adds a perturbation ``(F, *B)`` to ``V``.

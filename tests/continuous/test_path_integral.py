@@ -1,4 +1,4 @@
-"""Path-integral estimator against closed forms (DESIGN §4), importance sampling, ESS, batching."""
+"""Path-integral estimator against closed forms (docs/math.md §2), importance sampling, ESS, batching."""
 
 
 import numpy as np

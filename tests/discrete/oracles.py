@@ -45,7 +45,7 @@ PAPER_NEW = {1: (2, 3), 2: (2, 3), 3: (5, 5)}
 
 
 def paper_team(dtype=torch.float64, device=None):
-    """The paper's 3 UAVs on a 5×5 grid (DESIGN §3)."""
+    """The paper's 3 UAVs on a 5×5 grid (docs/discrete_experiment.md)."""
     grid = GridWorld(5, 5, [(3, 2), (4, 3), (2, 4)])
     graph = AgentGraph(3, [(1, 2), (2, 3)])
     costs = {

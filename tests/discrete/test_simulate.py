@@ -98,7 +98,7 @@ def test_one_step_cost_accounting():
 
 
 def test_kernel_composite_ends_on_component_targets(team_and_solutions):
-    # DESIGN §3: the kernel composite's composed final cost has its minima at the components'
+    # docs/discrete_experiment.md: the kernel composite's composed final cost has its minima at the components'
     # targets, so it does not reach the new targets: report it, don't tune it away.
     team, sols = team_and_solutions
     pols = {}

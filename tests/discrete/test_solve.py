@@ -38,7 +38,7 @@ def test_slow_mixing_matches_direct_solve(method):
 
 
 def test_coin_toss():
-    # One interior state, a fair coin to two boundary states with h(H)=1, h(T)=0 (DESIGN §4).
+    # One interior state, a fair coin to two boundary states with h(H)=1, h(T)=0 (docs/math.md §2).
     P = torch.tensor([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     boundary = torch.tensor([False, True, True])
     h = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)

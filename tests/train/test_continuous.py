@@ -28,9 +28,9 @@ def continuous():
 
 
 def compose_continuous(*overrides: str):
-    entry_point = load_entry_point("continuous")
+    load_entry_point("continuous")  # registers its config schema
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("continuous", overrides=[entry_point.SEARCH_PATH, "progress=false", "quick=true", *overrides])
+        return compose("continuous", overrides=["progress=false", "quick=true", *overrides])
 
 
 def mode_names(n_tasks: int) -> list[str]:
@@ -95,7 +95,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
         weights = results["weights"][kernel]
         assert sorted(weights) == ["1", "2", "3"]
         assert all(len(w) == n_tasks and math.isclose(sum(w), 1.0, rel_tol=1e-9) for w in weights.values())
-    if experiment == "new_target":  # DESIGN §3: P = I makes subsystem 2's composite component 2
+    if experiment == "new_target":  # docs/continuous_experiment.md: P = I makes subsystem 2's composite component 2
         assert results["weights"]["identity"]["2"][1] > 1 - 1e-12
         assert 0.3 < results["weights"]["balanced"]["2"][0] < 0.7
     else:  # one target for every component: any kernel gives equal weights

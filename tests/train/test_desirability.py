@@ -17,9 +17,9 @@ LEARNED_MODES = ["learned_component_1", "learned_component_2", "learned_composit
 
 
 def compose_entry(name: str, *overrides: str):
-    entry_point = load_entry_point(name)
+    load_entry_point(name)  # registers its config schema
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose(name, overrides=[entry_point.SEARCH_PATH, "progress=false", "quick=true", *overrides])
+        return compose(name, overrides=["progress=false", "quick=true", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_learned_modes_run_from_the_checkpoints_alone(learned_run, tmp_path):
 
 
 def test_a_sweep_of_the_learned_modes_reads_the_checkpoints_only(learned_run, tmp_path):
-    """``-m`` through main(): Hydra's flags come first on the command line, the search path last."""
+    """``-m`` through main(): Hydra's flags first on the command line, then the overrides."""
     run_dir, _ = learned_run
     code = main_in_process("continuous", "-m", "quick=true", "progress=false", f"learned_from={run_dir}", "sampled=false",
                            "kernels.balanced.precision=0.001,0.02", f"hydra.sweep.dir={tmp_path}")
@@ -155,6 +155,6 @@ def test_main_job_schedule_is_a_valid_training_config(example):
     """The main job's short schedule composes and passes TrainingConfig's checks (it only runs in the main job)."""
     paper, desirability = load_entry_point("paper"), load_entry_point("desirability")
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        cfg = compose("desirability", overrides=[desirability.SEARCH_PATH, f"experiment={example}", *paper.MAIN_JOB_SCHEDULE])
+        cfg = compose("desirability", overrides=[f"experiment={example}", *paper.MAIN_JOB_SCHEDULE])
     training = desirability.instantiate(cfg.learned.training, "learned.training")
     assert (training.steps, training.relative_entropy_steps) == (200, 50)

@@ -64,7 +64,7 @@ def test_default_run_writes_results_figures_components_and_tensorboard(default_r
     check_results(results, POLICIES, EPISODES)
     assert all(v > 0 for v in results["timings"].values())
     assert results["config"]["name"] == "uav_grid" and results["config"]["episodes"] == EPISODES
-    # DESIGN §3: P = I cannot move the weights; the kernel composite ends on component 1's targets
+    # docs/discrete_experiment.md: P = I cannot move the weights; the kernel composite ends on component 1's targets
     # (its composed final cost has its minima there); the basis composite reaches the new ones.
     assert all(sub["weights"] == pytest.approx([0.5, 0.5]) for sub in results["subsystems"].values())
     assert next(iter(results["episodes"]["kernel_composite"]["terminal_cells"])) == "[[2,2],[2,2],[4,5]]"
@@ -142,12 +142,23 @@ def test_compose_from_another_problem_is_refused(default_run, discrete, compose_
 
 
 def option_overrides() -> list[str]:
+    """Every option of the discrete groups; the continuous experiments (which share ``experiment/``
+    and override ``/continuous/`` groups) are train/continuous.py's."""
     return [
         f"{group.name}={option.stem}"
         for group in sorted(CONFIGS.iterdir())
         if group.is_dir()
         for option in sorted(group.glob("*.yaml"))
+        if "/continuous/" not in option.read_text()
     ]
+
+
+@pytest.mark.parametrize(("entry", "experiment"), [("discrete", "new_target"), ("continuous", "uav_grid")])
+def test_an_experiment_of_the_other_entry_point_is_one_clear_error(entry, experiment, tmp_path, capsys):
+    assert main_in_process(entry, f"experiment={experiment}", f"hydra.run.dir={tmp_path}") == 2
+    err = capsys.readouterr().err
+    assert f"In 'experiment/{experiment}'" in err and len(err.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("override", option_overrides())

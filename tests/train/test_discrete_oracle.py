@@ -1,6 +1,6 @@
 """The default experiment's deterministic results against an independent float64 computation.
 
-Everything here is rebuilt from DESIGN §3 in numpy, without torch_lsoc or the configs: the grid
+Everything here is rebuilt from docs/discrete_experiment.md in numpy, without torch_lsoc or the configs: the grid
 and its wind, the running costs, the boundaries and final costs, soft value iteration on each
 subsystem's joint grid, the kernel weights, and iterative evaluation of the composite's policy.
 """

@@ -1,6 +1,6 @@
 """Continuous-time LSOC: control-affine SDEs, path-integral estimation, composition, team MPC.
 
-Shapes (see DESIGN.md): ``F`` tasks, ``K`` rollouts, ``T`` steps, ``N`` agents, ``B`` any batch,
+Shapes (see docs/math.md): ``F`` tasks, ``K`` rollouts, ``T`` steps, ``N`` agents, ``B`` any batch,
 ``nx``/``nu`` state and control dimensions.
 """
 

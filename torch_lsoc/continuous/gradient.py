@@ -1,6 +1,6 @@
 """A desirability model from any differentiable ``log_z(x, t)``: the slot for a learned ``log_z_θ``.
 
-The control follows the LSOC identity ``u^f = σσᵀ B(x)ᵀ ∇_x log Z^f(x, t)`` (DESIGN §1), by
+The control follows the LSOC identity ``u^f = σσᵀ B(x)ᵀ ∇_x log Z^f(x, t)`` (docs/math.md §1), by
 autograd, for all ``F`` tasks in one batched backward pass.
 """
 

@@ -11,7 +11,7 @@ else the product is recomputed mode by mode (one member's factor at a time):
 - fast: shift every fibre (the ``S_a`` states that differ only in this member) by its max,
   ``exp``, multiply by the factor in linear space, ``log``, unshift.
 - exact: where the linear sum fell below ``e^-600`` (float64; ``e^-60`` float32) the shift may
-  have underflowed a successor that matters (a fibre can span 10⁵ in log: DESIGN §1), so those
+  have underflowed a successor that matters (a fibre can span 10⁵ in log: docs/math.md §1), so those
   states are recomputed as a logsumexp over their own successors (gathered; for a stencil the 5
   shifted terms, block by block), which is exact per state, or set to ``-inf`` where no
   successor is finite. Above that threshold a term floored at ``e^-700`` (f32: ``e^-80``) is

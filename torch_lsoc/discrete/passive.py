@@ -3,7 +3,7 @@
 A factor ``(S_a, S_a)`` is stored as padded successor lists: ``successors (S_a, D_a)`` indices
 and ``log_p (S_a, D_a)`` log-probabilities, ``-inf`` on padding. Every joint operation is then a
 logsumexp gathered over each state's few successors, which is exact per state in log space (a
-per-slice max in an exp-matmul-log product underflows: DESIGN §1) and never builds
+per-slice max in an exp-matmul-log product underflows: docs/math.md §1) and never builds
 ``(states × S_a)`` temporaries for sparse factors.
 """
 

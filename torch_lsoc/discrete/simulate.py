@@ -1,4 +1,4 @@
-"""Batched simulation of a team of agents, each acting on its own local marginal (DESIGN §3).
+"""Batched simulation of a team of agents, each acting on its own local marginal (docs/discrete_experiment.md).
 
 At every step each agent that is not frozen samples its next state from its local control
 ``u_j(x'_j|x̄_j)`` given its subsystem's joint state; all agents move at once. An agent freezes

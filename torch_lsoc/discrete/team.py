@@ -166,7 +166,7 @@ class GridTeam:
 
 
 class TargetKernel:
-    """Gaussian kernel weights of component tasks for a new task of a :class:`GridTeam` (DESIGN §3).
+    """Gaussian kernel weights of component tasks for a new task of a :class:`GridTeam` (docs/discrete_experiment.md).
 
     ``w̄_f = exp(-½ (x^d - x^{d,f})ᵀ P (x^d - x^{d,f}))`` on a subsystem's stacked ``(2k,)`` targets.
 

@@ -1,4 +1,4 @@
-"""Path-space losses for a learned value, built on the pathwise LSOC identity (DESIGN §1).
+"""Path-space losses for a learned value, built on the pathwise LSOC identity (docs/math.md §1).
 
 Along any path of ``dx = f dt + B(u dt + σ dw)``, Itô's formula and the value's PDE give, step by
 step (Euler, left point),

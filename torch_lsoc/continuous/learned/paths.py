@@ -1,7 +1,7 @@
 """Training paths: the forward SDE under the learned control (detached) plus exploration.
 
 The identity a learned value is trained on holds along paths of ``dx = f dt + B(u dt + σ dw)``
-for *any* adapted control ``u`` (DESIGN §1), so the paths may follow the current network's
+for *any* adapted control ``u`` (docs/math.md §1), so the paths may follow the current network's
 control, perturbed to explore, and may be reused for several optimisation steps. Every path runs
 on one time grid ``t_n = n·dt`` to ``t_f``; a path that starts later waits at its start state
 until its start step (masked out of every loss). Shapes: ``N`` steps, ``B`` paths, ``F`` tasks.

@@ -1,6 +1,5 @@
 # @package _global_
 # Paper Example 1: the components differ only in their final cost; the new task is their composite.
-# train/continuous.py adds configs/continuous/ to the search path, so `experiment=final_cost` works there.
 defaults:
   - override /continuous/tasks@tasks: final_cost
 name: final_cost
