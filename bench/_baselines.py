@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from torch_lsoc.discrete.passive import KroneckerPassive
+from torch_lsoc.discrete import KroneckerPassive
 
 
 def materialise(passive: KroneckerPassive) -> sp.csr_matrix:

@@ -48,11 +48,8 @@ import numpy as np
 import torch
 from _baselines import ScaledSystem, direct_solve, materialise, materialised_bytes, z_iteration
 
-from torch_lsoc.discrete.grid import GridWorld
-from torch_lsoc.discrete.passive import KroneckerPassive, PassiveFactor
-from torch_lsoc.discrete.solve import solve
-from torch_lsoc.discrete.team import GridTeam, ObstacleProduct, PairDistance
-from torch_lsoc.graph import AgentGraph
+from torch_lsoc import AgentGraph
+from torch_lsoc.discrete import GridTeam, GridWorld, KroneckerPassive, ObstacleProduct, PairDistance, PassiveFactor, solve
 
 F64 = torch.float64
 KAPPA = 100.0

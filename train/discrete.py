@@ -42,19 +42,21 @@ from tqdm import tqdm
 
 from torch_lsoc import compose_final_cost, compose_log_z
 from torch_lsoc.discrete import (
+    METHODS,
     GridTeam,
     Solution,
     SolvedComponents,
+    Subsystem,
     SubsystemPolicy,
+    TargetKernel,
     TeamEpisodes,
+    check_lam,
+    check_options,
     compose_basis,
     evaluate_policy,
     simulate_team,
     solve_basis,
 )
-from torch_lsoc.discrete.problem import check_lam
-from torch_lsoc.discrete.solve import METHODS, check_options
-from torch_lsoc.discrete.team import Subsystem, TargetKernel
 
 Cell = tuple[int, int]
 ENTRY = "discrete"

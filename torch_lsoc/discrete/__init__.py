@@ -8,16 +8,21 @@ from .basis import WeightFit, basis_log_weights, boundary_basis_costs, compose_b
 from .evaluate import PolicyValue, evaluate_matrix_policy, evaluate_policy
 from .expectation import log_gain
 from .grid import GridWorld
-from .io import SolvedComponents
+from .io import SolvedComponents, write_atomic
 from .passive import KroneckerPassive, PassiveFactor
 from .policy import JointControl, composite_joint_control, joint_control, local_control
-from .problem import FirstExitProblem, make_problem
+from .problem import FirstExitProblem, check_lam, make_problem
 from .simulate import SubsystemPolicy, TeamEpisodes, simulate_team
-from .solve import Solution, solve
+from .solve import METHODS, Solution, check_options, solve
 from .stencil import GridStencil
-from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem
+from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
 
 __all__ = [
+    "METHODS",
+    "TargetKernel",
+    "check_lam",
+    "check_options",
+    "write_atomic",
     "FirstExitProblem",
     "GridStencil",
     "GridTeam",

@@ -11,7 +11,7 @@ from typing import BinaryIO
 
 from omegaconf import OmegaConf
 
-from torch_lsoc.discrete.io import write_atomic as library_write_atomic
+from torch_lsoc.discrete import write_atomic as library_write_atomic
 
 RESULTS_NAME = "results.json"
 FAILED_NAME = "failed.txt"  # a sweep job's one-line error, in its run folder (common.config writes it)
