@@ -25,10 +25,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 EXAMPLES = ("new_target", "final_cost")
 EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in ("desirability", "continuous"))]
-# A few minutes on 2 CPU cores for both examples (one reference episode per task: the validation only);
+# About 12 min of training on 2 CPU cores for both examples (one reference episode per task: the validation only;
+# no rounds on the team closed loop);
 # the results of the full schedule are in docs/learned_experiment.md.
 MAIN_JOB_SCHEDULE = ["learned.training.steps=200", "learned.training.relative_entropy_steps=50", "learned.training.checkpoint_every=100",
-                     "learned.starts.reference_episodes=1"]
+                     "learned.starts.reference_episodes=1", "learned.team.rounds=0"]
 
 
 def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:

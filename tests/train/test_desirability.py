@@ -157,4 +157,4 @@ def test_main_job_schedule_is_a_valid_training_config(example):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose("desirability", overrides=[f"experiment={example}", *paper.MAIN_JOB_SCHEDULE])
     training = desirability.instantiate(cfg.learned.training, "learned.training")
-    assert (training.steps, training.relative_entropy_steps) == (200, 50)
+    assert (training.steps, training.relative_entropy_steps, cfg.learned.team.rounds) == (200, 50, 0)
