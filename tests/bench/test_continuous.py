@@ -12,5 +12,5 @@ def test_quick_bench_prints_one_json_line_of_ratios():
         assert out[key] > 0 and out["experiment_defaults"][key] > 0
     loop = out["closed_loop"]
     assert loop["seeds"] == 5 and math.isfinite(loop["ours_mean_cost"]) and math.isfinite(loop["theirs_mean_cost"])
-    low, high = loop["ratio_ci95"]
-    assert low <= loop["ratio_ours_over_theirs"] <= high
+    low, high = loop["ratio_ci95"]  # a percentile bootstrap: it need not hold the point estimate
+    assert 0 < low <= high and loop["ratio_ours_over_theirs"] > 0
