@@ -29,7 +29,7 @@ import torch
 from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import checkpoint_path, member_pattern, subsystem_models, target_family
 from common.logging import TensorboardRun, print_outputs, run_name
-from common.plots import loss_curves, save_figure, value_along_path
+from common.plots import loss_curves, save_figure, success_by_round, value_along_path
 from common.results import write_results
 from common.rundir import claimed, identity
 from common.streams import stream
@@ -293,6 +293,11 @@ def train_all(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
                 figures.append(save_figure(figure, run_dir / "figures" / f"value_{tag}.png"))
                 board.figure(f"value/{tag}", figure)
             subsystems[tag] = entry
+    if team:
+        figure = success_by_round({kind: t["success"] for kind, t in team.items()},
+                                  f"{cfg.name}: team success on each round's team runs (one line per task or target)")
+        figures.append(save_figure(figure, run_dir / "figures" / "team_success.png"))
+        board.figure("summary/team_success", figure)
     figure = loss_curves(histories, f"{cfg.name}: path loss / value scale²")
     figures.append(save_figure(figure, run_dir / "figures" / "losses.png"))
     board.figure("summary/losses", figure)

@@ -47,7 +47,7 @@ def test_learned_run_writes_checkpoints_results_figures_and_tensorboard(learned_
     assert [len(r) for r in results["team"]["conditioned"]["success"]] == [2, 2]
     assert json.loads((run_dir / "results.json").read_text())["subsystems"].keys() == results["subsystems"].keys()
     figures = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
-    assert figures == ["losses.png", "value_subsystem_1.png", "value_subsystem_2.png", "value_subsystem_3.png"]
+    assert figures == ["losses.png", "team_success.png", "value_subsystem_1.png", "value_subsystem_2.png", "value_subsystem_3.png"]
     assert list((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
 
 

@@ -216,6 +216,20 @@ def loss_curves(losses: Mapping[str, Sequence[float]], title: str = "") -> Figur
     return _line_plot_done(figure, ax, "optimisation step", "loss", title)
 
 
+def success_by_round(success: Mapping[str, Sequence[Sequence[float]]], title: str = "") -> Figure:
+    """Team success per round (``success[name][r][k]``: before round ``r + 1``, the last after the
+    last round), one line per run ``k`` of each name."""
+    figure = Figure(figsize=(6.4, 3.8))
+    ax = figure.add_subplot()
+    for i, (name, rounds) in enumerate(success.items()):
+        for k, values in enumerate(zip(*rounds, strict=True)):
+            ax.plot(np.arange(len(values)), values, "o-", color=f"C{i}", alpha=0.8, linewidth=1,
+                    label=name if k == 0 else None)
+    ax.set_ylim(-0.05, 1.05)
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    return _line_plot_done(figure, ax, "team rounds trained", "team success", title)
+
+
 def value_along_path(times: Sequence[float], learned: Sequence[Sequence[float]], sampled: Sequence[Sequence[float]],
                      title: str = "") -> Figure:
     """``V`` along a path per task: learned (solid) against sampled (dashed), one colour per task."""
