@@ -53,7 +53,7 @@ starts:
   from_region: 0.5
   region_latest: 0.9
 team:
-  rounds: 2
+  rounds: 4
   episodes: 32
   targets: 8
   steps: 100
