@@ -59,8 +59,8 @@ from torch_lsoc.continuous import (
 
 ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-# configs/continuous/ holds this experiment's groups (experiment/ among them, so that
-# `experiment=new_target` works as in train/discrete.py) apart from the discrete ones.
+# configs/continuous/ holds this experiment's groups apart from the discrete ones; its experiments
+# share configs/experiment/ with the discrete one, so `experiment=new_target` needs no search path.
 RECORDINGS_DIR = "recordings"
 # The offline composite runs under a fresh plant disturbance (a new execution) and under the one
 # its recordings were made under (the same simulated episode: what open-loop replay can do at best).

@@ -95,8 +95,8 @@ def team_rounds(exp, cfg, networks: dict, conditioned: bool, first_starts: dict,
     """
     team = cfg.learned.team
     like = exp.starts.new_empty(exp.dynamics.nx)
-    noise, closed = ({j: member_pattern(team[key], 1, like, f"learned.team.{key}").repeat(len(m)) for j, m in exp.graph.subsystems().items()}
-                     for key in ("noise", "closed_loop_noise"))
+    patterns = {key: member_pattern(team[key], 1, like, f"learned.team.{key}") for key in ("noise", "closed_loop_noise")}
+    noise, closed = ({j: patterns[key].repeat(len(m)) for j, m in exp.graph.subsystems().items()} for key in patterns)
     seen, success, histories, seconds = [], [], {j: [] for j in exp.graph.agents}, 0.0
     for r in range(1, team.rounds + 2):
         start = time.perf_counter()

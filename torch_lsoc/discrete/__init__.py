@@ -18,17 +18,13 @@ from .stencil import GridStencil
 from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
 
 __all__ = [
-    "METHODS",
-    "TargetKernel",
-    "check_lam",
-    "check_options",
-    "write_atomic",
     "FirstExitProblem",
     "GridStencil",
     "GridTeam",
     "GridWorld",
     "JointControl",
     "KroneckerPassive",
+    "METHODS",
     "ObstacleProduct",
     "PairDistance",
     "PassiveFactor",
@@ -37,10 +33,13 @@ __all__ = [
     "SolvedComponents",
     "Subsystem",
     "SubsystemPolicy",
+    "TargetKernel",
     "TeamEpisodes",
     "WeightFit",
     "basis_log_weights",
     "boundary_basis_costs",
+    "check_lam",
+    "check_options",
     "compose_basis",
     "composite_joint_control",
     "evaluate_matrix_policy",
@@ -54,4 +53,5 @@ __all__ = [
     "simulate_team",
     "solve",
     "solve_basis",
+    "write_atomic",
 ]

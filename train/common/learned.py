@@ -3,8 +3,9 @@
 A run of train/desirability.py writes ``learned/subsystem_<j>.pt`` (the ``F`` component heads of
 subsystem ``j``) and, where trained, ``learned/conditioned_subsystem_<j>.pt`` (one target-conditioned
 head); with ``learned.team.rounds = R`` the networks after each round on the team's own closed
-loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s. Loading checks each checkpoint against the configured problem (the library's fingerprint),
-so ``learned_from=`` another problem's run is one clear line.
+loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s. Loading checks
+each checkpoint against the configured problem (the library's fingerprint), so ``learned_from=``
+another problem's run is one clear line.
 """
 
 from __future__ import annotations
