@@ -30,23 +30,22 @@ import math
 import os
 import statistics
 import time
+from functools import partial
 
 import torch
 from pytorch_mppi import MPPI, MPPI_Batched
 
+from torch_lsoc import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
     DistanceFinalCost,
-    GoalDistanceCost,
-    PairDistanceCost,
     PathIntegralEstimator,
     RecedingHorizonController,
-    SumCost,
     TeamDynamics,
-    Unicycle,
     euler_maruyama_step,
     path_cost,
 )
+from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F64 = torch.float64
 START = torch.tensor([10, 10, 0.3, 0, 10, 30, 0.3, 0, 10, 20, 0.3, 0], dtype=F64)
@@ -59,16 +58,17 @@ class Workload:
         self.K, self.T, self.dt, self.lam, self.sigma = n_rollouts, horizon, dt, lam, list(sigma)
         self.team = TeamDynamics.replicate(Unicycle(), 3)
         self.noise = ControlNoise(torch.tensor(sigma * 3, dtype=F64), lam)
-        # Paper's q_2 (agent 2 is member 1 of {1, 2, 3}), goal term at the new target for every task.
-        self.q = SumCost(GoalDistanceCost(3, [1], [NEW_TARGET], 0.9, dtype=F64), PairDistanceCost(3, [[1, 0]], 1.5, dtype=F64))
-        self.scale = scale
         ys = torch.linspace(14.0, 28.0, 8, dtype=F64)
         self.targets8 = torch.stack([torch.tensor([35.0, 0.0], dtype=F64) + torch.tensor([0.0, 1.0], dtype=F64) * y for y in ys])
-        self.h8 = DistanceFinalCost(self.targets8.unsqueeze(1).expand(8, 3, 2), scale=scale)
+        # Subsystem 2 = {1, 2, 3} of the paper's chain: q_2 with the goal term at the new target for every task.
+        self.paper = UnicycleTeam.build(AgentGraph(3, [(1, 2), (2, 3)]), START.view(3, 4), torch.tensor(NEW_TARGET, dtype=F64),
+                                        self.targets8, pairs=[(1, 2)], final_cost=partial(DistanceFinalCost, scale=scale),
+                                        offsets=False)  # fmt: skip
+        self.q, self.h8, self.scale = self.paper.running[2], self.paper.final[2], scale
         self.h1 = self.single_task(torch.tensor(NEW_TARGET, dtype=F64))
 
     def single_task(self, target):
-        return DistanceFinalCost(target.reshape(1, 1, 2).expand(1, 3, 2), scale=self.scale)
+        return self.paper.final_costs(target[None])[2]
 
     # ours
     def ours(self, final_cost, generator):

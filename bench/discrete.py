@@ -49,7 +49,8 @@ import torch
 from _baselines import ScaledSystem, direct_solve, materialise, materialised_bytes, z_iteration
 
 from torch_lsoc import AgentGraph
-from torch_lsoc.discrete import GridTeam, GridWorld, KroneckerPassive, ObstacleProduct, PairDistance, PassiveFactor, solve
+from torch_lsoc.discrete import KroneckerPassive, PassiveFactor, solve
+from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance
 
 F64 = torch.float64
 KAPPA = 100.0

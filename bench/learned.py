@@ -28,20 +28,16 @@ import time
 
 import torch
 
+from torch_lsoc import AgentGraph
 from torch_lsoc.continuous import (
     ComposedPolicy,
     ControlNoise,
-    DistanceFinalCost,
-    GoalDistanceCost,
     LinearSDE,
-    PairDistanceCost,
     PathIntegralEstimator,
     QuadraticCost,
     QuadraticFinalCost,
     RecedingHorizonController,
-    SumCost,
     TeamDynamics,
-    Unicycle,
 )
 from torch_lsoc.continuous.learned import (
     GaussianStarts,
@@ -52,6 +48,7 @@ from torch_lsoc.continuous.learned import (
     actuated_coordinates,
     composite_log_z,
 )
+from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F32 = torch.float32
 
@@ -215,9 +212,11 @@ def speed(repeats: int) -> dict:
     d = torch.float32
     team = TeamDynamics.replicate(Unicycle(), 3)
     noise = ControlNoise(torch.tensor([0.05, 0.025] * 3, dtype=d), 0.0125)
-    q = SumCost(GoalDistanceCost(3, [1], [(35.0, 20.0)], 0.9, dtype=d), PairDistanceCost(3, [[1, 0]], 1.5, dtype=d))
-    h = DistanceFinalCost(torch.tensor([[35.0, 28.0], [35.0, 14.0]], dtype=d).unsqueeze(1).expand(2, 3, 2), scale=80.0)
-    x = torch.tensor([10, 10, 0.3, 0, 10, 30, 0.3, 0, 10, 20, 0.3, 0], dtype=d).expand(20, 12).clone()
+    starts = torch.tensor([[10, 10, 0.3, 0], [10, 30, 0.3, 0], [10, 20, 0.3, 0]], dtype=d)
+    paper = UnicycleTeam.build(AgentGraph(3, [(1, 2), (2, 3)]), starts, [35.0, 20.0], [[35.0, 28.0], [35.0, 14.0]], pairs=[(1, 2)],
+                               offsets=False)  # subsystem 2 = {1, 2, 3}: Example 2's q_2 and final costs
+    q, h = paper.running[2], paper.final[2]
+    x = starts.reshape(12).expand(20, 12).clone()
     network = ValueNetwork(h, lam=0.0125, t_final=20.0, width=64, dtype=d, actuated=actuated_coordinates(team, x[:1]), actuated_scale=0.01)  # the experiment's network
     learned = ComposedPolicy(LearnedDesirability(network, team, noise), torch.log(torch.tensor([0.5, 0.5])))
     sampled = RecedingHorizonController(PathIntegralEstimator(team, noise, h, horizon=100, dt=0.2, n_rollouts=64, running_cost=q,

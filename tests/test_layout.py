@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "torch_lsoc"
 # The library's public namespaces: entry points, benches and configs name nothing deeper.
-PUBLIC = ("torch_lsoc", "torch_lsoc.discrete", "torch_lsoc.continuous", "torch_lsoc.continuous.learned")
+PUBLIC = ("torch_lsoc", "torch_lsoc.discrete", "torch_lsoc.continuous", "torch_lsoc.continuous.learned", "torch_lsoc.models")
 # Beyond the standard library, the library itself needs torch, and tqdm for the progress of long work.
 LIBRARY_DEPENDENCIES = {"torch", "tqdm", "torch_lsoc"}
 
@@ -46,6 +46,23 @@ def test_the_library_imports_the_standard_library_torch_and_tqdm_only(path):
 def test_the_two_time_settings_do_not_import_each_other(half, other):
     for path in sorted((PACKAGE / half).rglob("*.py")):
         assert not [m for m in imported_modules(path) if m.startswith(f"torch_lsoc.{other}")], path
+
+
+CORE = ("graph.py", "compose.py", "_atomic.py", "_safe_load.py", "discrete", "continuous")
+
+
+def core_files() -> list[Path]:
+    return sorted(p for name in CORE for p in ([PACKAGE / name] if name.endswith(".py") else (PACKAGE / name).rglob("*.py")))
+
+
+@pytest.mark.parametrize("path", core_files(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_core_knows_no_model(path):
+    assert [m for m in imported_modules(path) if m.startswith("torch_lsoc.models")] == []
+
+
+def test_the_core_defines_no_model():
+    names = {name for half in ("discrete", "continuous") for name in importlib.import_module(f"torch_lsoc.{half}").__all__}
+    assert names.isdisjoint(importlib.import_module("torch_lsoc.models").__all__)
 
 
 def script_files() -> list[Path]:

@@ -5,7 +5,7 @@ agents, ``S`` states of one agent, ``(S_1..S_k)`` joint state of a subsystem, ``
 state/control dimensions, ``B`` any leading batch. The library stores ``log_z``, never ``Z``.
 """
 
-from . import continuous, discrete
+from . import continuous, discrete, models
 from .compose import (
     compose_controls,
     compose_final_cost,
@@ -28,5 +28,6 @@ __all__ = [
     "kernel_weights",
     "log_mixing_weights",
     "mixing_weights",
+    "models",
 ]
 __version__ = "0.1.0"

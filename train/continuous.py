@@ -49,13 +49,13 @@ from torch_lsoc.continuous import (
     ComposedPolicy,
     ControlNoise,
     RecordedDesirability,
-    SumCost,
     TeamRecording,
     TeamTrajectory,
     euler_maruyama_step,
     path_cost,
     run_team,
 )
+from torch_lsoc.models import UnicycleTeam
 
 ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -130,14 +130,10 @@ ConfigStore.instance().store(name="continuous_schema", node=ContinuousConfig)
 class Experiment:
     """A validated configuration: the team, its costs and controllers, built before any run."""
 
-    graph: AgentGraph
+    team: UnicycleTeam  # graph, starts (N, 4), component targets (F, 2), {central j: q_j}, {central j: h_j}
     dynamics: Any
     controllers: partial
-    starts: Tensor  # (N, 4)
-    component_targets: Tensor  # (F, 2)
     new_target: Tensor  # (2,)
-    running: dict[int, Any]  # {central j: q_j}
-    final: dict[int, Any]  # {central j: F-task final cost}
     log_weights: dict[str, dict[int, Tensor]]  # {kernel: {central j: (F,)}}
     noise: ControlNoise  # one agent's model noise σ and λ; R = λ(σσᵀ)⁻¹
     disturbance: Tensor
@@ -146,7 +142,27 @@ class Experiment:
 
     @property
     def n_tasks(self) -> int:
-        return self.component_targets.shape[0]
+        return self.team.n_tasks
+
+    @property
+    def graph(self) -> AgentGraph:
+        return self.team.graph
+
+    @property
+    def starts(self) -> Tensor:
+        return self.team.starts
+
+    @property
+    def component_targets(self) -> Tensor:
+        return self.team.component_targets
+
+    @property
+    def running(self) -> dict[int, Any]:
+        return self.team.running
+
+    @property
+    def final(self) -> dict[int, Any]:
+        return self.team.final
 
 
 def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfig:
@@ -171,26 +187,6 @@ def _positive(cfg: DictConfig, key: str) -> float:
     if not value > 0:
         raise ConfigError(f"{key} must be positive, got {value}")
     return value
-
-
-def running_costs(cfg: DictConfig, graph: AgentGraph, starts: Tensor, goal: Tensor) -> dict[int, Any]:
-    """The paper's ``q_j`` per subsystem: the goal term of agent ``j`` and its pair terms, offsets the initial distances."""
-    goal_term, pair_term = instantiate(cfg.cost.goal, "cost.goal"), instantiate(cfg.cost.pair, "cost.pair")
-    pairs = [tuple(p) for p in cfg.cost.pairs]
-    p0 = starts[:, :2]
-    out = {}
-    with config_errors("cost"):
-        for j, members in graph.subsystems().items():
-            pos = {a: i for i, a in enumerate(members)}
-            terms = [goal_term(len(members), [pos[j]], goal[None], offsets=(p0[j - 1] - goal).norm(), dtype=starts.dtype)]
-            for a, b in pairs:
-                if j in (a, b) and {a, b} <= set(members):
-                    k = b if j == a else a
-                    terms.append(
-                        pair_term(len(members), [[pos[j], pos[k]]], offsets=(p0[j - 1] - p0[k - 1]).norm(), dtype=starts.dtype)
-                    )
-            out[j] = SumCost(*terms)
-    return out
 
 
 def build(cfg: DictConfig) -> Experiment:
@@ -234,21 +230,18 @@ def build(cfg: DictConfig) -> Experiment:
     n_steps = round(cfg.duration / dt)
     if n_steps < 1 or abs(n_steps * dt - cfg.duration) > 1e-9 * cfg.duration:
         raise ConfigError(f"duration must be a positive multiple of controller.dt = {dt}, got {cfg.duration}")
-    running = running_costs(cfg, graph, starts, goal)
-    final, log_weights = {}, {name: {} for name in cfg.kernels}
-    kernels = {name: instantiate(node, f"kernels.{name}") for name, node in cfg.kernels.items()}
-    for j, members in graph.subsystems().items():
-        M = len(members)
-        with config_errors("tasks.final_cost"):
-            final[j] = final_cost(components.unsqueeze(1).expand(-1, M, 2), dtype=dtype)
-        for name, kernel in kernels.items():
-            with config_errors(f"kernels.{name}"):
-                log_weights[name][j] = kernel(component_targets=components.repeat(1, M), new_target=new.repeat(M))
-    exp = Experiment(
-        graph, dynamics, controllers, starts, components, new, running, final, log_weights, noise, disturbance, dt, n_steps
-    )
+    goal_term, pair_term = instantiate(cfg.cost.goal, "cost.goal"), instantiate(cfg.cost.pair, "cost.pair")
+    with config_errors("cost, tasks"):
+        team = UnicycleTeam.build(graph, starts, goal, components, pairs=cfg.cost.pairs, goal_term=goal_term,
+                                  pair_term=pair_term, final_cost=final_cost)
+    log_weights = {}
+    for name, node in cfg.kernels.items():
+        kernel = instantiate(node, f"kernels.{name}")
+        with config_errors(f"kernels.{name}"):
+            log_weights[name] = team.kernel_log_weights(kernel, new)
+    exp = Experiment(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps)
     with config_errors("controller"):  # every controller built once: whatever the library refuses, refused now
-        exp.controllers(graph, dynamics, running, final, final_time=cfg.duration, noise_sigma=torch.diagonal(noise.sigma),
+        exp.controllers(graph, dynamics, team.running, team.final, final_time=cfg.duration, noise_sigma=torch.diagonal(noise.sigma),
                         lam=noise.lam)
     return exp
 

@@ -43,12 +43,9 @@ from tqdm import tqdm
 from torch_lsoc import compose_final_cost, compose_log_z
 from torch_lsoc.discrete import (
     METHODS,
-    GridTeam,
     Solution,
     SolvedComponents,
-    Subsystem,
     SubsystemPolicy,
-    TargetKernel,
     TeamEpisodes,
     check_lam,
     check_options,
@@ -57,6 +54,7 @@ from torch_lsoc.discrete import (
     simulate_team,
     solve_basis,
 )
+from torch_lsoc.models import GridTeam, Subsystem, TargetKernel
 
 Cell = tuple[int, int]
 ENTRY = "discrete"

@@ -2,5 +2,5 @@
 # paper's P = I. A scalar precision never moves the weights off (½, ½) here: the new target is
 # equidistant from both components (docs/discrete_experiment.md). kernel.precision=[row,col] gives one value per
 # cell coordinate, repeated for every member.
-_target_: torch_lsoc.discrete.TargetKernel
+_target_: torch_lsoc.models.TargetKernel
 precision: 1.0

@@ -1,9 +1,12 @@
 """A tiny version of the paper's Example 2 team (3 unicycles, edges 1–2, 2–3) for closed-loop tests."""
 
+from functools import partial
+
 import torch
 
-from torch_lsoc.continuous import DistanceFinalCost, GoalDistanceCost, PairDistanceCost, SumCost, Unicycle, subsystem_controllers
+from torch_lsoc.continuous import DistanceFinalCost, subsystem_controllers
 from torch_lsoc.graph import AgentGraph
+from torch_lsoc.models import Unicycle, UnicycleTeam
 
 from .oracles import F64
 
@@ -15,18 +18,8 @@ GOAL = torch.tensor([35.0, 20.0], dtype=F64)
 
 def costs(task_targets):
     """Paper running costs (goal term at the new target for every task, so Theorem 2 applies) and final costs."""
-    running, final = {}, {}
-    p0 = STARTS[:, :2]
-    for agent, members in GRAPH.subsystems().items():
-        pos = {a: i for i, a in enumerate(members)}
-        M = len(members)
-        terms = [GoalDistanceCost(M, [pos[agent]], GOAL[None], 0.9, (p0[agent - 1] - GOAL).norm())]
-        if agent in (1, 2):
-            other = 3 - agent
-            terms.append(PairDistanceCost(M, [[pos[agent], pos[other]]], 1.5, (p0[0] - p0[1]).norm(), dtype=F64))
-        running[agent] = SumCost(*terms)
-        final[agent] = DistanceFinalCost(task_targets.unsqueeze(1).expand(-1, M, 2), scale=10.0)
-    return running, final
+    team = UnicycleTeam.build(GRAPH, STARTS, GOAL, task_targets, pairs=[(1, 2)], final_cost=partial(DistanceFinalCost, scale=10.0))
+    return team.running, team.final
 
 
 def controllers(task_targets, seed, log_weights=None, task=0, n_rollouts=64, horizon=8, final_time=None, warm_start=True):

@@ -5,8 +5,9 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.continuous import LinearSDE, QuadraticFinalCost, Unicycle, path_cost, run_team, subsystem_controllers
+from torch_lsoc.continuous import LinearSDE, QuadraticFinalCost, path_cost, run_team, subsystem_controllers
 from torch_lsoc.graph import AgentGraph
+from torch_lsoc.models import Unicycle
 
 from .oracles import F64
 from .team_fixtures import GRAPH, STARTS, TARGETS, controllers

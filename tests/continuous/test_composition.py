@@ -15,10 +15,10 @@ from torch_lsoc.continuous import (
     QuadraticFinalCost,
     SumCost,
     TeamDynamics,
-    Unicycle,
     compose_estimate,
     path_integral_estimate,
 )
+from torch_lsoc.models import Unicycle
 
 from .oracles import F64, brownian_control, brownian_log_z, control_standard_error, log_z_standard_error
 

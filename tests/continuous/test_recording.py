@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from torch_lsoc.compose import mixing_weights
-from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, Unicycle, run_team
+from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, run_team
+from torch_lsoc.models import Unicycle
 
 from .oracles import F64
 from .team_fixtures import GRAPH, STARTS, TARGETS, controllers

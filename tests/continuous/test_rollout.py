@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, Unicycle, sample_rollouts
+from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, sample_rollouts
+from torch_lsoc.models import Unicycle
 
 from .oracles import F64
 

@@ -13,8 +13,8 @@ from torch_lsoc.continuous import (
     PathIntegralEstimator,
     QuadraticFinalCost,
     TeamDynamics,
-    Unicycle,
 )
+from torch_lsoc.models import Unicycle
 
 from .oracles import F64
 

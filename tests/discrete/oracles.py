@@ -4,8 +4,8 @@ import math
 
 import torch
 
-from torch_lsoc.discrete import GridTeam, GridWorld, ObstacleProduct, PairDistance
 from torch_lsoc.graph import AgentGraph
+from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance
 
 
 def random_stochastic(n, density=0.5, generator=None, dtype=torch.float64):

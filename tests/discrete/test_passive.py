@@ -3,8 +3,9 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.discrete import GridWorld, KroneckerPassive, PassiveFactor
+from torch_lsoc.discrete import KroneckerPassive, PassiveFactor
 from torch_lsoc.discrete.operator import log_passive_apply
+from torch_lsoc.models import GridWorld
 
 from .oracles import random_stochastic
 

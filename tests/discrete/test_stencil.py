@@ -3,8 +3,9 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.discrete import GridStencil, GridWorld, KroneckerPassive, PassiveFactor, solve
+from torch_lsoc.discrete import GridStencil, KroneckerPassive, PassiveFactor, solve
 from torch_lsoc.discrete.operator import Buffers, log_passive_apply
+from torch_lsoc.models import GridWorld
 
 from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team
 from .test_passive import _dense_reference

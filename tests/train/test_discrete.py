@@ -210,7 +210,7 @@ def test_documented_overrides_compose(discrete, compose_discrete):
         ("solver.max_iter=0", "solver.max_iter must be an integer >= 1, got 0"),
         ("world.rows=5.7", "world: a grid needs integer rows, cols >= 1, got 5.7×5"),
         ("world.obstacles=[[3.9,2]]", r"world: obstacle \[3.9, 2\] must be two integers \(row, col\)"),
-        ("world={_target_:torch_lsoc.discrete.GridWorld,rows:1000,cols:1000}",
+        ("world={_target_:torch_lsoc.models.GridWorld,rows:1000,cols:1000}",
          r"world: subsystem 2 \(agents 1, 2, 3\) has 1000000\^3 = 1e\+18 joint states; .* need at least [\d.e+]+ PB, and cpu has "),
     ],
 )

@@ -17,14 +17,13 @@ from .path_integral import PathIntegralEstimator, path_integral_estimate
 from .recording import RecordedDesirability, TeamRecording
 from .rollout import Rollouts, euler_maruyama_step, sample_rollouts
 from .team import TeamDynamics
-from .unicycle import Unicycle
 
 __all__ = [
     "BlendedPolicy", "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",
     "DesirabilityModel", "DistanceFinalCost", "GoalDistanceCost", "GradientDesirability", "LinearSDE", "PairDistanceCost",
     "PathIntegralEstimator", "Policy", "PolicyStep", "QuadraticCost", "QuadraticFinalCost",
     "RecedingHorizonController", "RecordedDesirability", "Rollouts", "SumCost", "TargetDistanceFinalCost", "TeamDynamics",
-    "TeamRecording", "TeamTrajectory", "Unicycle", "compose_estimate", "effective_sample_size",
+    "TeamRecording", "TeamTrajectory", "compose_estimate", "effective_sample_size",
     "euler_maruyama_step", "member_positions", "path_cost", "path_integral_estimate", "run_team",
     "sample_rollouts", "subsystem_controllers",
 ]

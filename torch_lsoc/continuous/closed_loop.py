@@ -89,7 +89,7 @@ def run_team(
 
     Args:
         graph: ``N`` agents; agent ``j``'s subsystem is ``graph.subsystem(j)``.
-        agent_dynamics: one agent's plant model ``(…, nx_a)`` (e.g. :class:`~.unicycle.Unicycle`).
+        agent_dynamics: one agent's plant model ``(…, nx_a)`` (e.g. :class:`torch_lsoc.models.Unicycle`).
         policies: ``{agent j: policy of its subsystem}``; each acts on ``(*E, nx_j)`` joint states.
         x0: ``(N, nx_a)`` or ``(E, N, nx_a)`` start states.
         disturbance: the plant's noise ``σ_p`` in the control channels, ``(nu_a,)`` (may be zero)

@@ -7,7 +7,6 @@ Shapes: ``F`` tasks, ``(S_1..S_k)`` joint state of a subsystem, ``B`` a batch of
 from .basis import WeightFit, basis_log_weights, boundary_basis_costs, compose_basis, fit_weights, nnls, solve_basis
 from .evaluate import PolicyValue, evaluate_matrix_policy, evaluate_policy
 from .expectation import log_gain
-from .grid import GridWorld
 from .io import SolvedComponents, write_atomic
 from .passive import KroneckerPassive, PassiveFactor
 from .policy import JointControl, composite_joint_control, joint_control, local_control
@@ -15,25 +14,18 @@ from .problem import FirstExitProblem, check_lam, make_problem
 from .simulate import SubsystemPolicy, TeamEpisodes, simulate_team
 from .solve import METHODS, Solution, check_options, solve
 from .stencil import GridStencil
-from .team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
 
 __all__ = [
     "FirstExitProblem",
     "GridStencil",
-    "GridTeam",
-    "GridWorld",
     "JointControl",
     "KroneckerPassive",
     "METHODS",
-    "ObstacleProduct",
-    "PairDistance",
     "PassiveFactor",
     "PolicyValue",
     "Solution",
     "SolvedComponents",
-    "Subsystem",
     "SubsystemPolicy",
-    "TargetKernel",
     "TeamEpisodes",
     "WeightFit",
     "basis_log_weights",

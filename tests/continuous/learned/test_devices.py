@@ -4,7 +4,7 @@ controls and checkpoints stay on the network's device and agree with the CPU in 
 import pytest
 import torch
 
-from torch_lsoc.continuous import ControlNoise, DistanceFinalCost, TeamDynamics, Unicycle
+from torch_lsoc.continuous import ControlNoise, DistanceFinalCost, TeamDynamics
 from torch_lsoc.continuous.learned import (
     BoxStarts,
     LearnedDesirability,
@@ -14,6 +14,7 @@ from torch_lsoc.continuous.learned import (
     actuated_coordinates,
     load_value_network,
 )
+from torch_lsoc.models import Unicycle
 
 F64 = torch.float64
 

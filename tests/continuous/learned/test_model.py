@@ -10,9 +10,9 @@ from torch_lsoc.continuous import (
     DistanceFinalCost,
     GradientDesirability,
     TeamDynamics,
-    Unicycle,
 )
 from torch_lsoc.continuous.learned import LearnedDesirability, ValueNetwork, composite_log_z
+from torch_lsoc.models import Unicycle
 
 F64 = torch.float64
 

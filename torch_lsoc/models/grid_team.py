@@ -14,9 +14,9 @@ import torch
 from torch import Tensor
 
 from ..compose import kernel_log_weights
+from ..discrete import KroneckerPassive
 from ..graph import AgentGraph
 from .grid import GridWorld
-from .passive import KroneckerPassive
 
 
 def member_view(values: Tensor, position: int, k: int) -> Tensor:

@@ -9,7 +9,7 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
-from .stencil import GridStencil
+from ..discrete import GridStencil
 
 
 def _is_integer(value) -> bool:

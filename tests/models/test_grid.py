@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.discrete import GridWorld
+from torch_lsoc.models import GridWorld
 
 
 def test_integral_values_are_cells_and_anything_else_is_refused():

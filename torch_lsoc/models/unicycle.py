@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
-from .dynamics import ControlAffineSDE
+from ..continuous import ControlAffineSDE
 
 
 class Unicycle(ControlAffineSDE):

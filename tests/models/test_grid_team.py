@@ -1,0 +1,63 @@
+"""The grid team's joint pieces against per-state loops written out by hand, and its refusals."""
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from torch_lsoc import AgentGraph
+from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance, TargetKernel
+
+F64 = torch.float64
+GRID = GridWorld(3, 3, obstacles=[(2, 2)])
+GRAPH = AgentGraph(3, [(1, 2), (2, 3)])
+GOALS = {1: [(1, 1), (3, 3)], 2: [(1, 1), (3, 3)], 3: [(1, 3)]}
+COSTS = {1: [PairDistance(2.0, (1, 2)), ObstacleProduct(1.0, obstacle=5.0, free=0.5)], 2: [ObstacleProduct()], 3: []}
+
+
+def cells():
+    return [(r, c) for r in range(1, 4) for c in range(1, 4)]  # GridWorld's row-major cell order
+
+
+def test_running_cost_boundary_and_final_cost_per_joint_state():
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    sub = team.subsystems[1]
+    assert sub.members == (1, 2) and sub.q.shape == (9, 9) and sub.boundary.shape == (9, 9)
+    h = team.final_cost(1, {1: (3, 3), 2: (1, 1), 3: (1, 3)}, kappa=10.0)
+    for (i, a), (j, b) in itertools.product(enumerate(cells()), repeat=2):
+        o = [5.0 if cell == (2, 2) else 0.5 for cell in (a, b)]
+        assert sub.q[i, j].item() == pytest.approx(2.0 * (abs(a[0] - b[0]) + abs(a[1] - b[1])) + o[0] * o[1], rel=1e-15)
+        assert bool(sub.boundary[i, j]) == (a in GOALS[1] and b in GOALS[2])
+        assert h[i, j].item() == pytest.approx(10.0 * (abs(a[0] - 3) + abs(a[1] - 3) + abs(b[0] - 1) + abs(b[1] - 1)), rel=1e-15)
+    assert not bool(team.subsystems[3].q.any())  # no cost terms: q = 0
+
+
+def test_target_kernel_is_the_gaussian_of_the_stacked_targets():
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    components = [{1: (1, 1), 2: (1, 1), 3: (1, 3)}, {1: (3, 3), 2: (3, 3), 3: (1, 3)}]
+    new = {1: (1, 1), 2: (3, 3), 3: (1, 3)}
+    log_w = TargetKernel([1.0, 4.0]).log_weights(team, 2, components, new)
+    assert team.stacked_target(2, new).tolist() == [1, 1, 3, 3, 1, 3]
+    # members (1, 2, 3): component 1 differs from new in agent 2 by (2, 2), component 2 in agent 1 by (2, 2)
+    raw = [math.exp(-0.5 * (4 * 1.0 + 4 * 4.0))] * 2
+    assert log_w.exp().tolist() == pytest.approx([w / sum(raw) for w in raw], rel=1e-14)
+
+
+@pytest.mark.parametrize(
+    ("goals", "costs", "message"),
+    [
+        ({1: [(1, 1)], 2: [(1, 1)]}, COSTS, r"goal cells must be given for agents \[1, 2, 3\]: missing \[3\]"),
+        (GOALS, {**COSTS, 4: []}, r"running costs must be given for agents \[1, 2, 3\]: missing \[\], unknown \[4\]"),
+        ({**GOALS, 3: [(4, 1)]}, COSTS, "goal cell of agent 3"),
+    ],
+)
+def test_bad_teams_are_refused(goals, costs, message):
+    with pytest.raises(ValueError, match=message):
+        GridTeam(GRID, GRAPH, goals, costs)
+
+
+def test_targets_off_the_goal_cells_are_refused():
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    with pytest.raises(ValueError, match=r"targets: \[1, 2\] is not a goal cell of agent 1"):
+        team.final_cost(1, {1: (1, 2), 2: (1, 1), 3: (1, 3)}, kappa=1.0)

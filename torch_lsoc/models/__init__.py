@@ -1,0 +1,14 @@
+"""Models a user picks from, built on the core: grid worlds and grid teams with their cost terms
+and target kernel (discrete time), the unicycle and a unicycle team with the paper's costs
+(continuous time).
+
+Shapes: ``N`` agents, ``S`` cells of one grid agent, ``(S_1..S_k)`` joint state of a subsystem,
+``F`` tasks, ``M`` members of a subsystem.
+"""
+
+from .grid import GridWorld
+from .grid_team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
+from .unicycle import Unicycle
+from .unicycle_team import UnicycleTeam
+
+__all__ = ["GridTeam", "GridWorld", "ObstacleProduct", "PairDistance", "Subsystem", "TargetKernel", "Unicycle", "UnicycleTeam"]
