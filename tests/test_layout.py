@@ -48,7 +48,7 @@ def test_the_two_time_settings_do_not_import_each_other(half, other):
         assert not [m for m in imported_modules(path) if m.startswith(f"torch_lsoc.{other}")], path
 
 
-CORE = ("graph.py", "compose.py", "_atomic.py", "_safe_load.py", "discrete", "continuous")
+CORE = ("_graph.py", "_compose.py", "_atomic.py", "_safe_load.py", "discrete", "continuous")
 
 
 def core_files() -> list[Path]:
@@ -63,6 +63,11 @@ def test_the_core_knows_no_model(path):
 def test_the_core_defines_no_model():
     names = {name for half in ("discrete", "continuous") for name in importlib.import_module(f"torch_lsoc.{half}").__all__}
     assert names.isdisjoint(importlib.import_module("torch_lsoc.models").__all__)
+
+
+def test_every_module_is_private_behind_its_packages_init():
+    public = [str(p.relative_to(ROOT)) for p in library_files() if p.name != "__init__.py" and not p.name.startswith("_")]
+    assert public == []
 
 
 def script_files() -> list[Path]:

@@ -6,7 +6,7 @@ state/control dimensions, ``B`` any leading batch. The library stores ``log_z``,
 """
 
 from . import continuous, discrete, models
-from .compose import (
+from ._compose import (
     compose_controls,
     compose_final_cost,
     compose_log_z,
@@ -15,7 +15,7 @@ from .compose import (
     log_mixing_weights,
     mixing_weights,
 )
-from .graph import AgentGraph
+from ._graph import AgentGraph
 
 __all__ = [
     "AgentGraph",

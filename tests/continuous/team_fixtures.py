@@ -4,8 +4,8 @@ from functools import partial
 
 import torch
 
+from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import DistanceFinalCost, subsystem_controllers
-from torch_lsoc.graph import AgentGraph
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
 from .oracles import F64

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
+from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import LinearSDE, QuadraticFinalCost, path_cost, run_team, subsystem_controllers
-from torch_lsoc.graph import AgentGraph
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torch_lsoc.compose import kernel_log_weights, mixing_weights
+from torch_lsoc._compose import kernel_log_weights, mixing_weights
 from torch_lsoc.continuous import (
     ComposedFinalCost,
     ControlNoise,

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.compose import compose_final_cost
+from torch_lsoc._compose import compose_final_cost
 from torch_lsoc.continuous import (
     ComposedFinalCost,
     DistanceFinalCost,
@@ -16,7 +16,7 @@ from torch_lsoc.continuous import (
     SumCost,
     TargetDistanceFinalCost,
 )
-from torch_lsoc.continuous.gradient import task_gradients
+from torch_lsoc.continuous._gradient import task_gradients
 
 from .oracles import F64
 

@@ -2,7 +2,7 @@
 
 import torch
 
-from torch_lsoc.compose import kernel_log_weights
+from torch_lsoc._compose import kernel_log_weights
 from torch_lsoc.continuous import ComposedPolicy, DesirabilityEstimate, compose_estimate
 
 from .oracles import F64

@@ -5,7 +5,7 @@ import os
 import pytest
 import torch
 
-from torch_lsoc.compose import mixing_weights
+from torch_lsoc._compose import mixing_weights
 from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, run_team
 from torch_lsoc.models import Unicycle
 

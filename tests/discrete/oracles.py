@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from torch_lsoc.graph import AgentGraph
+from torch_lsoc._graph import AgentGraph
 from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance
 
 

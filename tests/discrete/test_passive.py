@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torch_lsoc.discrete import KroneckerPassive, PassiveFactor
-from torch_lsoc.discrete.operator import log_passive_apply
+from torch_lsoc.discrete._operator import log_passive_apply
 from torch_lsoc.models import GridWorld
 
 from .oracles import random_stochastic
@@ -58,8 +58,8 @@ def _dense_reference(log_v, K):
 @pytest.mark.parametrize("repair_all", [0.0, 1.0])  # repair every state in one pass, or state by state
 @pytest.mark.parametrize("dense_max", [0, 128])  # force the gathered path, then the matmul path
 def test_mode_products_match_dense_logsumexp(monkeypatch, device, dense_max, repair_all):
-    monkeypatch.setattr("torch_lsoc.discrete.operator.DENSE_MAX_STATES", dense_max)
-    monkeypatch.setattr("torch_lsoc.discrete.operator.REPAIR_ALL_FRACTION", repair_all)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", dense_max)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.REPAIR_ALL_FRACTION", repair_all)
     g = torch.Generator().manual_seed(0)
     K = KroneckerPassive([random_stochastic(s, generator=g) for s in (4, 3, 5)]).to(device)
     # Values spanning 10⁵ in log (as on the paper's obstacle states), with -inf entries: exercises

@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from torch_lsoc.discrete import KroneckerPassive, solve
-from torch_lsoc.discrete.fixed_point import relative_change
-from torch_lsoc.discrete.problem import make_problem
-from torch_lsoc.discrete.start import reachable
+from torch_lsoc.discrete._fixed_point import relative_change
+from torch_lsoc.discrete._problem import make_problem
+from torch_lsoc.discrete._start import reachable
 
 from .oracles import direct_log_z, random_problem
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torch_lsoc.discrete import GridStencil, KroneckerPassive, PassiveFactor, solve
-from torch_lsoc.discrete.operator import Buffers, log_passive_apply
+from torch_lsoc.discrete._operator import Buffers, log_passive_apply
 from torch_lsoc.models import GridWorld
 
 from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team
@@ -40,9 +40,9 @@ def test_stencil_keeps_the_matrix_and_its_weights():
 def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, cols):
     # Blocks of a few fibres, so that one product spans many blocks, some repaired, some not;
     # stencil products at any size.
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_BLOCK", 64)
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", 0)
-    monkeypatch.setattr("torch_lsoc.discrete.operator.DENSE_MAX_STATES", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_BLOCK", 64)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     n = rows * cols
     blocked = [n // 2] if n > 3 else []
     K = KroneckerPassive([GridStencil(blocked_wind(rows, cols, blocked), rows, cols), torch.eye(3, dtype=torch.float64)[[1, 2, 0]],
@@ -65,8 +65,8 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
 
 
 def test_stencil_float32_far_states(monkeypatch):
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", 0)
-    monkeypatch.setattr("torch_lsoc.discrete.operator.DENSE_MAX_STATES", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     wind = GridWorld(5, 5).wind(torch.float32)
     K = KroneckerPassive([GridStencil(wind, 5, 5)] * 2)
     log_v = torch.zeros(1, 25, 25)
@@ -80,7 +80,7 @@ def test_stencil_float32_far_states(monkeypatch):
 
 @pytest.mark.parametrize("min_elements", [0, 1 << 20])  # stencil products, or dense matmuls for small ones
 def test_stencil_solve_matches_dense_direct_solve(monkeypatch, min_elements):
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", min_elements)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", min_elements)
     P = blocked_wind(3, 4, [5])
     K = KroneckerPassive([GridStencil(P, 3, 4), GridStencil(GridWorld(3, 4).wind(), 3, 4)])
     g = torch.Generator().manual_seed(2)
@@ -117,7 +117,7 @@ def test_stencil_rejects_other_moves():
 
 @pytest.mark.parametrize("stencil", [True, False])
 def test_joint_fast_path_matches_dense_logsumexp(monkeypatch, stencil):
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
     # Values within a few hundred of each other: one shift per task serves all modes.
     wind = GridWorld(3, 4).wind()
     factors = [GridStencil(blocked_wind(3, 4, [5]), 3, 4), GridStencil(wind, 3, 4)] if stencil else [PassiveFactor(wind)] * 2
@@ -140,7 +140,7 @@ def test_joint_fast_path_matches_dense_logsumexp(monkeypatch, stencil):
 
 @pytest.mark.parametrize("min_elements", [0, 1 << 20])
 def test_team_solves_unchanged_against_general_factors(monkeypatch, min_elements):
-    monkeypatch.setattr("torch_lsoc.discrete.operator.STENCIL_MIN_ELEMENTS", min_elements)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", min_elements)
     # GridTeam builds stencil factors; the same subsystems with general factors take the
     # gathered/dense per-mode paths of PassiveFactor. Both stop at 1e-12 relative in log space.
     team = paper_team()

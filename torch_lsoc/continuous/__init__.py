@@ -4,19 +4,19 @@ Shapes (see docs/math.md): ``F`` tasks, ``K`` rollouts, ``T`` steps, ``N`` agent
 ``nx``/``nu`` state and control dimensions.
 """
 
-from .closed_loop import TeamTrajectory, path_cost, run_team
-from .composition import compose_estimate
-from .costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
-from .dynamics import ControlAffineSDE, LinearSDE
-from .estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
-from .final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
-from .gradient import GradientDesirability
-from .mpc import BlendedPolicy, ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
-from .noise import ControlNoise
-from .path_integral import PathIntegralEstimator, path_integral_estimate
-from .recording import RecordedDesirability, TeamRecording
-from .rollout import Rollouts, euler_maruyama_step, sample_rollouts
-from .team import TeamDynamics
+from ._closed_loop import TeamTrajectory, path_cost, run_team
+from ._composition import compose_estimate
+from ._costs import GoalDistanceCost, PairDistanceCost, QuadraticCost, SumCost, member_positions
+from ._dynamics import ControlAffineSDE, LinearSDE
+from ._estimate import DesirabilityEstimate, DesirabilityModel, effective_sample_size
+from ._final_costs import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
+from ._gradient import GradientDesirability
+from ._mpc import BlendedPolicy, ComposedPolicy, Policy, PolicyStep, RecedingHorizonController, subsystem_controllers
+from ._noise import ControlNoise
+from ._path_integral import PathIntegralEstimator, path_integral_estimate
+from ._recording import RecordedDesirability, TeamRecording
+from ._rollout import Rollouts, euler_maruyama_step, sample_rollouts
+from ._team import TeamDynamics
 
 __all__ = [
     "BlendedPolicy", "ComposedFinalCost", "ComposedPolicy", "ControlAffineSDE", "ControlNoise", "DesirabilityEstimate",

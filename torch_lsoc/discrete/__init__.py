@@ -4,16 +4,16 @@ Shapes: ``F`` tasks, ``(S_1..S_k)`` joint state of a subsystem, ``B`` a batch of
 ``E`` episodes, ``T`` steps, ``N`` agents.
 """
 
-from .basis import WeightFit, basis_log_weights, boundary_basis_costs, compose_basis, fit_weights, nnls, solve_basis
-from .evaluate import PolicyValue, evaluate_matrix_policy, evaluate_policy
-from .expectation import log_gain
-from .io import SolvedComponents, write_atomic
-from .passive import KroneckerPassive, PassiveFactor
-from .policy import JointControl, composite_joint_control, joint_control, local_control
-from .problem import FirstExitProblem, check_lam, make_problem
-from .simulate import SubsystemPolicy, TeamEpisodes, simulate_team
-from .solve import METHODS, Solution, check_options, solve
-from .stencil import GridStencil
+from ._basis import WeightFit, basis_log_weights, boundary_basis_costs, compose_basis, fit_weights, nnls, solve_basis
+from ._evaluate import PolicyValue, evaluate_matrix_policy, evaluate_policy
+from ._expectation import log_gain
+from ._io import SolvedComponents, write_atomic
+from ._passive import KroneckerPassive, PassiveFactor
+from ._policy import JointControl, composite_joint_control, joint_control, local_control
+from ._problem import FirstExitProblem, check_lam, make_problem
+from ._simulate import SubsystemPolicy, TeamEpisodes, simulate_team
+from ._solve import METHODS, Solution, check_options, solve
+from ._stencil import GridStencil
 
 __all__ = [
     "FirstExitProblem",

@@ -6,9 +6,9 @@ Shapes: ``N`` agents, ``S`` cells of one grid agent, ``(S_1..S_k)`` joint state 
 ``F`` tasks, ``M`` members of a subsystem.
 """
 
-from .grid import GridWorld
-from .grid_team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
-from .unicycle import Unicycle
-from .unicycle_team import UnicycleTeam
+from ._grid import GridWorld
+from ._grid_team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
+from ._unicycle import Unicycle
+from ._unicycle_team import UnicycleTeam
 
 __all__ = ["GridTeam", "GridWorld", "ObstacleProduct", "PairDistance", "Subsystem", "TargetKernel", "Unicycle", "UnicycleTeam"]

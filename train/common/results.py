@@ -32,7 +32,7 @@ def jsonable(value):
 
 def write_atomic(path: Path, text: str) -> Path:
     """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (the library's
-    :func:`torch_lsoc.discrete.io.write_atomic`): a reader or a crash never sees half a file."""
+    :func:`torch_lsoc.discrete.write_atomic`): a reader or a crash never sees half a file."""
     return write_bytes_atomic(path, lambda f: f.write(text.encode()))
 
 

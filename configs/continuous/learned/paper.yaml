@@ -1,7 +1,7 @@
 # Learned values V_θ^f(x̄, t) of every subsystem of the paper's examples (train/desirability.py).
 # network: one trunk with F heads per subsystem; the value splits into a part of the positions
 #   (unactuated) and a part of every coordinate scaled by actuated_scale (speed and heading set
-#   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.value).
+#   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.ValueNetwork).
 # training: torch_lsoc.continuous.learned.TrainingConfig (path loss, Adam, cosine schedule), then
 #   relative_entropy_steps of the closed loop's own cost from the episode's start (perturbed by
 #   starts.start_noise), each on relative_entropy_paths new paths.

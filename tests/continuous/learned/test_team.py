@@ -5,7 +5,7 @@ import torch
 
 from torch_lsoc import AgentGraph
 from torch_lsoc.continuous import LinearSDE
-from torch_lsoc.continuous.estimate import DesirabilityEstimate
+from torch_lsoc.continuous._estimate import DesirabilityEstimate
 from torch_lsoc.continuous.learned import component_team_runs, team_starts
 
 from ..oracles import F64

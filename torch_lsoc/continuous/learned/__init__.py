@@ -3,16 +3,16 @@
 Shapes: ``F`` tasks, ``B`` any batch, ``N`` steps, ``nx``/``nu`` state and control dims, ``p`` task parameters.
 """
 
-from .checkpoint import load_value_network, problem_fingerprint, read_checkpoint, save_checkpoint
-from .losses import LOSSES, path_loss, step_terms
-from .mlp import ACTIVATIONS, GradientMLP
-from .model import LearnedDesirability, composite_log_z
-from .paths import TrainingPaths, sample_training_paths
-from .relative_entropy import closed_loop_costs, relative_entropy_loss
-from .sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
-from .team import component_team_runs, team_starts
-from .training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
-from .value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
+from ._checkpoint import load_value_network, problem_fingerprint, read_checkpoint, save_checkpoint
+from ._losses import LOSSES, path_loss, step_terms
+from ._mlp import ACTIVATIONS, GradientMLP
+from ._model import LearnedDesirability, composite_log_z
+from ._paths import TrainingPaths, sample_training_paths
+from ._relative_entropy import closed_loop_costs, relative_entropy_loss
+from ._sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
+from ._team import component_team_runs, team_starts
+from ._training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
+from ._value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
 
 __all__ = [
     "ACTIVATIONS", "LOSSES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",

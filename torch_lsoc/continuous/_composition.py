@@ -1,0 +1,48 @@
+"""Theorem 2 on estimates: the composite of ``F`` components' ``log Z^f`` and ``u^f``.
+
+Uses :mod:`torch_lsoc._compose` (``compose_log_z``, ``compose_controls``, ``log_mixing_weights``).
+From shared rollouts the composite equals, to round-off, the path-integral estimate of the
+composed final cost ``h = −λ log Σ_f w̃_f exp(−h^f/λ)``: its sample weights are
+``Σ_f W_f w^f_k`` with ``W_f = softmax_f(log w̃_f + log Ẑ^f)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .._compose import compose_controls, compose_log_z, log_mixing_weights
+from ._estimate import DesirabilityEstimate, effective_sample_size
+from ._validate import check_shape
+
+
+def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> DesirabilityEstimate:
+    """The composite task of ``F`` components as a one-task estimate.
+
+    Args:
+        estimate: ``F`` components at the same ``*B`` states and time.
+        log_weights: ``(F,)`` log task weights ``log w̃`` (e.g. ``kernel_log_weights``).
+    Returns:
+        ``log_z (1, *B)``, ``control (1, *B, nu)``; plan, sample weights and ESS when the components have them.
+    """
+    log_z = estimate.log_z
+    log_weights = torch.as_tensor(log_weights).to(log_z)
+    check_shape("log_weights", log_weights, (estimate.n_tasks,), " (one per component task)")
+    control = compose_controls(estimate.control, log_z, log_weights).unsqueeze(0)
+    sequence = ess = log_sample_weights = None
+    if estimate.control_sequence is not None:
+        steps = estimate.control_sequence.shape[-2]
+        sequence = compose_controls(
+            estimate.control_sequence, log_z.unsqueeze(-1).expand(*log_z.shape, steps), log_weights
+        ).unsqueeze(0)
+    if estimate.log_sample_weights is not None:
+        log_mix = log_mixing_weights(log_z, log_weights).unsqueeze(-1)
+        log_sample_weights = torch.logsumexp(log_mix + estimate.log_sample_weights, dim=0, keepdim=True)
+        ess = effective_sample_size(log_sample_weights)
+    return DesirabilityEstimate(
+        log_z=compose_log_z(log_z, log_weights).unsqueeze(0),
+        control=control,
+        ess=ess,
+        control_sequence=sequence,
+        log_sample_weights=log_sample_weights,
+    )

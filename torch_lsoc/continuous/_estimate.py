@@ -1,0 +1,66 @@
+"""The result type shared by every desirability estimator: sampled, recorded or (later) learned.
+
+Shapes: ``F`` tasks, ``B`` any batch of states, ``K`` rollouts, ``T`` steps, ``nu`` control dim.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class DesirabilityEstimate:
+    """``log Z^f(x̄, t)`` and the optimal control ``u^f(x̄, t)`` of ``F`` tasks at ``*B`` states.
+
+    Attributes:
+        log_z: ``(F, *B)``.
+        control: ``(F, *B, nu)`` control to apply now.
+        ess: ``(F, *B)`` effective sample size, or ``None`` for estimators that do not sample.
+        control_sequence: ``(F, *B, T, nu)`` the whole open-loop plan (warm start), or ``None``.
+        log_sample_weights: ``(F, *B, K)`` normalised log importance weights, or ``None``.
+    """
+
+    log_z: Tensor
+    control: Tensor
+    ess: Tensor | None = None
+    control_sequence: Tensor | None = None
+    log_sample_weights: Tensor | None = None
+
+    @property
+    def n_tasks(self) -> int:
+        return self.log_z.shape[0]
+
+    def task(self, f: int) -> DesirabilityEstimate:
+        """Task ``f`` alone, keeping a leading task dimension of size 1."""
+        pick = slice(f, f + 1)
+        return DesirabilityEstimate(*(None if v is None else v[pick] for v in (
+            self.log_z, self.control, self.ess, self.control_sequence, self.log_sample_weights)))
+
+    def detach(self) -> DesirabilityEstimate:
+        return replace(self, **{k: v.detach() for k, v in vars(self).items() if v is not None})
+
+
+class DesirabilityModel(Protocol):
+    """Anything that gives ``F`` tasks' desirability and control at states and a time.
+
+    :class:`~torch_lsoc.continuous._path_integral.PathIntegralEstimator` samples it,
+    :class:`~torch_lsoc.continuous._recording.RecordedDesirability` replays it, and a learned
+    ``log_z_θ(x̄, t)`` wrapped in :class:`~torch_lsoc.continuous._gradient.GradientDesirability`
+    (``u = σσᵀBᵀ∇ log_z_θ``) can stand in for either.
+    """
+
+    n_tasks: int
+    nu: int
+
+    def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
+        """``x (*B, nx)`` at time ``t`` -> estimate with ``log_z (F, *B)``, ``control (F, *B, nu)``."""
+        ...
+
+
+def effective_sample_size(log_weights: Tensor, dim: int = -1) -> Tensor:
+    """``ESS = (Σ w)² / Σ w² = exp(2·lse(l) − lse(2l))`` of unnormalised log weights ``l``, in log space."""
+    return torch.exp(2 * torch.logsumexp(log_weights, dim) - torch.logsumexp(2 * log_weights, dim))

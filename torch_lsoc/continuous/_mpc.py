@@ -1,0 +1,187 @@
+"""Receding-horizon policies for one subsystem: sampled online, or composed from a desirability model.
+
+Shapes: ``B`` any batch of states (e.g. ``E`` parallel episodes), ``T`` horizon, ``nu`` control dim.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from ._composition import compose_estimate
+from ._estimate import DesirabilityEstimate, DesirabilityModel
+from ._noise import ControlNoise
+from ._path_integral import PathIntegralEstimator
+from ._team import TeamDynamics
+from ._validate import check_shape
+
+
+@dataclass(frozen=True)
+class PolicyStep:
+    """What a subsystem's policy decided at one control step.
+
+    Attributes:
+        control: ``(*B, nu)`` joint control of the subsystem (its central agent applies its own block).
+        log_z: ``(*B,)`` ``log Ẑ`` of the task being executed at the current state and time.
+        ess: ``(*B,)`` effective sample size, or ``None`` for policies that do not sample.
+        components: the component estimate it was computed from (``F`` tasks).
+    """
+
+    control: Tensor
+    log_z: Tensor
+    ess: Tensor | None
+    components: DesirabilityEstimate
+
+
+class Policy(Protocol):
+    nu: int
+
+    def reset(self) -> None: ...
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        """``x (*B, nx)`` at time ``t`` -> :class:`PolicyStep` with ``control (*B, nu)``."""
+        ...
+
+
+def _check_log_weights(log_weights, n_tasks: int, like) -> Tensor | None:
+    if log_weights is None:
+        return None
+    out = torch.as_tensor(log_weights, dtype=like.dtype, device=like.device)
+    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
+    return out
+
+
+class RecedingHorizonController:
+    """MPPI-style receding-horizon path-integral control of one subsystem.
+
+    At every call it samples ``K`` rollouts around its plan (one shared proposal for all ``F``
+    tasks), estimates every task, applies the first step of the executed task's plan and keeps the
+    rest, shifted by one step and padded with zero, as the next proposal (warm start).
+
+    Without ``final_time`` the window is receding: the final cost is charged ``T`` steps ahead.
+    With ``final_time`` (the paper's finite-horizon problem, final cost at ``t_f``) the window is
+    ``min(T, steps left to t_f)``: it recedes until ``t_f`` is within reach, then shrinks to end there.
+
+    Args:
+        estimator: samples the subsystem's ``F`` tasks.
+        log_weights: ``(F,)`` log task weights: execute the Theorem 2 composite of all ``F`` tasks,
+            computed online from the shared rollouts. ``None``: execute task ``task`` alone.
+        task: the task executed when ``log_weights`` is ``None``.
+        final_time: optional fixed final time ``t_f`` of the task.
+        warm_start: keep the shifted plan as the next proposal (MPPI's usual choice). ``False``
+            samples every step around zero (the passive dynamics): no finite-sample noise carries
+            over from one step's plan to the next, at the cost of exploring from scratch.
+    """
+
+    def __init__(self, estimator: PathIntegralEstimator, log_weights: Tensor | None = None, task: int = 0,
+                 final_time: float | None = None, warm_start: bool = True):
+        self.estimator = estimator
+        self.nx, self.nu, self.horizon = estimator.nx, estimator.nu, estimator.horizon
+        self.log_weights = _check_log_weights(log_weights, estimator.n_tasks, estimator.noise.sigma)
+        if self.log_weights is None and not 0 <= task < estimator.n_tasks:
+            raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
+        self.task = task
+        self.final_time = None if final_time is None else float(final_time)
+        self.warm_start = bool(warm_start)
+        self.plan: Tensor | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (call between episodes)."""
+        self.plan = None
+
+    def window(self, t: float) -> int:
+        """Steps of the rollouts at time ``t``: ``T``, or fewer when ``final_time`` is closer."""
+        if self.final_time is None:
+            return self.horizon
+        left = round((self.final_time - t) / self.estimator.dt)
+        return max(1, min(self.horizon, left))
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        batch, steps = x.shape[:-1], self.window(t)
+        if self.plan is None or self.plan.shape[:-2] != batch or not self.warm_start:
+            self.plan = x.new_zeros(*batch, self.horizon, self.nu)
+        self.plan = self.plan[..., :steps, :]
+        components = self.estimator.estimate(x, t, proposal=self.plan, horizon=steps)
+        executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
+        plan = executed.control_sequence[0]
+        self.plan = torch.cat((plan[..., 1:, :], torch.zeros_like(plan[..., :1, :])), dim=-2)
+        return PolicyStep(plan[..., 0, :], executed.log_z[0], executed.ess[0], components)
+
+
+class ComposedPolicy:
+    """Theorem 2's composite of a desirability model's ``F`` tasks, with no new rollouts.
+
+    With :class:`~torch_lsoc.continuous._recording.RecordedDesirability` it is the paper's offline
+    mode; a learned ``log_z_θ`` model can stand in for the recording.
+
+    Args:
+        model: gives ``log_z (F, *B)`` and ``control (F, *B, nu)`` at ``(x, t)``.
+        log_weights: ``(F,)`` log task weights.
+    """
+
+    def __init__(self, model: DesirabilityModel, log_weights: Tensor):
+        self.model = model
+        self.nu = model.nu
+        self.nx = getattr(model, "nx", None)
+        log_weights = torch.as_tensor(log_weights)
+        self.log_weights = _check_log_weights(log_weights, model.n_tasks, log_weights if log_weights.is_floating_point() else torch.zeros(()).double())
+
+    def reset(self) -> None:
+        """Stateless; present for the :class:`Policy` protocol."""
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        components = self.model.estimate(x, t)
+        executed = compose_estimate(components, self.log_weights)
+        return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)
+
+
+class BlendedPolicy(ComposedPolicy):
+    """The constant kernel-weight blend ``u = Σ_f w̃_f u^f(x, t)`` of a model's ``F`` feedback controls.
+
+    Unlike :class:`ComposedPolicy` the mixing does not follow the components' desirabilities: it
+    is ``w̃`` at every state and time (with recordings, ``RecordedDesirability(desirability="equal")``
+    in a :class:`ComposedPolicy` gives the same). The step's ``log_z`` is Theorem 2's composite
+    ``logsumexp_f(log w̃_f + log Z^f)`` at the state, the desirability of the composed final cost.
+
+    Args:
+        model: gives ``log_z (F, *B)`` and ``control (F, *B, nu)`` at ``(x, t)``.
+        log_weights: ``(F,)`` log task weights ``log w̃``.
+    """
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        components = self.model.estimate(x, t)
+        weights = torch.softmax(self.log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
+        control = (weights * components.control).sum(0)
+        log_z = compose_estimate(components, self.log_weights).log_z[0]
+        return PolicyStep(control, log_z, None, components)
+
+
+def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
+                          horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
+                          final_time: float | None = None, warm_start: bool = True,
+                          generator: torch.Generator | None = None) -> dict[int, RecedingHorizonController]:
+    """One :class:`RecedingHorizonController` per agent ``j`` of ``graph``, on its subsystem's joint model.
+
+    Args:
+        graph: the :class:`~torch_lsoc._graph.AgentGraph`.
+        agent_dynamics: one agent's model; subsystem ``j`` stacks it over ``graph.subsystem(j)``.
+        running_costs, final_costs: ``{agent j: q_j}`` and ``{agent j: h_j}`` on the joint state.
+        noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member.
+        log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
+        final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
+        warm_start: see :class:`RecedingHorizonController`.
+    """
+    controllers = {}
+    for agent, members in graph.subsystems().items():
+        sigma = torch.as_tensor(noise_sigma)
+        noise = ControlNoise(sigma.repeat(len(members)), lam)
+        estimator = PathIntegralEstimator(
+            TeamDynamics.replicate(agent_dynamics, len(members)), noise, final_costs[agent], horizon=horizon, dt=dt,
+            n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator,
+        )
+        controllers[agent] = RecedingHorizonController(
+            estimator, None if log_weights is None else log_weights[agent], task, final_time, warm_start)
+    return controllers

@@ -1,0 +1,181 @@
+"""Path-integral estimation of ``log Z^f`` and ``u^f`` for ``F`` tasks from one batch of rollouts.
+
+``S̃ = ∫ q dt + h^f(x_T) + ∫ ½ûᵀRû dt + ∫ ûᵀRσ dw`` (Girsanov, using ``λR⁻¹ = σσᵀ``),
+``log Ẑ^f = logsumexp_k(−S̃/λ) − log K``, weights ``softmax_k(−S̃/λ)``, and the control plan
+``U^f_t = Σ_k w^f_k v_{k,t}`` with ``v = û + σ Δw/dt``; its first step is ``u^f``.
+Shapes: ``F`` tasks, ``B`` start states, ``K`` rollouts, ``T`` steps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ._dynamics import ControlAffineSDE
+from ._estimate import DesirabilityEstimate, effective_sample_size
+from ._noise import ControlNoise
+from ._rollout import Proposal, Rollouts, sample_rollouts
+from ._validate import (
+    check_compatible,
+    check_dtype,
+    check_finite,
+    check_positive_float,
+    check_positive_int,
+)
+
+
+def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> DesirabilityEstimate:
+    """Every task's estimate from shared rollouts; only ``h^f`` differs between tasks.
+
+    Args:
+        rollouts: ``K`` rollouts from ``*B`` start states.
+        final_cost: ``h: (*B, K, nx) -> (F, *B, K)``.
+        lam: temperature ``λ``.
+    Returns:
+        ``log_z (F, *B)``, ``control (F, *B, nu)``, ``ess (F, *B)``,
+        ``control_sequence (F, *B, T, nu)``, ``log_sample_weights (F, *B, K)``. Where every
+        rollout has infinite cost (``log_z = -inf``: no sample says which way is better) the
+        weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
+    """
+    log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
+    n_tasks, batch, K = log_w.shape[0], log_w.shape[1:-1], log_w.shape[-1]
+    log_norm = torch.logsumexp(log_w, dim=-1)
+    unreachable = torch.isneginf(log_norm).unsqueeze(-1)
+    log_sample_weights = torch.where(unreachable, -math.log(K), log_w - log_norm.unsqueeze(-1))
+    T, nu = rollouts.controls.shape[0], rollouts.controls.shape[-1]
+    sequence = torch.einsum(
+        "fbk,tbkn->fbtn",
+        log_sample_weights.exp().reshape(n_tasks, -1, K),
+        rollouts.controls.reshape(T, -1, K, nu),
+    ).reshape(n_tasks, *batch, T, nu)
+    return DesirabilityEstimate(
+        log_z=log_norm - math.log(K),
+        control=sequence[..., 0, :],
+        ess=torch.where(unreachable.squeeze(-1), 0.0, effective_sample_size(log_w)),
+        control_sequence=sequence,
+        log_sample_weights=log_sample_weights,
+    )
+
+
+class PathIntegralEstimator:
+    """Sampled desirability of ``F`` tasks of one (sub)system: a :class:`DesirabilityModel`.
+
+    Args:
+        dynamics: the controller's model ``dx = f dt + B(u dt + σ dw)``.
+        noise: its model noise ``σ`` and ``λ`` (``R = λ(σσᵀ)⁻¹``).
+        final_cost: ``h: (*B, nx) -> (F, *B)``, e.g. :class:`~.final_costs.DistanceFinalCost`.
+        horizon: steps ``T`` per rollout; dt: step; n_rollouts: ``K``.
+        running_cost: ``q(x, t): (*B, nx) -> (*B,)`` shared by the tasks, or ``None``.
+        generator: the source of all rollout noise (``None``: torch's global generator).
+        allow_unreachable: accept states from which every rollout has infinite cost
+            (``log Ẑ = -inf``) instead of raising; :func:`path_integral_estimate` says what the
+            estimate is there.
+
+    Raises:
+        ValueError / TypeError: on a non-positive horizon, dt or ``K``, mismatched dimensions, or
+        mixed dtypes/devices among the parts.
+    """
+
+    def __init__(self, dynamics: ControlAffineSDE, noise: ControlNoise, final_cost, *, horizon: int, dt: float,
+                 n_rollouts: int, running_cost=None, generator: torch.Generator | None = None,
+                 allow_unreachable: bool = False):
+        self.horizon = check_positive_int("horizon", horizon)
+        self.dt = check_positive_float("dt", dt)
+        self.n_rollouts = check_positive_int("n_rollouts", n_rollouts)
+        if noise.nu != dynamics.nu:
+            raise ValueError(f"noise has nu = {noise.nu} control channels but dynamics has nu = {dynamics.nu}")
+        for name, cost in (("final_cost", final_cost), ("running_cost", running_cost)):
+            if getattr(cost, "nx", dynamics.nx) != dynamics.nx:
+                raise ValueError(f"{name} acts on nx = {cost.nx} states but dynamics has nx = {dynamics.nx}")
+        check_compatible(noise=noise, dynamics=dynamics, final_cost=final_cost, running_cost=running_cost)
+        self.dynamics, self.noise, self.final_cost, self.running_cost = dynamics, noise, final_cost, running_cost
+        self.generator = generator
+        self.allow_unreachable = bool(allow_unreachable)
+        self.n_tasks = final_cost.n_tasks
+        self.nx, self.nu = dynamics.nx, dynamics.nu
+        self._check_cost_shapes()
+
+    def _check_cost_shapes(self) -> None:
+        """Evaluate the costs once on two probe states: ``h`` must give ``(F, 2)`` and ``q`` ``(2,)``."""
+        probe = self.noise.sigma.new_ones(2, self.nx)
+        h = self.final_cost(probe)
+        if h.shape != (self.n_tasks, 2):
+            raise ValueError(f"final_cost must map (*B, nx) to (F, *B) = ({self.n_tasks}, 2) on a (2, {self.nx}) probe, got {tuple(h.shape)}")
+        if self.running_cost is not None and (q := self.running_cost(probe, 0.0)).shape != (2,):
+            raise ValueError(f"running_cost must map (*B, nx) to (*B,) = (2,) on a (2, {self.nx}) probe, got {tuple(q.shape)}")
+
+    def check_state(self, x: Tensor) -> None:
+        """``x`` must be a finite ``(*B, nx)`` tensor of the noise's dtype and device."""
+        check_dtype("x", x)
+        if x.ndim == 0 or x.shape[-1] != self.nx:
+            raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
+        check_compatible(noise=self.noise, x=x)
+        check_finite("x (state)", x)
+
+    def check_horizon(self, horizon: int | None) -> int:
+        """The horizon of one call: the estimator's, or a shorter one (e.g. near a fixed final time)."""
+        if horizon is None:
+            return self.horizon
+        horizon = check_positive_int("horizon", horizon)
+        if horizon > self.horizon:
+            raise ValueError(f"horizon {horizon} exceeds the estimator's horizon {self.horizon}")
+        return horizon
+
+    def check_proposal(self, x: Tensor, proposal: Proposal, horizon: int) -> None:
+        if proposal is None or callable(proposal):
+            return
+        if not isinstance(proposal, Tensor):
+            raise TypeError(f"proposal must be None, a tensor (T, nu) / (*B, T, nu) or a callable, got {type(proposal).__name__}")
+        expected = (horizon, self.nu)
+        if proposal.shape != expected and proposal.shape != (*x.shape[:-1], *expected):
+            raise ValueError(
+                f"proposal must have shape (T, nu) = {expected} or (*B, T, nu) = {(*x.shape[:-1], *expected)}, "
+                f"got {tuple(proposal.shape)}"
+            )
+        check_compatible(x=x, proposal=proposal)
+        check_finite("proposal", proposal)
+
+    def sample(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, store_states: bool = False,
+               horizon: int | None = None) -> Rollouts:
+        """``K`` rollouts from each state ``x (*B, nx)`` at time ``t`` under ``proposal``.
+
+        ``horizon`` (at most the estimator's) shortens this call's rollouts, e.g. to end at a fixed final time.
+        """
+        horizon = self.check_horizon(horizon)
+        self.check_state(x)
+        self.check_proposal(x, proposal, horizon)
+        return sample_rollouts(
+            self.dynamics, self.noise, x, dt=self.dt, horizon=horizon, n_rollouts=self.n_rollouts,
+            t0=float(t), proposal=proposal, running_cost=self.running_cost, generator=self.generator,
+            store_states=store_states,
+        )
+
+    def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, horizon: int | None = None) -> DesirabilityEstimate:
+        """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts.
+
+        Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost returned
+        NaN), or ``-inf`` (every rollout has infinite cost) unless ``allow_unreachable``.
+        """
+        estimate = path_integral_estimate(self.sample(x, t, proposal, horizon=horizon), self.final_cost, self.noise.lam)
+        self._check_log_z(estimate.log_z)
+        return estimate
+
+    def _check_log_z(self, log_z: Tensor) -> None:
+        """``log_z (F, *B)``: NaN is an error; ``-inf`` one unless ``allow_unreachable``."""
+        nan, unreachable = torch.isnan(log_z), torch.isneginf(log_z)
+        if bool(nan.any()):
+            raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost returned NaN on a rollout")
+        if not self.allow_unreachable and bool(unreachable.any()):
+            raise ValueError(
+                f"every one of the K = {self.n_rollouts} rollouts has infinite cost for {_where(unreachable)} (log Ẑ = -inf: "
+                "no sample says which control is better); fix the costs or the state, or pass allow_unreachable=True"
+            )
+
+
+def _where(mask: Tensor) -> str:
+    """The first ``(task, batch index)`` of a ``(F, *B)`` mask, and how many more there are."""
+    task, *state = (int(i) for i in mask.nonzero()[0])
+    more = int(mask.sum()) - 1
+    return f"task {task} at batch index {tuple(state)}" + (f" (and {more} more)" if more else "")

@@ -1,0 +1,137 @@
+"""Checkpoints of learned values: atomic, loadable with ``weights_only=True``, and checked on load.
+
+A checkpoint carries the network's ``state_dict`` (weights and the input/value normalisation), its
+architecture, the training state (optimiser, schedule, step, random stream, loss history) and a
+fingerprint of the problem it was trained for: ``λ``, ``σ``, ``t_f``, the task count, and the
+dynamics, running cost and final costs evaluated at fixed probe states drawn from the network's
+own normalisation. Loading against a configured problem re-evaluates the fingerprint and names
+the first part that differs, so a network is never used for a problem it was not trained on.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..._atomic import write_atomic
+from ._value import ConditionedValueNetwork, ValueNetwork
+
+FORMAT = "torch_lsoc.learned_value/1"
+N_PROBES = 8
+# Probe values are recomputed on load by the configured problem, possibly in another dtype.
+PROBE_RTOL = {torch.float32: 1e-4, torch.float64: 1e-9}
+
+
+def probe_inputs(network) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Fixed probe states ``(N_PROBES, nx)``, times and parameters from the network's normalisation."""
+    g = torch.Generator().manual_seed(20240101)
+    z = torch.randn((N_PROBES, network.nx), generator=g, dtype=torch.float64).to(network.dtype).to(network.device)
+    x = network.x_mean + network.x_scale * z
+    t = torch.linspace(0.0, network.t_final, N_PROBES, dtype=network.dtype, device=network.device)
+    params = None
+    if network.n_params:
+        zp = torch.randn((N_PROBES, network.n_params), generator=g, dtype=torch.float64).to(network.dtype).to(network.device)
+        params = network.p_mean + network.p_scale * zp
+    return x, t, params
+
+
+def problem_fingerprint(network, dynamics, noise, running_cost) -> dict:
+    """What the network was trained for, as numbers and tensors (see the module doc)."""
+    x, t, params = probe_inputs(network)
+    out = {
+        "nx": network.nx, "nu": dynamics.nu, "n_tasks": network.n_tasks, "n_params": network.n_params,
+        "lam": float(network.lam), "t_final": float(network.t_final), "sigma": noise.sigma.detach().cpu(),
+        "drift": torch.stack([dynamics.drift(x[i], float(t[i])) for i in range(N_PROBES)]).cpu(),
+        "control_matrix": dynamics.control_matrix(x).cpu(),
+        "final_cost": network.final_value(x, params).detach().cpu(),
+    }
+    if running_cost is not None:
+        out["running_cost"] = torch.stack([running_cost(x[i], float(t[i])) for i in range(N_PROBES)]).detach().cpu()
+    return out
+
+
+def fingerprint_mismatch(saved: dict, current: dict, dtype: torch.dtype) -> str | None:
+    """The first part of ``current`` that differs from ``saved``, described, or ``None``."""
+    names = {"sigma": "model noise σ", "lam": "λ", "t_final": "final time t_f", "drift": "dynamics (drift)",
+             "control_matrix": "dynamics (control matrix B)", "running_cost": "running cost", "final_cost": "final costs (tasks)",
+             "n_tasks": "number of tasks", "nx": "state dimension", "nu": "control dimension", "n_params": "task parameters"}
+    for key in names:
+        if (key in saved) != (key in current):
+            return f"{names[key]}: {'present' if key in saved else 'absent'} when trained, {'present' if key in current else 'absent'} now"
+        if key not in saved:
+            continue
+        a, b = saved[key], current[key]
+        if isinstance(a, Tensor):
+            same = a.shape == b.shape and torch.allclose(a.double(), b.double(), rtol=PROBE_RTOL[dtype], atol=PROBE_RTOL[dtype])
+        else:
+            same = a == b
+        if not same:
+            return f"{names[key]}: trained with {_shown(a)}, configured {_shown(b)}"
+    return None
+
+
+def _shown(value) -> str:
+    if not isinstance(value, Tensor):
+        return repr(value)
+    flat = value.flatten()
+    return f"{flat[:4].tolist()}{'…' if flat.numel() > 4 else ''}"
+
+
+def save_checkpoint(path, network, *, dynamics, noise, running_cost, training: dict | None = None) -> Path:
+    """Write ``network`` (and the optional ``training`` state) to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "kind": type(network).__name__,
+        "architecture": {**network.architecture, "dtype": str(network.dtype).removeprefix("torch.")},
+        "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+        "fingerprint": problem_fingerprint(network, dynamics, noise, running_cost),
+        "training": training,
+    }
+    write_atomic(path, lambda f: torch.save(payload, f))
+    return path
+
+
+def read_checkpoint(path) -> dict:
+    """The raw payload (safe ``weights_only`` unpickling), with a clear error for other files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated, empty or not a torch file: one line, not a traceback
+        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a torch_lsoc learned-value checkpoint")
+    return payload
+
+
+def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None):
+    """The network saved at ``path``, checked against the configured problem.
+
+    Args:
+        final_cost: the configured ``F``-task final cost (or conditioned family) the network was
+            trained on; dynamics, noise, running_cost: the configured problem.
+    Raises:
+        ValueError: when the checkpoint belongs to another problem (naming what differs).
+    """
+    payload = read_checkpoint(path)
+    arch = dict(payload["architecture"])
+    dtype = getattr(torch, arch.pop("dtype"))
+    fp = payload["fingerprint"]
+    kind = {"ValueNetwork": ValueNetwork, "ConditionedValueNetwork": ConditionedValueNetwork}[payload["kind"]]
+    n_tasks = 1 if kind is ConditionedValueNetwork else getattr(final_cost, "n_tasks", None)
+    shape = {"nx": getattr(final_cost, "nx", None), "n_tasks": n_tasks, "n_params": getattr(final_cost, "n_params", 0)}
+    for key, value in shape.items():
+        if value != fp[key]:
+            raise ValueError(f"{path} was trained for another problem: its {key} is {fp[key]}, the configured final cost has {value}")
+    network = kind(final_cost, lam=fp["lam"], t_final=fp["t_final"], dtype=dtype, device=device, **arch)
+    network.load_state_dict(payload["state_dict"])
+    differs = fingerprint_mismatch(fp, problem_fingerprint(network, dynamics, noise, running_cost), dtype)
+    if differs is not None:
+        raise ValueError(f"{path} was trained for another problem: its {differs}")
+    return network

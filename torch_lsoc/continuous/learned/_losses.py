@@ -1,0 +1,78 @@
+"""Path-space losses for a learned value, built on the pathwise LSOC identity (docs/math.md §1).
+
+Along any path of ``dx = f dt + B(u dt + σ dw)``, Itô's formula and the value's PDE give, step by
+step (Euler, left point),
+
+    a_n = [q − ½ ‖σᵀBᵀ∇V‖²/λ − ∇VᵀB u] dt − ∇VᵀB σ Δw,       V(x_n, t_n) ≈ h(x_N) + Σ_{m≥n} a_m,
+
+with an error that vanishes with ``dt`` for the true ``V`` *on every path*, not only on average.
+
+- ``"path"`` (default): the mean over every step ``n`` of every path of the squared residual
+  ``R_n = h(x_N) + Σ_{m≥n} a_m − V_θ(x_n, t_n)`` (the BSDE residual from each point to the end).
+  Only ``h`` at the end and ``∇V_θ`` along the path enter the sum, so the discretisation noise of
+  ``R_n`` is that of the true process and does not depend on ``θ``.
+- ``"log_variance"``: the variance over paths of ``R_n`` at each step (Nüsken & Richter): blind
+  to a constant shift of ``V_θ``, which the built-in final condition fixes.
+- ``"one_step"``: the squared one-step residual ``V_θ(x_{n+1}) − V_θ(x_n) + a_n`` (TD form). Each
+  residual holds one Itô remainder only, but ``V_θ`` at the noisy next state carries the network's
+  own second-order term into the gradient; measured, it learns slower than ``"path"`` (the docs
+  give the comparison).
+
+Gradients flow through ``V_θ`` and ``∇V_θ``, never through the sampled path. Every loss is divided
+by the network's squared value scale, so its size means the same at any ``λ``. Shapes: ``F``
+tasks, ``N`` steps, ``B`` paths.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .._dynamics import ControlAffineSDE
+from .._noise import ControlNoise
+from ._paths import TrainingPaths
+
+LOSSES = ("path", "log_variance", "one_step")
+
+
+def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """``V_θ (F, N, B)`` at every step, the increments ``a (F, N, B)`` (zero before a path's start)
+    and the final costs ``h(x_N) (F, B)``."""
+    N, dt = paths.controls.shape[0], float(paths.times[1] - paths.times[0])
+    x = paths.states[:-1]
+    params = None if paths.params is None else paths.params.unsqueeze(0)
+    value, grad_v = network.value_and_grad_unchecked(x, paths.times[:-1].unsqueeze(-1), params)
+    bt_grad = torch.einsum("fnbx,nbxu->fnbu", grad_v, dynamics.control_matrix(x))
+    scaled = bt_grad @ noise.sigma  # σᵀBᵀ∇V as rows
+    q = running_cost(x, 0.0) if getattr(running_cost, "time_invariant", False) else (
+        torch.stack([running_cost(x[n], float(paths.times[n])) for n in range(N)]) if running_cost is not None else 0.0)
+    drift = q - 0.5 * scaled.pow(2).sum(-1) / noise.lam - (bt_grad * paths.controls).sum(-1)
+    increments = drift * dt - (scaled * paths.noise).sum(-1) * math.sqrt(dt)
+    increments = torch.where(paths.active, increments, 0.0)
+    return value, increments, network.final_value(paths.states[-1], paths.params)
+
+
+def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, active: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
+    """The loss and its per-task parts ``(F,)``, from :func:`step_terms`; ``active (N, B)`` or, to take
+    each task's part on its own paths only, ``(F, N, B)``."""
+    weight = active.to(value.dtype).expand(value.shape)
+    count = weight.sum((1, 2)).clamp_min(1)
+    if kind == "one_step":
+        following = torch.cat((value[:, 1:], final.unsqueeze(1)), dim=1)
+        residual = following + increments - value
+        per_task = (residual.pow(2) * weight).sum((1, 2)) / count
+    else:
+        to_go = final.unsqueeze(1) + increments.flip(1).cumsum(1).flip(1)
+        residual = to_go - value
+        if kind == "path":
+            per_task = (residual.pow(2) * weight).sum((1, 2)) / count
+        else:
+            n_paths = weight.sum(2)  # (F, N) active paths per step
+            mean = (residual * weight).sum(2) / n_paths.clamp_min(1)
+            variance = ((residual - mean.unsqueeze(-1)).pow(2) * weight).sum(2)
+            per_task = variance.sum(1) / count
+    per_task = per_task / scale.pow(2)
+    return per_task.sum(), per_task.detach()

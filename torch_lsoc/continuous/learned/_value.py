@@ -1,0 +1,322 @@
+"""Learned values ``V_θ^f(x, t)`` with the final condition built in, exposed as ``log_z = −V/λ``.
+
+``V_θ^f(x, t) = h^f(x) + (t_f − t)/t_f · s · N_θ^f(x̂, t̂)``: at ``t_f`` it is the final cost
+exactly, ``N_θ`` is an MLP on normalised inputs ``x̂ = (x − μ)/σ_x``, ``t̂ = 2t/t_f − 1`` and ``s``
+is a value scale fitted from training data. Learning ``V`` rather than ``log Z`` keeps the
+network well scaled at any ``λ`` (at the paper's ``λ = 0.0125``, ``log Z ≈ −10⁵``).
+
+Two kinds share this: :class:`ValueNetwork`, one trunk and ``F`` heads for ``F`` component tasks
+of a final cost ``h: (*B, nx) -> (F, *B)``, and :class:`ConditionedValueNetwork`, one head with the
+task's parameters as an input, for a family ``h(x; c): (*B, nx), (*B, p) -> (*B,)``;
+:meth:`ConditionedValueNetwork.tasks` fixes ``F`` parameter vectors and gives the same interface.
+Shapes: ``F`` tasks, ``B`` any batch, ``nx`` state dim, ``p`` task parameters.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .._gradient import task_gradients
+from .._validate import check_positive_float
+from ._mlp import GradientMLP
+
+
+def check_times(t, t_final: float, like: Tensor) -> Tensor:
+    """``t`` (a number or a tensor broadcastable to the batch) as a tensor like ``like``, inside ``[0, t_f]``."""
+    t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
+    slack = 1e-9 * max(1.0, t_final)
+    low, high = t.min().item(), t.max().item()
+    if not (low >= -slack and high <= t_final + slack):
+        raise ValueError(f"t must be in [0, t_f] = [0, {t_final:g}], got values in [{low:g}, {high:g}]")
+    return t
+
+
+class _LearnedValue(nn.Module):
+    """Normalisation buffers, the MLPs and the ``V = h + τ/t_f · s · N`` assembly shared by both kinds.
+
+    With ``final_blend = τ_b`` the value is instead ``V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N``: still
+    exactly ``h`` at ``t_f``, but away from it the network gives ``V`` itself rather than ``V − h``.
+    Where the final cost is far larger than the value (a stiff final cost the control easily
+    avoids paying: ``h ~ 10⁴``, ``V ~ 10²``) the additive form must cancel ``h`` to a fraction of
+    ``V``; the blended one need not.
+
+    With ``actuated`` (a mask of the state coordinates the control enters, e.g. speed and heading
+    of a unicycle, see :func:`actuated_coordinates`), ``N = N_u(unactuated, t) + a · N_a(x, t)``:
+    the bulk of the value, which depends on where the system is, comes from ``N_u``, which cannot
+    move the control ``−R⁻¹Bᵀ∇V``; the actuated dependence, which sets the control, has its own
+    scale ``a·s`` (``actuated_scale = a``). Where the control is small next to the value (at the
+    paper's costs ``Bᵀ∇V ~ 1`` while ``V ~ 10³``) this keeps ``∇V`` well conditioned.
+    """
+
+    def __init__(self, nx: int, n_params: int, n_out: int, *, lam: float, t_final: float, width: int, depth: int,
+                 activation: str, actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None, dtype, device):
+        super().__init__()
+        self.final_blend = None if final_blend is None else check_positive_float("final_blend", final_blend)
+        self.lam = check_positive_float("lam", lam)
+        self.t_final = check_positive_float("t_final", t_final)
+        self.nx, self.n_params = int(nx), int(n_params)
+        dtype = dtype or torch.get_default_dtype()
+        kw = {"dtype": dtype, "device": device}
+        mask = torch.ones(nx, dtype=torch.bool) if actuated is None else torch.as_tensor(actuated, dtype=torch.bool).reshape(-1)
+        if mask.shape != (nx,) or not bool(mask.any()):
+            raise ValueError(f"actuated must be a (nx,) = ({nx},) mask with at least one actuated coordinate, got {mask.tolist()}")
+        self.actuated_scale = check_positive_float("actuated_scale", actuated_scale)
+        self.register_buffer("actuated", mask.to(device))
+        self.unactuated_index = (~mask).nonzero().flatten().tolist()
+        mlp = {"width": width, "depth": depth, "activation": activation, "dtype": dtype, "device": device}
+        self.mlp = GradientMLP(nx + 1 + n_params, n_out, grad_inputs=nx, **mlp)
+        self.mlp_unactuated = (GradientMLP(len(self.unactuated_index) + 1 + n_params, n_out, grad_inputs=len(self.unactuated_index), **mlp)
+                               if self.unactuated_index else None)
+        # An untrained network adds nothing to the final cost (V = h): its first controls are those of
+        # h, not of random weights (with V ~ 10³ at the paper's costs those would be huge).
+        for net in (self.mlp, self.mlp_unactuated):
+            if net is not None:
+                nn.init.zeros_(net.head.weight)
+                nn.init.zeros_(net.head.bias)
+        self.architecture = {"width": int(width), "depth": int(depth), "activation": activation,
+                             "actuated": mask.tolist(), "actuated_scale": self.actuated_scale, "final_blend": self.final_blend}
+        self.register_buffer("x_mean", torch.zeros(nx, **kw))
+        self.register_buffer("x_scale", torch.ones(nx, **kw))
+        self.register_buffer("p_mean", torch.zeros(n_params, **kw))
+        self.register_buffer("p_scale", torch.ones(n_params, **kw))
+        self.register_buffer("value_scale", torch.ones((), **kw))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.x_mean.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.x_mean.device
+
+    def final_weight(self, t: Tensor) -> Tensor | float:
+        """The weight of ``h`` in ``V`` at time ``t``: 1 (additive form) or ``exp(−τ/τ_b)`` (blended form)."""
+        return 1.0 if self.final_blend is None else torch.exp(-(self.t_final - t) / self.final_blend)
+
+    def fit_normalisation(self, states: Tensor, cost_to_go: Tensor, final: Tensor, params: Tensor | None = None) -> None:
+        """Set ``μ, σ_x`` from training ``states (*, nx)``, the value scale ``s`` from sampled costs to go
+        and the final costs at the same states (the RMS of what the network adds: ``cost − h`` in the
+        additive form, the cost itself in the blended one) and the parameters' ``μ, σ`` from ``params (*, p)``."""
+        value_spread = cost_to_go - final if self.final_blend is None else cost_to_go
+        flat = states.reshape(-1, self.nx)
+        self.x_mean.copy_(flat.mean(0))
+        # A coordinate that does not vary in the data (e.g. a fixed start) keeps unit scale.
+        self.x_scale.copy_(torch.where(flat.std(0) > 1e-8, flat.std(0), 1.0))
+        rms = value_spread.pow(2).mean().sqrt()
+        self.value_scale.copy_(torch.where(torch.isfinite(rms) & (rms > 1e-8), rms, 1.0))
+        if self.n_params:
+            p = params.reshape(-1, self.n_params)
+            self.p_mean.copy_(p.mean(0))
+            self.p_scale.copy_(torch.where(p.std(0) > 1e-8, p.std(0), 1.0))
+
+    @torch.no_grad()
+    def renormalise(self, states: Tensor, value_scale: Tensor | None = None) -> list[nn.Parameter]:
+        """Refit ``μ, σ_x`` from ``states (*, nx)`` (and ``s`` to ``value_scale``) keeping the function:
+        the first layers absorb the change of input coordinates and the heads that of the value
+        scale, so ``V_θ`` is the same before and after. Returns the parameters that changed (their
+        optimiser state no longer applies)."""
+        flat = states.reshape(-1, self.nx)
+        mean, std = flat.mean(0), flat.std(0)
+        scale = torch.where(std > 1e-8, std, self.x_scale)
+        changed = []
+        for mlp, index in ((self.mlp, slice(None)), (self.mlp_unactuated, self.unactuated_index)):
+            if mlp is None:
+                continue
+            first = mlp.hidden[0]
+            w = first.weight[:, : mlp.grad_inputs]  # columns of the state inputs
+            old_mean, old_scale = self.x_mean[index], self.x_scale[index]
+            # W (x − μ)/σ + b = W' (x − μ')/σ' + b' with W' = W σ'/σ, b' = b + W (μ' − μ)/σ.
+            first.bias.add_(w @ ((mean[index] - old_mean) / old_scale))
+            w.mul_(scale[index] / old_scale)
+            changed += [first.weight, first.bias]
+            if value_scale is not None:
+                mlp.head.weight.mul_(self.value_scale / value_scale)
+                mlp.head.bias.mul_(self.value_scale / value_scale)
+                changed += [mlp.head.weight, mlp.head.bias]
+        self.x_mean.copy_(mean)
+        self.x_scale.copy_(scale)
+        if value_scale is not None:
+            self.value_scale.copy_(value_scale)
+        return changed
+
+    def _check_input(self, x: Tensor) -> None:
+        if x.ndim == 0 or x.shape[-1] != self.nx:
+            raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
+        if x.dtype != self.dtype or x.device != self.device:
+            raise TypeError(f"x is {x.dtype} on {x.device} but the network is {self.dtype} on {self.device}")
+
+    def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool) -> tuple[Tensor, Tensor | None]:
+        """``s·τ/t_f·N`` and its ``x``-gradient: ``(F, *B)``, ``(F, *B, nx)``; inputs trusted."""
+        batch = torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1])
+        x_hat = ((x - self.x_mean) / self.x_scale).expand(*batch, self.nx)
+        rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
+        if params is not None:
+            rest.append(((params - self.p_mean) / self.p_scale).expand(*batch, self.n_params))
+        tau = self.t_final - t
+        shape = tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
+        factor = (self.value_scale * shape).expand(batch)
+        split = self.mlp_unactuated is not None
+        out, dx = self._run(self.mlp, torch.cat([x_hat, *rest], -1), batch, grad)
+        if split:
+            out, dx = self.actuated_scale * out, None if dx is None else self.actuated_scale * dx
+            index = self.unactuated_index
+            out_u, dx_u = self._run(self.mlp_unactuated, torch.cat([x_hat[..., index], *rest], -1), batch, grad)
+            out = out + out_u
+            if grad:
+                dx = dx.index_add(-1, torch.tensor(index, device=dx.device), dx_u)
+        if not grad:
+            return factor * out, None
+        return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
+
+    @staticmethod
+    def _run(mlp: GradientMLP, z: Tensor, batch, grad: bool) -> tuple[Tensor, Tensor | None]:
+        """``mlp`` on ``z (*B, d)``: ``(F, *B)`` and, with ``grad``, ``∂/∂ẑ (F, *B, grad_inputs)``."""
+        flat = z.reshape(-1, z.shape[-1])
+        if not grad:
+            return mlp(flat).T.reshape(-1, *batch), None
+        out, dz = mlp.forward_and_input_grad(flat)
+        return out.T.reshape(-1, *batch), dz.transpose(0, 1).reshape(-1, *batch, mlp.grad_inputs)
+
+
+def actuated_coordinates(dynamics, x: Tensor) -> Tensor:
+    """``(nx,)`` mask of the state coordinates the control enters: the non-zero rows of ``B(x)`` at probe states ``x (*B, nx)``."""
+    return (dynamics.control_matrix(x).reshape(-1, dynamics.nx, dynamics.nu) != 0).any(-1).any(0).cpu()
+
+
+class ValueNetwork(_LearnedValue):
+    """One trunk, ``F`` heads: ``V_θ^f(x, t)`` of the ``F`` tasks of ``final_cost``.
+
+    Args:
+        final_cost: ``h: (*B, nx) -> (F, *B)`` with ``nx`` and ``n_tasks`` attributes, in the
+            network's dtype and device (e.g. :class:`~..final_costs.DistanceFinalCost`).
+        lam: temperature ``λ`` (``log_z = −V/λ``); t_final: the tasks' final time ``t_f``.
+        width, depth, activation: each MLP; dtype: float32 by default (torch's default), float64 on request.
+        actuated, actuated_scale: the split of the value into unactuated and actuated parts (see
+            :class:`_LearnedValue`); ``None``: one MLP on every input.
+    """
+
+    def __init__(self, final_cost, *, lam: float, t_final: float, width: int = 128, depth: int = 2,
+                 activation: str = "silu", actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None,
+                 dtype=None, device=None):
+        super().__init__(final_cost.nx, 0, final_cost.n_tasks, lam=lam, t_final=t_final, width=width, depth=depth,
+                         activation=activation, actuated=actuated, actuated_scale=actuated_scale, final_blend=final_blend,
+                         dtype=dtype, device=device)
+        self.final_cost = final_cost
+        self.n_tasks = int(final_cost.n_tasks)
+
+    def final_value(self, x: Tensor, params: Tensor | None = None) -> Tensor:
+        """``h (F, *B)``."""
+        return self.final_cost(x)
+
+    def final_value_and_grad(self, x: Tensor, params: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``h (F, *B)`` and ``∇h (F, *B, nx)`` (no parameter gradient): the final cost's closed form where it has one."""
+        if hasattr(self.final_cost, "value_and_grad"):
+            return self.final_cost.value_and_grad(x)
+        return task_gradients(self.final_cost, x, self.n_tasks)
+
+    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor | None = None, grad: bool = True):
+        h, dh = self.final_value_and_grad(x) if grad else (self.final_value(x), None)
+        n, dn = self._network(x, t, None, grad)
+        w = self.final_weight(t)
+        w_grad = w if isinstance(w, float) else torch.as_tensor(w).unsqueeze(-1)
+        return w * h + n, None if dh is None else w_grad * dh + dn
+
+    def value_and_grad(self, x: Tensor, t) -> tuple[Tensor, Tensor]:
+        """``V (F, *B)`` and ``∇_x V (F, *B, nx)`` at states ``x (*B, nx)`` and times ``t`` in ``[0, t_f]``."""
+        self._check_input(x)
+        return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x))
+
+    def value(self, x: Tensor, t) -> Tensor:
+        """``V (F, *B)``."""
+        self._check_input(x)
+        return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x), grad=False)[0]
+
+    def log_z(self, x: Tensor, t) -> Tensor:
+        """``log Z = −V/λ``: ``(F, *B)``; differentiable in ``x`` (for :class:`~..gradient.GradientDesirability`)."""
+        return -self.value(x, t) / self.lam
+
+
+class ConditionedValueNetwork(_LearnedValue):
+    """One head with the task's parameters ``c`` as an input: ``V_θ(x, t; c)`` for a family of tasks.
+
+    Args:
+        final_cost: a family ``h(x; c): (*B, nx), (*B, p) -> (*B,)`` with ``nx`` and ``n_params``
+            attributes (e.g. :class:`~..final_costs.TargetDistanceFinalCost`); the other arguments
+            as for :class:`ValueNetwork`.
+    """
+
+    def __init__(self, final_cost, *, lam: float, t_final: float, width: int = 128, depth: int = 2,
+                 activation: str = "silu", actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None,
+                 dtype=None, device=None):
+        super().__init__(final_cost.nx, final_cost.n_params, 1, lam=lam, t_final=t_final, width=width, depth=depth,
+                         activation=activation, actuated=actuated, actuated_scale=actuated_scale, final_blend=final_blend,
+                         dtype=dtype, device=device)
+        self.final_cost = final_cost
+        self.n_tasks = 1
+
+    def final_value(self, x: Tensor, params: Tensor) -> Tensor:
+        """``h (1, *B)``."""
+        return self.final_cost(x, params).unsqueeze(0)
+
+    def final_value_and_grad(self, x: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
+        """``h (1, *B)`` and ``∇h (1, *B, nx)``: the final cost's closed form where it has one."""
+        if hasattr(self.final_cost, "value_and_grad"):
+            h, dh = self.final_cost.value_and_grad(x, params)
+            return h.unsqueeze(0), dh.unsqueeze(0)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            h = self.final_cost(xg, params)
+            (dh,) = torch.autograd.grad(h.sum(), xg)
+        return h.detach().unsqueeze(0), dh.unsqueeze(0)
+
+    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor, grad: bool = True):
+        h, dh = self.final_value_and_grad(x, params) if grad else (self.final_value(x, params), None)
+        n, dn = self._network(x, t, params, grad)
+        w = self.final_weight(t)
+        w_grad = w if isinstance(w, float) else torch.as_tensor(w).unsqueeze(-1)
+        return w * h + n, None if dh is None else w_grad * dh + dn
+
+    def _check_params(self, params: Tensor, x: Tensor) -> None:
+        if params.shape[-1:] != (self.n_params,) or params.dtype != x.dtype or params.device != x.device:
+            raise ValueError(f"params must be (*B, p) with p = {self.n_params}, {x.dtype} on {x.device}; "
+                             f"got {tuple(params.shape)} {params.dtype} on {params.device}")
+
+    def value_and_grad(self, x: Tensor, t, params: Tensor) -> tuple[Tensor, Tensor]:
+        """``V (1, *B)`` and ``∇_x V (1, *B, nx)`` for tasks ``params (*B, p)``."""
+        self._check_input(x)
+        self._check_params(params, x)
+        return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x), params)
+
+    def tasks(self, params: Tensor) -> TaskValues:
+        """The network at ``F`` fixed tasks ``params (F, p)``: an ``F``-task value like :class:`ValueNetwork`."""
+        if params.ndim != 2:
+            raise ValueError(f"params must be (F, p), got shape {tuple(params.shape)}")
+        self._check_params(params, params.new_empty(self.nx))
+        return TaskValues(self, params)
+
+
+class TaskValues:
+    """A :class:`ConditionedValueNetwork` at ``F`` fixed parameter vectors: ``(F, *B)`` values."""
+
+    def __init__(self, network: ConditionedValueNetwork, params: Tensor):
+        self.network, self.params = network, params
+        self.n_tasks, self.nx, self.lam, self.t_final = params.shape[0], network.nx, network.lam, network.t_final
+
+    def _expand(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        batch = x.shape[:-1]
+        params = self.params.reshape(self.n_tasks, *(1,) * len(batch), -1).expand(self.n_tasks, *batch, -1)
+        return x.unsqueeze(0).expand(self.n_tasks, *x.shape), params
+
+    def value_and_grad(self, x: Tensor, t) -> tuple[Tensor, Tensor]:
+        """``V (F, *B)``, ``∇_x V (F, *B, nx)``."""
+        self.network._check_input(x)
+        xs, params = self._expand(x)
+        v, g = self.network.value_and_grad_unchecked(xs, check_times(t, self.t_final, x), params)
+        return v[0], g[0]
+
+    def log_z(self, x: Tensor, t) -> Tensor:
+        """``log Z = −V/λ``: ``(F, *B)``, differentiable in ``x``."""
+        self.network._check_input(x)
+        xs, params = self._expand(x)
+        return -self.network.value_and_grad_unchecked(xs, check_times(t, self.t_final, x), params, grad=False)[0][0] / self.lam

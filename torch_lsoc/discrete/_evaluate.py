@@ -1,0 +1,130 @@
+"""Exact policy evaluation: the expected cost-to-go of a joint policy, by a linear solve.
+
+``V(x̄) = q(x̄) + λ KL(u(·|x̄) ‖ p̄(·|x̄)) + Σ_x̄' u(x̄'|x̄) V(x̄')`` on the interior, ``V = h`` on
+the boundary. ``V = +inf`` where the policy reaches a forbidden exit (``h = +inf``) with positive
+probability or is undefined (no successor with ``u > 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ._expectation import evaluation_operator, policy_expectation
+from ._gmres import gmres
+from ._operator import log_passive_apply
+from ._passive import as_passive
+from ._problem import check_lam, check_like, check_state_tensor, make_problem
+
+DEFAULT_RTOL = {torch.float32: 1e-6, torch.float64: 1e-13}
+
+
+@dataclass(frozen=True)
+class PolicyValue:
+    """``value (F, S_1..S_k)``: expected cost-to-go; ``matvecs``; ``residual``: the relative
+    Bellman-evaluation residual ``max |V - (c + E_u V)| / (1 + |V|)`` over finite states;
+    ``linear_residual``: the worst task's relative residual ``‖b - A v‖ / ‖b‖`` of the linear
+    solve (GMRES and its refinement step); ``converged``: ``linear_residual <= rtol``. An
+    unconverged value is returned, not raised: check ``converged`` before using ``value``."""
+
+    value: Tensor
+    matvecs: int
+    residual: float
+    linear_residual: float
+    converged: bool
+
+
+def _infinite_cost_states(potential: Tensor, passive, boundary: Tensor, h: Tensor) -> Tensor:
+    """States from which the policy reaches a forbidden exit or an undefined state: ``(F, *S)``."""
+    gain = log_passive_apply(potential, passive)
+    bad = torch.where(boundary, torch.isinf(h), torch.isneginf(gain))
+    zero, neg_inf = potential.new_zeros(()), potential.new_full((), -math.inf)
+    while True:
+        hits = torch.isfinite(log_passive_apply(potential + torch.where(bad, zero, neg_inf), passive))
+        new = bad | (~boundary & hits)
+        if bool((new == bad).all()):
+            return bad
+        bad = new
+
+
+def evaluate_policy(
+    policy_log_z: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0, *, rtol: float | None = None, max_matvecs: int = 20_000
+) -> PolicyValue:
+    """Evaluate the desirability policies ``u^f ∝ p̄ exp(policy_log_z^f)`` under final costs ``h``.
+
+    Args:
+        policy_log_z: ``(F, S_1..S_k)`` or ``(S_1..S_k)``: e.g. a solved or composite ``log_z``.
+        P, q, boundary, lam: the problem, as for :func:`solve`.
+        h: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` final costs the policies are charged (broadcast).
+        rtol: relative residual the linear solve must reach (default 1e-13 in float64, 1e-6 in
+            float32); max_matvecs: its budget of operator applications per GMRES call.
+    Returns:
+        :class:`PolicyValue` with ``value (F, S_1..S_k)``; ``converged`` is False when the
+        budget ran out (or GMRES stagnated) before ``rtol``.
+    """
+    problem = make_problem(P, q, boundary, h, lam)
+    passive, shape = problem.passive, problem.state_shape
+    check_like(policy_log_z, "policy_log_z", q.dtype, q.device)
+    potential = policy_log_z if policy_log_z.ndim == len(shape) + 1 else policy_log_z.unsqueeze(0)
+    if tuple(potential.shape[1:]) != shape or bool(torch.isnan(potential).any()) or bool((potential == math.inf).any()):
+        raise ValueError(f"policy_log_z must be (F, *{shape}) without NaN or +inf, got {tuple(policy_log_z.shape)}")
+    h = torch.where(boundary, h if h.ndim == len(shape) + 1 else h.unsqueeze(0), 0)
+    n_tasks = max(potential.shape[0], h.shape[0])
+    potential, h = potential.expand(n_tasks, *shape), h.expand(n_tasks, *shape)
+    infinite = _infinite_cost_states(potential, passive, boundary, h)
+    active = (~boundary & ~infinite).reshape(n_tasks, -1)
+    expect, normaliser = policy_expectation(potential, passive)
+    kl = expect(torch.where(torch.isfinite(potential), potential, 0)) - normaliser
+    exit_cost = torch.where(boundary & ~infinite, h, 0)
+    rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
+
+    apply = evaluation_operator(expect, (n_tasks, *shape), active)
+    rtol = DEFAULT_RTOL[q.dtype] if rtol is None else rtol
+    interior_value, matvecs, first = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
+    # One step of iterative refinement against the exact residual; its right-hand side is the
+    # first solve's residual, so the two relative residuals multiply.
+    correction, more, second = gmres(apply, rhs - apply(interior_value), rtol=1e-3, max_matvecs=max_matvecs)
+    linear_residual = float((first * torch.minimum(second, torch.ones_like(second))).max())
+    interior_value = interior_value + correction
+    value = torch.where(active, interior_value, 0).reshape(n_tasks, *shape)
+    value = torch.where(boundary, h, value)
+    value = torch.where(infinite, math.inf, value)
+    finite = active.reshape(n_tasks, *shape)
+    residual_vec = (value - q - problem.lam * kl - expect(torch.where(infinite, 0, value))).abs() / (1 + value.abs())
+    residual = float(torch.where(finite, residual_vec, 0).max())
+    return PolicyValue(value, matvecs + more, residual, linear_residual, linear_residual <= rtol)
+
+
+def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) -> Tensor:
+    """Evaluate any joint policy given as a dense ``(n, n)`` row-stochastic matrix over flat joint
+    states (small problems), by a dense direct solve. Returns ``V (F, S_1..S_k)``.
+
+    ``u`` must be absolutely continuous w.r.t. ``p̄`` (else the KL cost is infinite: an error).
+    """
+    lam = check_lam(lam)
+    passive = as_passive(P)
+    shape, n = passive.state_shape, passive.n_states
+    check_state_tensor(q, "q", shape)
+    if U.shape != (n, n):
+        raise ValueError(f"U must be ({n}, {n}), got {tuple(U.shape)}")
+    check_like(U, "U", q.dtype, q.device)
+    problem = make_problem(passive, q, boundary, h, lam)
+    dense_p = passive.dense()
+    b = boundary.reshape(-1)
+    if bool(((U > 0) & (dense_p == 0))[~b].any()):
+        raise ValueError("U moves where the passive dynamics cannot (u not ≪ p): its KL cost is infinite")
+    if bool(((U.sum(1) - 1).abs() > 1e-8)[~b].any()) or bool((U < 0).any()):
+        raise ValueError("U must be row-stochastic and non-negative on interior states")
+    log_ratio = torch.where(U > 0, (U / torch.where(dense_p > 0, dense_p, 1)).log(), 0)
+    cost = q.reshape(-1) + lam * (U * log_ratio).sum(1)
+    h_flat = -lam * problem.log_z_boundary.reshape(problem.n_tasks, -1)
+    interior = ~b
+    A = torch.eye(int(interior.sum()), dtype=q.dtype, device=q.device) - U[interior][:, interior]
+    rhs = cost[interior][:, None] + U[interior][:, b] @ h_flat[:, b].T
+    v_int = torch.linalg.solve(A, rhs).T
+    value = torch.where(b, h_flat, 0)
+    value[:, interior] = v_int
+    return value.reshape(problem.n_tasks, *shape)

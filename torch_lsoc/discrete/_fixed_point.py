@@ -1,0 +1,112 @@
+"""The paper's iterative solver of the linear Bellman equation, in log space.
+
+``log_z ← -q/λ + log G[Z]`` on the interior, ``-h/λ`` on the boundary, by default from ``-inf``
+(so the iterates rise monotonically to the solution and a state turns finite exactly when a
+finite exit becomes reachable in that many steps), or from a given start (see :func:`.solve`).
+Convergence is judged per state in log space.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ._operator import Buffers, log_passive_apply
+from ._problem import FirstExitProblem, format_state
+
+# Successive-change ratios kept to estimate the contraction rate ρ (their max: conservative).
+RATE_WINDOW = 3
+# Iterations without a decrease of the change after which the iteration has stagnated at round-off.
+STAGNATION = 20
+
+
+def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
+    """One application of the log-space Bellman operator ``T``: ``(F, *S) -> (F, *S)``, a new tensor."""
+    new = log_passive_apply(log_z, problem.passive, buffers).add_(problem.neg_q_over_lam)
+    flat = new.view(new.shape[0], -1)
+    flat.index_copy_(1, problem.boundary_index, problem.boundary_log_z)
+    return new
+
+
+def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None) -> Tensor:
+    """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
+    ``0`` where it stayed ``-inf``."""
+    # Few whole-tensor passes into reused buffers (this runs every sweep on the whole log_z).
+    buffers = Buffers() if buffers is None else buffers
+    diff, denominator = buffers.take(new), buffers.take(new)
+    torch.sub(new, old, out=diff).abs_().div_(torch.abs(new, out=denominator).add_(1))
+    out = torch.nan_to_num_(diff, nan=0.0, posinf=math.inf).flatten(1).amax(1)
+    buffers.give(diff)
+    buffers.give(denominator)
+    # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
+    fell = torch.isneginf(new) & torch.isfinite(old)
+    return torch.where(fell.flatten(1).any(1), math.inf, out)
+
+
+def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
+    """Raise on an interior state with ``log_z = -inf`` once the reachable set has settled."""
+    stuck = (problem.interior & torch.isneginf(log_z)).flatten(1)
+    if bool(stuck.any()):
+        task, flat = stuck.nonzero()[0].tolist()
+        count = int(stuck.sum())
+        raise ValueError(
+            f"interior state {format_state(flat, problem.state_shape)} (and {count - 1} more) of task {task} "
+            "cannot reach any finite-cost exit (log_z = -inf); fix the model or pass allow_unreachable=True"
+        )
+
+
+class FixedPointRun:
+    """Iterates ``T`` and keeps the bookkeeping (history, rate estimate, error estimate)."""
+
+    def __init__(self, problem: FirstExitProblem, allow_unreachable: bool, init: Tensor | None = None):
+        self.problem = problem
+        self.allow_unreachable = allow_unreachable
+        # A given start has had its unreachable states checked and set to -inf already.
+        self.checked = init is not None
+        self.log_z = problem.log_z_boundary.clone() if init is None else init
+        self.buffers = Buffers()
+        self.history: list[float] = []
+        self.ratios: list[float] = []
+        self.settled = False  # the set of finite states has stopped growing
+        self.best, self.since_best = math.inf, 0
+
+    @property
+    def rate(self) -> float:
+        """Estimated contraction rate ρ̂ of the change (max of the last few ratios)."""
+        return max(self.ratios[-RATE_WINDOW:]) if len(self.ratios) >= 2 else math.nan
+
+    @property
+    def error_estimate(self) -> float:
+        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂."""
+        if not self.settled or not self.history:
+            return math.inf
+        delta, rho = self.history[-1], self.rate
+        if delta == 0:
+            return 0.0
+        if math.isnan(rho) or rho >= 1:
+            return math.inf
+        return delta * rho / (1 - rho)
+
+    @property
+    def stagnated(self) -> bool:
+        return self.since_best >= STAGNATION
+
+    def step(self) -> float:
+        new = bellman_update(self.problem, self.log_z, self.buffers)
+        delta = float(relative_change(new, self.log_z, self.buffers).max())
+        self.buffers.give(self.log_z)
+        self.log_z = new
+        if not self.settled and math.isfinite(delta):
+            self.settled = True
+            if not (self.allow_unreachable or self.checked):
+                raise_if_unreachable(self.problem, new)
+        if self.settled and self.history and math.isfinite(self.history[-1]) and self.history[-1] > 0:
+            self.ratios.append(delta / self.history[-1])
+        self.history.append(delta)
+        if delta < self.best:
+            self.best, self.since_best = delta, 0
+        else:
+            self.since_best += 1
+        return delta

@@ -1,0 +1,126 @@
+"""Save solved components with their problem, atomically, and load them back to compose later."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .._atomic import write_atomic
+from .._safe_load import check_loadable, one_line
+from ._passive import KroneckerPassive, PassiveFactor
+from ._problem import FirstExitProblem, format_state
+
+FORMAT = "torch_lsoc.components/1"
+_KEYS = ("factors", "q", "boundary", "log_z_boundary", "lam", "log_z", "metadata")
+
+
+@dataclass
+class SolvedComponents:
+    """``log_z (F, S_1..S_k)`` of ``F`` component tasks, their problem, free-form metadata
+    (JSON-like: targets, names, config) and whether the solve converged.
+
+    Attributes:
+        converged: ``Solution.converged`` of the solve that gave ``log_z``; :meth:`load` refuses a
+            file that says False unless asked (:meth:`from_solution` fills it in).
+    """
+
+    problem: FirstExitProblem
+    log_z: Tensor
+    metadata: dict = field(default_factory=dict)
+    converged: bool = True
+
+    @classmethod
+    def from_solution(cls, solution, metadata: dict | None = None) -> SolvedComponents:
+        """A :class:`~torch_lsoc.discrete._solve.Solution`'s ``log_z`` and problem, with its
+        convergence (``converged``, and ``solve``: iterations and error estimate, in ``metadata``)."""
+        meta = {**(metadata or {}), "solve": solution.describe()}
+        return cls(solution.problem, solution.log_z, meta, bool(solution.converged))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write to ``path`` atomically (a temporary file in the same folder, then a rename).
+
+        Raises ``TypeError`` before writing if ``metadata`` holds anything the safe loader of
+        :meth:`load` cannot read back (a ``pathlib.Path``, a numpy scalar, ...).
+        """
+        check_loadable(self.metadata, "metadata")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        p = self.problem
+        payload = {
+            "format": FORMAT,
+            "factors": [{"successors": f.successors.cpu(), "log_p": f.log_p.cpu()} for f in p.passive.factors],
+            "q": p.q.cpu(),
+            "boundary": p.boundary.cpu(),
+            "log_z_boundary": p.log_z_boundary.cpu(),
+            "lam": float(p.lam),
+            "log_z": self.log_z.cpu(),
+            "metadata": self.metadata,
+            "converged": bool(self.converged),
+        }
+        write_atomic(path, lambda f: torch.save(payload, f))
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location=None, *, allow_unconverged: bool = False) -> SolvedComponents:
+        """Load what :meth:`save` wrote (tensors only: safe ``weights_only`` unpickling), checked.
+
+        Raises ``ValueError`` naming the file when it cannot be read (empty, truncated, not a
+        torch file), is not a components file, its ``log_z`` does not fit its problem (shape,
+        dtype, NaN or ``+inf``), or its solve did not converge (unless ``allow_unconverged``).
+        """
+        try:
+            payload = torch.load(path, map_location=map_location, weights_only=True)
+        except (FileNotFoundError, PermissionError, IsADirectoryError):
+            raise
+        except Exception as err:  # zip/pickle errors of a truncated, empty or foreign file
+            raise ValueError(
+                f"{path} cannot be read as a torch_lsoc components file ({one_line(err)}): it is empty, truncated or "
+                "not such a file; save it again (re-run the run that solved it)"
+            ) from None
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+            raise ValueError(f"{path} is not a torch_lsoc components file (format {found!r})")
+        missing = [k for k in _KEYS if k not in payload]
+        if missing:
+            raise ValueError(f"{path} is an incomplete components file: it has no {', '.join(missing)}")
+        factors = [PassiveFactor.from_lists(f["successors"], f["log_p"]) for f in payload["factors"]]
+        problem = FirstExitProblem(
+            KroneckerPassive(factors), payload["q"], payload["boundary"], payload["log_z_boundary"], payload["lam"]
+        )
+        _check_log_z(path, problem, payload["log_z"])
+        # Files written before convergence was recorded carry no flag: their solves were judged then.
+        converged = bool(payload.get("converged", True))
+        if not converged and not allow_unconverged:
+            solve = payload["metadata"].get("solve", "no details saved") if isinstance(payload["metadata"], dict) else ""
+            raise ValueError(
+                f"{path} holds components whose solve did not converge ({solve}); re-solve them with a larger "
+                "max_iter, or pass allow_unconverged=True to use them anyway"
+            )
+        return cls(problem, payload["log_z"], payload["metadata"], converged)
+
+
+def _check_log_z(path, problem: FirstExitProblem, log_z) -> None:
+    """``log_z`` must be ``(F, *S)`` like the problem's final costs, of ``q``'s dtype, without NaN or ``+inf``."""
+    shape = problem.state_shape
+    q, bound = problem.q, problem.log_z_boundary
+    if not isinstance(q, Tensor) or tuple(q.shape) != shape or not isinstance(bound, Tensor) or tuple(bound.shape[1:]) != shape:
+        raise ValueError(f"{path} is inconsistent: its q and final costs do not have its passive dynamics' state shape {shape}")
+    expected = (bound.shape[0], *shape)
+    if not isinstance(log_z, Tensor) or tuple(log_z.shape) != expected:
+        found = tuple(log_z.shape) if isinstance(log_z, Tensor) else type(log_z).__name__
+        raise ValueError(f"{path}: log_z must be (F, *S) = {expected} for its {bound.shape[0]} tasks, got {found}")
+    if log_z.dtype != q.dtype:
+        raise ValueError(f"{path}: log_z is {log_z.dtype} but its problem is {q.dtype}")
+    bad = torch.isnan(log_z) | (log_z == math.inf)
+    if bool(bad.any()):
+        task, flat = bad.flatten(1).nonzero()[0].tolist()
+        value = log_z.flatten(1)[task, flat].item()
+        raise ValueError(
+            f"{path}: log_z is {value} at state {format_state(flat, shape)} of task {task} (and {int(bad.sum()) - 1} more): "
+            "a solved log_z is finite or -inf; the file is damaged, re-run the run that solved it"
+        )

@@ -1,0 +1,272 @@
+"""Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``.
+
+Joint fast path first: shift ``log_v`` once per task (its max), ``exp`` (floored at ``e^-650``;
+f32 ``e^-78``), apply every member's factor in linear space (a dense matmul, a gathered sum, or
+for a :class:`GridStencil` on large tensors 5 shifted multiply-adds), ``log``, unshift: one exp
+and one log per state and product. A floored term adds at most ``e^-650`` to a sum, so wherever
+the sum is above ``e^-550`` (f32: ``e^-58``) the result is exact to ``e^-100`` (f32: ``e^-20``)
+relative; a smaller sum is exact only where no joint successor is finite (``-inf``). Anywhere
+else the product is recomputed mode by mode (one member's factor at a time):
+
+- fast: shift every fibre (the ``S_a`` states that differ only in this member) by its max,
+  ``exp``, multiply by the factor in linear space, ``log``, unshift.
+- exact: where the linear sum fell below ``e^-600`` (float64; ``e^-60`` float32) the shift may
+  have underflowed a successor that matters (a fibre can span 10⁵ in log: docs/math.md §1), so those
+  states are recomputed as a logsumexp over their own successors (gathered; for a stencil the 5
+  shifted terms, block by block), which is exact per state, or set to ``-inf`` where no
+  successor is finite. Above that threshold a term floored at ``e^-700`` (f32: ``e^-80``) is
+  < e⁻¹⁰⁰ (f32: e⁻²⁰) of the sum.
+
+Full-size outputs come from a :class:`Buffers` pool that a solver keeps across sweeps (a fresh
+multi-MB tensor per mode costs page faults on every sweep).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ._passive import KroneckerPassive, PassiveFactor
+from ._stencil import GridStencil
+from ._support import any_successor, successor_in
+
+# Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
+# product to about 8 bytes × this in float64, whatever the joint state size.
+CHUNK_ELEMENTS = 1 << 23
+# Factors up to this many states are applied by a dense matmul (faster than gathers there).
+DENSE_MAX_STATES = 128
+SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
+# Above this fraction of states to repair, one chunked gathered pass over all states is cheaper.
+REPAIR_ALL_FRACTION = 0.05
+EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
+# Elements of one block of the per-mode stencil path on CPU (whole fibres): a block is repaired
+# only if it has a small sum. Not smaller: on a busy 2-core machine every op's parallel region
+# can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
+# 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
+STENCIL_BLOCK = 1 << 20
+# On the per-mode path a stencil factor with at most DENSE_MAX_STATES states is applied like a
+# general one: on 4 agents × 7×7 from -inf, where the early sweeps repair most states, the whole
+# solve took 463 s with the stencil's blockwise repair against 314 s for the gathered repair
+# without a joint path (both under load). On the joint path too, below this many elements: one
+# dense matmul beats 5 shifted ops where per-op overhead dominates (the paper's subsystem,
+# 31 250 elements: 1.3 ms against 2.2 ms per sweep; on 4 agents × 7×7, 23 M elements, the
+# stencil is 1.35× faster than the matmul).
+STENCIL_MIN_ELEMENTS = 1 << 20
+# Full-size tensors a Buffers pool keeps for reuse.
+POOL_SIZE = 4
+# The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
+# factors of small weights before a floored term turns subnormal (slow, and negligible anyway).
+# After m failures in a row the joint path is skipped for 2^m - 1 calls (at most JOINT_MAX_SKIP).
+JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
+JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
+JOINT_MAX_SKIP = 63
+
+
+class Buffers:
+    """A pool of full-size scratch tensors, reused across mode products and sweeps.
+
+    ``take(like)`` returns a contiguous tensor shaped like ``like`` (a pooled one if it fits);
+    ``give(t)`` hands one back: its owner must not read it afterwards.
+    """
+
+    def __init__(self):
+        self.free: list[Tensor] = []
+        self.joint_misses = 0  # consecutive failures of the joint fast path
+        self.joint_skip = 0  # calls left that go straight to the per-mode path
+
+    def take(self, like: Tensor) -> Tensor:
+        for i, t in enumerate(self.free):
+            if t.shape == like.shape and t.dtype == like.dtype and t.device == like.device:
+                return self.free.pop(i)
+        return torch.empty(like.shape, dtype=like.dtype, device=like.device)
+
+    def give(self, t: Tensor) -> None:
+        if len(self.free) < POOL_SIZE:
+            self.free.append(t)
+
+
+def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
+    """``Σ_x' p(x'|x) values[:, x', :]`` for ``values (pre, S, post)``, in linear space."""
+    if dense is not None:
+        pre, n, post = values.shape
+        if post == 1:  # last mode: one GEMM, not `pre` tiny matrix-vector products
+            return (values.view(pre, n) @ dense.T).view(pre, n, 1)
+        if pre == 1:
+            return (dense @ values.view(n, post)).view(1, n, post)
+        return torch.matmul(dense, values)
+    pre, n, post = values.shape
+    d = factor.max_successors
+    index = factor.successors.reshape(-1)
+    p = factor.log_p.exp().reshape(1, n, d, 1)
+    out = torch.empty_like(values)
+    step = max(1, CHUNK_ELEMENTS // (n * d * pre))
+    for j in range(0, post, step):
+        block = values[:, :, j : j + step]
+        out[:, :, j : j + step] = (block.index_select(1, index).view(pre, n, d, -1) * p).sum(2)
+    return out
+
+
+def _exact_at(factor: PassiveFactor, v: Tensor, flat_positions: Tensor) -> Tensor:
+    """Gathered logsumexp at flat positions of ``v (pre, S, post)``; exact per state."""
+    _, n, post = v.shape
+    state = (flat_positions // post) % n
+    base = flat_positions - state * post  # the position with this state index set to 0
+    gathered = v.reshape(-1)[base[:, None] + factor.successors[state] * post] + factor.log_p[state]
+    return torch.logsumexp(gathered, dim=1)
+
+
+def _exact_all(factor: PassiveFactor, v: Tensor) -> Tensor:
+    """Gathered logsumexp at every position of ``v (pre, S, post)``, in bounded chunks."""
+    pre, n, post = v.shape
+    d = factor.max_successors
+    index = factor.successors.reshape(-1)
+    log_p = factor.log_p.reshape(1, n, d, 1)
+    out = torch.empty_like(v)
+    step = max(1, CHUNK_ELEMENTS // (n * d * post))
+    inner = post if step > 1 or n * d * post <= CHUNK_ELEMENTS else max(1, CHUNK_ELEMENTS // (n * d))
+    for i in range(0, pre, step):
+        for j in range(0, post, inner):
+            block = v[i : i + step, :, j : j + inner]
+            gathered = block.index_select(1, index).view(block.shape[0], n, d, block.shape[2])
+            out[i : i + step, :, j : j + inner] = torch.logsumexp(gathered + log_p, dim=2)
+    return out
+
+
+def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tensor | None = None) -> Tensor:
+    """``logsumexp_{x'} (log p(x'|x) + log_v[..., x', ...])`` along ``dim``; same shape out."""
+    shape = log_v.shape
+    n = factor.n_states
+    v = log_v.reshape(math.prod(shape[:dim]), n, math.prod(shape[dim + 1 :]))
+    shift = v.amax(1, keepdim=True)
+    shift = torch.where(torch.isfinite(shift), shift, 0)
+    # Floored so exp stays a normal number (subnormal arithmetic is ~100× slower); a floored
+    # term is < e^(FLOOR - SAFE) of any sum that is not repaired below.
+    linear_sum = _linear_product(factor, (v - shift).clamp_min_(EXP_FLOOR[log_v.dtype]).exp_(), dense)
+    safe_sum = math.exp(SAFE_LOG_SUM[log_v.dtype])
+    small = bool(linear_sum.amin() < safe_sum)  # one reduction instead of a mask, usually
+    unsafe = linear_sum < safe_sum if small else None
+    out = linear_sum.log_().add_(shift)
+    if small:
+        # Most small sums belong to states with no finite successor yet (early sweeps from
+        # -inf): one indicator product tells them apart from true underflows.
+        has_finite_successor = _linear_product(factor, torch.isfinite(v).to(v.dtype), dense) > 0
+        out = torch.where(unsafe & ~has_finite_successor, -math.inf, out)
+        repair = unsafe & has_finite_successor
+        count = int(repair.sum())
+        if count > REPAIR_ALL_FRACTION * repair.numel():
+            out = torch.where(repair, _exact_all(factor, v), out)
+        elif count:
+            positions = repair.reshape(-1).nonzero().squeeze(1)
+            out.view(-1)[positions] = _exact_at(factor, v, positions)
+    return out.view(shape)
+
+
+def _blocks(v: Tensor) -> tuple[int, list[tuple[slice, slice]]]:
+    """Blocks of whole fibres of ``v (pre, S, post)``: their size and ``(pre, post)`` slices."""
+    pre, n, post = v.shape
+    block = STENCIL_BLOCK if v.device.type == "cpu" else v.numel()
+    rows = max(1, block // (n * post))
+    width = post if rows > 1 else max(1, min(post, block // n))
+    slices = [(slice(i, i + rows), slice(j, j + width)) for i in range(0, pre, rows) for j in range(0, post, width)]
+    return min(rows, pre) * n * width, slices
+
+
+def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tensor) -> Tensor:
+    """:func:`log_apply_factor` for a stencil factor, written into ``out`` (shaped like ``log_v``)."""
+    shape, n = log_v.shape, factor.n_states
+    pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
+    v, o = log_v.reshape(pre, n, post), out.view(pre, n, post)
+    size, blocks = _blocks(v)
+    scratch = v.new_empty(3, size)
+    floor, safe_sum = EXP_FLOOR[log_v.dtype], math.exp(SAFE_LOG_SUM[log_v.dtype])
+    for i, j in blocks:
+        vb, ob = v[i, :, j], o[i, :, j]
+        e, s, t = (buf[: vb.numel()].view(vb.shape) for buf in scratch)
+        shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
+        torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
+        factor.linear_product(e, s)
+        small = bool(s.amin() < safe_sum)
+        unsafe = s < safe_sum if small else None
+        torch.add(s.log_(), shift, out=ob)
+        if small:
+            # As in the general path: most small sums are states with no finite successor yet.
+            reached = any_successor(torch.isfinite(vb), factor, 1)
+            ob.masked_fill_(unsafe & ~reached, -math.inf)
+            repair = unsafe & reached
+            if bool(repair.any()):
+                torch.where(repair, factor.log_product(vb, e, s, t), ob, out=ob)
+    return out
+
+
+def _use_stencil(factor: PassiveFactor, v: Tensor) -> bool:
+    return isinstance(factor, GridStencil) and (v.numel() >= STENCIL_MIN_ELEMENTS or factor.n_states > DENSE_MAX_STATES)
+
+
+def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buffers) -> Tensor:
+    """``Σ_ȳ p̄(ȳ|x̄) e(ȳ)`` mode by mode in linear space; ``e`` (owned) goes back to ``buffers``."""
+    shape = e.shape
+    for a, factor in enumerate(passive.factors):
+        dim, n = lead + a, factor.n_states
+        pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
+        if _use_stencil(factor, e):
+            out = factor.linear_product(e.view(pre, n, post), buffers.take(e).view(pre, n, post)).view(shape)
+        else:
+            dense = factor.dense() if n <= DENSE_MAX_STATES else None
+            out = _linear_product(factor, e.view(pre, n, post), dense).view(shape)
+        buffers.give(e)
+        e = out
+    return e
+
+
+def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
+    """The fast path with one shift per leading index for the whole joint product; ``None``
+    where some sum is too small to trust (the caller then takes the per-mode path)."""
+    lead = log_v.ndim - len(passive.factors)
+    shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
+    shift = torch.nan_to_num_(shift, neginf=0.0)
+    e = torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]).exp_()
+    linear_sum = _joint_linear(e, passive, lead, buffers)
+    safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
+    if not bool(linear_sum.amin() < safe_sum):
+        return linear_sum.log_().add_(shift)
+    # A small sum is exact where no joint successor is finite (-inf, e.g. not yet reached from
+    # a start at -inf): only the others need the per-mode path.
+    unsafe = linear_sum < safe_sum
+    if bool((unsafe & successor_in(torch.isfinite(log_v), passive)).any()):
+        buffers.give(linear_sum)
+        return None
+    return linear_sum.log_().add_(shift).masked_fill_(unsafe, -math.inf)
+
+
+def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None) -> Tensor:
+    """``log G[exp(log_v)]`` over the trailing ``k`` state dims of ``log_v (*B, S_1..S_k)``.
+
+    Memory stays O(size of log_v) plus bounded chunks. The result is a new tensor (taken from
+    ``buffers`` if given; intermediate ones go back there). ``buffers`` also remembers how the
+    joint fast path fared, so that a solver stops trying it on problems where it keeps failing.
+    """
+    buffers = Buffers() if buffers is None else buffers
+    if buffers.joint_skip == 0:
+        out = _joint_apply(log_v, passive, buffers)
+        if out is not None:
+            buffers.joint_misses = 0
+            return out
+        buffers.joint_misses += 1
+        buffers.joint_skip = min(JOINT_MAX_SKIP, 2**buffers.joint_misses - 1)
+    else:
+        buffers.joint_skip -= 1
+    k = len(passive.factors)
+    lead = log_v.ndim - k
+    owned = None
+    for a, factor in enumerate(passive.factors):
+        if isinstance(factor, GridStencil) and factor.n_states > DENSE_MAX_STATES:
+            out = stencil_apply_factor(log_v, factor, lead + a, buffers.take(log_v))
+        else:
+            dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
+            out = log_apply_factor(log_v, factor, lead + a, dense)
+        if owned is not None:
+            buffers.give(owned)
+        log_v = owned = out
+    return log_v

@@ -1,0 +1,106 @@
+"""Optimal and composite controls at given joint states, and the central agent's local marginal.
+
+A joint state batch is ``states (B, k)``: one state index per member. Controls are
+log-probabilities over the successor combinations ``(D_1..D_k)`` (each member's padded successor
+list, :class:`PassiveFactor`); ``successors[a] (B, D_a)`` maps member ``a``'s slot to its next state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .._compose import compose_log_z, mixing_weights
+from ._passive import KroneckerPassive, as_passive
+
+
+@dataclass(frozen=True)
+class JointControl:
+    """``ū(x̄'|x̄)`` at a batch of joint states.
+
+    Attributes:
+        log_prob: ``(F, B, D_1..D_k)`` log-probabilities over successor combinations.
+        log_gain: ``(F, B)`` ``log G[Z](x̄)``, the normaliser (the paper's ``H_f``).
+        successors: per member, ``(B, D_a)`` next-state index of each slot.
+        log_passive: per member, ``(B, D_a)`` ``log p_a`` of each slot.
+    """
+
+    log_prob: Tensor
+    log_gain: Tensor
+    successors: tuple[Tensor, ...]
+    log_passive: tuple[Tensor, ...]
+
+    def local(self, member: int) -> Tensor:
+        """``(F, B, D_member)`` marginal of member axis ``member`` (sum over the others' moves)."""
+        k = len(self.successors)
+        others = tuple(2 + a for a in range(k) if a != member)
+        return torch.logsumexp(self.log_prob, dim=others) if others else self.log_prob
+
+
+def _check_states(states: Tensor, passive: KroneckerPassive) -> Tensor:
+    k = len(passive.factors)
+    if states.ndim != 2 or states.shape[1] != k or states.dtype not in (torch.int64, torch.int32):
+        raise ValueError(f"states must be an integer (B, {k}) tensor of member state indices, got {states.dtype} {tuple(states.shape)}")
+    high = torch.tensor(passive.state_shape, device=states.device)
+    if bool(((states < 0) | (states >= high)).any()):
+        raise ValueError(f"states out of range for the joint state shape {passive.state_shape}")
+    return states.long()
+
+
+def joint_control(log_z: Tensor, P, states: Tensor) -> JointControl:
+    """Optimal joint control ``ū*(x̄'|x̄) = p̄(x̄'|x̄) Z(x̄') / G[Z](x̄)`` at ``states (B, k)``.
+
+    Args:
+        log_z: ``(F, S_1..S_k)`` or ``(S_1..S_k)``.
+        P: the joint passive operator (or one ``(S, S)`` matrix).
+        states: ``(B, k)`` member state indices.
+    """
+    passive = as_passive(P)
+    k = len(passive.factors)
+    if tuple(log_z.shape[-k:]) != passive.state_shape or log_z.ndim not in (k, k + 1):
+        raise ValueError(f"log_z must be (F, *{passive.state_shape}), got {tuple(log_z.shape)}")
+    log_z = log_z if log_z.ndim == k + 1 else log_z.unsqueeze(0)
+    states = _check_states(states, passive)
+    succ, log_p = [], []
+    for a, factor in enumerate(passive.factors):
+        succ.append(factor.successors[states[:, a]])
+        log_p.append(factor.log_p[states[:, a]])
+    index, log_joint_p = [], 0
+    for a in range(k):
+        view = [states.shape[0]] + [1] * k
+        view[1 + a] = succ[a].shape[1]
+        index.append(succ[a].reshape(view))
+        log_joint_p = log_joint_p + log_p[a].reshape(view)
+    logits = log_z[(slice(None), *index)] + log_joint_p
+    dims = tuple(range(2, 2 + k))
+    log_gain = torch.logsumexp(logits, dim=dims)
+    log_prob = logits - log_gain.reshape(log_gain.shape + (1,) * k)
+    return JointControl(log_prob, log_gain, tuple(succ), tuple(log_p))
+
+
+def composite_joint_control(log_z: Tensor, log_weights: Tensor, P, states: Tensor) -> tuple[JointControl, Tensor]:
+    """Theorem 1: ``ū = Σ_f W_f(x̄) ū^f`` with ``W_f = softmax_f(log w_f + log G[Z^f](x̄))``.
+
+    Args:
+        log_z: ``(F, S_1..S_k)`` component solutions; ``log_weights``: ``(F,)``.
+    Returns:
+        the composite control (``F = 1``) and the mixing weights ``W (F, B)``.
+    """
+    components = joint_control(log_z, P, states)
+    weights = mixing_weights(components.log_gain, log_weights)
+    k = len(components.successors)
+    log_w = weights.log().reshape(weights.shape + (1,) * k)
+    log_prob = torch.logsumexp(log_w + components.log_prob, dim=0, keepdim=True)
+    log_gain = compose_log_z(components.log_gain, log_weights).unsqueeze(0)
+    return JointControl(log_prob, log_gain, components.successors, components.log_passive), weights
+
+
+def local_control(log_z: Tensor, P, states: Tensor, member: int) -> tuple[Tensor, Tensor]:
+    """Local control of member axis ``member``: ``u_j(x'_j|x̄) = Σ_neighbours' moves ū*``.
+
+    Returns ``(log_prob (F, B, D_member), successors (B, D_member))``.
+    """
+    control = joint_control(log_z, P, states)
+    return control.local(member), control.successors[member]

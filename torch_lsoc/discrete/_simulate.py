@@ -1,0 +1,125 @@
+"""Batched simulation of a team of agents, each acting on its own local marginal (docs/discrete_experiment.md).
+
+At every step each agent that is not frozen samples its next state from its local control
+``u_j(x'_j|x̄_j)`` given its subsystem's joint state; all agents move at once. An agent freezes
+for good the first time its own subsystem's joint state is on that subsystem's boundary (paying
+that subsystem's final cost). Episode cost per agent: its subsystem's running cost plus
+``λ log(u_j(x'_j|x̄_j) / p_j(x'_j|x_j))`` per step taken, plus the final cost when it freezes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ._passive import KroneckerPassive
+from ._policy import joint_control
+
+
+@dataclass(frozen=True)
+class SubsystemPolicy:
+    """What agent ``central`` needs to act: its subsystem and the policy's ``log_z``.
+
+    Attributes:
+        members: agent ids in joint-axis order (``central`` among them).
+        passive, q, boundary: the subsystem's joint problem, state shape ``(S_1..S_k)``.
+        log_z: ``(S_1..S_k)`` the desirability whose policy is followed (solved or composite).
+        final_cost: ``(S_1..S_k)`` the final cost charged when the central agent freezes.
+    """
+
+    central: int
+    members: tuple[int, ...]
+    passive: KroneckerPassive
+    q: Tensor
+    boundary: Tensor
+    log_z: Tensor
+    final_cost: Tensor
+
+
+@dataclass(frozen=True)
+class TeamEpisodes:
+    """``E`` simulated episodes of ``N`` agents, ``T`` steps.
+
+    Attributes:
+        trajectories: ``(E, T+1, N)`` state index of every agent at every step.
+        costs: ``(E, N)`` episode cost of every agent.
+        freeze_steps: ``(E, N)`` step at which each agent froze (``-1``: never).
+        success: ``(E,)`` every agent frozen on its target state.
+    """
+
+    trajectories: Tensor
+    costs: Tensor
+    freeze_steps: Tensor
+    success: Tensor
+
+    @property
+    def total_costs(self) -> Tensor:
+        """``(E,)`` team cost (sum over agents)."""
+        return self.costs.sum(1)
+
+
+def _joint_index(positions: Tensor, members: tuple[int, ...]) -> tuple[Tensor, ...]:
+    return tuple(positions[:, a - 1] for a in members)
+
+
+def simulate_team(
+    policies: Mapping[int, SubsystemPolicy],
+    starts: Tensor,
+    targets: Tensor,
+    episodes: int,
+    *,
+    max_steps: int = 50,
+    lam: float = 1.0,
+    generator: torch.Generator | None = None,
+) -> TeamEpisodes:
+    """Simulate ``episodes`` team episodes from ``starts (N,)``; success means every agent froze
+    on ``targets (N,)`` (state indices, agent ``a`` at position ``a - 1``)."""
+    n_agents = starts.shape[0]
+    if sorted(policies) != list(range(1, n_agents + 1)):
+        raise ValueError(f"need one SubsystemPolicy per agent 1..{n_agents}, got {sorted(policies)}")
+    if targets.shape != starts.shape:
+        raise ValueError(f"targets {tuple(targets.shape)} must match starts {tuple(starts.shape)}")
+    if episodes < 1 or max_steps < 0:
+        raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
+    some = next(iter(policies.values()))
+    dtype, device = some.q.dtype, some.q.device
+    positions = starts.to(device).long().expand(episodes, n_agents).clone()
+    frozen = torch.zeros(episodes, n_agents, dtype=torch.bool, device=device)
+    freeze_steps = torch.full((episodes, n_agents), -1, dtype=torch.long, device=device)
+    costs = torch.zeros(episodes, n_agents, dtype=dtype, device=device)
+    history = [positions.clone()]
+
+    def freeze(step: int) -> None:
+        for j, pol in policies.items():
+            idx = _joint_index(positions, pol.members)
+            newly = ~frozen[:, j - 1] & pol.boundary[idx]
+            costs[:, j - 1] += torch.where(newly, pol.final_cost[idx], 0)
+            freeze_steps[:, j - 1] = torch.where(newly, step, freeze_steps[:, j - 1])
+            frozen[:, j - 1] |= newly
+
+    freeze(0)
+    for step in range(1, max_steps + 1):
+        if bool(frozen.all()):
+            break
+        moved = positions.clone()
+        for j, pol in policies.items():
+            active = (~frozen[:, j - 1]).nonzero().squeeze(1)
+            if active.numel() == 0:
+                continue
+            states = positions[active][:, [a - 1 for a in pol.members]]
+            control = joint_control(pol.log_z, pol.passive, states)
+            axis = pol.members.index(j)
+            local = control.local(axis)[0]
+            choice = torch.multinomial(local.exp(), 1, generator=generator).squeeze(1)
+            rows = torch.arange(active.numel(), device=device)
+            kl_term = local[rows, choice] - control.log_passive[axis][rows, choice]
+            costs[active, j - 1] += pol.q[tuple(states.T)] + lam * kl_term
+            moved[active, j - 1] = control.successors[axis][rows, choice]
+        positions = moved
+        history.append(positions.clone())
+        freeze(step)
+    success = frozen.all(1) & (positions == targets.to(device)).all(1)
+    return TeamEpisodes(torch.stack(history, 1), costs, freeze_steps, success)

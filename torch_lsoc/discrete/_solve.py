@@ -1,0 +1,206 @@
+"""``solve``: the desirability ``log_z`` of F first-exit tasks in one batched computation."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ._fixed_point import FixedPointRun, bellman_update, relative_change
+from ._krylov import KrylovRun
+from ._problem import FirstExitProblem, make_problem
+from ._start import warm_start
+
+DEFAULT_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
+METHODS = ("auto", "fixed_point", "krylov")
+# auto switches from the fixed point to Krylov when the measured contraction rate predicts more
+# than this many further iterations (bench/discrete.py: one GMRES step costs about two sweeps, and
+# Krylov needs tens to a few hundred of them where the fixed point needs thousands).
+AUTO_SWITCH_ITERATIONS = 150
+GMRES_RESTART = 40
+# The Krylov basis holds (restart + 1) copies of log_z: cap its memory on large joint spaces.
+GMRES_BASIS_BYTES = 1 << 30
+# Fixed-point sweeps before the first Newton step: the first policies of a barely settled iterate
+# trap probability mass, and their evaluation costs GMRES thousands of steps (measured on 12×12²).
+KRYLOV_WARMUP = 30
+# auto decides from the contraction measured over this many sweeps after the reachable set has
+# settled: the first ratios after a start from -inf overstate it (new paths still arriving).
+RATE_SAMPLES = 5
+
+
+@dataclass
+class Solution:
+    """Result of :func:`solve`.
+
+    Attributes:
+        log_z: ``(F, S_1..S_k)`` log desirability; ``-inf`` where no finite exit is reachable.
+        iterations: fixed-point sweeps plus Krylov operator applications.
+        residual: ``max |T(log_z) - log_z| / (1 + |log_z|)`` of the returned ``log_z`` (one
+            Bellman step; where the fixed point mixes slowly this does not bound the error).
+        error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
+            rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
+            Krylov: the size of the last Newton correction, enlarged by ``1/(1 - r)`` where its
+            GMRES solve stopped at relative residual ``r``).
+        tol: the tolerance it was judged against.
+        converged: ``error_estimate <= tol``. An unconverged solution is returned, not raised:
+            check this flag before using ``log_z`` (``describe()`` says how far it got).
+        method: the method that produced ``log_z`` ("fixed_point" or "krylov").
+        history: the change (fixed point) or correction (Krylov) per iteration.
+        problem: the validated problem.
+    """
+
+    log_z: Tensor
+    iterations: int
+    residual: float
+    error_estimate: float
+    tol: float
+    converged: bool
+    method: str
+    history: list[float] = field(repr=False)
+    problem: FirstExitProblem = field(repr=False)
+
+    @property
+    def value(self) -> Tensor:
+        """``V = -λ log_z``: ``(F, S_1..S_k)``."""
+        return -self.problem.lam * self.log_z
+
+    def describe(self) -> str:
+        """How far the solve got, for messages: iterations, method, error estimate against tol."""
+        verdict = "<=" if self.converged else ">"
+        return (
+            f"{self.iterations} iterations ({self.method}), error estimate {self.error_estimate:.3g} {verdict} "
+            f"tol {self.tol:.3g}, residual {self.residual:.3g}"
+        )
+
+
+def check_options(method: str = "auto", tol: float | None = None, max_iter: int = 100_000) -> None:
+    """Validate :func:`solve`'s options before any work (a caller may check a configuration early)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if tol is not None and (isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not 0 < tol < math.inf):
+        raise ValueError(f"tol must be a positive finite number (or None for the dtype's default), got {tol!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+
+
+def solve(
+    P,
+    q: Tensor,
+    boundary: Tensor,
+    h: Tensor,
+    lam: float = 1.0,
+    *,
+    tol: float | None = None,
+    max_iter: int = 100_000,
+    method: str = "auto",
+    allow_unreachable: bool = False,
+    callback: Callable[[int, float], None] | None = None,
+    init: Tensor | str | None = None,
+) -> Solution:
+    """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
+
+    Args:
+        P: ``(S, S)`` row-stochastic tensor (dense or sparse) or a :class:`KroneckerPassive`
+            with joint state shape ``(S_1..S_k)``.
+        q: ``(S_1..S_k)`` state cost ``>= 0``.
+        boundary: ``(S_1..S_k)`` bool mask of absorbing states.
+        h: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` final costs; only boundary entries are read;
+            ``+inf`` marks a forbidden exit.
+        lam: temperature λ.
+        tol: relative tolerance in log space (default 1e-12 in float64, 1e-5 in float32).
+        max_iter: budget of sweeps (fixed-point iterations plus Krylov operator applications).
+        method: "fixed_point", "krylov", or "auto" (fixed point, switching to Krylov when the
+            measured contraction predicts a slow fixed point).
+        allow_unreachable: accept interior states with no reachable finite exit (``log_z = -inf``)
+            instead of raising.
+        callback: called as ``callback(iteration, change)`` after every iteration.
+        init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
+            e.g. an earlier solution of a nearby problem); ``"above"``: every task's largest
+            boundary ``-h/λ`` everywhere; default: ``-inf`` everywhere.
+
+    Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
+    once no state turns finite any more cannot exit: that is the unreachable-state check. A
+    given ``init`` replaces both. The reachable set is computed first, exactly, from the support
+    of ``P`` (bool masks; a few passes per step of the longest shortest path to an exit);
+    unreachable interior states raise (or, with ``allow_unreachable``, start and stay at
+    ``-inf``); boundary states start at ``-h/λ``. Monotonicity then holds only if ``init`` is a
+    sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``) or a super-solution
+    (``T(init) <= init``, e.g. ``"above"``: they fall); otherwise they may rise at some states
+    and fall at others, and nothing relies on either: the fixed point on the reachable states
+    is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)`` uses the
+    contraction measured on this run (infinite while states still turn finite or ``-inf``).
+    Krylov (Newton) steps need no sub-solution to start from: by convexity of ``T`` every
+    Newton iterate after the first is one, and they rise from there.
+
+    Returns:
+        a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
+        not it converged within ``max_iter``: check ``Solution.converged``.
+    """
+    check_options(method, tol, max_iter)
+    problem = make_problem(P, q, boundary, h, lam)
+    tol = DEFAULT_TOL[problem.q.dtype] if tol is None else float(tol)
+    notify = callback or (lambda it, change: None)
+
+    start = None if init is None else warm_start(problem, init, allow_unreachable)
+    run = FixedPointRun(problem, allow_unreachable, start)
+    use_krylov = method == "krylov"
+    while True:
+        if len(run.history) >= max_iter:
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+        notify(len(run.history) + 1, run.step())
+        if run.error_estimate <= tol or run.stagnated:
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+        if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
+            use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
+        if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
+            break
+
+    restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (run.log_z.numel() * run.log_z.element_size()) - 1))
+    krylov = KrylovRun(problem, run.log_z, restart)
+    history = list(run.history)
+    eps = torch.finfo(problem.q.dtype).eps
+    while krylov.error_estimate > tol and len(run.history) + krylov.matvecs < max_iter:
+        # Inexact Newton: each step solved only as accurately as the next can use (forcing term
+        # = the last step's size); the floor is what GMRES reaches at round-off.
+        previous = krylov.history[-1] if krylov.history else 1.0
+        rtol = min(1e-2, max(previous, 1e4 * eps))
+        size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
+        history.append(size)
+        notify(len(history), size)
+        if len(krylov.history) > 1 and size >= krylov.history[-2]:
+            break  # corrections stopped shrinking: round-off level
+    return _finish(
+        krylov.log_z, problem, len(run.history) + krylov.matvecs, krylov.error_estimate, tol, "krylov", history
+    )
+
+
+def predicted_iterations(run: FixedPointRun, tol: float) -> float:
+    """Further fixed-point iterations until ``error_estimate <= tol`` at the measured rate."""
+    rho = run.rate
+    if not run.settled or math.isnan(rho):
+        return 0.0
+    if rho >= 1:
+        return math.inf
+    estimate = run.error_estimate
+    if estimate <= tol:
+        return 0.0
+    return math.log(tol / estimate) / math.log(rho)
+
+
+def _finish(log_z, problem, iterations, error_estimate, tol, method, history) -> Solution:
+    residual = float(relative_change(bellman_update(problem, log_z), log_z).max())
+    return Solution(
+        log_z=log_z,
+        iterations=iterations,
+        residual=residual,
+        error_estimate=error_estimate,
+        tol=tol,
+        converged=error_estimate <= tol,
+        method=method,
+        history=history,
+        problem=problem,
+    )

@@ -1,0 +1,64 @@
+"""Warm starts of :func:`.solve`: a given ``log_z0``, checked, and the states that can exit.
+
+From ``-inf`` the iteration itself finds the states with no reachable finite exit (they stay
+``-inf``). From a finite start it cannot: on a closed set of states with ``q = 0`` every constant
+is a fixed point. So a warm start first computes the reachable set exactly, on bool masks: a
+state can exit iff it is a boundary state with finite ``h`` or an interior state with a
+successor that can. Nothing but the support of ``p̄`` is read, mode by mode.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ._fixed_point import raise_if_unreachable
+from ._problem import FirstExitProblem, check_like, format_state
+from ._support import successor_in
+
+
+def reachable(problem: FirstExitProblem) -> Tensor:
+    """``(F, S_1..S_k)`` bool: the states from which a finite-cost exit is reachable."""
+    shape, passive = problem.state_shape, problem.passive
+    exits = (problem.boundary & torch.isfinite(problem.log_z_boundary)).reshape(problem.n_tasks, -1)
+    patterns, which = torch.unique(exits, dim=0, return_inverse=True)  # tasks share most patterns
+    mask = patterns.reshape((-1, *shape))
+    interior = problem.interior
+    while True:
+        grown = mask | (interior & successor_in(mask, passive))
+        if torch.equal(grown, mask):
+            return mask[which]
+        mask = grown
+
+
+def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable: bool) -> Tensor:
+    """The first iterate from a user's ``init (F, S_1..S_k)`` or ``(S_1..S_k)``: ``-h/λ`` on the
+    boundary, ``init`` on the interior states that can exit, ``-inf`` on those that cannot.
+
+    ``init="above"``: every task's largest ``-h/λ`` on its boundary, a super-solution
+    (``T(c) = c - q/λ <= c`` on the interior), so the iterates fall monotonically.
+    """
+    shape = problem.state_shape
+    if isinstance(init, str):
+        if init != "above":
+            raise ValueError(f"init must be a tensor or 'above', got {init!r}")
+        lead = (-1,) + (1,) * len(shape)
+        init = problem.boundary_log_z.amax(1).reshape(lead).expand(problem.log_z_boundary.shape)
+    if not isinstance(init, Tensor):
+        raise TypeError(f"init must be a torch.Tensor, got {type(init).__name__}")
+    check_like(init, "init", problem.q.dtype, problem.q.device)
+    if tuple(init.shape) == shape:
+        init = init.unsqueeze(0)
+    if tuple(init.shape[1:]) != shape or init.shape[0] not in (1, problem.n_tasks):
+        raise ValueError(f"init must be ({problem.n_tasks}, *{shape}) or {shape}, got {tuple(init.shape)}")
+    bad = torch.isnan(init) | (init == math.inf)
+    if bool(bad.any()):
+        flat = bad.flatten(1).any(0).nonzero()[0].item()
+        raise ValueError(f"init must be finite or -inf: it is NaN or +inf at state {format_state(flat, shape)}")
+    can_exit = reachable(problem)
+    start = torch.where(can_exit, init, -math.inf)
+    if not allow_unreachable:
+        raise_if_unreachable(problem, torch.where(can_exit, 0.0, -math.inf))
+    return torch.where(problem.boundary, problem.log_z_boundary, start).contiguous()
