@@ -95,7 +95,7 @@ def paper_subsystem(central: int):
         2: [PairDistance(3.5, (1, 2)), ObstacleProduct()],
         3: [ObstacleProduct(3.5)],
     }
-    team = GridTeam(grid, AgentGraph(3, [(1, 2), (2, 3)]), goals, costs)
+    team = GridTeam(grid, AgentGraph(3, [(1, 2), (2, 3)]), goals, costs, dtype=F64)
     components = [{1: (2, 2), 2: (2, 2), 3: (4, 5)}, {1: (3, 3), 2: (3, 3), 3: (5, 4)}]
     sub = team.subsystems[central]
     h = torch.stack([team.final_cost(central, c, KAPPA) for c in components])

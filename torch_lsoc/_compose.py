@@ -8,6 +8,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._validate import as_float
+
 
 def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision) -> Tensor:
     """Normalised log kernel weights ``log w̃ (F,)`` of the components for a new target.
@@ -52,7 +54,8 @@ def _check_log_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
         raise ValueError(
             f"log_weights must be (F,) = ({log_values.shape[0]},) to match the components, got {tuple(log_weights.shape)}"
         )
-    return log_weights.to(log_values).reshape((-1,) + (1,) * (log_values.ndim - 1))
+    log_weights = as_float("log_weights", log_weights, log_values.dtype, log_values.device)
+    return log_weights.reshape((-1,) + (1,) * (log_values.ndim - 1))
 
 
 def compose_log_z(log_z: Tensor, log_weights: Tensor) -> Tensor:

@@ -18,7 +18,7 @@ def test_factor_round_trip_dense_and_sparse():
 
 
 def test_grid_wind():
-    P = GridWorld(5, 5).wind()
+    P = GridWorld(5, 5).wind(torch.float64)
     assert torch.allclose(P.sum(1), torch.ones(25, dtype=P.dtype))
     assert P[0, 0] == pytest.approx(1 / 3) and P[12, 12] == pytest.approx(1 / 5)  # corner, centre
     assert PassiveFactor(P).max_successors == 5

@@ -46,7 +46,7 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
     n = rows * cols
     blocked = [n // 2] if n > 3 else []
     K = KroneckerPassive([GridStencil(blocked_wind(rows, cols, blocked), rows, cols), torch.eye(3, dtype=torch.float64)[[1, 2, 0]],
-                          GridStencil(GridWorld(rows, cols).wind(), rows, cols)])
+                          GridStencil(GridWorld(rows, cols).wind(torch.float64), rows, cols)])
     g = torch.Generator().manual_seed(n)
     # Values spanning 10⁵ in log (fibres whose shift underflows) and -inf entries, including
     # whole fibres and states whose every successor is -inf.
@@ -82,7 +82,7 @@ def test_stencil_float32_far_states(monkeypatch):
 def test_stencil_solve_matches_dense_direct_solve(monkeypatch, min_elements):
     monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", min_elements)
     P = blocked_wind(3, 4, [5])
-    K = KroneckerPassive([GridStencil(P, 3, 4), GridStencil(GridWorld(3, 4).wind(), 3, 4)])
+    K = KroneckerPassive([GridStencil(P, 3, 4), GridStencil(GridWorld(3, 4).wind(torch.float64), 3, 4)])
     g = torch.Generator().manual_seed(2)
     q = torch.rand(12, 12, generator=g, dtype=torch.float64) * 2
     boundary = torch.zeros(12, 12, dtype=torch.bool)
@@ -99,27 +99,27 @@ def test_stencil_solve_matches_dense_direct_solve(monkeypatch, min_elements):
 
 def test_grid_wind_factor_is_a_stencil():
     grid = GridWorld(5, 6)
-    factor = grid.wind_factor()
+    factor = grid.wind_factor(torch.float64)
     assert isinstance(factor, GridStencil) and (factor.rows, factor.cols) == (5, 6)
-    torch.testing.assert_close(factor.dense(), grid.wind(), rtol=0, atol=0)
+    torch.testing.assert_close(factor.dense(), grid.wind(torch.float64), rtol=0, atol=0)
 
 
 def test_stencil_rejects_other_moves():
-    P = GridWorld(3, 3).wind().clone()
+    P = GridWorld(3, 3).wind(torch.float64).clone()
     P[0] = 0
     P[0, 8] = 1  # corner to the opposite corner
     with pytest.raises(ValueError, match=r"P\[0, 8\] = 1 moves cell \(0, 0\) to \(2, 2\).*use PassiveFactor"):
         GridStencil(P, 3, 3)
     PassiveFactor(P)  # a general factor takes it
     with pytest.raises(ValueError, match="a 2×4 grid has 8 cells"):
-        GridStencil(GridWorld(3, 3).wind(), 2, 4)
+        GridStencil(GridWorld(3, 3).wind(torch.float64), 2, 4)
 
 
 @pytest.mark.parametrize("stencil", [True, False])
 def test_joint_fast_path_matches_dense_logsumexp(monkeypatch, stencil):
     monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
     # Values within a few hundred of each other: one shift per task serves all modes.
-    wind = GridWorld(3, 4).wind()
+    wind = GridWorld(3, 4).wind(torch.float64)
     factors = [GridStencil(blocked_wind(3, 4, [5]), 3, 4), GridStencil(wind, 3, 4)] if stencil else [PassiveFactor(wind)] * 2
     K = KroneckerPassive(factors + [torch.eye(3, dtype=torch.float64)[[1, 2, 0]]])
     g = torch.Generator().manual_seed(4)

@@ -21,7 +21,7 @@ def cells():
 
 
 def test_running_cost_boundary_and_final_cost_per_joint_state():
-    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
     sub = team.subsystems[1]
     assert sub.members == (1, 2) and sub.q.shape == (9, 9) and sub.boundary.shape == (9, 9)
     h = team.final_cost(1, {1: (3, 3), 2: (1, 1), 3: (1, 3)}, kappa=10.0)
@@ -34,7 +34,7 @@ def test_running_cost_boundary_and_final_cost_per_joint_state():
 
 
 def test_target_kernel_is_the_gaussian_of_the_stacked_targets():
-    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
     components = [{1: (1, 1), 2: (1, 1), 3: (1, 3)}, {1: (3, 3), 2: (3, 3), 3: (1, 3)}]
     new = {1: (1, 1), 2: (3, 3), 3: (1, 3)}
     log_w = TargetKernel([1.0, 4.0]).log_weights(team, 2, components, new)
@@ -54,10 +54,16 @@ def test_target_kernel_is_the_gaussian_of_the_stacked_targets():
 )
 def test_bad_teams_are_refused(goals, costs, message):
     with pytest.raises(ValueError, match=message):
-        GridTeam(GRID, GRAPH, goals, costs)
+        GridTeam(GRID, GRAPH, goals, costs, dtype=F64)
 
 
 def test_targets_off_the_goal_cells_are_refused():
-    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
     with pytest.raises(ValueError, match=r"targets: \[1, 2\] is not a goal cell of agent 1"):
         team.final_cost(1, {1: (1, 2), 2: (1, 1), 3: (1, 3)}, kappa=1.0)
+
+
+def test_without_a_dtype_the_team_is_in_torchs_default():
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS)
+    assert team.subsystems[1].q.dtype == torch.get_default_dtype() == GRID.wind().dtype
+    assert team.subsystems[1].passive.dtype == torch.get_default_dtype()

@@ -16,11 +16,11 @@ import torch
 from torch import Tensor
 
 from .._graph import AgentGraph
+from .._validate import check_compatible, check_dtype, check_finite, check_positive_float, check_positive_int, noise_matrix
 from ._dynamics import ControlAffineSDE
 from ._mpc import Policy
 from ._recording import TeamRecording
 from ._rollout import euler_maruyama_step
-from ._validate import check_compatible, check_dtype, check_finite, check_positive_float, check_positive_int, noise_matrix
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ import torch
 from torch import Tensor
 
 from .._compose import compose_controls, compose_log_z, log_mixing_weights
+from .._validate import as_float, check_shape
 from ._estimate import DesirabilityEstimate, effective_sample_size
-from ._validate import check_shape
 
 
 def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> DesirabilityEstimate:
@@ -26,7 +26,7 @@ def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> Des
         ``log_z (1, *B)``, ``control (1, *B, nu)``; plan, sample weights and ESS when the components have them.
     """
     log_z = estimate.log_z
-    log_weights = torch.as_tensor(log_weights).to(log_z)
+    log_weights = as_float("log_weights", log_weights, log_z.dtype, log_z.device)
     check_shape("log_weights", log_weights, (estimate.n_tasks,), " (one per component task)")
     control = compose_controls(estimate.control, log_z, log_weights).unsqueeze(0)
     sequence = ess = log_sample_weights = None

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._validate import TensorHolder, as_float, as_vector, check_finite, check_shape
+from .._validate import TensorHolder, as_float, as_vector, check_finite, check_shape
 
 
 def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: slice) -> Tensor:

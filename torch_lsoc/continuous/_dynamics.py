@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._validate import TensorHolder, as_float, check_finite, check_shape
+from .._validate import TensorHolder, as_float, check_finite, check_shape
 
 
 class ControlAffineSDE(TensorHolder):

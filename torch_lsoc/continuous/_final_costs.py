@@ -11,8 +11,8 @@ import torch
 from torch import Tensor
 
 from .._compose import compose_final_cost
+from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
 from ._costs import member_positions
-from ._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:

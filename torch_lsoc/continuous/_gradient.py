@@ -11,10 +11,10 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from .._validate import check_compatible
 from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
 from ._noise import ControlNoise
-from ._validate import check_compatible
 
 
 def task_gradients(fn: Callable[[Tensor], Tensor], x: Tensor, n_tasks: int) -> tuple[Tensor, Tensor]:

@@ -11,12 +11,12 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from .._validate import check_shape
 from ._composition import compose_estimate
 from ._estimate import DesirabilityEstimate, DesirabilityModel
 from ._noise import ControlNoise
 from ._path_integral import PathIntegralEstimator
 from ._team import TeamDynamics
-from ._validate import check_shape
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ._validate import TensorHolder, as_float, check_positive_float, check_shape, noise_matrix
+from .._validate import TensorHolder, as_float, check_positive_float, check_shape, noise_matrix
 
 
 class ControlNoise(TensorHolder):

@@ -13,17 +13,17 @@ import math
 import torch
 from torch import Tensor
 
-from ._dynamics import ControlAffineSDE
-from ._estimate import DesirabilityEstimate, effective_sample_size
-from ._noise import ControlNoise
-from ._rollout import Proposal, Rollouts, sample_rollouts
-from ._validate import (
+from .._validate import (
     check_compatible,
     check_dtype,
     check_finite,
     check_positive_float,
     check_positive_int,
 )
+from ._dynamics import ControlAffineSDE
+from ._estimate import DesirabilityEstimate, effective_sample_size
+from ._noise import ControlNoise
+from ._rollout import Proposal, Rollouts, sample_rollouts
 
 
 def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> DesirabilityEstimate:

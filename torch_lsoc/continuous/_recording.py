@@ -18,6 +18,7 @@ from torch import Tensor
 
 from .._atomic import write_atomic
 from .._safe_load import check_loadable, one_line
+from .._validate import check_like
 from ._estimate import DesirabilityEstimate
 
 
@@ -226,7 +227,8 @@ class RecordedDesirability:
         batch, E = x.shape[:-1], self.episodes
         if tuple(batch[len(batch) - len(E):]) != E or len(batch) < len(E):
             raise ValueError(f"the recordings have episode dimensions E = {E}: x must be (*B, E, nx), got {tuple(x.shape)}")
+        check_like(x, "x", log_z.dtype, log_z.device, "the recording")
         pad = (1,) * (len(batch) - len(E))
-        log_z = log_z.to(x).reshape(self.n_tasks, *pad, *E).expand(self.n_tasks, *batch)
-        control = control.to(x).reshape(self.n_tasks, *pad, *E, self.nu).expand(self.n_tasks, *batch, self.nu)
+        log_z = log_z.reshape(self.n_tasks, *pad, *E).expand(self.n_tasks, *batch)
+        control = control.reshape(self.n_tasks, *pad, *E, self.nu).expand(self.n_tasks, *batch, self.nu)
         return DesirabilityEstimate(log_z=log_z, control=control)

@@ -13,13 +13,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._validate import check_like, tolerance
 from ._expectation import evaluation_operator, policy_expectation
 from ._gmres import gmres
 from ._operator import log_passive_apply
 from ._passive import as_passive
-from ._problem import check_lam, check_like, check_state_tensor, make_problem
-
-DEFAULT_RTOL = {torch.float32: 1e-6, torch.float64: 1e-13}
+from ._problem import check_lam, check_state_tensor, make_problem
 
 
 @dataclass(frozen=True)
@@ -82,7 +81,7 @@ def evaluate_policy(
     rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
 
     apply = evaluation_operator(expect, (n_tasks, *shape), active)
-    rtol = DEFAULT_RTOL[q.dtype] if rtol is None else rtol
+    rtol = tolerance("evaluate", q.dtype) if rtol is None else rtol
     interior_value, matvecs, first = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
     # One step of iterative refinement against the exact residual; its right-hand side is the
     # first solve's residual, so the two relative residuals multiply.

@@ -15,12 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-_ROW_SUM_TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
-
-
-def check_float(t: Tensor, name: str) -> None:
-    if t.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"{name} must be float32 or float64, got {t.dtype}")
+from .._validate import check_dtype, tolerance
 
 
 class PassiveFactor:
@@ -33,7 +28,7 @@ class PassiveFactor:
     def __init__(self, matrix: Tensor):
         if not isinstance(matrix, Tensor):
             raise TypeError(f"a passive matrix must be a torch.Tensor, got {type(matrix).__name__}")
-        check_float(matrix, "P")
+        check_dtype("P", matrix)
         if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
             raise ValueError(f"P must be a square (S, S) matrix, got shape {tuple(matrix.shape)}")
         dense = matrix.to_dense() if matrix.layout != torch.strided else matrix
@@ -43,7 +38,7 @@ class PassiveFactor:
             r, c = (dense < 0).nonzero()[0].tolist()
             raise ValueError(f"P must be non-negative: P[{r}, {c}] = {dense[r, c].item():.3g}")
         sums = dense.sum(1)
-        bad = ((sums - 1).abs() > _ROW_SUM_TOL[dense.dtype]).nonzero()
+        bad = ((sums - 1).abs() > tolerance("row_sum", dense.dtype)).nonzero()
         if len(bad):
             r = bad[0].item()
             raise ValueError(f"P must be row-stochastic: row {r} sums to {sums[r].item():.6g}")

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._passive import KroneckerPassive, as_passive, check_float
+from .._validate import check_dtype, check_like
+from ._passive import KroneckerPassive, as_passive
 
 
 def format_state(flat_index: int, state_shape: tuple[int, ...]) -> str:
@@ -19,11 +20,6 @@ def format_state(flat_index: int, state_shape: tuple[int, ...]) -> str:
         idx.append(flat_index % size)
         flat_index //= size
     return str(tuple(reversed(idx))) if len(state_shape) > 1 else str(idx[0])
-
-
-def check_like(t: Tensor, name: str, ref_dtype: torch.dtype, ref_device: torch.device) -> None:
-    if t.dtype != ref_dtype or t.device != ref_device:
-        raise TypeError(f"{name} is {t.dtype} on {t.device}, but P is {ref_dtype} on {ref_device}: convert one of them")
 
 
 def check_state_tensor(t, name: str, state_shape: tuple[int, ...]) -> Tensor:
@@ -113,7 +109,7 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
         raise ValueError("the boundary is empty: a first-exit problem needs at least one absorbing state")
     if not isinstance(h, Tensor):
         raise TypeError(f"h must be a torch.Tensor, got {type(h).__name__}")
-    check_float(h, "h")
+    check_dtype("h", h)
     check_like(h, "h", dtype, device)
     if tuple(h.shape) == shape:
         h = h.unsqueeze(0)

@@ -86,7 +86,10 @@ def simulate_team(
         raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
-    positions = starts.to(device).long().expand(episodes, n_agents).clone()
+    for name, cells in (("starts", starts), ("targets", targets)):
+        if cells.device != device:
+            raise TypeError(f"{name} is on {cells.device}, but the policies are on {device}: build them there")
+    positions = starts.long().expand(episodes, n_agents).clone()
     frozen = torch.zeros(episodes, n_agents, dtype=torch.bool, device=device)
     freeze_steps = torch.full((episodes, n_agents), -1, dtype=torch.long, device=device)
     costs = torch.zeros(episodes, n_agents, dtype=dtype, device=device)
@@ -121,5 +124,5 @@ def simulate_team(
         positions = moved
         history.append(positions.clone())
         freeze(step)
-    success = frozen.all(1) & (positions == targets.to(device)).all(1)
+    success = frozen.all(1) & (positions == targets).all(1)
     return TeamEpisodes(torch.stack(history, 1), costs, freeze_steps, success)

@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from .._validate import tolerance
 from ._fixed_point import FixedPointRun, bellman_update, relative_change
 from ._krylov import KrylovRun
 from ._problem import FirstExitProblem, make_problem
 from ._start import warm_start
 
-DEFAULT_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
 METHODS = ("auto", "fixed_point", "krylov")
 # auto switches from the fixed point to Krylov when the measured contraction rate predicts more
 # than this many further iterations (bench/discrete.py: one GMRES step costs about two sweeps, and
@@ -142,7 +142,7 @@ def solve(
     """
     check_options(method, tol, max_iter)
     problem = make_problem(P, q, boundary, h, lam)
-    tol = DEFAULT_TOL[problem.q.dtype] if tol is None else float(tol)
+    tol = tolerance("solve", problem.q.dtype) if tol is None else float(tol)
     notify = callback or (lambda it, change: None)
 
     start = None if init is None else warm_start(problem, init, allow_unreachable)

@@ -14,8 +14,9 @@ import math
 import torch
 from torch import Tensor
 
+from .._validate import check_like
 from ._fixed_point import raise_if_unreachable
-from ._problem import FirstExitProblem, check_like, format_state
+from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
 
 

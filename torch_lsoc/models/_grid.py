@@ -61,10 +61,10 @@ class GridWorld:
         """1-based ``(r, c)`` of a flat index."""
         return index // self.cols + 1, index % self.cols + 1
 
-    def coordinates(self, dtype=torch.float64, device=None) -> Tensor:
-        """``(S, 2)`` 1-based ``(r, c)`` of every cell."""
+    def coordinates(self, dtype=None, device=None) -> Tensor:
+        """``(S, 2)`` 1-based ``(r, c)`` of every cell, in ``dtype`` (torch's default without one)."""
         idx = torch.arange(self.n_cells, device=device)
-        return torch.stack([idx // self.cols + 1, idx % self.cols + 1], dim=1).to(dtype)
+        return torch.stack([idx // self.cols + 1, idx % self.cols + 1], dim=1).to(dtype or torch.get_default_dtype())
 
     def obstacle_mask(self, device=None) -> Tensor:
         """``(S,)`` bool, True on obstacle cells."""
@@ -73,13 +73,14 @@ class GridWorld:
             mask[self.index(cell)] = True
         return mask
 
-    def wind(self, dtype=torch.float64, device=None) -> Tensor:
-        """``(S, S)`` passive "wind": uniform over the cell itself and its 4-neighbours in the grid."""
+    def wind(self, dtype=None, device=None) -> Tensor:
+        """``(S, S)`` passive "wind": uniform over the cell itself and its 4-neighbours in the grid
+        (``dtype``: torch's default without one)."""
         coords = self.coordinates(torch.long, device)
         dist = (coords[:, None, :] - coords[None, :, :]).abs().sum(-1)
-        adjacent = (dist <= 1).to(dtype)
+        adjacent = (dist <= 1).to(dtype or torch.get_default_dtype())
         return adjacent / adjacent.sum(1, keepdim=True)
 
-    def wind_factor(self, dtype=torch.float64, device=None) -> GridStencil:
+    def wind_factor(self, dtype=None, device=None) -> GridStencil:
         """The wind as a :class:`GridStencil`: its mode products are 5 shifted multiply-adds."""
         return GridStencil(self.wind(dtype, device), self.rows, self.cols)

@@ -98,7 +98,7 @@ class GridTeam:
         graph: the agent graph.
         goals: ``{agent: [cells]}`` goal cells (1-based) of every agent.
         costs: ``{central agent: [cost terms]}`` running-cost terms of each subsystem.
-        dtype, device: of every tensor built.
+        dtype, device: of every tensor built (torch's default dtype without one).
     """
 
     def __init__(
@@ -107,9 +107,10 @@ class GridTeam:
         graph: AgentGraph,
         goals: Mapping[int, Iterable[Iterable[int]]],
         costs: Mapping[int, Sequence],
-        dtype: torch.dtype = torch.float64,
+        dtype: torch.dtype | None = None,
         device=None,
     ):
+        dtype = dtype or torch.get_default_dtype()
         self.grid, self.graph, self.dtype, self.device = grid, graph, dtype, device
         goals = {int(a): [grid.check_cell(c, f"goal cell of agent {a}") for c in cells] for a, cells in goals.items()}
         for agents, what in ((goals, "goal cells"), ({int(a): v for a, v in costs.items()}, "running costs")):

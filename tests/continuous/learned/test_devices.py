@@ -31,7 +31,7 @@ def trained(device, checkpoint):
     torch.manual_seed(0)
     network = ValueNetwork(final, lam=0.3, t_final=2.0, width=16, dtype=F64, device=device,
                            actuated=actuated_coordinates(dynamics, torch.ones(1, 8, dtype=F64, device=device)), actuated_scale=0.1)
-    starts = BoxStarts(torch.tensor([-1.0, -1.0, 0.0, -1.0] * 2), torch.tensor([4.0, 4.0, 1.0, 1.0] * 2), latest=1.5, dtype=F64, device=device)
+    starts = BoxStarts([-1.0, -1.0, 0.0, -1.0] * 2, [4.0, 4.0, 1.0, 1.0] * 2, latest=1.5, dtype=F64, device=device)
     config = TrainingConfig(steps=6, paths=16, reuse=2, dt=0.25, exploration=0.2, restarts=0.5, restart_noise=0.1, checkpoint_every=2)
     history = ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=checkpoint).train()
     return network, history, (dynamics, noise, final)

@@ -26,7 +26,7 @@ def brownian(n=1, dtype=F64, seed=0):
     dynamics = LinearSDE.brownian(n, dtype=dtype)
     noise = ControlNoise(torch.full((n,), SIGMA, dtype=dtype), LAM)
     network = ValueNetwork(QuadraticFinalCost(torch.zeros(1, n, dtype=dtype), ALPHA), lam=LAM, t_final=T, width=32, dtype=dtype)
-    starts = GaussianStarts(torch.zeros(n), torch.ones(n), latest=0.9, dtype=dtype)
+    starts = GaussianStarts(torch.zeros(n, dtype=dtype), torch.ones(n, dtype=dtype), latest=0.9)
     return network, dynamics, noise, starts
 
 
@@ -146,7 +146,7 @@ def test_a_trained_network_trained_further_keeps_its_normalisation():
     config = TrainingConfig(steps=20, paths=64, dt=0.05)
     ValueTrainer(network, dynamics, noise, None, starts, config).train()
     buffers = {name: b.clone() for name, b in network.named_buffers()}
-    narrow = GaussianStarts(torch.full((1,), 3.0), torch.full((1,), 0.1), dtype=F64)  # unlike the first starts
+    narrow = GaussianStarts(torch.full((1,), 3.0, dtype=F64), torch.full((1,), 0.1, dtype=F64))  # unlike the first starts
     ValueTrainer(network, dynamics, noise, None, narrow, TrainingConfig(steps=4, paths=64, dt=0.05, seed=1), normalised=True).train()
     assert all(torch.equal(buffers[name], b) for name, b in network.named_buffers())
     fresh, *_ = brownian()

@@ -17,12 +17,12 @@ import torch
 from torch import Tensor
 
 from ..._atomic import write_atomic
+from ..._validate import tolerance
 from ._value import ConditionedValueNetwork, ValueNetwork
 
 FORMAT = "torch_lsoc.learned_value/1"
 N_PROBES = 8
 # Probe values are recomputed on load by the configured problem, possibly in another dtype.
-PROBE_RTOL = {torch.float32: 1e-4, torch.float64: 1e-9}
 
 
 def probe_inputs(network) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -65,7 +65,8 @@ def fingerprint_mismatch(saved: dict, current: dict, dtype: torch.dtype) -> str 
             continue
         a, b = saved[key], current[key]
         if isinstance(a, Tensor):
-            same = a.shape == b.shape and torch.allclose(a.double(), b.double(), rtol=PROBE_RTOL[dtype], atol=PROBE_RTOL[dtype])
+            tol = tolerance("checkpoint_probe", dtype)
+            same = a.shape == b.shape and torch.allclose(a.double(), b.double(), rtol=tol, atol=tol)
         else:
             same = a == b
         if not same:

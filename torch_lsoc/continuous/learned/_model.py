@@ -14,11 +14,11 @@ import torch
 from torch import Tensor
 
 from ..._compose import compose_log_z
+from ..._validate import as_float, check_compatible, check_shape
 from .._dynamics import ControlAffineSDE
 from .._estimate import DesirabilityEstimate
 from .._gradient import lsoc_control
 from .._noise import ControlNoise
-from .._validate import check_compatible, check_shape
 
 
 class LearnedDesirability:
@@ -51,6 +51,6 @@ def composite_log_z(value, log_weights: Tensor) -> Callable[[Tensor, float], Ten
 
     Wrapped in :class:`~..gradient.GradientDesirability` its autograd control equals ``Σ_f W_f u^f``.
     """
-    log_weights = torch.as_tensor(log_weights)
+    log_weights = as_float("log_weights", log_weights, value.dtype, value.device)
     check_shape("log_weights", log_weights, (value.n_tasks,), " (one per learned task)")
-    return lambda x, t: compose_log_z(value.log_z(x, t), log_weights.to(x)).unsqueeze(0)
+    return lambda x, t: compose_log_z(value.log_z(x, t), log_weights).unsqueeze(0)

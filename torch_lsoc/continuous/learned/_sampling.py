@@ -10,7 +10,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from .._validate import TensorHolder, as_float, check_finite, check_shape
+from ..._validate import TensorHolder, as_float, check_finite, check_shape
 
 
 class StartDistribution(Protocol):

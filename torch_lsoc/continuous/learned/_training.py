@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from .._validate import as_float, check_compatible, check_positive_float, check_positive_int
+from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int
 from ._checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
 from ._losses import LOSSES, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths

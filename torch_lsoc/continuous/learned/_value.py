@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..._validate import check_positive_float
 from .._gradient import task_gradients
-from .._validate import check_positive_float
 from ._mlp import GradientMLP
 
 

@@ -1,6 +1,9 @@
-"""Boundary checks for the continuous-time package: each error names what was expected and what came.
+"""Boundary checks for both time settings: each error names what was expected and what came.
 
-Inner code trusts its inputs; these run once per public call.
+Inner code trusts its inputs; these run once per public call. The dtype policy: Python numbers
+and lists take the dtype and device of what they are combined with (torch's default dtype where
+there is nothing); a tensor of another dtype or device is refused, naming both, never cast or
+moved. Tolerances that depend on the dtype are named here, keyed by dtype.
 """
 
 from __future__ import annotations
@@ -10,6 +13,20 @@ import math
 
 import torch
 from torch import Tensor
+
+FLOATS = (torch.float32, torch.float64)
+# Named tolerances, keyed by dtype: what each bounds is said where it is used.
+TOLERANCES = {
+    "row_sum": {torch.float32: 1e-5, torch.float64: 1e-10},  # |Σ_x' P(x'|x) − 1| of a passive matrix
+    "solve": {torch.float32: 1e-5, torch.float64: 1e-12},  # a solver's change in log Z, relative to 1 + |log Z|
+    "evaluate": {torch.float32: 1e-6, torch.float64: 1e-13},  # policy evaluation's GMRES residual, relative
+    "checkpoint_probe": {torch.float32: 1e-4, torch.float64: 1e-9},  # a reloaded network's outputs, relative
+}
+
+
+def tolerance(name: str, dtype: torch.dtype) -> float:
+    """The named tolerance for ``dtype`` (float32 or float64)."""
+    return TOLERANCES[name][dtype]
 
 
 class TensorHolder:
@@ -60,20 +77,30 @@ def _moved(value, dtype, device):
 
 
 def as_float(name: str, value, dtype=None, device=None) -> Tensor:
-    """``value`` as a floating tensor: tensors keep their dtype/device unless told; numbers get ``dtype``."""
-    if isinstance(value, Tensor):
-        if not value.is_floating_point():
-            value = value.to(dtype or torch.get_default_dtype())
-        return value.to(dtype=dtype or value.dtype, device=device or value.device)
-    out = torch.as_tensor(value, dtype=dtype or torch.get_default_dtype(), device=device)
-    if not out.is_floating_point():
-        raise TypeError(f"{name} must be floating point, got {out.dtype}")
-    return out
+    """``value`` as a float32/float64 tensor of ``dtype`` and ``device`` (where given).
+
+    Numbers and lists are made with ``dtype`` (torch's default without one) on ``device``; a tensor
+    must already be floating and of that dtype and device: anything else is a ``TypeError``.
+    """
+    if not isinstance(value, Tensor):
+        return torch.as_tensor(value, dtype=dtype or torch.get_default_dtype(), device=device)
+    check_dtype(name, value)
+    if dtype is not None and value.dtype != dtype:
+        raise TypeError(f"{name} is {value.dtype}, expected {dtype}: build it in {dtype}")
+    if device is not None and value.device != torch.device(device):
+        raise TypeError(f"{name} is on {value.device}, expected {torch.device(device)}: build it there")
+    return value
 
 
 def check_dtype(name: str, tensor: Tensor) -> None:
-    if tensor.dtype not in (torch.float32, torch.float64):
+    if tensor.dtype not in FLOATS:
         raise TypeError(f"{name} must be float32 or float64, got {tensor.dtype}")
+
+
+def check_like(t: Tensor, name: str, ref_dtype: torch.dtype, ref_device: torch.device, ref_name: str = "P") -> None:
+    """``t`` has the reference dtype and device, or a ``TypeError`` names both."""
+    if t.dtype != ref_dtype or t.device != ref_device:
+        raise TypeError(f"{name} is {t.dtype} on {t.device}, but {ref_name} is {ref_dtype} on {ref_device}: convert one of them")
 
 
 def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> None:
