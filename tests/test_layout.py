@@ -11,7 +11,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "torch_lsoc"
 # The library's public namespaces: entry points, benches and configs name nothing deeper.
-PUBLIC = ("torch_lsoc", "torch_lsoc.discrete", "torch_lsoc.continuous", "torch_lsoc.continuous.learned", "torch_lsoc.models")
+PUBLIC = ("torch_lsoc", "torch_lsoc.discrete", "torch_lsoc.continuous", "torch_lsoc.continuous.learned", "torch_lsoc.models",
+          "torch_lsoc.studies")
 # Beyond the standard library, the library itself needs torch, and tqdm for the progress of long work.
 LIBRARY_DEPENDENCIES = {"torch", "tqdm", "torch_lsoc"}
 
@@ -56,8 +57,13 @@ def core_files() -> list[Path]:
 
 
 @pytest.mark.parametrize("path", core_files(), ids=lambda p: str(p.relative_to(ROOT)))
-def test_the_core_knows_no_model(path):
-    assert [m for m in imported_modules(path) if m.startswith("torch_lsoc.models")] == []
+def test_the_core_knows_no_model_or_study(path):
+    assert [m for m in imported_modules(path) if m.startswith(("torch_lsoc.models", "torch_lsoc.studies"))] == []
+
+
+@pytest.mark.parametrize("path", sorted((PACKAGE / "models").rglob("*.py")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_models_know_no_study(path):
+    assert [m for m in imported_modules(path) if m.startswith("torch_lsoc.studies")] == []
 
 
 def test_the_core_defines_no_model():

@@ -5,25 +5,23 @@
     python train/continuous.py seeds=50 controller.n_rollouts=128 kernels.balanced.precision=0.01
     python train/continuous.py quick=true               # a few seconds: 2 seeds, tiny controller
 
-One run: every component task in closed loop over ``seeds`` parallel episodes (one batch, the
-library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved under
+One run of :func:`torch_lsoc.studies.continuous_study`: every component task in closed loop over
+``seeds`` parallel episodes (one batch, the library's ``(E, N, nx)`` team runs); each seed's component runs recorded (saved under
 ``recordings/``); for every kernel in ``kernels`` the composite computed online from shared
 rollouts, and the paper's offline composite driven by the saved recordings alone (no rollouts,
 episode e from seed e's recordings, all episodes in one batched replay) under a fresh and under the recorded
 plant disturbance, mixing with Theorem 2's weights from the recorded ``log Ẑ`` and with the kernel
 weights alone; each component's recordings replayed alone; and the open-loop reference (what
-a time-indexed plan can reach under the disturbance at all). Writes ``results.json``, figures
+a time-indexed plan can reach under the disturbance at all); with ``learned_from=`` the modes
+of learned values (no rollouts). This entry point composes the config, builds the problem,
+runs the study and writes ``results.json``, figures
 and a tensorboard run into the run directory.
 """
 
 from __future__ import annotations
 
-import math
-import sys
-import time
 from dataclasses import dataclass, field
 from enum import Enum
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,43 +32,21 @@ from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
 from common.results import write_results
 from common.rundir import claimed, identity
-from common.streams import one_hot_log_weights, stream
-from common.timing import Stopwatch
-from continuous_learned import learned_modes
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
-from torch import Tensor
-from tqdm import tqdm
 
-from torch_lsoc import AgentGraph, mixing_weights
 from torch_lsoc.continuous import (
-    ComposedFinalCost,
-    ComposedPolicy,
     ControlNoise,
-    RecordedDesirability,
-    TeamRecording,
-    TeamTrajectory,
-    euler_maruyama_step,
-    path_cost,
-    run_team,
 )
 from torch_lsoc.models import UnicycleTeam
+from torch_lsoc.studies import ContinuousProblem, NoiseStreams, continuous_study
 
 ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 # configs/continuous/ holds this experiment's groups apart from the discrete ones; its experiments
 # share configs/experiment/ with the discrete one, so `experiment=new_target` needs no search path.
 RECORDINGS_DIR = "recordings"
-# The offline composite runs under a fresh plant disturbance (a new execution) and under the one
-# its recordings were made under (the same simulated episode: what open-loop replay can do at best).
-OFFLINE_DISTURBANCES = ("fresh", "recorded")
-# What the offline composite mixes with: Theorem 2's W_f = softmax(log w̃_f + log Ẑ^f(t)) from the
-# recorded log Ẑ (taken along the components' own paths), or the kernel weights w̃ alone, constant
-# in time (RecordedDesirability(desirability="equal"): the paper's weight equation read literally).
-# results.json's `offline_weights` -> (RecordedDesirability's `desirability`, mode name suffix).
-OFFLINE_WEIGHTS = {"recorded_log_z": ("recorded", ""), "kernel": ("equal", "_kernel_weights")}
-OPEN_LOOP_EPISODES = 10_000  # Monte Carlo draws of the disturbance for open_loop_reference
 # quick=true: what the tests and a first look need, whatever the experiment.
 QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.horizon": 3}
 HPARAMS = (
@@ -126,45 +102,6 @@ class ContinuousConfig:
 ConfigStore.instance().store(name="continuous_schema", node=ContinuousConfig)
 
 
-@dataclass(frozen=True)
-class Experiment:
-    """A validated configuration: the team, its costs and controllers, built before any run."""
-
-    team: UnicycleTeam  # graph, starts (N, 4), component targets (F, 2), {central j: q_j}, {central j: h_j}
-    dynamics: Any
-    controllers: partial
-    new_target: Tensor  # (2,)
-    log_weights: dict[str, dict[int, Tensor]]  # {kernel: {central j: (F,)}}
-    noise: ControlNoise  # one agent's model noise σ and λ; R = λ(σσᵀ)⁻¹
-    disturbance: Tensor
-    dt: float
-    n_steps: int
-
-    @property
-    def n_tasks(self) -> int:
-        return self.team.n_tasks
-
-    @property
-    def graph(self) -> AgentGraph:
-        return self.team.graph
-
-    @property
-    def starts(self) -> Tensor:
-        return self.team.starts
-
-    @property
-    def component_targets(self) -> Tensor:
-        return self.team.component_targets
-
-    @property
-    def running(self) -> dict[int, Any]:
-        return self.team.running
-
-    @property
-    def final(self) -> dict[int, Any]:
-        return self.team.final
-
-
 def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfig:
     """``cfg`` with ``quick`` (default :data:`QUICK`) applied when ``cfg.quick``; a key of it also given
     explicitly (``explicit``: the overridden keys) is a :class:`ConfigError`, not silently replaced."""
@@ -189,7 +126,7 @@ def _positive(cfg: DictConfig, key: str) -> float:
     return value
 
 
-def build(cfg: DictConfig) -> Experiment:
+def build(cfg: DictConfig) -> ContinuousProblem:
     """Instantiate and validate the configuration; raises :class:`ConfigError` naming the key."""
     device, dtype = usable_device(cfg.device), getattr(torch, cfg.dtype.value)
     graph = instantiate(cfg.graph, "graph")
@@ -239,90 +176,10 @@ def build(cfg: DictConfig) -> Experiment:
         kernel = instantiate(node, f"kernels.{name}")
         with config_errors(f"kernels.{name}"):
             log_weights[name] = team.kernel_log_weights(kernel, new)
-    exp = Experiment(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps)
+    exp = ContinuousProblem(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps)
     with config_errors("controller"):  # every controller built once: whatever the library refuses, refused now
-        exp.controllers(graph, dynamics, team.running, team.final, final_time=cfg.duration, noise_sigma=torch.diagonal(noise.sigma),
-                        lam=noise.lam)
+        exp.build_controllers()
     return exp
-
-
-def team_costs(exp: Experiment, traj: TeamTrajectory, final: dict[int, Any], task: int) -> Tensor:
-    """``(E,)`` Σ_j [∫ q_j dt + ½ ∫ u_jᵀ R u_j dt + h_j(x_T)] with each agent's own control and task ``task`` of ``final[j]``."""
-    total = 0.0
-    for j in exp.graph.agents:
-        cost = path_cost(
-            traj.subsystem_states(j), traj.controls[..., j - 1, :], exp.dt, exp.running[j], exp.noise.control_weight, final[j]
-        )
-        total = total + cost[task]
-    return total
-
-
-def summary(
-    exp: Experiment, traj: TeamTrajectory, targets: Tensor, cost: Tensor, seconds: float, radius: float, rollouts: int | None
-) -> dict:
-    """One mode's numbers over its seeds; ``targets (N, 2)``."""
-    error = torch.linalg.vector_norm(traj.states[-1, ..., :2] - targets, dim=-1)  # (E, N)
-    ess = traj.ess[torch.isfinite(traj.ess)]
-    return {
-        "success_rate": (error < radius).all(-1).double().mean().item(),
-        "terminal_error": {str(a): error[:, a - 1].mean().item() for a in exp.graph.agents},
-        "terminal_error_max": {str(a): error[:, a - 1].max().item() for a in exp.graph.agents},
-        "total_cost": cost.mean().item(),
-        "mean_ess": ess.mean().item() if ess.numel() else None,
-        "rollouts_per_s": None if rollouts is None else rollouts / seconds,
-        "time_s": seconds,
-        "seeds": error.shape[0],
-    }
-
-
-def recorded_mixing(models: dict[int, RecordedDesirability], log_w: dict[int, Tensor]) -> dict:
-    """What the offline composite mixes: per subsystem ``j`` the weights ``W_f = softmax_f(log w̃_f + log Ẑ^f(t))``
-    of its recorded model (``log Ẑ^f = 0`` for ``desirability="equal"``: the kernel weights), averaged
-    over steps and seeds, and how often per episode the dominant component changes from one step to the next."""
-    out = {}
-    for j, model in models.items():
-        W = mixing_weights(model.log_z, log_w[j])  # (F, n, E)
-        dominant = W.argmax(0)
-        out[str(j)] = {
-            "mean_weights": W.mean((1, 2)).tolist(),
-            "dominant_switches_per_episode": (dominant[1:] != dominant[:-1]).double().sum(0).mean().item(),
-        }
-    return out
-
-
-def open_loop_reference(exp: Experiment, targets: Tensor, duration: float, radius: float, episodes: int, seed: int) -> dict:
-    """What time-indexed (open-loop) replay can reach under the plant's disturbance, whatever its controls.
-
-    ``straight_line_success``: each agent flies the straight line to its target ``targets (N, 2)``
-    at the constant speed that ends there at ``t_f`` without disturbance (no control at all);
-    ``episodes`` Monte Carlo draws of the disturbance. ``along_track_sd``: the s.d. of the position
-    error a speed disturbance ``σ w(t)`` leaves along a straight track, ``σ t_f^{3/2}/√3``, the
-    same for every plan; ``along_track_bound``: the chance that all ``N`` agents' along-track
-    errors alone stay inside ``radius`` (an upper bound on straight-path replay success).
-    """
-    start = exp.starts[:, :2]
-    offset = targets - start
-    heading = torch.atan2(offset[:, 1], offset[:, 0])
-    x = torch.cat((start, (offset.norm(dim=-1) / duration)[:, None], heading[:, None]), dim=-1).expand(episodes, -1, -1)
-    noise = torch.randn((exp.n_steps, *x.shape[:-1], exp.dynamics.nu), generator=stream(seed, x.device), dtype=x.dtype, device=x.device)
-    push = noise * exp.disturbance / math.sqrt(exp.dt)
-    for n in range(exp.n_steps):
-        x = euler_maruyama_step(exp.dynamics, x, n * exp.dt, push[n], exp.dt)
-    sd = exp.disturbance[0].item() * duration**1.5 / math.sqrt(3)
-    return {
-        "straight_line_success": ((x[..., :2] - targets).norm(dim=-1) < radius).all(-1).double().mean().item(),
-        "along_track_sd": sd,
-        "along_track_bound": math.erf(radius / (sd * math.sqrt(2))) ** exp.graph.n_agents if sd > 0 else 1.0,
-        "episodes": episodes,
-    }
-
-
-def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
-    """The plant disturbance all ``recordings`` were made under (the component runs of one seed share it)."""
-    noise = recordings[0].plant_noise
-    if noise is None or any(r.plant_noise is None or not torch.equal(r.plant_noise, noise) for r in recordings):
-        raise ValueError("the component recordings were not made under one recorded plant disturbance")
-    return noise
 
 
 def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
@@ -340,7 +197,7 @@ def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
         return experiment(exp, cfg, Path(run_dir), learned)
 
 
-def load_learned_values(exp: Experiment, cfg: DictConfig) -> dict | None:
+def load_learned_values(exp: ContinuousProblem, cfg: DictConfig) -> dict | None:
     """The learned values of ``cfg.learned_from`` (checked to belong to this problem), or ``None``."""
     if cfg.learned_from is None:
         if not cfg.sampled:
@@ -353,164 +210,18 @@ def load_learned_values(exp: Experiment, cfg: DictConfig) -> dict | None:
             "box": (box["low"], box["high"])}
 
 
-def fresh_plant_noise(exp: Experiment, cfg: DictConfig, episodes: int) -> Tensor:
-    """``(n, E, N, nu_a)`` plant noise of episodes the recordings and training never saw: episode e's
-    own stream, as a one-episode run_team would draw it."""
-    seeds = [cfg.seed * 100_003 + e + 1 for e in range(episodes)]
-    return torch.stack([torch.randn((exp.n_steps, exp.graph.n_agents, exp.dynamics.nu), generator=stream(s, exp.starts.device),
-                                    dtype=exp.starts.dtype, device=exp.starts.device) for s in seeds], dim=1)
-
-
-def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | None = None) -> dict:
-    """The run itself, in its claimed ``run_dir``."""
+def experiment(exp: ContinuousProblem, cfg: DictConfig, run_dir: Path, learned: dict | None = None) -> dict:
+    """The run itself, in its claimed ``run_dir``: the study, then its figures, tensorboard and results.json."""
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
-    E, N, K = cfg.seeds, exp.graph.n_agents, exp.controllers.keywords["n_rollouts"]
-    x0 = exp.starts.expand(E, N, exp.starts.shape[-1]).clone()
-    watch = Stopwatch()
-    modes, trajectories, targets_of = {}, {}, {}
-    rollouts = exp.n_steps * E * K * len(exp.graph.subsystems())
-
-    def sampled(name: str, controller_seed: int, **kwargs) -> tuple[TeamTrajectory, float]:
-        controllers = exp.controllers(
-            exp.graph,
-            exp.dynamics,
-            exp.running,
-            exp.final,
-            final_time=cfg.duration,
-            noise_sigma=torch.diagonal(exp.noise.sigma),
-            lam=exp.noise.lam,
-            generator=stream(controller_seed, exp.starts.device),
-            **kwargs,
-        )
-        start = time.perf_counter()
-        with watch(f"{name}_s"):
-            traj = run_team(
-                exp.graph,
-                exp.dynamics,
-                controllers,
-                x0,
-                dt=exp.dt,
-                n_steps=exp.n_steps,
-                disturbance=exp.disturbance,
-                generator=stream(cfg.seed, exp.starts.device),
-            )
-        trajectories[name] = traj
-        return traj, time.perf_counter() - start
-
-    def offline(name: str, models: dict[int, RecordedDesirability], log_w: dict[int, Tensor], disturbance: str) -> tuple[TeamTrajectory, float]:
-        """Episode ``e`` driven by seed ``e``'s saved component recordings alone (``models``, no rollouts)
-        mixed with ``log_w``, under a fresh plant disturbance or the one the recordings were made under;
-        all episodes in one run."""
-        start = time.perf_counter()
-        with watch(f"{name}_s"):
-            policies = {j: ComposedPolicy(models[j], log_w[j]) for j in exp.graph.agents}
-            traj = trajectories[name] = run_team(
-                exp.graph, exp.dynamics, policies, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
-                plant_noise=plant_noise[disturbance],
-            )  # fmt: skip
-        return traj, time.perf_counter() - start
-
-    fresh = fresh_plant_noise(exp, cfg, E)
-    new_targets = exp.new_target.expand(N, 2)
-    if cfg.sampled:
-        n_modes = exp.n_tasks * 2 + len(exp.log_weights) * (1 + len(OFFLINE_WEIGHTS) * len(OFFLINE_DISTURBANCES))
-        bar = tqdm(total=n_modes, desc="modes", disable=not cfg.progress, file=sys.stderr)
-        recordings_dir = run_dir / RECORDINGS_DIR
-        recordings_dir.mkdir(parents=True, exist_ok=True)
-        for f in range(exp.n_tasks):
-            name = f"component_{f + 1}"
-            bar.set_postfix(mode=name)
-            traj, seconds = sampled(name, 1000 * cfg.seed + f, task=f)
-            targets_of[name] = exp.component_targets[f].expand(N, 2)
-            modes[name] = {
-                "task": name,
-                "kernel": None,
-                **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, rollouts),
-            }
-            for e in range(E):
-                traj.recording(episode=e, task=name, seed=cfg.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
-            bar.update()
-        # The offline modes read the saved recordings back (seed e's drive episode e, stacked into one run).
-        recordings = [
-            TeamRecording.stack([TeamRecording.load(recordings_dir / f"component_{f + 1}_episode{e}.pt", map_location=exp.starts.device) for e in range(E)])
-            for f in range(exp.n_tasks)
-        ]
-        models = {
-            desirability: {j: RecordedDesirability(recordings, j, desirability=desirability) for j in exp.graph.agents}
-            for desirability, _ in OFFLINE_WEIGHTS.values()
-        }
-        plant_noise = {"recorded": shared_plant_noise(recordings), "fresh": fresh}
-        for kernel, log_w in exp.log_weights.items():
-            composed = {j: ComposedFinalCost(exp.final[j], log_w[j], exp.noise.lam) for j in exp.graph.agents}
-            name = f"online_composite_{kernel}"
-            bar.set_postfix(mode=name)
-            traj, seconds = sampled(name, 1000 * cfg.seed + 999, log_weights=log_w)
-            targets_of[name] = new_targets
-            modes[name] = {
-                "task": "new",
-                "kernel": kernel,
-                **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, rollouts),
-            }
-            bar.update()
-            for weights, (desirability, suffix) in OFFLINE_WEIGHTS.items():
-                mixing = recorded_mixing(models[desirability], log_w)
-                for disturbance in OFFLINE_DISTURBANCES:
-                    name = f"offline_composite_{kernel}{suffix}" + ("" if disturbance == "fresh" else f"_{disturbance}_disturbance")
-                    bar.set_postfix(mode=name)
-                    traj, seconds = offline(name, models[desirability], log_w, disturbance)
-                    targets_of[name] = new_targets
-                    modes[name] = {
-                        "task": "new",
-                        "kernel": kernel,
-                        "disturbance": disturbance,
-                        "offline_weights": weights,
-                        **summary(exp, traj, new_targets, team_costs(exp, traj, composed, 0), seconds, cfg.radius, None),
-                        "mixing": mixing,
-                    }
-                    bar.update()
-        for f in range(exp.n_tasks):
-            name = f"replay_component_{f + 1}"
-            bar.set_postfix(mode=name)
-            only = one_hot_log_weights(exp.n_tasks, f, exp.starts)
-            traj, seconds = offline(name, models["recorded"], {j: only for j in exp.graph.agents}, "fresh")
-            targets_of[name] = exp.component_targets[f].expand(N, 2)
-            modes[name] = {
-                "task": f"component_{f + 1}",
-                "kernel": None,
-                "disturbance": "fresh",
-                **summary(exp, traj, targets_of[name], team_costs(exp, traj, exp.final, f), seconds, cfg.radius, None),
-            }
-            bar.update()
-        bar.close()
-    grid = None
-    if learned is not None:
-        found, learned_trajectories, learned_targets, grid = learned_modes(
-            exp, cfg, learned["networks"], learned["conditioned"], learned["box"], x0, fresh,
-            lambda traj, targets, final, task, seconds: summary(
-                exp, traj, targets, team_costs(exp, traj, final, task), seconds, cfg.radius, None))
-        modes.update(found)
-        trajectories.update(learned_trajectories)
-        targets_of.update(learned_targets)
-
-    weights = {k: {str(j): w.exp().tolist() for j, w in lw.items()} for k, lw in exp.log_weights.items()}
-    open_loop = {
-        name: open_loop_reference(exp, targets, cfg.duration, cfg.radius, OPEN_LOOP_EPISODES, cfg.seed)
-        for name, targets in [*((f"component_{f + 1}", exp.component_targets[f].expand(N, 2)) for f in range(exp.n_tasks)),
-                              ("new", new_targets)]
-    }  # fmt: skip
-    results = {
-        "modes": modes,
-        "weights": weights,
-        "open_loop_reference": open_loop,
-        "timings": dict(watch.seconds),
-        "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
-    }
-    if grid is not None:
-        results["learned_conditioned_grid"] = grid
-    figures = write_figures(exp, cfg, run_dir, board, trajectories, targets_of, modes)
-    if grid is not None:
-        figures.append(write_grid_figure(cfg, run_dir, board, grid, exp))
-    figures.append(write_success_figure(cfg, run_dir, board, modes, open_loop["new"]["along_track_bound"]))
+    study = continuous_study(exp, episodes=cfg.seeds, radius=cfg.radius, streams=NoiseStreams(cfg.seed, exp.starts.device),
+                             recordings_dir=run_dir / RECORDINGS_DIR, sampled=cfg.sampled, learned=learned,
+                             progress=cfg.progress)  # fmt: skip
+    results = study.as_dict(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    modes = results["modes"]
+    figures = write_figures(exp, cfg, run_dir, board, study.trajectories, study.targets, modes)
+    if study.conditioned_grid is not None:
+        figures.append(write_grid_figure(cfg, run_dir, board, study.conditioned_grid, exp))
+    figures.append(write_success_figure(cfg, run_dir, board, modes, results["open_loop_reference"]["new"]["along_track_bound"]))
     log_results(board, results)
     board.close()
     # Last: a run killed before this line leaves no results.json, so it does not look finished.
@@ -519,7 +230,7 @@ def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, learned: dict | 
     return results
 
 
-def write_figures(exp: Experiment, cfg, run_dir: Path, board: TensorboardRun, trajectories, targets_of, modes) -> list[Path]:
+def write_figures(exp: ContinuousProblem, cfg, run_dir: Path, board: TensorboardRun, trajectories, targets_of, modes) -> list[Path]:
     """Seed 0's trajectories of every mode, with the tolerance circle around the new target for composites."""
     figures = []
     for name, traj in trajectories.items():
@@ -534,7 +245,7 @@ def write_figures(exp: Experiment, cfg, run_dir: Path, board: TensorboardRun, tr
     return figures
 
 
-def write_grid_figure(cfg, run_dir: Path, board: TensorboardRun, grid: dict, exp: Experiment) -> Path:
+def write_grid_figure(cfg, run_dir: Path, board: TensorboardRun, grid: dict, exp: ContinuousProblem) -> Path:
     """The target-conditioned value's success at a grid of targets it was not trained on."""
     figure = success_grid(grid["x"], grid["y"], grid["success_rate"], exp.component_targets.tolist(), exp.new_target.tolist(),
                           f"{cfg.name}: learned target-conditioned value, success over {cfg.seeds} seeds per target")

@@ -27,14 +27,13 @@ from typing import Any
 
 import torch
 from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
-from common.learned import checkpoint_path, member_pattern, subsystem_models, target_family
+from common.learned import checkpoint_path, member_pattern, target_family
 from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, success_by_round, value_along_path
 from common.results import write_results
 from common.rundir import claimed, identity
-from common.streams import stream
 from common.timing import Stopwatch
-from continuous import CONFIGS, ContinuousConfig, Experiment, build, shrink
+from continuous import CONFIGS, ContinuousConfig, build, shrink
 from desirability_team import check_team, team_rounds, team_training
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -55,6 +54,7 @@ from torch_lsoc.continuous.learned import (
     ValueTrainer,
     actuated_coordinates,
 )
+from torch_lsoc.studies import ContinuousProblem, NoiseStreams, subsystem_models
 
 ENTRY = "desirability"
 # quick=true: a few seconds, whatever the experiment (tests, a first look).
@@ -78,20 +78,20 @@ class DesirabilityConfig(ContinuousConfig):
 ConfigStore.instance().store(name="desirability_schema", node=DesirabilityConfig)
 
 
-def reference_runs(exp: Experiment, cfg: DictConfig, episodes: int) -> list[TeamTrajectory]:
+def reference_runs(exp: ContinuousProblem, cfg: DictConfig, episodes: int) -> list[TeamTrajectory]:
     """``episodes`` path-integral runs of every component task (the continuous experiment's controller)."""
     x0 = exp.starts.expand(episodes, *exp.starts.shape).clone()
     runs = []
     for f in range(exp.n_tasks):
         controllers = exp.controllers(
             exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration, noise_sigma=torch.diagonal(exp.noise.sigma),
-            lam=exp.noise.lam, generator=stream(7000 + 1000 * cfg.seed + f, exp.starts.device), task=f)
+            lam=exp.noise.lam, generator=NoiseStreams(cfg.seed, exp.starts.device).generator("reference_controller", f), task=f)
         runs.append(run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
-                             generator=stream(8000 + 1000 * cfg.seed + f, exp.starts.device)))
+                             generator=NoiseStreams(cfg.seed, exp.starts.device).generator("reference_plant", f)))
     return runs
 
 
-def episode_starts(exp: Experiment, cfg: DictConfig, j: int) -> GaussianStarts:
+def episode_starts(exp: ContinuousProblem, cfg: DictConfig, j: int) -> GaussianStarts:
     """Subsystem ``j``'s members at the episode's start, perturbed by ``learned.starts.start_noise``, at ``t = 0``:
     where the closed loop of the experiment starts (and the relative-entropy phase's paths)."""
     members = exp.graph.subsystems()[j]
@@ -99,7 +99,7 @@ def episode_starts(exp: Experiment, cfg: DictConfig, j: int) -> GaussianStarts:
     return GaussianStarts(start, member_pattern(cfg.learned.starts.start_noise, len(members), start, "learned.starts.start_noise"))
 
 
-def starts_for(exp: Experiment, cfg: DictConfig, j: int, references: list[TeamTrajectory]):
+def starts_for(exp: ContinuousProblem, cfg: DictConfig, j: int, references: list[TeamTrajectory]):
     """Training starts of subsystem ``j``: the episode's start (perturbed), the region box at random
     times, and reference states of every task (perturbed), in the configured shares."""
     members = exp.graph.subsystems()[j]
@@ -122,7 +122,7 @@ def starts_for(exp: Experiment, cfg: DictConfig, j: int, references: list[TeamTr
     return MixedStarts([p for p, _ in used], [w for _, w in used])
 
 
-def region_box(exp: Experiment, cfg: DictConfig, j: int, latest: float = 0.0) -> BoxStarts:
+def region_box(exp: ContinuousProblem, cfg: DictConfig, j: int, latest: float = 0.0) -> BoxStarts:
     """The configured region box, repeated over the members of subsystem ``j``, with start times in ``[0, latest]``."""
     M = len(exp.graph.subsystems()[j])
     like = exp.starts.new_empty(M * exp.dynamics.nx)
@@ -134,18 +134,18 @@ def region_box(exp: Experiment, cfg: DictConfig, j: int, latest: float = 0.0) ->
         return BoxStarts(low, high, latest=latest, dtype=like.dtype, device=like.device)
 
 
-def region_states(exp: Experiment, cfg: DictConfig, j: int) -> Tensor:
+def region_states(exp: ContinuousProblem, cfg: DictConfig, j: int) -> Tensor:
     """States uniform in the configured region box, repeated over the members: the normalisation."""
-    return region_box(exp, cfg, j).sample(REGION_SAMPLES, stream(0, exp.starts.device))[0]
+    return region_box(exp, cfg, j).sample(REGION_SAMPLES, NoiseStreams(cfg.seed, exp.starts.device).generator("region"))[0]
 
 
-def conditioned_wanted(exp: Experiment, cfg: DictConfig) -> bool:
+def conditioned_wanted(exp: ContinuousProblem, cfg: DictConfig) -> bool:
     """A target-conditioned network is trained where it is asked for and the tasks differ in their targets."""
     targets_differ = exp.component_targets.unique(dim=0).shape[0] > 1
     return bool(cfg.learned.conditioned.enabled) and targets_differ and all(target_family(f) is not None for f in exp.final.values())
 
 
-def new_network(exp: Experiment, cfg: DictConfig, j: int, conditioned: bool):
+def new_network(exp: ContinuousProblem, cfg: DictConfig, j: int, conditioned: bool):
     """Subsystem ``j``'s untrained network (seeded per subsystem and kind)."""
     dynamics, _ = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
     net_cfg = OmegaConf.to_container(cfg.learned.network)
@@ -214,7 +214,7 @@ def team_rounds_wanted(cfg: DictConfig) -> bool:
     return team is not None and team.rounds > 0
 
 
-def along_reference(exp: Experiment, network, j: int, references: list[TeamTrajectory]) -> dict:
+def along_reference(exp: ContinuousProblem, network, j: int, references: list[TeamTrajectory]) -> dict:
     """Learned against sampled along episode 0 of every component's reference run: ``V`` and controls."""
     dynamics, noise = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
     model = LearnedDesirability(network, dynamics, noise)
@@ -246,7 +246,7 @@ def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
         return train_all(exp, cfg, Path(run_dir))
 
 
-def train_all(exp: Experiment, cfg: DictConfig, run_dir: Path) -> dict:
+def train_all(exp: ContinuousProblem, cfg: DictConfig, run_dir: Path) -> dict:
     board = TensorboardRun(run_dir / "tensorboard" / run_name(f"{ENTRY}_{cfg.name}", cfg.seed))
     watch = Stopwatch()
     with watch("reference_s"):

@@ -22,12 +22,12 @@ from collections.abc import Callable
 
 import torch
 from common.config import ConfigError
-from common.learned import member_pattern, subsystem_models
-from common.streams import stream
+from common.learned import member_pattern
 from torch import Tensor
 
 from torch_lsoc.continuous import TeamTrajectory
 from torch_lsoc.continuous.learned import LearnedDesirability, MixedStarts, TrainingConfig, component_team_runs, team_starts
+from torch_lsoc.studies import NoiseStreams, subsystem_models
 
 
 def team_training(training: TrainingConfig, team, team_round: int) -> TrainingConfig:
@@ -65,7 +65,7 @@ def round_runs(exp, cfg, networks: dict, conditioned: bool, team_round: int) -> 
     """The team runs of round ``team_round`` under the current networks and their targets ``(K, 2)``: one
     run of ``episodes`` episodes per component task, or of ``⌈episodes / targets⌉`` per drawn target."""
     team, like = cfg.learned.team, exp.starts
-    generator = stream(60_000 + 1000 * cfg.seed + 10 * team_round + int(conditioned), like.device)
+    generator = NoiseStreams(cfg.seed, like.device).generator("team_round", 10 * team_round + int(conditioned))
     if conditioned:
         box = cfg.learned.conditioned
         low, high = (torch.tensor(list(v), dtype=like.dtype, device=like.device) for v in (box.low, box.high))

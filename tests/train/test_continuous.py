@@ -11,6 +11,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from torch_lsoc.studies import NoiseStreams, open_loop_reference
+
 from .conftest import CONFIGS, ROOT, load_entry_point, main_in_process
 
 EXPERIMENTS = {"new_target": 2, "final_cost": 3}  # experiment -> number of component tasks
@@ -125,10 +127,10 @@ def test_open_loop_reference_is_exact_without_disturbance_and_bounded_by_along_t
     cfg = compose_continuous("quick=false", "disturbance=[0.0,0.0]")
     exp = continuous.build(cfg)
     targets = exp.new_target.expand(3, 2)
-    calm = continuous.open_loop_reference(exp, targets, cfg.duration, cfg.radius, episodes=10, seed=0)
+    calm = open_loop_reference(exp, targets, cfg.radius, 10, NoiseStreams(0)).as_dict()
     assert calm["straight_line_success"] == 1.0 and calm["along_track_sd"] == 0.0 and calm["along_track_bound"] == 1.0
     exp = continuous.build(compose_continuous("quick=false"))  # the paper's disturbance (0.05, 0.025), t_f = 20 s
-    ref = continuous.open_loop_reference(exp, targets, cfg.duration, cfg.radius, episodes=4000, seed=0)
+    ref = open_loop_reference(exp, targets, cfg.radius, 4000, NoiseStreams(0)).as_dict()
     assert ref["along_track_sd"] == pytest.approx(0.05 * 20**1.5 / math.sqrt(3), rel=1e-12)  # 2.58 m
     # Monte Carlo success (s.e. <= 0.008 at 4000 episodes) cannot beat the along-track bound by 4 s.e.
     assert ref["straight_line_success"] <= ref["along_track_bound"] + 0.032

@@ -15,8 +15,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from torch_lsoc.continuous import ControlNoise, DistanceFinalCost, TargetDistanceFinalCost, TeamDynamics
+from torch_lsoc.continuous import DistanceFinalCost, TargetDistanceFinalCost
 from torch_lsoc.continuous.learned import load_value_network
+from torch_lsoc.studies import subsystem_models
 
 from .config import ConfigError
 from .results import RESULTS_NAME, read_results
@@ -31,13 +32,6 @@ def checkpoint_path(run_dir: Path, central: int, conditioned: bool = False, team
     if team_round:
         folder = folder / f"team_round_{team_round}"
     return folder / f"{'conditioned_' if conditioned else ''}subsystem_{central}.pt"
-
-
-def subsystem_models(graph, dynamics, noise: ControlNoise) -> dict[int, tuple[TeamDynamics, ControlNoise]]:
-    """``{central j: (joint dynamics, joint model noise)}``: one agent's model stacked over subsystem ``j``."""
-    sigma = torch.diagonal(noise.sigma)
-    return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(sigma.repeat(len(m)), noise.lam))
-            for j, m in graph.subsystems().items()}
 
 
 def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
