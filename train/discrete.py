@@ -320,11 +320,6 @@ def save_solved(exp: Experiment, run_dir: Path, solved: dict[int, Solution], bas
             SolvedComponents.from_solution(solution, info).save(component_path(run_dir, j, is_basis))
 
 
-def _close(saved: Tensor, configured: Tensor) -> bool:
-    # rtol covers a float64 save composed in float32.
-    return saved.shape == configured.shape and torch.allclose(saved.to(configured), configured, rtol=1e-6)
-
-
 def load_solved(
     exp: Experiment, run_dir: Path, h_components: dict[int, Tensor], convergence: Convergence
 ) -> tuple[dict, dict]:
@@ -345,9 +340,9 @@ def load_solved(
                     f"compose_from: {path} holds {kind!r} components where {KINDS[is_basis]!r} ones belong (files swapped or "
                     f"renamed?); re-run the solving run"
                 )
-            differs = _differs(exp, sub, saved, None if is_basis else h_components[j])
+            differs = saved.mismatch(sub.passive, sub.q, sub.boundary, exp.lam, None if is_basis else h_components[j], sub.members)
             if differs:
-                raise ConfigError(f"compose_from: {path} solves another problem: its {differs} differs from this config's")
+                raise ConfigError(f"compose_from: {path} solves another problem: its {SAVED_PARTS[differs]} differs from this config's")
             detail = f"{saved.metadata.get('solve', 'no solver details saved')}; loaded from {path}"
             fix = "re-solve them (a run without compose_from, with a larger solver.max_iter)"
             convergence.record("boundary_basis" if is_basis else "components", j, saved.converged, detail, fix=fix)
@@ -355,24 +350,12 @@ def load_solved(
     return components, basis
 
 
-def _differs(exp: Experiment, sub: Subsystem, saved: SolvedComponents, h_components: Tensor | None) -> str | None:
-    """The first part of the saved problem that is not the configured one (checked in an order
-    where each check can run: a graph of other subsystems has other shapes), or None."""
-    p = saved.problem
-    members = saved.metadata.get("members") if isinstance(saved.metadata, dict) else None
-    checks = [
-        ("subsystem members (graph)", lambda: members is None or list(members) == list(sub.members)),
-        ("joint state shape (graph, world)", lambda: p.state_shape == tuple(sub.q.shape)),
-        ("passive dynamics (world)",
-         lambda: all(_close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, sub.passive.factors, strict=True))),
-        ("boundary (tasks.goals)", lambda: torch.equal(p.boundary, sub.boundary)),
-        ("running cost (cost, world.obstacles)", lambda: _close(p.q, sub.q)),
-        ("lam", lambda: p.lam == exp.lam),
-    ]
-    if h_components is not None:
-        expected = torch.where(sub.boundary, -h_components / exp.lam, -torch.inf)
-        checks.append(("component final costs (tasks.components, tasks.kappa)", lambda: _close(p.log_z_boundary, expected)))
-    return next((what for what, same in checks if not same()), None)
+# The parts SolvedComponents.mismatch names, in this config's words.
+SAVED_PARTS = {
+    "members": "subsystem members (graph)", "state_shape": "joint state shape (graph, world)", "passive": "passive dynamics (world)",
+    "boundary": "boundary (tasks.goals)", "q": "running cost (cost, world.obstacles)", "lam": "lam",
+    "final_costs": "component final costs (tasks.components, tasks.kappa)",
+}
 
 
 def max_abs_finite(a: Tensor, b: Tensor) -> float:

@@ -93,3 +93,26 @@ def test_unconverged_components_load_only_when_allowed(tmp_path):
     loaded = SolvedComponents.load(path, allow_unconverged=True)
     assert not loaded.converged and loaded.metadata["kind"] == "tasks" and torch.equal(loaded.log_z, sol.log_z)
     assert SolvedComponents.load(SolvedComponents.from_solution(_solved()).save(tmp_path / "ok.pt")).converged
+
+
+def test_mismatch_names_the_first_part_that_is_not_the_saved_problem():
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=1)
+    passive = KroneckerPassive(factors)
+    saved = SolvedComponents.from_solution(solve(passive, q, boundary, h, lam=0.9), {"members": [1, 2]})
+    assert saved.mismatch(passive, q, boundary, 0.9, h, members=(1, 2)) is None
+    assert saved.mismatch(passive, q.float(), boundary, 0.9, h.float()) is None  # a float64 save used in float32
+    other = KroneckerPassive([factors[0], torch.eye(5, dtype=torch.float64)])
+    other_boundary = boundary.clone()
+    other_boundary[-1, -1] = ~other_boundary[-1, -1]
+    cases = {
+        "members": dict(members=(2, 1)),
+        "state_shape": dict(q=q[:, :4], boundary=boundary[:, :4]),
+        "passive": dict(passive=other),
+        "boundary": dict(boundary=other_boundary),
+        "q": dict(q=q * (1 + 1e-5)),  # beyond the rtol of 1e-6
+        "lam": dict(lam=1.0),
+        "final_costs": dict(h=h.flip(0)),
+    }
+    for part, change in cases.items():
+        args = {"passive": passive, "q": q, "boundary": boundary, "lam": 0.9, "h": h, "members": (1, 2), **change}
+        assert saved.mismatch(**args) == part, part

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -102,6 +103,35 @@ class SolvedComponents:
                 "max_iter, or pass allow_unconverged=True to use them anyway"
             )
         return cls(problem, payload["log_z"], payload["metadata"], converged)
+
+    def mismatch(self, passive, q: Tensor, boundary: Tensor, lam: float, h: Tensor | None = None,
+                 members: Sequence[int] | None = None) -> str | None:  # fmt: skip
+        """The first part of the saved problem that is not the given one, or ``None`` if it is.
+
+        Parts, in an order where each check can run (another graph gives other shapes):
+        ``members`` (``metadata["members"]`` against ``members``), ``state_shape``, ``passive``,
+        ``boundary``, ``q``, ``lam`` and, with final costs ``h (F, *S)``, ``final_costs``. Values
+        agree to ``rtol = 1e-6``, so a float64 save can be used in float32.
+        """
+        p = self.problem
+        saved_members = self.metadata.get("members") if isinstance(self.metadata, dict) else None
+        factors = passive.factors if isinstance(passive, KroneckerPassive) else [passive]
+        checks = [
+            ("members", lambda: saved_members is None or members is None or list(saved_members) == list(members)),
+            ("state_shape", lambda: p.state_shape == tuple(q.shape)),
+            ("passive", lambda: len(p.passive.factors) == len(factors)
+             and all(_close(a.dense(), b.dense()) for a, b in zip(p.passive.factors, factors, strict=True))),
+            ("boundary", lambda: torch.equal(p.boundary, boundary)),
+            ("q", lambda: _close(p.q, q)),
+            ("lam", lambda: p.lam == lam),
+        ]
+        if h is not None:
+            checks.append(("final_costs", lambda: _close(p.log_z_boundary, torch.where(boundary, -h / lam, -torch.inf))))
+        return next((part for part, same in checks if not same()), None)
+
+
+def _close(saved: Tensor, given: Tensor) -> bool:
+    return saved.shape == given.shape and torch.allclose(saved.double(), given.double(), rtol=1e-6)
 
 
 def _check_log_z(path, problem: FirstExitProblem, log_z) -> None:
