@@ -3,7 +3,7 @@
     python train/discrete.py                                  # experiment=uav_grid
     python train/discrete.py kernel.precision=[1,4] episodes=200
     python train/discrete.py -m kernel.precision=[1,1],[1,4]  # a sweep; train/summarize.py reads it
-    python train/discrete.py compose_from=RUN_DIR tasks.new={1:[3,3],2:[2,3],3:[5,5]}
+    python train/discrete.py compose_from=RUN_DIR 'tasks.new={1:[3,3],2:[2,3],3:[5,5]}'
 
 One run: solves the component tasks of every subsystem (one batched solve each) and its boundary
 basis; composes the new task with kernel weights (Theorem 1) and with the basis (exact); re-solves
@@ -15,11 +15,8 @@ takes a run's saved components and basis instead of solving anything.
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -38,23 +35,16 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
 from torch import Tensor
-from tqdm import tqdm
 
-from torch_lsoc import compose_final_cost, compose_log_z
 from torch_lsoc.discrete import (
     METHODS,
     Solution,
     SolvedComponents,
-    SubsystemPolicy,
-    TeamEpisodes,
     check_lam,
     check_options,
-    compose_basis,
-    evaluate_policy,
-    simulate_team,
-    solve_basis,
 )
-from torch_lsoc.models import GridTeam, Subsystem, TargetKernel
+from torch_lsoc.models import GridTeam
+from torch_lsoc.studies import DiscreteProblem, StudyHooks, discrete_study
 
 Cell = tuple[int, int]
 ENTRY = "discrete"
@@ -125,29 +115,7 @@ class DiscreteConfig:
 ConfigStore.instance().store(name="discrete_schema", node=DiscreteConfig)
 
 
-@dataclass(frozen=True)
-class Experiment:
-    """A validated configuration: everything a run needs, built before any solving."""
-
-    team: GridTeam
-    starts: dict[int, Cell]
-    components: list[dict[int, Cell]]
-    new: dict[int, Cell]
-    kappa: float
-    lam: float
-    kernel: TargetKernel
-    solver: Callable[..., Solution]
-
-    def start_state(self, central: int) -> tuple[int, ...]:
-        """The subsystem's joint start state (member state indices)."""
-        return tuple(self.team.grid.index(self.starts[a]) for a in self.team.subsystems[central].members)
-
-    def state_indices(self, cells: dict[int, Cell]) -> Tensor:
-        """``(N,)`` state index of every agent's cell."""
-        return torch.tensor([self.team.grid.index(cells[a]) for a in sorted(cells)], device=self.team.device)
-
-
-def build(cfg: DictConfig) -> Experiment:
+def build(cfg: DictConfig) -> DiscreteProblem:
     """Instantiate and validate the configuration; raises :class:`ConfigError` naming the key."""
     device = usable_device(cfg.device)
     world = instantiate(cfg.world, "world")
@@ -193,7 +161,7 @@ def build(cfg: DictConfig) -> Experiment:
         raise ConfigError(
             f"compose_from: {cfg.compose_from} has no {COMPONENTS_DIR}/ folder (a run of train/discrete.py saves one)"
         )
-    return Experiment(team, starts, components, new, float(cfg.tasks.kappa), lam, kernel, solver)
+    return DiscreteProblem(team, starts, components, new, float(cfg.tasks.kappa), lam, kernel, solver)
 
 
 def check_memory(world, graph, tasks: dict, dtype: torch.dtype, device: torch.device) -> None:
@@ -244,73 +212,34 @@ def warn_if_kappa_too_small(team: GridTeam, kappa: float) -> None:
         )
 
 
-class Phases:
-    """One computation per subsystem behind a progress bar; a solver's change per iteration goes
-    to tensorboard as ``residual/<phase>/subsystem_<j>``, and every solve's convergence to
-    ``convergence`` (which stops the run at the first unconverged one unless allowed)."""
+class RunHooks(StudyHooks):
+    """A solver's change per iteration to tensorboard as ``residual/<phase>/subsystem_<j>``; every
+    solve's and evaluation's convergence to ``convergence`` (which stops the run at the first
+    unconverged one unless allowed)."""
 
-    def __init__(self, exp: Experiment, board: TensorboardRun, progress: bool, convergence: Convergence):
-        self.exp, self.board, self.progress, self.convergence = exp, board, progress, convergence
+    def __init__(self, board: TensorboardRun, convergence: Convergence):
+        self.board, self.convergence, self.series = board, convergence, {}
 
-    def each(self, phase: str, compute: Callable[[Subsystem, Callable[[int, float], None]], Any]) -> dict[int, Any]:
-        """``{central: compute(subsystem, callback)}``."""
-        out = {}
-        with tqdm(self.exp.team.subsystems.items(), desc=phase, disable=not self.progress, file=sys.stderr) as bar:
-            for j, sub in bar:
-                out[j] = compute(sub, self._callback(bar, j, f"residual/{phase.replace(' ', '_')}/subsystem_{j}"))
-        return out
+    def iteration(self, phase: str, central: int, iteration: int, change: float) -> None:
+        tag = f"residual/{phase.replace(' ', '_')}/subsystem_{central}"
+        if tag not in self.series:
+            self.series[tag] = self.board.series(tag)
+        self.series[tag](iteration, change)
 
-    def _callback(self, bar: tqdm, central: int, tag: str) -> Callable[[int, float], None]:
-        series = self.board.series(tag)
+    def solved(self, phase: str, central: int, solution: Solution) -> None:
+        self.convergence.solution(phase.replace(" ", "_"), central, solution)
 
-        def callback(iteration: int, change: float) -> None:
-            series(iteration, change)
-            bar.set_postfix(subsystem=central, iteration=iteration, change=f"{change:.1e}", refresh=False)
-
-        return callback
-
-    def _checked(self, phase: str, solve: Callable[[Subsystem, Callable], Solution]) -> dict[int, Solution]:
-        def compute(sub: Subsystem, callback) -> Solution:
-            solution = solve(sub, callback)
-            self.convergence.solution(phase.replace(" ", "_"), sub.central, solution)
-            return solution
-
-        return self.each(phase, compute)
-
-    def solve(self, phase: str, h: dict[int, Tensor]) -> dict[int, Solution]:
-        """The configured solver on final costs ``h[central] (F, *S)`` of every subsystem."""
-        exp = self.exp
-        return self._checked(
-            phase, lambda sub, cb: exp.solver(sub.passive, sub.q, sub.boundary, h[sub.central], exp.lam, callback=cb)
-        )
-
-    def solve_basis(self) -> dict[int, Solution]:
-        exp = self.exp
-        return self._checked(
-            "boundary basis",
-            lambda sub, cb: solve_basis(sub.passive, sub.q, sub.boundary, exp.lam, **exp.solver.keywords, callback=cb),
-        )
-
-    def evaluate(self, policy_log_z: dict[int, Tensor], h: dict[int, Tensor]) -> dict[int, Tensor]:
-        """``{central: V (*S)}`` of each subsystem's desirability policy under final cost ``h``, by exact
-        policy evaluation; its linear solve's convergence is checked like a solve's."""
-        exp = self.exp
-
-        def compute(sub: Subsystem, _) -> Tensor:
-            value = evaluate_policy(policy_log_z[sub.central], sub.passive, sub.q, sub.boundary, h[sub.central], exp.lam)
-            detail = f"GMRES relative residual {value.linear_residual:.3g} after {value.matvecs} operator applications"
-            numbers = {"linear_residual": value.linear_residual, "residual": value.residual, "matvecs": value.matvecs}
-            self.convergence.record("policy_evaluation", sub.central, value.converged, detail, numbers, fix="")
-            return value.value[0]
-
-        return self.each("policy evaluation", compute)
+    def evaluated(self, central: int, value) -> None:
+        detail = f"GMRES relative residual {value.linear_residual:.3g} after {value.matvecs} operator applications"
+        numbers = {"linear_residual": value.linear_residual, "residual": value.residual, "matvecs": value.matvecs}
+        self.convergence.record("policy_evaluation", central, value.converged, detail, numbers, fix="")
 
 
 def component_path(run_dir: Path, central: int, basis: bool) -> Path:
     return Path(run_dir) / COMPONENTS_DIR / f"{'basis' if basis else 'tasks'}_subsystem_{central}.pt"
 
 
-def save_solved(exp: Experiment, run_dir: Path, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
+def save_solved(exp: DiscreteProblem, run_dir: Path, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
     """Every subsystem's component and basis solutions, with their convergence in the metadata."""
     targets = [{a: list(c[a]) for a in c} for c in exp.components]
     for j, sub in exp.team.subsystems.items():
@@ -321,7 +250,7 @@ def save_solved(exp: Experiment, run_dir: Path, solved: dict[int, Solution], bas
 
 
 def load_solved(
-    exp: Experiment, run_dir: Path, h_components: dict[int, Tensor], convergence: Convergence
+    exp: DiscreteProblem, run_dir: Path, h_components: dict[int, Tensor], convergence: Convergence
 ) -> tuple[dict, dict]:
     """The component and basis ``log_z`` saved by the run in ``run_dir``, checked to be readable,
     converged (or allowed not to be), and to solve the configured problem:
@@ -358,59 +287,6 @@ SAVED_PARTS = {
 }
 
 
-def max_abs_finite(a: Tensor, b: Tensor) -> float:
-    """``max |a - b|`` over states where both are finite; ``inf`` if they are finite on different states."""
-    finite = torch.isfinite(a)
-    if not torch.equal(finite, torch.isfinite(b)):
-        return float("inf")
-    return (a - b)[finite].abs().max().item() if bool(finite.any()) else 0.0
-
-
-def episode_summary(episodes: TeamEpisodes, exp: Experiment, max_steps: int) -> dict:
-    """Success rate, mean steps (until every agent froze, else ``max_steps``), mean team cost and
-    the count of each terminal joint cell ``"[[r,c],...]"``, most frequent first."""
-    frozen = (episodes.freeze_steps >= 0).all(1)
-    steps = torch.where(frozen, episodes.freeze_steps.max(1).values, max_steps)
-    finals, counts = torch.unique(episodes.trajectories[:, -1], dim=0, return_counts=True)
-    cells = {}
-    for k in counts.argsort(descending=True, stable=True).tolist():
-        cells[json.dumps([exp.team.grid.cell(int(i)) for i in finals[k]], separators=(",", ":"))] = int(counts[k])
-    return {
-        "success_rate": episodes.success.double().mean().item(),
-        "mean_steps": steps.double().mean().item(),
-        "mean_cost": episodes.total_costs.double().mean().item(),
-        "terminal_cells": cells,
-    }
-
-
-@dataclass
-class Policy:
-    """A team policy: per subsystem the ``log_z`` acted on and the final cost charged; its targets."""
-
-    log_z: dict[int, Tensor]
-    final_cost: dict[int, Tensor]
-    targets: dict[int, Cell]
-
-
-def simulate(exp: Experiment, cfg: DictConfig, policies: dict[str, Policy]) -> tuple[dict, dict]:
-    """Team episodes of every policy: ``({name: summary}, {name: (T+1, N) first sampled trajectory})``."""
-    generator = torch.Generator(device=exp.team.device).manual_seed(cfg.seed)
-    starts = exp.state_indices(exp.starts)
-    summaries, samples = {}, {}
-    for name, policy in tqdm(policies.items(), desc="episodes", disable=not cfg.progress, file=sys.stderr):
-        team_policy = {
-            j: SubsystemPolicy(j, s.members, s.passive, s.q, s.boundary, policy.log_z[j], policy.final_cost[j])
-            for j, s in exp.team.subsystems.items()
-        }
-        targets = exp.state_indices(policy.targets)
-        episodes = simulate_team(
-            team_policy, starts, targets, cfg.episodes, max_steps=cfg.max_steps, lam=exp.lam, generator=generator
-        )
-        summaries[name] = episode_summary(episodes, exp, cfg.max_steps)
-        samples[name] = episodes.trajectories[0].cpu()
-    return summaries, samples
-
-
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """One run of the experiment into ``run_dir``; returns what it writes to ``results.json``.
 
@@ -420,103 +296,47 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     exp = build(cfg)
     max_iter, tol = exp.solver.keywords.get("max_iter", "the default"), exp.solver.keywords.get("tol") or "the dtype default"
     convergence = Convergence(cfg.allow_unconverged, f"raise solver.max_iter (now {max_iter}) or loosen solver.tol (now {tol})")
-    h_comp = {j: torch.stack([exp.team.final_cost(j, c, exp.kappa) for c in exp.components]) for j in exp.team.subsystems}
     watch = Stopwatch()
     loaded = None
     if cfg.compose_from is not None:  # before anything is written: a mismatch is a configuration error
         with watch("load_components_s"):
-            loaded = load_solved(exp, Path(cfg.compose_from), h_comp, convergence)
+            loaded = load_solved(exp, Path(cfg.compose_from), exp.component_final_costs(), convergence)
     with claimed(Path(run_dir), identity(ENTRY, cfg)):
-        return experiment(exp, cfg, Path(run_dir), h_comp, loaded, convergence, watch)
+        return experiment(exp, cfg, Path(run_dir), loaded, convergence, dict(watch.seconds))
 
 
-def experiment(exp: Experiment, cfg: DictConfig, run_dir: Path, h_comp: dict[int, Tensor], loaded: tuple | None,
-               convergence: Convergence, watch: Stopwatch) -> dict:
+def experiment(exp: DiscreteProblem, cfg: DictConfig, run_dir: Path, loaded: tuple | None, convergence: Convergence,
+               seconds: dict[str, float]) -> dict:
     """The run itself, in its claimed ``run_dir``; ``loaded``: the components of ``compose_from``."""
-    team, lam, solving = exp.team, exp.lam, loaded is None
-    subsystems = team.subsystems
-    h_new = {j: team.final_cost(j, exp.new, exp.kappa) for j in subsystems}
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
-    phases = Phases(exp, board, cfg.progress, convergence)
-    if solving:
-        with watch("solve_components_s"):
-            solved = phases.solve("components", h_comp)
-        with watch("solve_basis_s"):
-            solved_basis = phases.solve_basis()
-        save_solved(exp, run_dir, solved, solved_basis)
-        components = {j: s.log_z for j, s in solved.items()}
-        basis = {j: s.log_z for j, s in solved_basis.items()}
+    study = discrete_study(exp, episodes=cfg.episodes, max_steps=cfg.max_steps,
+                           generator=torch.Generator(device=exp.team.device).manual_seed(cfg.seed), saved=loaded,
+                           hooks=RunHooks(board, convergence), progress=cfg.progress)  # fmt: skip
+    seconds = {**seconds, **study.timings}
+    if loaded is None:
+        save_solved(exp, run_dir, study.solved, study.solved_basis)
     else:
-        components, basis = loaded
-    with watch("compose_s"):
-        log_w = {j: exp.kernel.log_weights(team, j, exp.components, exp.new) for j in subsystems}
-        kernel_lz = {j: compose_log_z(components[j], log_w[j]) for j in subsystems}
-    with watch("compose_basis_s"):
-        basis_lz = {j: compose_basis(basis[j], h_new[j], s.boundary, lam) for j, s in subsystems.items()}
-    h_composed = {j: compose_final_cost(h_comp[j], log_w[j], lam) for j in subsystems}
-    if solving:
-        with watch("resolve_new_s"):
-            optimum = {j: s.log_z[0] for j, s in phases.solve("resolve new", h_new).items()}
-        direct = {j: s.log_z[0] for j, s in phases.solve("direct composed", h_composed).items()}
-    else:
-        seconds = watch.seconds
         print(
             f"composed the new task {exp.new} from the components saved in {cfg.compose_from}, without solving: "
             f"{seconds['compose_s']:.4f} s (kernel weights), {seconds['compose_basis_s']:.4f} s (basis); "
             f"loading them took {seconds['load_components_s']:.2f} s"
         )
-        # The boundary basis composes any final cost exactly: it stands in for the direct solves.
-        optimum = basis_lz
-        direct = {j: compose_basis(basis[j], h_composed[j], s.boundary, lam) for j, s in subsystems.items()}
-    with watch("evaluate_s"):
-        on_new = phases.evaluate(kernel_lz, h_new)
-
-    subsystem_results = {}
-    for j, sub in subsystems.items():
-        s0 = exp.start_state(j)
-        v_opt, v_comp = -lam * optimum[j][s0].item(), on_new[j][s0].item()
-        subsystem_results[str(j)] = {
-            "agents": list(sub.members),
-            "n_joint": sub.q.numel(),
-            "n_boundary": int(sub.boundary.sum()),
-            "weights": log_w[j].exp().tolist(),
-            "logz_start_components": components[j][(slice(None), *s0)].tolist(),
-            "logz_start_composite": kernel_lz[j][s0].item(),
-            "composite_vs_direct_max_abs": max_abs_finite(kernel_lz[j], direct[j]),
-            "V_start_new_optimal": v_opt,
-            "V_start_composite_on_new": v_comp,
-            "gap": v_comp - v_opt,
-            # The basis composite against the re-solved new task: exact up to the solves' tolerance
-            # (null when composing from saved components: the basis composite is the optimum there).
-            "basis_vs_resolved_max_abs": max_abs_finite(basis_lz[j], optimum[j]) if solving else None,
-            **convergence.of(j),
-        }
-    policies = {
-        f"component_{f + 1}": Policy({j: components[j][f] for j in subsystems}, {j: h_comp[j][f] for j in subsystems}, targets)
-        for f, targets in enumerate(exp.components)
-    }
-    policies["kernel_composite"] = Policy(kernel_lz, h_new, exp.new)
-    policies["basis_composite"] = Policy(basis_lz, h_new, exp.new)
-    if solving:
-        policies["resolved_new"] = Policy(optimum, h_new, exp.new)
-    with watch("simulate_s"):
-        episode_results, samples = simulate(exp, cfg, policies)
-
     results = {
-        "subsystems": subsystem_results,
-        "episodes": episode_results,
-        "timings": {k: watch.seconds.get(k) for k in TIMINGS},
+        "subsystems": {str(j): {**r.as_dict(), **convergence.of(j)} for j, r in study.subsystems.items()},
+        "episodes": {name: e.as_dict() for name, e in study.episodes.items()},
+        "timings": {k: seconds.get(k) for k in TIMINGS},
         "converged": convergence.converged,
         "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
     }
-    heat = {f"component {f + 1}": lz for f, lz in enumerate(components[cfg.heatmap_agent])}
-    heat.update({"kernel composite": kernel_lz[cfg.heatmap_agent], "optimum of the new task": optimum[cfg.heatmap_agent]})
-    figures = write_figures(exp, cfg, run_dir, board, policies, samples, episode_results, heat)
-    log_results(board, results, watch.seconds)
+    central = cfg.heatmap_agent
+    heat = {f"component {f + 1}": lz for f, lz in enumerate(study.components[central])}
+    heat.update({"kernel composite": study.composite[central], "optimum of the new task": study.optimum[central]})
+    figures = write_figures(exp, cfg, run_dir, board, study.policies, study.samples, results["episodes"], heat)
+    log_results(board, results, seconds)
     board.close()
     # Last: a run killed before this line leaves no results.json, so it does not look finished.
     results_path = write_results(run_dir, results)
-    report(results, watch.seconds, results_path, figures, board.log_dir, run_dir if solving else None, convergence.unconverged())
+    report(results, seconds, results_path, figures, board.log_dir, run_dir if loaded is None else None, convergence.unconverged())
     return results
 
 

@@ -1,13 +1,14 @@
-"""train/common: brace-expansion undoing, one-line errors, atomic writes, flattening."""
+"""train/common: brace-expanded overrides refused, one-line errors, atomic writes, flattening."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 
 import pytest
-from common.config import ConfigError, config_errors, is_override, one_line
+from common.config import ConfigError, config_errors, one_line
+from common.overrides import check_brace_expanded
 from common.results import flatten, write_atomic
-from common.shell import brace_expand, rejoin_overrides
 from hydra.errors import HydraException
 
 OVERRIDES = [
@@ -27,15 +28,17 @@ def bash_words(word: str) -> list[str]:
 
 
 @pytest.mark.parametrize("override", OVERRIDES)
-def test_brace_expanded_overrides_are_put_back_together(override):
+def test_a_dict_override_the_shell_brace_expanded_is_refused_with_the_fix(override):
     words = bash_words(override)
-    assert len(words) > 1 and brace_expand(override) == words
-    assert rejoin_overrides(["-m", *words, "seed=1"], is_override) == ["-m", override, "seed=1"]
+    assert len(words) > 1
+    key = override.split("=")[0]
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: .* the shell brace-expanded into several words: quote it, e.g. '"):
+        check_brace_expanded(["-m", *words, "seed=1"])
+    check_brace_expanded(["-m", override, "seed=1"])  # quoted: one word, accepted
 
 
 def test_valid_overrides_are_left_alone():
-    args = ["kernel.precision=[1,1],[1,4]", "x=a:1", "x=b:1", "hydra.run.dir=out"]
-    assert rejoin_overrides(args, is_override) == args
+    check_brace_expanded(["kernel.precision=[1,1],[1,4]", "x=a:1", "hydra.run.dir=out", "--cfg", "job"])
 
 
 def test_one_line_joins_causes_and_drops_bookkeeping():

@@ -104,7 +104,7 @@ def test_compose_from_saved_components_does_not_solve(default_run, discrete, com
         raise AssertionError("compose_from must not solve")
 
     monkeypatch.setattr("torch_lsoc.discrete.solve", no_solving)  # what the solver config instantiates
-    monkeypatch.setattr(discrete, "solve_basis", no_solving)
+    monkeypatch.setattr("torch_lsoc.studies._discrete.solve_basis", no_solving)  # what the study calls
     # The same task again, from the saved components: it reproduces the solving run (another task
     # and kernel, from the shell, in test_summarize.py).
     again = discrete.run(compose_discrete(f"compose_from={run_dir}", "episodes=5"), tmp_path / "again")
@@ -227,7 +227,7 @@ def test_misspelt_keys_fail_at_composition(compose_discrete):
 
 
 def run_cli(*args: str, shell: bool = False) -> subprocess.CompletedProcess:
-    """train/discrete.py as a user runs it; ``shell``: one bash command line, unquoted overrides."""
+    """train/discrete.py as a user runs it; ``shell``: one bash command line (the shell splits and expands it)."""
     argv = [sys.executable, "train/discrete.py", *args]
     command = ["bash", "-c", " ".join(argv)] if shell else argv
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -237,8 +237,9 @@ def run_cli(*args: str, shell: bool = False) -> subprocess.CompletedProcess:
     ("args", "message"),
     [
         (["episdoes=3"], "error: Could not override 'episdoes'"),
-        # Unquoted, bash brace-expands the dict into six words; the entry point puts it back.
-        (["tasks.new={1:[1,1],2:[2,3],3:[5,5]}"], r"error: tasks.new: \[1, 1\] is not a goal cell of agent 1"),
+        # Unquoted, bash brace-expands the dict into six words: refused with the fix; quoted, it is read.
+        (["tasks.new={1:[1,1],2:[2,3],3:[5,5]}"], r"error: tasks.new: '1:\[1' is a piece of a dict override the shell brace-expanded"),
+        (["'tasks.new={1:[1,1],2:[2,3],3:[5,5]}'"], r"error: tasks.new: \[1, 1\] is not a goal cell of agent 1"),
         (["world.obstacles=[[5,1]]"], r"error: starts: agent 1 starts on the obstacle \[5, 1\]"),
     ],
 )

@@ -1,4 +1,4 @@
-"""A sweep run from the shell (unquoted overrides, composing from saved components) and
+"""A sweep run from the shell (a quoted dict override, composing from saved components) and
 train/summarize.py over it."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def sweep(default_run, tmp_path_factory):
     run_dir, _ = default_run
     sweep_dir = tmp_path_factory.mktemp("sweep")
     done = run_cli(
-        "-m", f"compose_from={run_dir}", "tasks.new={1:[3,3],2:[2,3],3:[5,5]}", "kernel.precision=[1,1],[1,4]",
+        "-m", f"compose_from={run_dir}", "'tasks.new={1:[3,3],2:[2,3],3:[5,5]}'", "kernel.precision=[1,1],[1,4]",
         "episodes=5", "progress=false", f"hydra.sweep.dir={sweep_dir}", shell=True,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr

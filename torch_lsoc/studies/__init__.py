@@ -1,4 +1,4 @@
-"""Studies: the paper's experiments as Hydra-free functions, build → run every mode → a typed result.
+"""Studies: the paper's experiments (discrete and continuous) as Hydra-free functions, build → run every mode → a typed result.
 
 A study takes a validated problem (built from :mod:`torch_lsoc.models`), one
 :class:`NoiseStreams` for every random draw, and returns frozen dataclasses whose ``as_dict`` is
@@ -16,13 +16,26 @@ from ._continuous import (
     sampled_modes,
     shared_plant_noise,
 )
+from ._discrete import (
+    DiscreteProblem,
+    DiscreteResult,
+    EpisodeSummary,
+    StudyHooks,
+    SubsystemResult,
+    TeamPolicy,
+    discrete_study,
+    episode_summary,
+    max_abs_finite,
+    simulate_policies,
+)
 from ._learned import GRID, learned_modes, subsystem_models
 from ._results import ContinuousResult, ModeResult, OpenLoopReference, along_track_bound, mode_result
 from ._streams import COMPOSITE, NoiseStreams
 from ._study import continuous_study
 
 __all__ = [
-    "COMPOSITE", "GRID", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES", "ContinuousProblem",
+    "COMPOSITE", "GRID", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "StudyHooks", "SubsystemResult",
+    "TeamPolicy", "discrete_study", "episode_summary", "max_abs_finite", "simulate_policies", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES", "ContinuousProblem",
     "ContinuousResult", "ModeResult", "ModeRuns", "NoiseStreams", "OpenLoopReference", "along_track_bound",
     "continuous_study", "learned_modes", "mode_result", "open_loop_reference", "recorded_mixing", "sampled_modes",
     "shared_plant_noise", "subsystem_models",

@@ -26,14 +26,12 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException, InstantiationException
 from hydra.types import RunMode
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .results import FAILED_NAME, objective, write_atomic
-from .shell import rejoin_overrides
 from .sweep import unfinished_jobs
 
 EXIT_CONFIG_ERROR = 2
@@ -106,15 +104,6 @@ def one_line(err: BaseException) -> str:
             parts.append(text)
         err = err.__cause__
     return ": ".join(parts)
-
-
-def is_override(word: str) -> bool:
-    """Whether ``word`` parses as one Hydra override."""
-    try:
-        OverridesParser.create().parse_override(word)
-        return True
-    except HydraException:
-        return False
 
 
 def _describe(err: BaseException) -> tuple[str, int] | None:
@@ -211,7 +200,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     Args:
         config_path: absolute (the task is wrapped here, so Hydra cannot place a relative one).
     """
-    from .overrides import check_integer_keys, check_overrides, integer_key_hint  # they import this module
+    from .overrides import check_brace_expanded, check_integer_keys, check_overrides, integer_key_hint  # they import this module
 
     user_wants_traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
 
@@ -237,10 +226,10 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
             # Exiting here, not raising, keeps Hydra from logging the failed job as well.
             fail(err, *described)
 
-    args = rejoin_overrides(sys.argv[1:], is_override)
-    sys.argv = [sys.argv[0], *args]
+    args = sys.argv[1:]
     _export_train_path()
     try:
+        check_brace_expanded(args)
         check_overrides(args)
     except ConfigError as err:
         fail(err)

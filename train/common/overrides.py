@@ -35,6 +35,18 @@ def check_overrides(args: list[str]) -> None:
             )
 
 
+def check_brace_expanded(args: list[str]) -> None:
+    """Refuse the words a shell makes of an unquoted dict override: bash and zsh brace-expand
+    ``k={1:[2,2],2:[2,3]}`` into ``k=1:[2 k=2] k=2:[2 k=3]``, values whose brackets do not balance."""
+    for word in args:
+        key, sep, value = word.partition("=")
+        if sep and (value.count("[") != value.count("]") or value.count("{") != value.count("}")):
+            raise ConfigError(
+                f"{key.lstrip('+~')}: {value!r} is a piece of a dict override the shell brace-expanded into several words: "
+                f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}'"
+            )
+
+
 def check_integer_keys(cfg, path: str = "") -> None:
     """Refuse a dict holding both an integer key and its string twin: ``+cost.1.0.weight=1`` adds
     the string key '1' beside agent 1 (dotted overrides cannot address integer keys) and is ignored."""
