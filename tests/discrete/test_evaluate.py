@@ -45,8 +45,11 @@ def test_any_policy_against_dense_solve():
     P = K.dense()
     U = P * potential.reshape(1, -1).exp()
     U = U / U.sum(1, keepdim=True)
-    dense = evaluate_matrix_policy(U, K, q, boundary, h)
+    direct = evaluate_matrix_policy(U, K, q, boundary, h)
+    dense = direct.value
     torch.testing.assert_close(pv.value, dense, rtol=0, atol=1e-10)
+    # The same result type as evaluate_policy's: a direct solve, exact to round-off in float64.
+    assert direct.converged and direct.matvecs == 0 and direct.linear_residual < 1e-13 and direct.residual < 1e-12
     # The optimum is no worse than any policy (a sanity check of the oracle itself).
     assert (-solve(K, q, boundary, h).log_z <= dense + 1e-10).all()
 

@@ -97,9 +97,11 @@ def evaluate_policy(
     return PolicyValue(value, matvecs + more, residual, linear_residual, linear_residual <= rtol)
 
 
-def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) -> Tensor:
+def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0, rtol: float | None = None) -> PolicyValue:
     """Evaluate any joint policy given as a dense ``(n, n)`` row-stochastic matrix over flat joint
-    states (small problems), by a dense direct solve. Returns ``V (F, S_1..S_k)``.
+    states (small problems), by a dense direct solve: a :class:`PolicyValue` like
+    :func:`evaluate_policy`'s (``matvecs`` 0; ``linear_residual`` the solve's own relative residual,
+    ``converged`` when it is at most ``rtol``, by default the dtype's ``evaluate`` tolerance).
 
     ``u`` must be absolutely continuous w.r.t. ``p̄`` (else the KL cost is infinite: an error).
     """
@@ -123,7 +125,12 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     interior = ~b
     A = torch.eye(int(interior.sum()), dtype=q.dtype, device=q.device) - U[interior][:, interior]
     rhs = cost[interior][:, None] + U[interior][:, b] @ h_flat[:, b].T
-    v_int = torch.linalg.solve(A, rhs).T
+    v_int = torch.linalg.solve(A, rhs)
+    linear = float(((A @ v_int - rhs).norm(dim=0) / rhs.norm(dim=0).clamp_min(torch.finfo(q.dtype).tiny)).max())
     value = torch.where(b, h_flat, 0)
-    value[:, interior] = v_int
-    return value.reshape(problem.n_tasks, *shape)
+    value[:, interior] = v_int.T
+    inner = value[:, interior]
+    bellman = (inner - cost[interior] - value @ U[interior].T).abs() / (1 + inner.abs())
+    bellman = torch.where(torch.isfinite(inner), bellman, 0)  # over finite states, as evaluate_policy's
+    rtol = tolerance("evaluate", q.dtype) if rtol is None else rtol
+    return PolicyValue(value.reshape(problem.n_tasks, *shape), 0, float(bellman.max()), linear, linear <= rtol)
