@@ -2,7 +2,8 @@
 evaluation, simulation, basis and recording agree to float32's precision.
 
 float32 keeps ~7 digits; a fixed-point solve accumulates its rounding over tens of sweeps, so the
-float32 results are compared relative to ``1 + |x|`` at 1e-4 (measured worst here: ~1e-6).
+float32 results are compared relative to ``1 + |x|`` at 1e-4 (measured worst here: 6.9e-6, the
+control probabilities; a recording, cast once, 4.3e-8).
 """
 
 import pytest
