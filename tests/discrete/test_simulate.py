@@ -36,17 +36,17 @@ def test_component_episodes_shapes_and_semantics(team_and_solutions):
     team, sols = team_and_solutions
     targets = _cells(team, [PAPER_COMPONENTS[0][a] for a in (1, 2, 3)])
     ep = simulate_team(_policies(team, sols, 0), _cells(team, STARTS), targets, 300, generator=torch.Generator().manual_seed(0))
-    E, T1, N = ep.trajectories.shape
+    T1, E, N = ep.trajectories.shape
     assert (E, N) == (300, 3) and T1 <= 51 and ep.costs.shape == (300, 3)
-    assert torch.equal(ep.trajectories[:, 0], _cells(team, STARTS).expand(300, 3))
+    assert torch.equal(ep.trajectories[0], _cells(team, STARTS).expand(300, 3))
     # Frozen agents never move again; agents that froze sit on a boundary of their subsystem.
     for e in range(20):
         for a in range(3):
             s = int(ep.freeze_steps[e, a])
             if s >= 0:
-                assert (ep.trajectories[e, s:, a] == ep.trajectories[e, s, a]).all()
+                assert (ep.trajectories[s:, e, a] == ep.trajectories[s, e, a]).all()
     # Every move is to a wind successor (self or 4-neighbour).
-    steps = (ep.trajectories[:, 1:] - ep.trajectories[:, :-1]).abs()
+    steps = (ep.trajectories[1:] - ep.trajectories[:-1]).abs()
     assert bool(((steps == 0) | (steps == 1) | (steps == 5)).all())
     assert ep.success.float().mean() > 0.9  # the component policy reaches its own targets
 
@@ -69,7 +69,7 @@ def test_first_move_frequencies_follow_local_marginal(team_and_solutions):
     control = joint_control(pol.log_z, pol.passive, starts[[1, 2]][None])
     probs, succ = control.local(1)[0, 0].exp(), control.successors[1][0]
     for p, s in zip(probs.tolist(), succ.tolist(), strict=True):
-        freq = (ep.trajectories[:, 1, 2] == s).float().mean().item()
+        freq = (ep.trajectories[1, :, 2] == s).float().mean().item()
         assert abs(freq - p) < 4 * math.sqrt(p * (1 - p) / E) + 1e-12  # 4σ binomial band
 
 
@@ -88,12 +88,12 @@ def test_one_step_cost_accounting():
     control = joint_control(log_z, sub.passive, starts[[1, 2]][None])
     local = control.local(1)[0, 0]
     for e in range(200):
-        nxt = int(ep.trajectories[e, 1, 2])
+        nxt = int(ep.trajectories[1, e, 2])
         d = control.successors[1][0].tolist().index(nxt)
         expected = sub.q[starts[1], starts[2]] + local[d] - control.log_passive[1][0, d]
         if ep.freeze_steps[e, 2] == 1:
-            assert sub.boundary[ep.trajectories[e, 1, 1], nxt]
-            expected = expected + h[ep.trajectories[e, 1, 1], nxt]
+            assert sub.boundary[ep.trajectories[1, e, 1], nxt]
+            expected = expected + h[ep.trajectories[1, e, 1], nxt]
         assert ep.costs[e, 2].item() == pytest.approx(expected.item(), abs=1e-10)
 
 

@@ -44,7 +44,8 @@ class TeamEpisodes:
     """``E`` simulated episodes of ``N`` agents, ``T`` steps.
 
     Attributes:
-        trajectories: ``(E, T+1, N)`` state index of every agent at every step.
+        trajectories: ``(T+1, E, N)`` state index of every agent at every step (time first, as in
+            ``TeamTrajectory.states``).
         costs: ``(E, N)`` episode cost of every agent.
         freeze_steps: ``(E, N)`` step at which each agent froze (``-1``: never).
         success: ``(E,)`` every agent frozen on its target state.
@@ -125,4 +126,4 @@ def simulate_team(
         history.append(positions.clone())
         freeze(step)
     success = frozen.all(1) & (positions == targets).all(1)
-    return TeamEpisodes(torch.stack(history, 1), costs, freeze_steps, success)
+    return TeamEpisodes(torch.stack(history), costs, freeze_steps, success)

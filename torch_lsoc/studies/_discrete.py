@@ -109,7 +109,7 @@ def episode_summary(episodes: TeamEpisodes, grid: GridWorld, max_steps: int) -> 
     """The :class:`EpisodeSummary` of ``episodes`` run with at most ``max_steps`` steps."""
     frozen = (episodes.freeze_steps >= 0).all(1)
     steps = torch.where(frozen, episodes.freeze_steps.max(1).values, max_steps)
-    finals, counts = torch.unique(episodes.trajectories[:, -1], dim=0, return_counts=True)
+    finals, counts = torch.unique(episodes.trajectories[-1], dim=0, return_counts=True)
     cells = {}
     for k in counts.argsort(descending=True, stable=True).tolist():
         cells[json.dumps([grid.cell(int(i)) for i in finals[k]], separators=(",", ":"))] = int(counts[k])
@@ -131,7 +131,7 @@ def simulate_policies(
         run = simulate_team(team_policy, starts, problem.state_indices(policy.targets), episodes, max_steps=max_steps,
                             lam=problem.lam, generator=generator)  # fmt: skip
         summaries[name] = episode_summary(run, problem.team.grid, max_steps)
-        samples[name] = run.trajectories[0].cpu()
+        samples[name] = run.trajectories[:, 0].cpu()
     return summaries, samples
 
 
