@@ -34,3 +34,11 @@ def test_every_named_tolerance_has_both_dtypes_and_float32_is_the_looser():
     for name, by_dtype in TOLERANCES.items():
         assert set(by_dtype) == {F32, F64}, name
         assert tolerance(name, F32) > tolerance(name, F64) > 0, name
+
+
+def test_kernel_weights_follow_the_policy_too():
+    from torch_lsoc import kernel_log_weights
+
+    assert kernel_log_weights([[0, 0], [2, 0]], [1, 0], 1.0).dtype == torch.get_default_dtype()
+    with pytest.raises(TypeError, match="new_target is torch.float32, expected torch.float64"):
+        kernel_log_weights(torch.zeros(2, 2, dtype=F64), torch.zeros(2, dtype=F32), 1.0)

@@ -14,6 +14,7 @@ from ._compose import (
     kernel_weights,
     log_mixing_weights,
     mixing_weights,
+    one_hot_log_weights,
 )
 from ._graph import AgentGraph
 
@@ -29,5 +30,6 @@ __all__ = [
     "log_mixing_weights",
     "mixing_weights",
     "models",
+    "one_hot_log_weights",
 ]
 __version__ = "0.1.0"

@@ -23,10 +23,8 @@ def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision)
         new_target: ``(d,)`` stacked target of the new task.
         precision: a positive scalar or a ``(d,)`` diagonal.
     """
-    targets = torch.as_tensor(component_targets)
-    if not targets.is_floating_point():
-        targets = targets.double()
-    new = torch.as_tensor(new_target, dtype=targets.dtype, device=targets.device)
+    targets = as_float("component_targets", component_targets)
+    new = as_float("new_target", new_target, targets.dtype, targets.device)
     if targets.ndim != 2 or targets.shape[0] == 0:
         raise ValueError(f"component_targets must be (F, d) with F >= 1, got shape {tuple(targets.shape)}")
     if new.shape != targets.shape[1:]:
@@ -35,7 +33,7 @@ def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision)
         if not bool(torch.isfinite(value).all()):
             index = tuple(int(i) for i in (~torch.isfinite(value)).nonzero()[0])
             raise ValueError(f"{name} must be finite, got {value[index].item()} at index {index}")
-    prec = torch.as_tensor(precision, dtype=targets.dtype, device=targets.device)
+    prec = as_float("precision", precision, targets.dtype, targets.device)
     if prec.ndim not in (0, 1) or (prec.ndim == 1 and prec.shape != new.shape):
         raise ValueError(f"precision must be a scalar or ({new.shape[0]},), got shape {tuple(prec.shape)}")
     if not bool(torch.isfinite(prec).all()) or bool((prec <= 0).any()):
@@ -69,6 +67,14 @@ def compose_log_z(log_z: Tensor, log_weights: Tensor) -> Tensor:
 def compose_final_cost(final_costs: Tensor, log_weights: Tensor, lam: float = 1.0) -> Tensor:
     """Composite final cost ``h = -λ log Σ_f w_f exp(-h^f/λ)``: ``(F, *S) -> (*S)``."""
     return -lam * torch.logsumexp(_check_log_weights(final_costs, log_weights) - final_costs / lam, dim=0)
+
+
+def one_hot_log_weights(n_tasks: int, task: int, like: Tensor) -> Tensor:
+    """``(F,)`` log-weights that keep task ``task`` alone (0 there, ``-inf`` elsewhere), in ``like``'s
+    dtype and device: composing with them gives that component back."""
+    out = torch.full((n_tasks,), -torch.inf, dtype=like.dtype, device=like.device)
+    out[task] = 0.0
+    return out
 
 
 def mixing_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:

@@ -21,6 +21,7 @@ TOLERANCES = {
     "solve": {torch.float32: 1e-5, torch.float64: 1e-12},  # a solver's change in log Z, relative to 1 + |log Z|
     "evaluate": {torch.float32: 1e-6, torch.float64: 1e-13},  # policy evaluation's GMRES residual, relative
     "checkpoint_probe": {torch.float32: 1e-4, torch.float64: 1e-9},  # a reloaded network's outputs, relative
+    "saved_problem": {torch.float32: 1e-6, torch.float64: 1e-10},  # saved components' problem against the given one
 }
 
 
@@ -87,9 +88,14 @@ def as_float(name: str, value, dtype=None, device=None) -> Tensor:
     check_dtype(name, value)
     if dtype is not None and value.dtype != dtype:
         raise TypeError(f"{name} is {value.dtype}, expected {dtype}: build it in {dtype}")
-    if device is not None and value.device != torch.device(device):
-        raise TypeError(f"{name} is on {value.device}, expected {torch.device(device)}: build it there")
+    if device is not None and value.device != _resolved(device):
+        raise TypeError(f"{name} is on {value.device}, expected {_resolved(device)}: build it there")
     return value
+
+
+def _resolved(device) -> torch.device:
+    """``device`` with its index filled in (``"cuda"`` is the current ``cuda:0``), as a tensor reports it."""
+    return torch.empty(0, device=device).device
 
 
 def check_dtype(name: str, tensor: Tensor) -> None:

@@ -176,7 +176,7 @@ def build(cfg: DictConfig) -> ContinuousProblem:
         kernel = instantiate(node, f"kernels.{name}")
         with config_errors(f"kernels.{name}"):
             log_weights[name] = team.kernel_log_weights(kernel, new)
-    exp = ContinuousProblem(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps)
+    exp = ContinuousProblem(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps, float(cfg.duration))
     with config_errors("controller"):  # every controller built once: whatever the library refuses, refused now
         exp.build_controllers()
     return exp

@@ -81,13 +81,11 @@ ConfigStore.instance().store(name="desirability_schema", node=DesirabilityConfig
 def reference_runs(exp: ContinuousProblem, cfg: DictConfig, episodes: int) -> list[TeamTrajectory]:
     """``episodes`` path-integral runs of every component task (the continuous experiment's controller)."""
     x0 = exp.starts.expand(episodes, *exp.starts.shape).clone()
-    runs = []
+    streams, runs = NoiseStreams(cfg.seed, exp.starts.device), []
     for f in range(exp.n_tasks):
-        controllers = exp.controllers(
-            exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration, noise_sigma=torch.diagonal(exp.noise.sigma),
-            lam=exp.noise.lam, generator=NoiseStreams(cfg.seed, exp.starts.device).generator("reference_controller", f), task=f)
+        controllers = exp.build_controllers(streams.generator("reference_controller", f), task=f)
         runs.append(run_team(exp.graph, exp.dynamics, controllers, x0, dt=exp.dt, n_steps=exp.n_steps, disturbance=exp.disturbance,
-                             generator=NoiseStreams(cfg.seed, exp.starts.device).generator("reference_plant", f)))
+                             generator=streams.generator("reference_plant", f)))
     return runs
 
 

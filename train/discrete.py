@@ -46,7 +46,6 @@ from torch_lsoc.discrete import (
 from torch_lsoc.models import GridTeam
 from torch_lsoc.studies import DiscreteProblem, StudyHooks, discrete_study
 
-Cell = tuple[int, int]
 ENTRY = "discrete"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 COMPONENTS_DIR = "components"
@@ -215,10 +214,13 @@ def warn_if_kappa_too_small(team: GridTeam, kappa: float) -> None:
 class RunHooks(StudyHooks):
     """A solver's change per iteration to tensorboard as ``residual/<phase>/subsystem_<j>``; every
     solve's and evaluation's convergence to ``convergence`` (which stops the run at the first
-    unconverged one unless allowed)."""
+    unconverged one unless allowed); the solved components saved into ``run_dir`` as soon as they exist."""
 
-    def __init__(self, board: TensorboardRun, convergence: Convergence):
-        self.board, self.convergence, self.series = board, convergence, {}
+    def __init__(self, exp: DiscreteProblem, run_dir: Path, board: TensorboardRun, convergence: Convergence):
+        self.exp, self.run_dir, self.board, self.convergence, self.series = exp, run_dir, board, convergence, {}
+
+    def components_solved(self, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
+        save_solved(self.exp, self.run_dir, solved, basis)
 
     def iteration(self, phase: str, central: int, iteration: int, change: float) -> None:
         tag = f"residual/{phase.replace(' ', '_')}/subsystem_{central}"
@@ -311,11 +313,9 @@ def experiment(exp: DiscreteProblem, cfg: DictConfig, run_dir: Path, loaded: tup
     board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
     study = discrete_study(exp, episodes=cfg.episodes, max_steps=cfg.max_steps,
                            generator=torch.Generator(device=exp.team.device).manual_seed(cfg.seed), saved=loaded,
-                           hooks=RunHooks(board, convergence), progress=cfg.progress)  # fmt: skip
+                           hooks=RunHooks(exp, run_dir, board, convergence), progress=cfg.progress)  # fmt: skip
     seconds = {**seconds, **study.timings}
-    if loaded is None:
-        save_solved(exp, run_dir, study.solved, study.solved_basis)
-    else:
+    if loaded is not None:
         print(
             f"composed the new task {exp.new} from the components saved in {cfg.compose_from}, without solving: "
             f"{seconds['compose_s']:.4f} s (kernel weights), {seconds['compose_basis_s']:.4f} s (basis); "

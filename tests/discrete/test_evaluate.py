@@ -50,6 +50,11 @@ def test_any_policy_against_dense_solve():
     torch.testing.assert_close(pv.value, dense, rtol=0, atol=1e-10)
     # The same result type as evaluate_policy's: a direct solve, exact to round-off in float64.
     assert direct.converged and direct.matvecs == 0 and direct.linear_residual < 1e-13 and direct.residual < 1e-12
+    # float32: U normalised to float32's precision is accepted, and agrees to float32's precision.
+    narrow = evaluate_matrix_policy(U.float() / U.float().sum(1, keepdim=True), KroneckerPassive([f.to(dtype=torch.float32) for f in K.factors]),
+                                    q.float(), boundary, h.float())
+    assert narrow.value.dtype == torch.float32 and narrow.converged
+    torch.testing.assert_close(narrow.value.double(), dense, rtol=1e-4, atol=1e-4)
     # The optimum is no worse than any policy (a sanity check of the oracle itself).
     assert (-solve(K, q, boundary, h).log_z <= dense + 1e-10).all()
 

@@ -63,14 +63,15 @@ def test_lists_take_the_starts_dtype_or_torchs_default():
     ("kwargs", "message"),
     [
         ({"starts": STARTS[:2]}, r"starts must be one finite \(x, y, v, φ\) per agent: \(3, 4\), got \(2, 4\)"),
-        ({"goal": torch.zeros(3, dtype=F64)}, r"goal must be \(1, 2\) points"),
+        ({"goal": torch.zeros(3, dtype=F64)}, r"goal must be one point \(x, y\): shape \(2,\), got \(3,\)"),
+        ({"goal": torch.zeros(1, 2, dtype=F64)}, r"goal must be one point \(x, y\): shape \(2,\), got \(1, 2\)"),
         ({"component_targets": torch.zeros(0, 2, dtype=F64)}, r"component_targets must be \[\[x, y\], ...\] points"),
         ({"component_targets": torch.tensor([[math.nan, 1.0]], dtype=F64)}, "component_targets must be finite"),
-        ({"goal": GOAL.float()}, "goal is torch.float32 on cpu, the starts torch.float64 on cpu"),
+        ({"goal": GOAL.float()}, "goal is torch.float32 on cpu, but starts is torch.float64 on cpu: convert one of them"),
         ({"pairs": [(1, 4)]}, r"pairs must be \[j, k\] of two agents of the graph \(1..3\), got \[\(1, 4\)\]"),
     ],
 )
 def test_bad_input_is_refused_naming_it(kwargs, message):
     args = {"graph": GRAPH, "starts": STARTS, "goal": GOAL, "component_targets": TARGETS, **kwargs}
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         UnicycleTeam.build(**args)

@@ -20,7 +20,8 @@ def problem(disturbance=(0.05, 0.025), n_steps=4):
     controllers = partial(subsystem_controllers, n_rollouts=8, horizon=3, dt=0.5)
     log_weights = {"balanced": team.kernel_log_weights(partial(kernel_log_weights, precision=0.02), GOAL)}
     noise = ControlNoise(torch.tensor([1.0, 0.5], dtype=F64), 5.0)
-    return ContinuousProblem(team, Unicycle(), controllers, GOAL, log_weights, noise, torch.tensor(disturbance, dtype=F64), 0.5, n_steps)
+    return ContinuousProblem(team, Unicycle(), controllers, GOAL, log_weights, noise, torch.tensor(disturbance, dtype=F64), 0.5, n_steps,
+                             0.5 * n_steps)
 
 
 def test_without_disturbance_the_straight_line_plan_lands_on_every_target():

@@ -65,3 +65,10 @@ def test_write_atomic_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatc
 def test_flatten_keeps_numeric_leaves():
     tree = {"a": {"b": [1, 2.5], "c": "text", "d": True}, "config": {"x": 1}}
     assert flatten(tree, skip=("config",)) == {"a.b.0": 1.0, "a.b.1": 2.5}
+
+
+def test_a_dict_without_lists_brace_expanded_is_refused_as_a_key_given_twice():
+    words = bash_words("cost.weights={a:1,b:2}")
+    assert words == ["cost.weights=a:1", "cost.weights=b:2"]
+    with pytest.raises(ConfigError, match=r"^cost.weights is given more than once; .* quote it"):
+        check_brace_expanded(words)

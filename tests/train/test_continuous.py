@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -52,8 +51,7 @@ def test_default_is_example_2():
 def test_default_controller_is_the_papers_finite_horizon_at_its_noise_level(continuous):
     cfg = compose_continuous("quick=false")
     exp = continuous.build(cfg)
-    controllers = exp.controllers(exp.graph, exp.dynamics, exp.running, exp.final, final_time=cfg.duration,
-                                  noise_sigma=torch.diagonal(exp.noise.sigma), lam=exp.noise.lam)
+    controllers = exp.build_controllers()
     for controller in controllers.values():  # every window runs to t_f: all steps left, from the first
         assert [controller.window(n * exp.dt) for n in (0, 1, exp.n_steps - 1)] == [exp.n_steps, exp.n_steps - 1, 1]
     assert list(cfg.controller.noise_sigma) == list(cfg.disturbance) == [0.05, 0.025]

@@ -52,7 +52,7 @@ def lsoc_control(grad_log_z: Tensor, x: Tensor, dynamics: ControlAffineSDE, nois
 
 
 class GradientDesirability:
-    """Wraps ``log_z(x (*B, nx), t) -> (F, *B)`` as a :class:`~.estimate.DesirabilityModel`.
+    """Wraps ``log_z(x (*B, nx), t) -> (F, *B)`` as a :class:`~._estimate.DesirabilityModel`.
 
     Args:
         log_z: a differentiable function (a closed form, or a trained network ``log_z_θ``).

@@ -65,7 +65,7 @@ class PathIntegralEstimator:
     Args:
         dynamics: the controller's model ``dx = f dt + B(u dt + σ dw)``.
         noise: its model noise ``σ`` and ``λ`` (``R = λ(σσᵀ)⁻¹``).
-        final_cost: ``h: (*B, nx) -> (F, *B)``, e.g. :class:`~.final_costs.DistanceFinalCost`.
+        final_cost: ``h: (*B, nx) -> (F, *B)``, e.g. :class:`~._final_costs.DistanceFinalCost`.
         horizon: steps ``T`` per rollout; dt: step; n_rollouts: ``K``.
         running_cost: ``q(x, t): (*B, nx) -> (*B,)`` shared by the tasks, or ``None``.
         generator: the source of all rollout noise (``None``: torch's global generator).

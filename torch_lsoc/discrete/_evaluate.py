@@ -117,7 +117,7 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     b = boundary.reshape(-1)
     if bool(((U > 0) & (dense_p == 0))[~b].any()):
         raise ValueError("U moves where the passive dynamics cannot (u not ≪ p): its KL cost is infinite")
-    if bool(((U.sum(1) - 1).abs() > 1e-8)[~b].any()) or bool((U < 0).any()):
+    if bool(((U.sum(1) - 1).abs() > tolerance("row_sum", U.dtype))[~b].any()) or bool((U < 0).any()):
         raise ValueError("U must be row-stochastic and non-negative on interior states")
     log_ratio = torch.where(U > 0, (U / torch.where(dense_p > 0, dense_p, 1)).log(), 0)
     cost = q.reshape(-1) + lam * (U * log_ratio).sum(1)
@@ -126,7 +126,9 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     A = torch.eye(int(interior.sum()), dtype=q.dtype, device=q.device) - U[interior][:, interior]
     rhs = cost[interior][:, None] + U[interior][:, b] @ h_flat[:, b].T
     v_int = torch.linalg.solve(A, rhs)
-    linear = float(((A @ v_int - rhs).norm(dim=0) / rhs.norm(dim=0).clamp_min(torch.finfo(q.dtype).tiny)).max())
+    rows = torch.isfinite(v_int).all(1) & torch.isfinite(rhs).all(1)  # a forbidden exit's states are +inf: exact, no residual
+    gap = (A[rows][:, rows] @ v_int[rows] - rhs[rows]).norm(dim=0) / rhs[rows].norm(dim=0).clamp_min(torch.finfo(q.dtype).tiny)
+    linear = float(gap.max()) if bool(rows.any()) else 0.0
     value = torch.where(b, h_flat, 0)
     value[:, interior] = v_int.T
     inner = value[:, interior]

@@ -2,7 +2,7 @@
 
 ``log_z ← -q/λ + log G[Z]`` on the interior, ``-h/λ`` on the boundary, by default from ``-inf``
 (so the iterates rise monotonically to the solution and a state turns finite exactly when a
-finite exit becomes reachable in that many steps), or from a given start (see :func:`.solve`).
+finite exit becomes reachable in that many steps), or from a given start (see :func:`~torch_lsoc.discrete.solve`).
 Convergence is judged per state in log space.
 """
 

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from .._atomic import write_atomic
 from .._safe_load import check_loadable, one_line
+from .._validate import tolerance
 from ._passive import KroneckerPassive, PassiveFactor
 from ._problem import FirstExitProblem, format_state
 
@@ -111,7 +112,7 @@ class SolvedComponents:
         Parts, in an order where each check can run (another graph gives other shapes):
         ``members`` (``metadata["members"]`` against ``members``), ``state_shape``, ``passive``,
         ``boundary``, ``q``, ``lam`` and, with final costs ``h (F, *S)``, ``final_costs``. Values
-        agree to ``rtol = 1e-6``, so a float64 save can be used in float32.
+        agree to the coarser dtype's ``saved_problem`` tolerance, so a float64 save can be used in float32.
         """
         p = self.problem
         saved_members = self.metadata.get("members") if isinstance(self.metadata, dict) else None
@@ -131,7 +132,9 @@ class SolvedComponents:
 
 
 def _close(saved: Tensor, given: Tensor) -> bool:
-    return saved.shape == given.shape and torch.allclose(saved.double(), given.double(), rtol=1e-6)
+    # The coarser dtype's tolerance: a float64 save may be used in float32.
+    rtol = max(tolerance("saved_problem", saved.dtype), tolerance("saved_problem", given.dtype))
+    return saved.shape == given.shape and torch.allclose(saved.double(), given.double(), rtol=rtol)
 
 
 def _check_log_z(path, problem: FirstExitProblem, log_z) -> None:

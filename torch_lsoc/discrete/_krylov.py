@@ -6,7 +6,7 @@ logsumexp), so a Newton step solves the policy-evaluation system
 
     (I - Π_L) δ = T(L) - L   on the interior,    L ← L + δ,
 
-by GMRES, applying ``Π_L`` in log space (:mod:`.expectation`): well scaled however far apart the
+by GMRES, applying ``Π_L`` in log space (:mod:`._expectation`): well scaled however far apart the
 ``log_z`` values are. From a sub-solution (``T(L) ≥ L``, e.g. any fixed-point iterate from
 ``-inf``) convexity keeps every iterate a sub-solution and ``δ ≥ 0``: the iterates rise
 monotonically to the solution, quadratically near it, like policy iteration.

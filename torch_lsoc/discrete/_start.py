@@ -1,4 +1,4 @@
-"""Warm starts of :func:`.solve`: a given ``log_z0``, checked, and the states that can exit.
+"""Warm starts of :func:`~torch_lsoc.discrete.solve`: a given ``log_z0``, checked, and the states that can exit.
 
 From ``-inf`` the iteration itself finds the states with no reachable finite exit (they stay
 ``-inf``). From a finite start it cannot: on a closed set of states with ``q = 0`` every constant

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .._graph import AgentGraph
+from .._validate import check_like
 from ..continuous import DistanceFinalCost, GoalDistanceCost, PairDistanceCost, SumCost
 from ._unicycle import Unicycle
 
@@ -45,7 +46,6 @@ class UnicycleTeam:
     """
 
     graph: AgentGraph
-    dynamics: Unicycle
     starts: Tensor
     goal: Tensor
     component_targets: Tensor
@@ -75,11 +75,12 @@ class UnicycleTeam:
             starts = torch.tensor(starts, dtype=torch.get_default_dtype())
         goal, targets = (v if isinstance(v, Tensor) else starts.new_tensor(v) for v in (goal, component_targets))
         for name, value in (("goal", goal), ("component_targets", targets)):
-            if value.dtype != starts.dtype or value.device != starts.device:
-                raise ValueError(f"{name} is {value.dtype} on {value.device}, the starts {starts.dtype} on {starts.device}")
+            check_like(value, name, starts.dtype, starts.device, "starts")
         if starts.shape != (graph.n_agents, Unicycle.nx) or not bool(torch.isfinite(starts).all()):
             raise ValueError(f"starts must be one finite (x, y, v, φ) per agent: ({graph.n_agents}, 4), got {tuple(starts.shape)}")
-        _plane_points("goal", goal[None] if goal.ndim == 1 else goal, 1)
+        if goal.shape != (2,):
+            raise ValueError(f"goal must be one point (x, y): shape (2,), got {tuple(goal.shape)}")
+        _plane_points("goal", goal[None], 1)
         _plane_points("component_targets", targets, None)
         pairs = [tuple(int(a) for a in p) for p in pairs]
         unknown = [p for p in pairs if len(p) != 2 or not set(p) <= set(graph.agents) or p[0] == p[1]]
@@ -99,7 +100,7 @@ class UnicycleTeam:
                     terms.append(pair_term(M, [[pos[j], pos[k]]], offsets=pair_offset, dtype=starts.dtype, device=starts.device))
             running[j] = SumCost(*terms)
             final[j] = final_cost(targets.unsqueeze(1).expand(-1, M, 2), dtype=starts.dtype, device=starts.device)
-        return cls(graph, Unicycle(), starts, goal, targets, running, final, final_cost)
+        return cls(graph, starts, goal, targets, running, final, final_cost)
 
     @property
     def n_tasks(self) -> int:

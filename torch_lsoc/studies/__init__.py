@@ -1,8 +1,8 @@
 """Studies: the paper's experiments (discrete and continuous) as Hydra-free functions, build → run every mode → a typed result.
 
-A study takes a validated problem (built from :mod:`torch_lsoc.models`), one
-:class:`NoiseStreams` for every random draw, and returns frozen dataclasses whose ``as_dict`` is
-what ``results.json`` holds. Shapes: ``E`` episodes, ``N`` agents, ``F`` tasks, ``n`` steps.
+A study takes a validated problem (built from :mod:`torch_lsoc.models`) and its random streams
+(the continuous study one :class:`NoiseStreams` for every draw, the discrete one the generator of
+its team episodes), and returns frozen dataclasses whose ``as_dict`` is what ``results.json`` holds. Shapes: ``E`` episodes, ``N`` agents, ``F`` tasks, ``n`` steps.
 """
 
 from ._continuous import (

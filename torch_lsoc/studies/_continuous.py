@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from .._compose import mixing_weights
+from .._compose import mixing_weights, one_hot_log_weights
 from .._graph import AgentGraph
 from ..continuous import (
     ComposedFinalCost,
@@ -68,6 +68,7 @@ class ContinuousProblem:
     disturbance: Tensor
     dt: float
     n_steps: int
+    duration: float  # t_f = n_steps · dt, as configured (not recomputed, so every controller sees the same t_f)
 
     @property
     def n_tasks(self) -> int:
@@ -92,10 +93,6 @@ class ContinuousProblem:
     @property
     def final(self) -> dict[int, Any]:
         return self.team.final
-
-    @property
-    def duration(self) -> float:
-        return self.n_steps * self.dt
 
     def build_controllers(self, generator: torch.Generator | None = None, **kwargs) -> dict:
         """Every subsystem's path-integral controller for the whole episode (``kwargs``: ``task`` or ``log_weights``)."""
@@ -191,9 +188,9 @@ def sampled_modes(
     offline composites from the saved recordings (``fresh (n, E, N, nu)``: the fresh plant noise)
     and the components' replays. ``seed``: written into each recording's metadata."""
     E, N = episodes, problem.graph.n_agents
-    K = problem.controllers.keywords["n_rollouts"]
+    K = getattr(problem.controllers, "keywords", {}).get("n_rollouts")  # rollouts per second only where known
     x0 = problem.starts.expand(E, N, problem.starts.shape[-1]).clone()
-    rollouts = problem.n_steps * E * K * len(problem.graph.subsystems())
+    rollouts = None if K is None else problem.n_steps * E * K * len(problem.graph.subsystems())
     runs = ModeRuns({}, {}, {}, {})
     plant_noise: dict[str, Tensor] = {"fresh": fresh}
 
@@ -256,8 +253,7 @@ def sampled_modes(
     for f in range(problem.n_tasks):
         name = f"replay_component_{f + 1}"
         bar.set_postfix(mode=name)
-        only = torch.full((problem.n_tasks,), -torch.inf, dtype=problem.starts.dtype, device=problem.starts.device)
-        only[f] = 0.0
+        only = one_hot_log_weights(problem.n_tasks, f, problem.starts)
         traj, seconds = offline(models["recorded"], {j: only for j in problem.graph.agents}, "fresh")
         targets = problem.targets_of(f"component_{f + 1}")
         result = mode_result(traj, targets, problem.team_costs(traj, problem.final, f), seconds, radius, None,

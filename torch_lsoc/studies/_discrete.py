@@ -39,8 +39,8 @@ Cell = tuple[int, int]
 @dataclass(frozen=True)
 class DiscreteProblem:
     """A validated problem: the team, every agent's start, the component tasks and the new one
-    (``{agent: cell}`` each), the final cost's ``κ``, ``λ``, the kernel and the solver (``solve``
-    with its options bound)."""
+    (``{agent: cell}`` each), the final cost's ``κ``, ``λ``, the kernel and the solver (``solve``,
+    or a ``functools.partial`` of it with options, which the boundary basis solve then shares)."""
 
     team: GridTeam
     starts: dict[int, Cell]
@@ -80,6 +80,10 @@ class StudyHooks:
 
     def evaluated(self, central: int, value: PolicyValue) -> None:
         """A finished exact policy evaluation."""
+
+    def components_solved(self, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
+        """Every subsystem's component and boundary-basis solves, as soon as they exist (before
+        anything later can stop the run): the moment to save them."""
 
 
 @dataclass(frozen=True)
@@ -230,7 +234,9 @@ def discrete_study(
             solved = solve_each("components", h_comp)
         with _timed(timings, "solve_basis_s"):
             solved_basis = solve_all("boundary basis", lambda sub, cb: solve_basis(sub.passive, sub.q, sub.boundary, lam,
-                                                                                  **problem.solver.keywords, callback=cb))  # fmt: skip
+                                                                                  **getattr(problem.solver, "keywords", {}),
+                                                                                  callback=cb))  # fmt: skip
+        hooks.components_solved(solved, solved_basis)
         components = {j: s.log_z for j, s in solved.items()}
         basis = {j: s.log_z for j, s in solved_basis.items()}
     else:

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .._compose import one_hot_log_weights
 from ..continuous import BlendedPolicy, ComposedFinalCost, ComposedPolicy, ControlNoise, TeamDynamics, run_team
 from ..continuous.learned import LearnedDesirability
 from ._continuous import ContinuousProblem, ModeRuns
@@ -58,8 +59,7 @@ def learned_modes(
         runs.add(name, traj, result, targets, seconds)
 
     for f in range(problem.n_tasks):
-        only = torch.full((problem.n_tasks,), -torch.inf, dtype=problem.starts.dtype, device=problem.starts.device)
-        only[f] = 0.0
+        only = one_hot_log_weights(problem.n_tasks, f, problem.starts)
         closed_loop(f"learned_component_{f + 1}", {j: ComposedPolicy(learned[j], only) for j in graph.agents},
                     f"component_{f + 1}", None, problem.final, f)  # fmt: skip
     for kernel, log_w in problem.log_weights.items():

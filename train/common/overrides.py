@@ -31,20 +31,31 @@ def check_overrides(args: list[str]) -> None:
             key = override.get_key_element()
             raise ConfigError(
                 f"{key}: an empty dict {{}} changes nothing (Hydra merges a dict override into the configured value, "
-                f"which stays as it was); give the values, e.g. {key}={{1:[2,3],...}}, or delete the key with ~{key}"
+                f"which stays as it was); give the values, e.g. '{key}={{1:[2,3],...}}' (quoted), or delete the key with ~{key}"
             )
 
 
 def check_brace_expanded(args: list[str]) -> None:
     """Refuse the words a shell makes of an unquoted dict override: bash and zsh brace-expand
-    ``k={1:[2,2],2:[2,3]}`` into ``k=1:[2 k=2] k=2:[2 k=3]``, values whose brackets do not balance."""
+    ``k={1:[2,2],2:[2,3]}`` into ``k=1:[2 k=2] k=2:[2 k=3]`` (values whose brackets do not balance)
+    and ``k={a:1,b:2}`` into ``k=a:1 k=b:2`` (one key given twice)."""
+    seen = set()
     for word in args:
         key, sep, value = word.partition("=")
-        if sep and (value.count("[") != value.count("]") or value.count("{") != value.count("}")):
+        if not sep:
+            continue
+        name = key.lstrip("+~")
+        if value.count("[") != value.count("]") or value.count("{") != value.count("}"):
             raise ConfigError(
-                f"{key.lstrip('+~')}: {value!r} is a piece of a dict override the shell brace-expanded into several words: "
+                f"{name}: {value!r} is a piece of a dict override the shell brace-expanded into several words: "
                 f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}'"
             )
+        if name in seen:
+            raise ConfigError(
+                f"{name} is given more than once; a dict override the shell brace-expanded gives one word per entry: "
+                f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}' (give any other key once)"
+            )
+        seen.add(name)
 
 
 def check_integer_keys(cfg, path: str = "") -> None:

@@ -1,8 +1,8 @@
-"""A learned value as a :class:`~..estimate.DesirabilityModel`, and its Theorem 2 composite as a function.
+"""A learned value as a :class:`~.._estimate.DesirabilityModel`, and its Theorem 2 composite as a function.
 
 ``log Z^f = −V^f/λ`` and ``u^f = σσᵀBᵀ∇log Z^f = −σσᵀBᵀ∇V^f/λ``, from the value's own input
 gradient (no autograd, no rollouts). Every controller, composite and closed-loop runner that takes
-a desirability model takes it; :class:`~..gradient.GradientDesirability` of ``value.log_z`` gives
+a desirability model takes it; :class:`~.._gradient.GradientDesirability` of ``value.log_z`` gives
 the same controls by autograd. Shapes: ``F`` tasks, ``B`` any batch.
 """
 
@@ -25,7 +25,7 @@ class LearnedDesirability:
     """``F`` tasks' ``log Z`` and optimal controls from a learned value.
 
     Args:
-        value: a :class:`~.value.ValueNetwork` or :meth:`~.value.ConditionedValueNetwork.tasks`.
+        value: a :class:`~._value.ValueNetwork` or :meth:`~.value.ConditionedValueNetwork.tasks`.
         dynamics: gives ``B(x)``; noise: gives ``σσᵀ`` (its ``λ`` must be the value's).
     """
 
@@ -49,7 +49,7 @@ class LearnedDesirability:
 def composite_log_z(value, log_weights: Tensor) -> Callable[[Tensor, float], Tensor]:
     """Theorem 2 on learned heads as a function: ``log Z_new(x, t) = logsumexp_f(log w̃_f + log Z_θ^f)``, ``(1, *B)``.
 
-    Wrapped in :class:`~..gradient.GradientDesirability` its autograd control equals ``Σ_f W_f u^f``.
+    Wrapped in :class:`~.._gradient.GradientDesirability` its autograd control equals ``Σ_f W_f u^f``.
     """
     log_weights = as_float("log_weights", log_weights, value.dtype, value.device)
     check_shape("log_weights", log_weights, (value.n_tasks,), " (one per learned task)")

@@ -5,7 +5,7 @@ subsystem's control. In the team each member follows its own subsystem's value i
 members of a subsystem reach joint states that training never visited (on the paper's Example 2
 an agent turned to a heading of −3.1 rad and drove backwards, outside the training box). These
 functions run the team under the learned values and give each subsystem's joint states along
-those runs, to train on further (:class:`~.training.ValueTrainer` with ``normalised=True``), in
+those runs, to train on further (:class:`~._training.ValueTrainer` with ``normalised=True``), in
 rounds: train, run the team, add its states, train again.
 """
 
@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
+from ..._compose import one_hot_log_weights
 from ..._graph import AgentGraph
 from .._closed_loop import TeamTrajectory, run_team
 from .._dynamics import ControlAffineSDE
@@ -30,7 +31,7 @@ def component_team_runs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, val
 
     Args:
         values: ``{agent j: its subsystem's learned model}``, every one with the same ``F`` tasks.
-        x0: ``(N, nx_a)`` or ``(E, N, nx_a)`` start states; the other arguments as for :func:`~..closed_loop.run_team`
+        x0: ``(N, nx_a)`` or ``(E, N, nx_a)`` start states; the other arguments as for :func:`~.._closed_loop.run_team`
             (``generator``: the plant noise, drawn for task 1's run first, then task 2's, …).
     """
     if set(values) != set(graph.agents):
@@ -41,9 +42,7 @@ def component_team_runs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, val
     (F,) = n_tasks
     runs = []
     for f in range(F):
-        only = torch.full((F,), -torch.inf, dtype=x0.dtype, device=x0.device)
-        only[f] = 0.0
-        policies = {j: ComposedPolicy(values[j], only) for j in graph.agents}
+        policies = {j: ComposedPolicy(values[j], one_hot_log_weights(F, f, x0)) for j in graph.agents}
         runs.append(run_team(graph, agent_dynamics, policies, x0, dt=dt, n_steps=n_steps, disturbance=disturbance, generator=generator))
     return runs
 

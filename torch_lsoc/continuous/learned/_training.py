@@ -2,10 +2,10 @@
 
 The only Python loops are over optimisation steps and (inside the rollouts) time steps. Every
 ``reuse`` optimisation steps a new batch of paths is simulated under the current network's
-control plus exploration (:mod:`.paths`); each step minimises a path-space loss (:mod:`.losses`)
+control plus exploration (:mod:`._paths`); each step minimises a path-space loss (:mod:`._losses`)
 with Adam, a cosine learning-rate schedule and gradient-norm clipping. Then, with
 ``relative_entropy_steps``, a second phase minimises the closed loop's own expected cost (the
-relative-entropy loss, :mod:`.relative_entropy`, plus the path loss on the same paths) with a fresh
+relative-entropy loss, :mod:`._relative_entropy`, plus the path loss on the same paths) with a fresh
 Adam and its own cosine schedule. With a checkpoint path,
 the whole training state is written atomically every ``checkpoint_every`` steps and at the end,
 and a trainer given an existing checkpoint resumes from it: on the same device the resumed run
@@ -40,7 +40,7 @@ class TrainingConfig:
         steps: optimisation steps; paths: paths per rollout batch; reuse: optimisation steps per
             batch (the identity holds for any recorded control, so a batch may serve several).
         dt: the training time step (``t_f`` must be a multiple of it).
-        loss: one of :data:`~.losses.LOSSES`.
+        loss: one of :data:`~._losses.LOSSES`.
         lr, lr_final: Adam's learning rate, decayed by a cosine to ``lr_final``.
         clip: the gradient-norm clipping threshold.
         exploration: s.d. per control channel of the perturbation added to the learned control
@@ -143,12 +143,12 @@ class TrainingHistory:
 
 
 class ValueTrainer:
-    """Trains a :class:`~.value.ValueNetwork` or :class:`~.value.ConditionedValueNetwork`.
+    """Trains a :class:`~._value.ValueNetwork` or :class:`~._value.ConditionedValueNetwork`.
 
     Args:
         network: the learned value (its final cost defines the tasks).
         dynamics, noise, running_cost: the problem the tasks share (``noise.lam`` must be the network's λ).
-        starts: where training paths start (:mod:`.sampling`).
+        starts: where training paths start (:mod:`._sampling`).
         config: :class:`TrainingConfig`.
         tasks: for a conditioned network, the distribution of task parameters.
         normalise_from: states ``(*, nx)`` spanning the region the value is wanted on; the inputs

@@ -189,7 +189,7 @@ class ValueNetwork(_LearnedValue):
 
     Args:
         final_cost: ``h: (*B, nx) -> (F, *B)`` with ``nx`` and ``n_tasks`` attributes, in the
-            network's dtype and device (e.g. :class:`~..final_costs.DistanceFinalCost`).
+            network's dtype and device (e.g. :class:`~.._final_costs.DistanceFinalCost`).
         lam: temperature ``λ`` (``log_z = −V/λ``); t_final: the tasks' final time ``t_f``.
         width, depth, activation: each MLP; dtype: float32 by default (torch's default), float64 on request.
         actuated, actuated_scale: the split of the value into unactuated and actuated parts (see
@@ -233,7 +233,7 @@ class ValueNetwork(_LearnedValue):
         return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x), grad=False)[0]
 
     def log_z(self, x: Tensor, t) -> Tensor:
-        """``log Z = −V/λ``: ``(F, *B)``; differentiable in ``x`` (for :class:`~..gradient.GradientDesirability`)."""
+        """``log Z = −V/λ``: ``(F, *B)``; differentiable in ``x`` (for :class:`~.._gradient.GradientDesirability`)."""
         return -self.value(x, t) / self.lam
 
 
@@ -242,7 +242,7 @@ class ConditionedValueNetwork(_LearnedValue):
 
     Args:
         final_cost: a family ``h(x; c): (*B, nx), (*B, p) -> (*B,)`` with ``nx`` and ``n_params``
-            attributes (e.g. :class:`~..final_costs.TargetDistanceFinalCost`); the other arguments
+            attributes (e.g. :class:`~.._final_costs.TargetDistanceFinalCost`); the other arguments
             as for :class:`ValueNetwork`.
     """
 
