@@ -1,0 +1,30 @@
+"""Atomic writes: the new content or the old file, never half a file, and no temporary left."""
+
+import os
+
+import pytest
+
+from torch_lsoc._atomic import write_atomic
+
+
+def test_a_write_replaces_the_file_with_plain_permissions(tmp_path):
+    path = tmp_path / "out.bin"
+    path.write_bytes(b"old")
+    write_atomic(path, lambda f: f.write(b"new"))
+    assert path.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "out.bin"
+    path.write_bytes(b"old")
+
+    def half(f):
+        f.write(b"ne")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        write_atomic(path, half)
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["out.bin"]
