@@ -1,0 +1,31 @@
+"""Final costs: Theorem 2's composite in closed form, and the distance cost's hand-written gradient against autograd."""
+
+import math
+
+import torch
+
+from torch_lsoc.continuous import ComposedFinalCost, DistanceFinalCost
+
+from .oracles import F64
+
+
+def test_the_composite_final_cost_is_minus_lambda_log_of_the_weighted_desirabilities():
+    targets = torch.tensor([[[0.0, 0.0]], [[3.0, 4.0]]], dtype=F64)  # F = 2 tasks, one member
+    h = DistanceFinalCost(targets, scale=2.0)  # h^f = ‖p − p^f‖
+    composite = ComposedFinalCost(h, torch.tensor([0.25, 0.75], dtype=F64).log(), lam=0.5)
+    x = torch.tensor([[0.0, 0.0, 1.0, 0.2]], dtype=F64)  # at target 1: h = (0, 5)
+    expected = -0.5 * math.log(0.25 * math.exp(0.0) + 0.75 * math.exp(-5.0 / 0.5))
+    assert composite(x).shape == (1, 1)
+    torch.testing.assert_close(composite(x), torch.tensor([[expected]], dtype=F64), rtol=1e-15, atol=0)
+
+
+def test_the_distance_cost_gradient_is_autograds_away_from_the_targets():
+    g = torch.Generator().manual_seed(0)
+    targets = torch.randn(3, 2, 2, generator=g, dtype=F64)  # F = 3, two members
+    h = DistanceFinalCost(targets, scale=torch.tensor([1.0, 2.0, 0.5], dtype=F64), offset=0.3, bonus=1.0)
+    x = torch.randn(5, 8, generator=g, dtype=F64, requires_grad=True)
+    value, grad = h.value_and_grad(x.detach())
+    torch.testing.assert_close(value, h(x).detach(), rtol=1e-15, atol=0)
+    for f in range(3):
+        (auto,) = torch.autograd.grad(h(x)[f].sum(), x)
+        torch.testing.assert_close(grad[f], auto, rtol=1e-13, atol=1e-14)
