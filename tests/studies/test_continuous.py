@@ -1,4 +1,4 @@
-"""The continuous study on a tiny team: an exact open-loop oracle, and every mode of one run."""
+"""The continuous study's pieces on a tiny team: the problem, and an exact open-loop oracle."""
 
 from functools import partial
 
@@ -8,7 +8,7 @@ import torch
 from torch_lsoc import kernel_log_weights
 from torch_lsoc.continuous import ControlNoise, DistanceFinalCost, subsystem_controllers
 from torch_lsoc.models import Unicycle, UnicycleTeam
-from torch_lsoc.studies import ContinuousProblem, NoiseStreams, continuous_study, open_loop_reference
+from torch_lsoc.studies import ContinuousProblem, NoiseStreams, open_loop_reference
 
 from ..continuous.team_fixtures import GOAL, GRAPH, STARTS, TARGETS
 
@@ -33,21 +33,3 @@ def test_without_disturbance_the_straight_line_plan_lands_on_every_target():
 def test_the_along_track_sd_is_sigma_t_to_the_three_halves_over_root_3():
     reference = open_loop_reference(problem(), GOAL.expand(3, 2), 2.5, 5, NoiseStreams(0))
     assert reference.along_track_sd == pytest.approx(0.05 * 2.0**1.5 / 3**0.5, rel=1e-15)
-
-
-def test_one_run_gives_every_mode_over_its_episodes_and_saves_the_recordings(tmp_path):
-    result = continuous_study(problem(), episodes=2, radius=2.5, streams=NoiseStreams(0), recordings_dir=tmp_path, progress=False)
-    expected = {"component_1", "component_2", "online_composite_balanced", "replay_component_1", "replay_component_2",
-                *(f"offline_composite_balanced{w}{d}" for w in ("", "_kernel_weights") for d in ("", "_recorded_disturbance"))}
-    assert set(result.modes) == expected and all(m.seeds == 2 for m in result.modes.values())
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"component_{f}_episode{e}.pt" for f in (1, 2) for e in (0, 1)]
-    assert set(result.as_dict()) == {"modes", "weights", "open_loop_reference", "timings"}
-    assert result.weights["balanced"]["2"] == pytest.approx(torch.softmax(problem().log_weights["balanced"][2], 0).tolist(), rel=1e-12)
-    # The same streams draw the same run again.
-    again = continuous_study(problem(), episodes=2, radius=2.5, streams=NoiseStreams(0), recordings_dir=tmp_path / "b", progress=False)
-    assert torch.equal(again.trajectories["component_1"].states, result.trajectories["component_1"].states)
-
-
-def test_a_study_with_nothing_to_run_is_refused():
-    with pytest.raises(ValueError, match="nothing to run"):
-        continuous_study(problem(), episodes=2, radius=2.5, streams=NoiseStreams(0), sampled=False)

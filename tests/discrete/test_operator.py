@@ -1,0 +1,45 @@
+"""The joint operator in log space: the joint fast path and the per-mode path against the dense logsumexp,
+whatever the span of log_v, and the reused buffers changing nothing."""
+
+import math
+
+import torch
+
+from torch_lsoc.discrete import GridStencil, KroneckerPassive
+from torch_lsoc.discrete._operator import Buffers, log_passive_apply
+from torch_lsoc.models import GridWorld
+
+from .oracles import random_stochastic
+from .test_passive import _dense_reference
+
+F64 = torch.float64
+
+
+def operator():
+    g = torch.Generator().manual_seed(7)
+    return KroneckerPassive([random_stochastic(5, generator=g), GridStencil(GridWorld(2, 3).wind(F64), 2, 3),
+                             random_stochastic(4, generator=g)]), g
+
+
+def test_both_paths_are_exact_per_state_at_any_span():
+    passive, g = operator()
+    for span in (1.0, 50.0, 1e4):  # 1e4: far beyond one shift's exp range, so the exact repair must act
+        log_v = torch.randn(2, 5, 6, 4, generator=g, dtype=F64) * span
+        log_v[0, 1] = -math.inf  # states no successor of which is finite
+        expected = _dense_reference(log_v, passive)
+        joint = log_passive_apply(log_v, passive, Buffers())
+        per_mode = Buffers()
+        per_mode.joint_skip = 1  # the next call goes straight to the per-mode path
+        for out in (joint, log_passive_apply(log_v, passive, per_mode)):
+            assert torch.equal(torch.isfinite(out), torch.isfinite(expected))
+            finite = torch.isfinite(expected)
+            assert bool(((out - expected).abs()[finite] <= 1e-12 * (1 + expected.abs()[finite])).all()), span
+
+
+def test_a_reused_pool_gives_the_same_numbers_as_a_fresh_one():
+    passive, g = operator()
+    pool = Buffers()
+    for _ in range(3):
+        log_v = torch.randn(3, 5, 6, 4, generator=g, dtype=F64) * 20
+        assert torch.equal(log_passive_apply(log_v, passive, pool), log_passive_apply(log_v, passive, Buffers()))
+    assert len(pool.free) <= 4  # the pool keeps at most POOL_SIZE tensors
