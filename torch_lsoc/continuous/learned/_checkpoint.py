@@ -43,7 +43,9 @@ def problem_fingerprint(network, dynamics, noise, running_cost) -> dict:
     x, t, params = probe_inputs(network)
     out = {
         "nx": network.nx, "nu": dynamics.nu, "n_tasks": network.n_tasks, "n_params": network.n_params,
-        "lam": float(network.lam), "t_final": float(network.t_final), "sigma": noise.sigma.detach().cpu(),
+        # λ of the problem's noise, not of the network: a loaded network takes the saved λ, so only
+        # the configured one can differ from it.
+        "lam": float(noise.lam), "t_final": float(network.t_final), "sigma": noise.sigma.detach().cpu(),
         "drift": torch.stack([dynamics.drift(x[i], float(t[i])) for i in range(N_PROBES)]).cpu(),
         "control_matrix": dynamics.control_matrix(x).cpu(),
         "final_cost": network.final_value(x, params).detach().cpu(),
