@@ -217,16 +217,13 @@ class RunHooks(StudyHooks):
     unconverged one unless allowed); the solved components saved into ``run_dir`` as soon as they exist."""
 
     def __init__(self, exp: DiscreteProblem, run_dir: Path, board: TensorboardRun, convergence: Convergence):
-        self.exp, self.run_dir, self.board, self.convergence, self.series = exp, run_dir, board, convergence, {}
+        self.exp, self.run_dir, self.board, self.convergence = exp, run_dir, board, convergence
 
     def components_solved(self, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
         save_solved(self.exp, self.run_dir, solved, basis)
 
     def iteration(self, phase: str, central: int, iteration: int, change: float) -> None:
-        tag = f"residual/{phase.replace(' ', '_')}/subsystem_{central}"
-        if tag not in self.series:
-            self.series[tag] = self.board.series(tag)
-        self.series[tag](iteration, change)
+        self.board.series(f"residual/{phase.replace(' ', '_')}/subsystem_{central}")(iteration, change)
 
     def solved(self, phase: str, central: int, solution: Solution) -> None:
         self.convergence.solution(phase.replace(" ", "_"), central, solution)

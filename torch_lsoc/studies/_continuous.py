@@ -15,7 +15,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -170,28 +170,33 @@ def shared_plant_noise(recordings: list[TeamRecording]) -> Tensor:
 class ModeRuns:
     """What a study's modes give so far: their results, team runs and every agent's targets."""
 
-    modes: dict[str, ModeResult]
-    trajectories: dict[str, TeamTrajectory]
-    targets: dict[str, Tensor]
-    timings: dict[str, float]
+    modes: dict[str, ModeResult] = field(default_factory=dict)
+    trajectories: dict[str, TeamTrajectory] = field(default_factory=dict)
+    targets: dict[str, Tensor] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
 
     def add(self, name: str, traj: TeamTrajectory, result: ModeResult, targets: Tensor, seconds: float) -> None:
         self.modes[name], self.trajectories[name], self.targets[name] = result, traj, targets
         self.timings[f"{name}_s"] = seconds
 
+    def update(self, other: ModeRuns) -> None:
+        """Every mode of ``other`` added after these."""
+        for part in ("modes", "trajectories", "targets", "timings"):
+            getattr(self, part).update(getattr(other, part))
+
 
 def sampled_modes(
     problem: ContinuousProblem, episodes: int, radius: float, streams: NoiseStreams, fresh: Tensor, recordings_dir: Path,
-    *, seed: int | None = None, progress: bool = True,
+    *, progress: bool = True,
 ) -> ModeRuns:  # fmt: skip
     """The path-integral modes: components (recorded under ``recordings_dir``), online composites,
     offline composites from the saved recordings (``fresh (n, E, N, nu)``: the fresh plant noise)
-    and the components' replays. ``seed``: written into each recording's metadata."""
+    and the components' replays. Each recording's metadata names ``streams.seed``."""
     E, N = episodes, problem.graph.n_agents
     K = getattr(problem.controllers, "keywords", {}).get("n_rollouts")  # rollouts per second only where known
     x0 = problem.starts.expand(E, N, problem.starts.shape[-1]).clone()
     rollouts = None if K is None else problem.n_steps * E * K * len(problem.graph.subsystems())
-    runs = ModeRuns({}, {}, {}, {})
+    runs = ModeRuns()
     plant_noise: dict[str, Tensor] = {"fresh": fresh}
 
     def sampled(controller_index: int, **kwargs) -> tuple[TeamTrajectory, float]:
@@ -220,7 +225,7 @@ def sampled_modes(
         runs.add(name, traj, mode_result(traj, targets, problem.team_costs(traj, problem.final, f), seconds, radius, rollouts,
                                          task=name, kernel=None), targets, seconds)  # fmt: skip
         for e in range(E):
-            traj.recording(episode=e, task=name, seed=seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
+            traj.recording(episode=e, task=name, seed=streams.seed, episode_index=e).save(recordings_dir / f"{name}_episode{e}.pt")
         bar.update()
     # The offline modes read the saved recordings back (episode e's drive episode e, stacked into one run).
     recordings = [

@@ -43,7 +43,7 @@ def learned_modes(
     x0 = problem.starts.expand(episodes, N, problem.starts.shape[-1]).clone()
     models = subsystem_models(graph, problem.dynamics, problem.noise)
     learned = {j: LearnedDesirability(networks[j], *models[j]) for j in graph.agents}
-    runs = ModeRuns({}, {}, {}, {})
+    runs = ModeRuns()
 
     def team_run(policies: dict) -> tuple[Any, float]:
         start = time.perf_counter()

@@ -26,14 +26,13 @@ def continuous_study(
     if sampled and recordings_dir is None:
         raise ValueError("the sampled modes save their recordings: give recordings_dir")
     fresh = streams.fresh_plant_noise(problem.n_steps, episodes, problem.graph.n_agents, problem.dynamics.nu, problem.starts.dtype)
-    runs = ModeRuns({}, {}, {}, {})
+    runs = ModeRuns()
     if sampled:
-        runs = sampled_modes(problem, episodes, radius, streams, fresh, Path(recordings_dir), seed=streams.seed, progress=progress)
+        runs = sampled_modes(problem, episodes, radius, streams, fresh, Path(recordings_dir), progress=progress)
     grid = None
     if learned is not None:
         found, grid = learned_modes(problem, episodes, radius, fresh, learned["networks"], learned.get("conditioned"), learned.get("box"))
-        for name in found.modes:
-            runs.add(name, found.trajectories[name], found.modes[name], found.targets[name], found.timings[f"{name}_s"])
+        runs.update(found)
     weights = {k: {str(j): w.exp().tolist() for j, w in lw.items()} for k, lw in problem.log_weights.items()}
     tasks = [*(f"component_{f + 1}" for f in range(problem.n_tasks)), "new"]
     open_loop = {task: open_loop_reference(problem, problem.targets_of(task), radius, OPEN_LOOP_EPISODES, streams) for task in tasks}
