@@ -50,7 +50,7 @@ from _baselines import ScaledSystem, direct_solve, materialise, materialised_byt
 
 from torch_lsoc import AgentGraph
 from torch_lsoc.discrete import KroneckerPassive, PassiveFactor, solve
-from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance
+from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld
 
 F64 = torch.float64
 KAPPA = 100.0
@@ -91,9 +91,9 @@ def paper_subsystem(central: int):
     grid = GridWorld(5, 5, [(3, 2), (4, 3), (2, 4)])
     goals = {1: [(2, 2), (3, 3), (2, 3)], 2: [(2, 2), (3, 3), (2, 3)], 3: [(4, 5), (5, 4), (5, 5)]}
     costs = {
-        1: [PairDistance(3.5, (1, 2)), ObstacleProduct()],
-        2: [PairDistance(3.5, (1, 2)), ObstacleProduct()],
-        3: [ObstacleProduct(3.5)],
+        1: [GridPairDistanceCost(3.5, (1, 2)), GridObstacleCost()],
+        2: [GridPairDistanceCost(3.5, (1, 2)), GridObstacleCost()],
+        3: [GridObstacleCost(3.5)],
     }
     team = GridTeam(grid, AgentGraph(3, [(1, 2), (2, 3)]), goals, costs, dtype=F64)
     components = [{1: (2, 2), 2: (2, 2), 3: (4, 5)}, {1: (3, 3), 2: (3, 3), 3: (5, 4)}]

@@ -9,14 +9,14 @@ control probabilities; a recording, cast once, 4.3e-8).
 import pytest
 import torch
 
-from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, run_team
+from torch_lsoc import continuous, discrete
+from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording
 from torch_lsoc.discrete import (
     KroneckerPassive,
     SubsystemPolicy,
     compose_basis,
     evaluate_policy,
     joint_control,
-    simulate_team,
     solve,
     solve_basis,
 )
@@ -54,8 +54,8 @@ def discrete_pipeline(dtype, device):
     policies = {j: SubsystemPolicy(j, members, passive, q, boundary, log_z[0], h[0]) for j in members}
     cells = boundary.reshape(-1).nonzero()[0].item()
     target = torch.tensor([cells // 5, cells % 5], device=device)
-    episodes = simulate_team(policies, torch.tensor([3, 2], device=device), target, 20, max_steps=15, lam=0.8,
-                             generator=torch.Generator(device=device).manual_seed(0))
+    episodes = discrete.run_team(policies, torch.tensor([3, 2], device=device), target, episodes=20, max_steps=15,
+                                 lam=0.8, generator=torch.Generator(device=device).manual_seed(0))
     return {"log_z": log_z, "log_prob": log_prob, "value": value, "composed": composed, "costs": episodes.total_costs}, episodes
 
 
@@ -65,7 +65,7 @@ def test_the_discrete_half_in_float32_agrees_with_float64():
     for key in wide:
         assert narrow[key].dtype == F32, key
         close(narrow[key], wide[key], F32_RTOL)
-    assert torch.equal(narrow_episodes.trajectories, wide_episodes.trajectories)  # the same draws, the same moves
+    assert torch.equal(narrow_episodes.states, wide_episodes.states)  # the same draws, the same moves
 
 
 @pytest.mark.parametrize("device", [d for d in DEVICES if d != "cpu"] or [pytest.param("cuda", marks=pytest.mark.skip("no GPU"))])
@@ -78,9 +78,9 @@ def test_the_discrete_half_on_another_device_agrees_with_the_cpu(device):
 
 def recorded_step(dtype):
     """One component run of the tiny team recorded, and the recording driving a step of its own."""
-    run = run_team(GRAPH, Unicycle(), controllers(TARGETS, seed=0, n_rollouts=16, horizon=3), STARTS.expand(2, 3, 4).clone(),
-                   dt=0.1, n_steps=3, disturbance=torch.tensor([0.05, 0.025], dtype=F64),
-                   generator=torch.Generator().manual_seed(1))
+    run = continuous.run_team(GRAPH, Unicycle(), controllers(TARGETS, seed=0, n_rollouts=16, horizon=3),
+                              STARTS.expand(2, 3, 4).clone(), dt=0.1, n_steps=3,
+                              disturbance=torch.tensor([0.05, 0.025], dtype=F64), generator=torch.Generator().manual_seed(1))
     r = run.recording(episode=0)
     recording = TeamRecording(r.times.to(dtype), {a: c.to(dtype) for a, c in r.controls.items()},
                               {a: v.to(dtype) for a, v in r.log_z.items()}, r.meta, r.plant_noise.to(dtype))

@@ -176,11 +176,11 @@ def test_start_states_batched_equal_per_state(generator):
         None, 0.0, est.dt,
     )
     batched = path_integral_estimate(stacked, est.final_cost, LAM)
-    assert batched.log_z.shape == (2, 3) and batched.control_sequence.shape == (2, 3, est.horizon, 2)
+    assert batched.log_z.shape == (2, 3) and batched.control_sequence.shape == (2, est.horizon, 3, 2)
     for b, r in enumerate(singles):
         one = path_integral_estimate(r, est.final_cost, LAM)
         assert torch.allclose(batched.log_z[:, b], one.log_z, rtol=1e-13)
-        assert torch.allclose(batched.control_sequence[:, b], one.control_sequence, rtol=1e-12, atol=1e-13)
+        assert torch.allclose(batched.control_sequence[:, :, b], one.control_sequence, rtol=1e-12, atol=1e-13)
     assert est.estimate(states).log_z.shape == (2, 3)
 
 

@@ -57,6 +57,23 @@ def test_girsanov_term_open_loop_equals_feedback_path_and_formula(sigma):
     assert torch.allclose(open_loop.girsanov_cost, expected, rtol=1e-12)
 
 
+def test_per_state_open_loop_proposal_is_time_first_and_matches_feedback():
+    """A ``(T, *B, nu)`` proposal gives start state ``b`` its own sequence ``proposal[:, b]``: the
+    same rollouts as the feedback form that looks the row up (same draws, round-off only)."""
+    dyn, noise = LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.tensor([0.5, 0.3], dtype=F64), 1.0)
+    T, B = 5, 3
+    u_hat = torch.randn(T, B, 2, generator=torch.Generator().manual_seed(8), dtype=F64)
+    x0 = torch.randn(B, 2, generator=torch.Generator().manual_seed(9), dtype=F64)
+    kw = dict(dt=0.1, horizon=T, n_rollouts=4)
+    open_loop = sample_rollouts(dyn, noise, x0, proposal=u_hat, generator=torch.Generator().manual_seed(3), **kw)
+    step = iter(range(T))
+    feedback = sample_rollouts(dyn, noise, x0, proposal=lambda x, t: u_hat[next(step)].unsqueeze(-2).expand(B, 4, 2),
+                               generator=torch.Generator().manual_seed(3), **kw)
+    torch.testing.assert_close(open_loop.controls, feedback.controls, rtol=1e-13, atol=1e-14)
+    torch.testing.assert_close(open_loop.girsanov_cost, feedback.girsanov_cost, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(open_loop.final_states, feedback.final_states, rtol=1e-13, atol=1e-14)
+
+
 def test_same_generator_seed_same_rollouts_and_noise_statistics():
     dyn, noise = brownian()
     kw = dict(dt=0.25, horizon=4, n_rollouts=20_000)

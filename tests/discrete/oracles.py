@@ -5,7 +5,7 @@ import math
 import torch
 
 from torch_lsoc._graph import AgentGraph
-from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance
+from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld
 
 
 def random_stochastic(n, density=0.5, generator=None, dtype=torch.float64):
@@ -49,9 +49,9 @@ def paper_team(dtype=torch.float64, device=None):
     grid = GridWorld(5, 5, [(3, 2), (4, 3), (2, 4)])
     graph = AgentGraph(3, [(1, 2), (2, 3)])
     costs = {
-        1: [PairDistance(3.5, (1, 2)), ObstacleProduct()],
-        2: [PairDistance(3.5, (1, 2)), ObstacleProduct()],
-        3: [ObstacleProduct(3.5)],
+        1: [GridPairDistanceCost(3.5, (1, 2)), GridObstacleCost()],
+        2: [GridPairDistanceCost(3.5, (1, 2)), GridObstacleCost()],
+        3: [GridObstacleCost(3.5)],
     }
     return GridTeam(grid, graph, PAPER_GOALS, costs, dtype=dtype, device=device)
 

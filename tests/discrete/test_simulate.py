@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torch_lsoc import compose_log_z, kernel_log_weights
-from torch_lsoc.discrete import SubsystemPolicy, joint_control, simulate_team, solve
+from torch_lsoc.discrete import SubsystemPolicy, joint_control, run_team, solve
 
 from .oracles import PAPER_COMPONENTS, PAPER_NEW, paper_team
 
@@ -35,28 +35,28 @@ def _cells(team, cells):
 def test_component_episodes_shapes_and_semantics(team_and_solutions):
     team, sols = team_and_solutions
     targets = _cells(team, [PAPER_COMPONENTS[0][a] for a in (1, 2, 3)])
-    ep = simulate_team(_policies(team, sols, 0), _cells(team, STARTS), targets, 300, generator=torch.Generator().manual_seed(0))
-    T1, E, N = ep.trajectories.shape
+    ep = run_team(_policies(team, sols, 0), _cells(team, STARTS), targets, episodes=300, generator=torch.Generator().manual_seed(0))
+    T1, E, N = ep.states.shape
     assert (E, N) == (300, 3) and T1 <= 51 and ep.costs.shape == (300, 3)
-    assert torch.equal(ep.trajectories[0], _cells(team, STARTS).expand(300, 3))
+    assert torch.equal(ep.states[0], _cells(team, STARTS).expand(300, 3))
     # Frozen agents never move again; agents that froze sit on a boundary of their subsystem.
     for e in range(20):
         for a in range(3):
             s = int(ep.freeze_steps[e, a])
             if s >= 0:
-                assert (ep.trajectories[s:, e, a] == ep.trajectories[s, e, a]).all()
+                assert (ep.states[s:, e, a] == ep.states[s, e, a]).all()
     # Every move is to a wind successor (self or 4-neighbour).
-    steps = (ep.trajectories[1:] - ep.trajectories[:-1]).abs()
+    steps = (ep.states[1:] - ep.states[:-1]).abs()
     assert bool(((steps == 0) | (steps == 1) | (steps == 5)).all())
     assert ep.success.float().mean() > 0.9  # the component policy reaches its own targets
 
 
 def test_seeded_runs_repeat(team_and_solutions):
     team, sols = team_and_solutions
-    args = (_policies(team, sols, 1), _cells(team, STARTS), _cells(team, [(3, 3), (3, 3), (5, 4)]), 50)
-    a = simulate_team(*args, generator=torch.Generator().manual_seed(5))
-    b = simulate_team(*args, generator=torch.Generator().manual_seed(5))
-    assert torch.equal(a.trajectories, b.trajectories) and torch.equal(a.costs, b.costs)
+    args = (_policies(team, sols, 1), _cells(team, STARTS), _cells(team, [(3, 3), (3, 3), (5, 4)]))
+    a = run_team(*args, episodes=50, generator=torch.Generator().manual_seed(5))
+    b = run_team(*args, episodes=50, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a.states, b.states) and torch.equal(a.costs, b.costs)
 
 
 def test_first_move_frequencies_follow_local_marginal(team_and_solutions):
@@ -64,12 +64,12 @@ def test_first_move_frequencies_follow_local_marginal(team_and_solutions):
     pols = _policies(team, sols, 0)
     starts = _cells(team, STARTS)
     E = 4000
-    ep = simulate_team(pols, starts, starts, E, max_steps=1, generator=torch.Generator().manual_seed(1))
+    ep = run_team(pols, starts, starts, episodes=E, max_steps=1, generator=torch.Generator().manual_seed(1))
     pol = pols[3]  # agent 3 in subsystem (2, 3)
     control = joint_control(pol.log_z, pol.passive, starts[[1, 2]][None])
     probs, succ = control.local(1)[0, 0].exp(), control.successors[1][0]
     for p, s in zip(probs.tolist(), succ.tolist(), strict=True):
-        freq = (ep.trajectories[1, :, 2] == s).float().mean().item()
+        freq = (ep.states[1, :, 2] == s).float().mean().item()
         assert abs(freq - p) < 4 * math.sqrt(p * (1 - p) / E) + 1e-12  # 4σ binomial band
 
 
@@ -83,17 +83,17 @@ def test_one_step_cost_accounting():
     pol = SubsystemPolicy(3, sub.members, sub.passive, sub.q, sub.boundary, log_z, h)
     others = {j: SubsystemPolicy(j, s.members, s.passive, s.q, s.boundary, torch.zeros_like(s.q), torch.zeros_like(s.q)) for j, s in team.subsystems.items() if j != 3}
     starts = _cells(team, [(2, 2), (2, 2), (3, 5)])
-    ep = simulate_team({**others, 3: pol}, starts, starts, 200, max_steps=1, generator=torch.Generator().manual_seed(2))
+    ep = run_team({**others, 3: pol}, starts, starts, episodes=200, max_steps=1, generator=torch.Generator().manual_seed(2))
     assert (ep.freeze_steps[:, 2] == 1).any() and (ep.freeze_steps[:, 2] == -1).any()  # both branches
     control = joint_control(log_z, sub.passive, starts[[1, 2]][None])
     local = control.local(1)[0, 0]
     for e in range(200):
-        nxt = int(ep.trajectories[1, e, 2])
+        nxt = int(ep.states[1, e, 2])
         d = control.successors[1][0].tolist().index(nxt)
         expected = sub.q[starts[1], starts[2]] + local[d] - control.log_passive[1][0, d]
         if ep.freeze_steps[e, 2] == 1:
-            assert sub.boundary[ep.trajectories[1, e, 1], nxt]
-            expected = expected + h[ep.trajectories[1, e, 1], nxt]
+            assert sub.boundary[ep.states[1, e, 1], nxt]
+            expected = expected + h[ep.states[1, e, 1], nxt]
         assert ep.costs[e, 2].item() == pytest.approx(expected.item(), abs=1e-10)
 
 
@@ -107,5 +107,24 @@ def test_kernel_composite_ends_on_component_targets(team_and_solutions):
         log_w = kernel_log_weights(targets, team.stacked_target(j, PAPER_NEW), 1.0)
         pols[j] = SubsystemPolicy(j, sub.members, sub.passive, sub.q, sub.boundary, compose_log_z(sols[j][0], log_w), team.final_cost(j, PAPER_NEW, 100.0))
     new = _cells(team, [PAPER_NEW[a] for a in (1, 2, 3)])
-    ep = simulate_team(pols, _cells(team, STARTS), new, 200, generator=torch.Generator().manual_seed(3))
+    ep = run_team(pols, _cells(team, STARTS), new, episodes=200, generator=torch.Generator().manual_seed(3))
     assert ep.success.float().mean() < 0.1
+
+
+def test_per_episode_starts_run_like_repeated_starts_and_bad_starts_are_refused(team_and_solutions):
+    """``x0 (E, N)`` holding one start ``E`` times is the ``(N,)`` start with ``episodes=E``: the
+    same draws give the same moves."""
+    team, sols = team_and_solutions
+    pols, starts, targets = _policies(team, sols, 0), _cells(team, STARTS), _cells(team, [(3, 3), (3, 3), (5, 4)])
+    repeated = run_team(pols, starts, targets, episodes=7, generator=torch.Generator().manual_seed(4))
+    stacked = run_team(pols, starts.expand(7, 3), targets, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(repeated.states, stacked.states) and torch.equal(repeated.costs, stacked.costs)
+    mixed = torch.stack([starts, _cells(team, [(1, 1), (1, 2), (2, 5)])])
+    run = run_team(pols, mixed, targets, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(run.states[0], mixed) and run.states.shape[1:] == (2, 3)
+    with pytest.raises(ValueError, match="episodes=3 but x0 holds 2"):
+        run_team(pols, mixed, targets, episodes=3)
+    with pytest.raises(ValueError, match=r"targets must have shape \(N,\)"):
+        run_team(pols, starts, targets[:2])
+    with pytest.raises(ValueError, match=r"x0 must have shape \(N,\) or \(E, N\)"):
+        run_team(pols, starts.reshape(1, 1, 3), targets)

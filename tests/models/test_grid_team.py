@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from torch_lsoc import AgentGraph
-from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance, TargetKernel
+from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld, TargetKernel
 
 F64 = torch.float64
 GRID = GridWorld(3, 3, obstacles=[(2, 2)])
 GRAPH = AgentGraph(3, [(1, 2), (2, 3)])
 GOALS = {1: [(1, 1), (3, 3)], 2: [(1, 1), (3, 3)], 3: [(1, 3)]}
-COSTS = {1: [PairDistance(2.0, (1, 2)), ObstacleProduct(1.0, obstacle=5.0, free=0.5)], 2: [ObstacleProduct()], 3: []}
+COSTS = {1: [GridPairDistanceCost(2.0, (1, 2)), GridObstacleCost(1.0, obstacle=5.0, free=0.5)], 2: [GridObstacleCost()], 3: []}
 
 
 def cells():

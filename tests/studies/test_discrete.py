@@ -7,14 +7,14 @@ import torch
 
 from torch_lsoc import AgentGraph
 from torch_lsoc.discrete import solve
-from torch_lsoc.models import GridTeam, GridWorld, ObstacleProduct, PairDistance, TargetKernel
+from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld, TargetKernel
 from torch_lsoc.studies import DiscreteProblem, StudyHooks, discrete_study
 
 F64 = torch.float64
 GRID = GridWorld(4, 4, obstacles=[(2, 3)])
 GRAPH = AgentGraph(2, [(1, 2)])
 GOALS = {1: [(1, 1), (4, 4), (1, 4)], 2: [(1, 1), (4, 4), (1, 4)]}
-COSTS = {1: [PairDistance(1.0, (1, 2)), ObstacleProduct()], 2: [ObstacleProduct()]}
+COSTS = {1: [GridPairDistanceCost(1.0, (1, 2)), GridObstacleCost()], 2: [GridObstacleCost()]}
 
 
 def problem():

@@ -31,9 +31,9 @@ def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> Des
     control = compose_controls(estimate.control, log_z, log_weights).unsqueeze(0)
     sequence = ess = log_sample_weights = None
     if estimate.control_sequence is not None:
-        steps = estimate.control_sequence.shape[-2]
+        steps = estimate.control_sequence.shape[1]
         sequence = compose_controls(
-            estimate.control_sequence, log_z.unsqueeze(-1).expand(*log_z.shape, steps), log_weights
+            estimate.control_sequence, log_z.unsqueeze(1).expand(log_z.shape[0], steps, *log_z.shape[1:]), log_weights
         ).unsqueeze(0)
     if estimate.log_sample_weights is not None:
         log_mix = log_mixing_weights(log_z, log_weights).unsqueeze(-1)

@@ -1,6 +1,7 @@
 """The result type shared by every desirability estimator: sampled, recorded or (later) learned.
 
-Shapes: ``F`` tasks, ``B`` any batch of states, ``K`` rollouts, ``T`` steps, ``nu`` control dim.
+Shapes: ``F`` tasks, ``B`` any batch of states, ``K`` rollouts, ``T`` steps, ``nu`` control dim. The task
+axis comes first, then time (where there is one), then the batch.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ class DesirabilityEstimate:
         log_z: ``(F, *B)``.
         control: ``(F, *B, nu)`` control to apply now.
         ess: ``(F, *B)`` effective sample size, or ``None`` for estimators that do not sample.
-        control_sequence: ``(F, *B, T, nu)`` the whole open-loop plan (warm start), or ``None``.
+        control_sequence: ``(F, T, *B, nu)`` the whole open-loop plan (warm start; time after the
+            task axis, as in rollouts and trajectories), or ``None``.
         log_sample_weights: ``(F, *B, K)`` normalised log importance weights, or ``None``.
     """
 

@@ -101,14 +101,14 @@ class RecedingHorizonController:
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
         batch, steps = x.shape[:-1], self.window(t)
-        if self.plan is None or self.plan.shape[:-2] != batch or not self.warm_start:
-            self.plan = x.new_zeros(*batch, self.horizon, self.nu)
-        self.plan = self.plan[..., :steps, :]
+        if self.plan is None or self.plan.shape[1:-1] != batch or not self.warm_start:
+            self.plan = x.new_zeros(self.horizon, *batch, self.nu)
+        self.plan = self.plan[:steps]
         components = self.estimator.estimate(x, t, proposal=self.plan, horizon=steps)
         executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
         plan = executed.control_sequence[0]
-        self.plan = torch.cat((plan[..., 1:, :], torch.zeros_like(plan[..., :1, :])), dim=-2)
-        return PolicyStep(plan[..., 0, :], executed.log_z[0], executed.ess[0], components)
+        self.plan = torch.cat((plan[1:], torch.zeros_like(plan[:1])))
+        return PolicyStep(plan[0], executed.log_z[0], executed.ess[0], components)
 
 
 class ComposedPolicy:

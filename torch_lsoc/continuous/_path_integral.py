@@ -35,7 +35,7 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         lam: temperature ``λ``.
     Returns:
         ``log_z (F, *B)``, ``control (F, *B, nu)``, ``ess (F, *B)``,
-        ``control_sequence (F, *B, T, nu)``, ``log_sample_weights (F, *B, K)``. Where every
+        ``control_sequence (F, T, *B, nu)``, ``log_sample_weights (F, *B, K)``. Where every
         rollout has infinite cost (``log_z = -inf``: no sample says which way is better) the
         weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
     """
@@ -46,13 +46,13 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
     log_sample_weights = torch.where(unreachable, -math.log(K), log_w - log_norm.unsqueeze(-1))
     T, nu = rollouts.controls.shape[0], rollouts.controls.shape[-1]
     sequence = torch.einsum(
-        "fbk,tbkn->fbtn",
+        "fbk,tbkn->ftbn",
         log_sample_weights.exp().reshape(n_tasks, -1, K),
         rollouts.controls.reshape(T, -1, K, nu),
-    ).reshape(n_tasks, *batch, T, nu)
+    ).reshape(n_tasks, T, *batch, nu)
     return DesirabilityEstimate(
         log_z=log_norm - math.log(K),
-        control=sequence[..., 0, :],
+        control=sequence[:, 0],
         ess=torch.where(unreachable.squeeze(-1), 0.0, effective_sample_size(log_w)),
         control_sequence=sequence,
         log_sample_weights=log_sample_weights,
@@ -127,11 +127,11 @@ class PathIntegralEstimator:
         if proposal is None or callable(proposal):
             return
         if not isinstance(proposal, Tensor):
-            raise TypeError(f"proposal must be None, a tensor (T, nu) / (*B, T, nu) or a callable, got {type(proposal).__name__}")
-        expected = (horizon, self.nu)
-        if proposal.shape != expected and proposal.shape != (*x.shape[:-1], *expected):
+            raise TypeError(f"proposal must be None, a tensor (T, nu) / (T, *B, nu) or a callable, got {type(proposal).__name__}")
+        expected, batched = (horizon, self.nu), (horizon, *x.shape[:-1], self.nu)
+        if proposal.shape != expected and proposal.shape != batched:
             raise ValueError(
-                f"proposal must have shape (T, nu) = {expected} or (*B, T, nu) = {(*x.shape[:-1], *expected)}, "
+                f"proposal must have shape (T, nu) = {expected} or (T, *B, nu) = {batched}, "
                 f"got {tuple(proposal.shape)}"
             )
         check_compatible(x=x, proposal=proposal)

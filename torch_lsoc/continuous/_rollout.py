@@ -74,7 +74,7 @@ def sample_rollouts(
 
     Args:
         x0: ``(*B, nx)`` start states.
-        proposal: ``None`` (passive), an open-loop sequence ``(T, nu)`` or ``(*B, T, nu)``, or a
+        proposal: ``None`` (passive), an open-loop sequence ``(T, nu)`` or ``(T, *B, nu)``, or a
             feedback ``û(x, t): (*B, K, nx) -> (*B, K, nu)``.
         running_cost: ``q(x, t): (*B, K, nx) -> (*B, K)``, or ``None`` for none. A cost with a
             true ``time_invariant`` attribute is evaluated once on all ``T`` steps' states after
@@ -97,7 +97,7 @@ def sample_rollouts(
     else:
         controls = noise_velocity
         if proposal is not None:
-            u_hat = proposal.expand(*batch, T, nu).movedim(-2, 0).unsqueeze(-2)
+            u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
             controls = controls + u_hat
             girsanov = girsanov + (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
                                    + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z).sum((0, -1)))

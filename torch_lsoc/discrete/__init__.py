@@ -11,7 +11,7 @@ from ._io import SolvedComponents, write_atomic
 from ._passive import KroneckerPassive, PassiveFactor
 from ._policy import JointControl, composite_joint_control, joint_control, local_control
 from ._problem import FirstExitProblem, check_lam, make_problem
-from ._simulate import SubsystemPolicy, TeamEpisodes, simulate_team
+from ._simulate import SubsystemPolicy, TeamTrajectory, run_team
 from ._solve import METHODS, Solution, check_options, solve
 from ._stencil import GridStencil
 
@@ -26,7 +26,7 @@ __all__ = [
     "Solution",
     "SolvedComponents",
     "SubsystemPolicy",
-    "TeamEpisodes",
+    "TeamTrajectory",
     "WeightFit",
     "basis_log_weights",
     "boundary_basis_costs",
@@ -42,7 +42,7 @@ __all__ = [
     "log_gain",
     "make_problem",
     "nnls",
-    "simulate_team",
+    "run_team",
     "solve",
     "solve_basis",
     "write_atomic",

@@ -40,18 +40,18 @@ class SubsystemPolicy:
 
 
 @dataclass(frozen=True)
-class TeamEpisodes:
-    """``E`` simulated episodes of ``N`` agents, ``T`` steps.
+class TeamTrajectory:
+    """A team run: ``E`` episodes of ``N`` agents, ``T`` steps (the discrete counterpart of
+    :class:`torch_lsoc.continuous.TeamTrajectory`, with the same time-first ``states``).
 
     Attributes:
-        trajectories: ``(T+1, E, N)`` state index of every agent at every step (time first, as in
-            ``TeamTrajectory.states``).
+        states: ``(T+1, E, N)`` state index of every agent at every step.
         costs: ``(E, N)`` episode cost of every agent.
         freeze_steps: ``(E, N)`` step at which each agent froze (``-1``: never).
         success: ``(E,)`` every agent frozen on its target state.
     """
 
-    trajectories: Tensor
+    states: Tensor
     costs: Tensor
     freeze_steps: Tensor
     success: Tensor
@@ -66,31 +66,48 @@ def _joint_index(positions: Tensor, members: tuple[int, ...]) -> tuple[Tensor, .
     return tuple(positions[:, a - 1] for a in members)
 
 
-def simulate_team(
+def run_team(
     policies: Mapping[int, SubsystemPolicy],
-    starts: Tensor,
+    x0: Tensor,
     targets: Tensor,
-    episodes: int,
     *,
+    episodes: int | None = None,
     max_steps: int = 50,
     lam: float = 1.0,
     generator: torch.Generator | None = None,
-) -> TeamEpisodes:
-    """Simulate ``episodes`` team episodes from ``starts (N,)``; success means every agent froze
-    on ``targets (N,)`` (state indices, agent ``a`` at position ``a - 1``)."""
-    n_agents = starts.shape[0]
+) -> TeamTrajectory:
+    """Run the team from ``x0``, as :func:`torch_lsoc.continuous.run_team` does in continuous time.
+
+    Args:
+        policies: ``{agent j: its SubsystemPolicy}`` for agents ``1..N``.
+        x0: ``(N,)`` or ``(E, N)`` start state indices (agent ``a`` at position ``a - 1``).
+        targets: ``(N,)`` target state indices: success means every agent froze there.
+        episodes: ``E`` parallel episodes of an ``(N,)`` start (default 1; with ``(E, N)`` starts
+            it is ``E``).
+        max_steps: episodes are first-exit: an agent stops when it freezes, and the run ends when
+            every agent has frozen or after ``max_steps`` steps.
+        lam: ``λ`` of the KL term in the episode cost.
+        generator: the source of the sampled moves.
+    """
+    if x0.ndim not in (1, 2):
+        raise ValueError(f"x0 must have shape (N,) or (E, N), got {tuple(x0.shape)}")
+    n_agents = x0.shape[-1]
+    if episodes is None:
+        episodes = 1 if x0.ndim == 1 else x0.shape[0]
+    elif x0.ndim == 2 and episodes != x0.shape[0]:
+        raise ValueError(f"episodes={episodes} but x0 holds {x0.shape[0]} episodes' starts")
     if sorted(policies) != list(range(1, n_agents + 1)):
         raise ValueError(f"need one SubsystemPolicy per agent 1..{n_agents}, got {sorted(policies)}")
-    if targets.shape != starts.shape:
-        raise ValueError(f"targets {tuple(targets.shape)} must match starts {tuple(starts.shape)}")
+    if targets.shape != (n_agents,):
+        raise ValueError(f"targets must have shape (N,) = ({n_agents},), got {tuple(targets.shape)}")
     if episodes < 1 or max_steps < 0:
         raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
-    for name, cells in (("starts", starts), ("targets", targets)):
+    for name, cells in (("x0", x0), ("targets", targets)):
         if cells.device != device:
             raise TypeError(f"{name} is on {cells.device}, but the policies are on {device}: build them there")
-    positions = starts.long().expand(episodes, n_agents).clone()
+    positions = x0.long().expand(episodes, n_agents).clone()
     frozen = torch.zeros(episodes, n_agents, dtype=torch.bool, device=device)
     freeze_steps = torch.full((episodes, n_agents), -1, dtype=torch.long, device=device)
     costs = torch.zeros(episodes, n_agents, dtype=dtype, device=device)
@@ -126,4 +143,4 @@ def simulate_team(
         history.append(positions.clone())
         freeze(step)
     success = frozen.all(1) & (positions == targets).all(1)
-    return TeamEpisodes(torch.stack(history), costs, freeze_steps, success)
+    return TeamTrajectory(torch.stack(history), costs, freeze_steps, success)

@@ -7,8 +7,8 @@ Shapes: ``N`` agents, ``S`` cells of one grid agent, ``(S_1..S_k)`` joint state 
 """
 
 from ._grid import GridWorld
-from ._grid_team import GridTeam, ObstacleProduct, PairDistance, Subsystem, TargetKernel
+from ._grid_team import GridObstacleCost, GridPairDistanceCost, GridTeam, Subsystem, TargetKernel
 from ._unicycle import Unicycle
 from ._unicycle_team import UnicycleTeam
 
-__all__ = ["GridTeam", "GridWorld", "ObstacleProduct", "PairDistance", "Subsystem", "TargetKernel", "Unicycle", "UnicycleTeam"]
+__all__ = ["GridObstacleCost", "GridPairDistanceCost", "GridTeam", "GridWorld", "Subsystem", "TargetKernel", "Unicycle", "UnicycleTeam"]

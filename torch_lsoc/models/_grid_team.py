@@ -26,18 +26,18 @@ def member_view(values: Tensor, position: int, k: int) -> Tensor:
     return values.reshape(shape)
 
 
-class PairDistance:
+class GridPairDistanceCost:
     """``weight · (|r_i - r_j| + |c_i - c_j|)`` between two member agents (Manhattan coupling)."""
 
     def __init__(self, weight: float, agents: Sequence[int]):
         if len(agents) != 2:
-            raise ValueError(f"PairDistance couples two agents, got {list(agents)}")
+            raise ValueError(f"GridPairDistanceCost couples two agents, got {list(agents)}")
         self.weight, self.agents = float(weight), tuple(int(a) for a in agents)
 
     def __call__(self, grid: GridWorld, members: tuple[int, ...], dtype, device) -> Tensor:
         missing = [a for a in self.agents if a not in members]
         if missing:
-            raise ValueError(f"PairDistance{self.agents} names agents {missing} outside the subsystem {members}")
+            raise ValueError(f"GridPairDistanceCost{self.agents} names agents {missing} outside the subsystem {members}")
         coords = grid.coordinates(dtype, device)
         i, j = (members.index(a) for a in self.agents)
         k = len(members)
@@ -45,7 +45,7 @@ class PairDistance:
         return self.weight * diff
 
 
-class ObstacleProduct:
+class GridObstacleCost:
     """``weight · Π_a o(x_a)`` with ``o = obstacle`` on obstacle cells and ``free`` elsewhere.
 
     The product runs over ``agents`` (default: every member of the subsystem).
@@ -59,7 +59,7 @@ class ObstacleProduct:
         agents = members if self.agents is None else self.agents
         missing = [a for a in agents if a not in members]
         if missing:
-            raise ValueError(f"ObstacleProduct names agents {missing} outside the subsystem {members}")
+            raise ValueError(f"GridObstacleCost names agents {missing} outside the subsystem {members}")
         mask = grid.obstacle_mask(device)
         o = torch.where(mask, self.obstacle, self.free).to(dtype)
         k = len(members)

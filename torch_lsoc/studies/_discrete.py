@@ -25,10 +25,10 @@ from ..discrete import (
     PolicyValue,
     Solution,
     SubsystemPolicy,
-    TeamEpisodes,
+    TeamTrajectory,
     compose_basis,
     evaluate_policy,
-    simulate_team,
+    run_team,
     solve_basis,
 )
 from ..models import GridTeam, GridWorld, TargetKernel
@@ -109,11 +109,11 @@ class EpisodeSummary:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def episode_summary(episodes: TeamEpisodes, grid: GridWorld, max_steps: int) -> EpisodeSummary:
+def episode_summary(episodes: TeamTrajectory, grid: GridWorld, max_steps: int) -> EpisodeSummary:
     """The :class:`EpisodeSummary` of ``episodes`` run with at most ``max_steps`` steps."""
     frozen = (episodes.freeze_steps >= 0).all(1)
     steps = torch.where(frozen, episodes.freeze_steps.max(1).values, max_steps)
-    finals, counts = torch.unique(episodes.trajectories[-1], dim=0, return_counts=True)
+    finals, counts = torch.unique(episodes.states[-1], dim=0, return_counts=True)
     cells = {}
     for k in counts.argsort(descending=True, stable=True).tolist():
         cells[json.dumps([grid.cell(int(i)) for i in finals[k]], separators=(",", ":"))] = int(counts[k])
@@ -132,10 +132,10 @@ def simulate_policies(
     for name, policy in tqdm(policies.items(), desc="episodes", disable=not progress, file=sys.stderr):
         team_policy = {j: SubsystemPolicy(j, s.members, s.passive, s.q, s.boundary, policy.log_z[j], policy.final_cost[j])
                        for j, s in problem.team.subsystems.items()}  # fmt: skip
-        run = simulate_team(team_policy, starts, problem.state_indices(policy.targets), episodes, max_steps=max_steps,
-                            lam=problem.lam, generator=generator)  # fmt: skip
+        run = run_team(team_policy, starts, problem.state_indices(policy.targets), episodes=episodes,
+                       max_steps=max_steps, lam=problem.lam, generator=generator)  # fmt: skip
         summaries[name] = episode_summary(run, problem.team.grid, max_steps)
-        samples[name] = run.trajectories[:, 0].cpu()
+        samples[name] = run.states[:, 0].cpu()
     return summaries, samples
 
 
