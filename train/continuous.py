@@ -56,6 +56,11 @@ HPARAMS = (
 )  # fmt: skip
 
 
+# UnicycleTeam's arguments and the config keys they come from: its refusals name the key.
+TEAM_KEYS = {"starts": "tasks.starts", "goal": "tasks.goal", "component_targets": "tasks.components",
+             "new_target": "tasks.new", "pairs": "cost.pairs"}
+
+
 class DType(Enum):
     float32 = "float32"
     float64 = "float64"
@@ -132,21 +137,10 @@ def build(cfg: DictConfig) -> ContinuousProblem:
     graph = instantiate(cfg.graph, "graph")
     dynamics = instantiate(cfg.dynamics, "dynamics")
     tasks = OmegaConf.to_container(cfg.tasks)
-    starts = torch.tensor(tasks["starts"], dtype=dtype, device=device)
-    if starts.shape != (graph.n_agents, dynamics.nx):
-        raise ConfigError(
-            f"tasks.starts must be one ({dynamics.nx},) state per agent: ({graph.n_agents}, {dynamics.nx}), got {tuple(starts.shape)}"
-        )
-    components = torch.tensor(tasks["components"], dtype=dtype, device=device)
-    if components.ndim != 2 or components.shape[1] != 2 or components.shape[0] == 0:
-        raise ConfigError(f"tasks.components must be [[x, y], ...] with at least one target, got {tasks['components']}")
-    new, goal = torch.tensor(tasks["new"], dtype=dtype, device=device), torch.tensor(tasks["goal"], dtype=dtype, device=device)
-    for key, value in (("tasks.new", new), ("tasks.goal", goal)):
-        if value.shape != (2,):
-            raise ConfigError(f"{key} must be [x, y], got {value.tolist()}")
-    for key, value in (("tasks.starts", starts), ("tasks.components", components), ("tasks.new", new), ("tasks.goal", goal)):
-        if not bool(torch.isfinite(value).all()):
-            raise ConfigError(f"{key} must be finite, got {value.tolist()}")
+    points = {}
+    for key in ("starts", "components", "new", "goal"):
+        with config_errors(f"tasks.{key}"):
+            points[key] = torch.tensor(tasks[key], dtype=dtype, device=device)
     for key in ("duration", "seeds", "radius", "controller.dt"):
         _positive(cfg, key)
     final_cost = instantiate(cfg.tasks.final_cost, "tasks.final_cost")
@@ -168,13 +162,14 @@ def build(cfg: DictConfig) -> ContinuousProblem:
     if n_steps < 1 or abs(n_steps * dt - cfg.duration) > 1e-9 * cfg.duration:
         raise ConfigError(f"duration must be a positive multiple of controller.dt = {dt}, got {cfg.duration}")
     goal_term, pair_term = instantiate(cfg.cost.goal, "cost.goal"), instantiate(cfg.cost.pair, "cost.pair")
-    with config_errors("cost, tasks"):
-        team = UnicycleTeam.build(graph, starts, goal, components, pairs=cfg.cost.pairs, goal_term=goal_term,
-                                  pair_term=pair_term, final_cost=final_cost)
+    with config_errors("cost, tasks", TEAM_KEYS):
+        team = UnicycleTeam.build(graph, points["starts"], points["goal"], points["components"], pairs=cfg.cost.pairs,
+                                  goal_term=goal_term, pair_term=pair_term, final_cost=final_cost)
+    new = points["new"]
     log_weights = {}
     for name, node in cfg.kernels.items():
         kernel = instantiate(node, f"kernels.{name}")
-        with config_errors(f"kernels.{name}"):
+        with config_errors(f"kernels.{name}", TEAM_KEYS):
             log_weights[name] = team.kernel_log_weights(kernel, new)
     exp = ContinuousProblem(team, dynamics, controllers, new, log_weights, noise, disturbance, dt, n_steps, float(cfg.duration))
     with config_errors("controller"):  # every controller built once: whatever the library refuses, refused now

@@ -75,3 +75,17 @@ def test_bad_input_is_refused_naming_it(kwargs, message):
     args = {"graph": GRAPH, "starts": STARTS, "goal": GOAL, "component_targets": TARGETS, **kwargs}
     with pytest.raises((ValueError, TypeError), match=message):
         UnicycleTeam.build(**args)
+
+
+@pytest.mark.parametrize(
+    ("new_target", "message"),
+    [
+        (torch.tensor([35.0, 20.0, 1.0], dtype=F64), r"new_target must be one point \(x, y\): shape \(2,\), got \(3,\)"),
+        (torch.tensor([math.nan, 20.0], dtype=F64), r"new_target must be finite, got \[nan, 20.0\]"),
+        (torch.tensor([35.0, 20.0]), "new_target is torch.float32 on cpu, but the team's starts is torch.float64"),
+    ],
+)
+def test_a_bad_new_target_is_refused_naming_it(new_target, message):
+    team = UnicycleTeam.build(GRAPH, STARTS, GOAL, TARGETS)
+    with pytest.raises((ValueError, TypeError), match=message):
+        team.kernel_log_weights(lambda component_targets, new_target: component_targets[:, 0], new_target)

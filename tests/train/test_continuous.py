@@ -168,6 +168,11 @@ def test_bad_config_is_one_line_on_the_command_line(tmp_path, args, message):
         (["disturbance=[0.05]"], r"disturbance must be the plant's noise on each of the 2 control channels.*got \[0.05\]"),
         (["tasks.new=[nan,20]"], r"tasks.new must be finite, got \[nan, 20.0\]"),
         (["tasks.components=[[35.0,28.0],[inf,14.0]]"], r"tasks.components must be finite"),
+        (["tasks.starts=[[0.0,0.0,1.0,0.0],[1.0,1.0,1.0,0.0]]"], r"tasks.starts must be one finite \(x, y, v, φ\) per agent: \(3, 4\), got \(2, 4\)"),
+        (["tasks.goal=[35.0,20.0,1.0]"], r"tasks.goal must be one point \(x, y\): shape \(2,\), got \(3,\)"),
+        (["tasks.new=[35.0,20.0,1.0]"], r"tasks.new must be one point \(x, y\): shape \(2,\), got \(3,\)"),
+        (["tasks.starts=[[0.0,0.0,1.0],[1.0,1.0,1.0,0.0],[2.0,2.0,1.0,0.0]]"], r"tasks.starts: expected sequence of length 3"),
+        (["cost.pairs=[[1,4]]"], r"cost.pairs must be \[j, k\] of two agents of the graph"),
     ],
 )
 def test_configuration_errors_are_raised_before_anything_runs(continuous, tmp_path, overrides, message):

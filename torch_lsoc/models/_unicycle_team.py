@@ -28,12 +28,18 @@ PAPER_PAIR_TERM = partial(PairDistanceCost, weights=1.5)
 PAPER_FINAL_COST = partial(DistanceFinalCost, scale=80.0)
 
 
-def _plane_points(name: str, points: Tensor, rows: int | None) -> None:
-    if points.ndim != 2 or points.shape[1] != 2 or (rows is not None and points.shape[0] != rows) or points.shape[0] == 0:
-        want = "[[x, y], ...]" if rows is None else f"({rows}, 2)"
-        raise ValueError(f"{name} must be {want} points in the plane, got shape {tuple(points.shape)}")
+def _plane_points(name: str, points: Tensor) -> None:
+    if points.ndim != 2 or points.shape[1] != 2 or points.shape[0] == 0:
+        raise ValueError(f"{name} must be [[x, y], ...] points in the plane, at least one, got shape {tuple(points.shape)}")
     if not bool(torch.isfinite(points).all()):
         raise ValueError(f"{name} must be finite, got {points.tolist()}")
+
+
+def _plane_point(name: str, point: Tensor) -> None:
+    if point.shape != (2,):
+        raise ValueError(f"{name} must be one point (x, y): shape (2,), got {tuple(point.shape)}")
+    if not bool(torch.isfinite(point).all()):
+        raise ValueError(f"{name} must be finite, got {point.tolist()}")
 
 
 @dataclass(frozen=True)
@@ -78,10 +84,8 @@ class UnicycleTeam:
             check_like(value, name, starts.dtype, starts.device, "starts")
         if starts.shape != (graph.n_agents, Unicycle.nx) or not bool(torch.isfinite(starts).all()):
             raise ValueError(f"starts must be one finite (x, y, v, φ) per agent: ({graph.n_agents}, 4), got {tuple(starts.shape)}")
-        if goal.shape != (2,):
-            raise ValueError(f"goal must be one point (x, y): shape (2,), got {tuple(goal.shape)}")
-        _plane_points("goal", goal[None], 1)
-        _plane_points("component_targets", targets, None)
+        _plane_point("goal", goal)
+        _plane_points("component_targets", targets)
         pairs = [tuple(int(a) for a in p) for p in pairs]
         unknown = [p for p in pairs if len(p) != 2 or not set(p) <= set(graph.agents) or p[0] == p[1]]
         if unknown:
@@ -108,7 +112,7 @@ class UnicycleTeam:
 
     def final_costs(self, targets: Tensor) -> dict[int, Any]:
         """``{j: h_j}`` of other tasks, task ``f`` sending every member to ``targets[f]`` ``(F', 2)``."""
-        _plane_points("targets", targets, None)
+        _plane_points("targets", targets)
         return {j: self.final_cost(targets.unsqueeze(1).expand(-1, len(members), 2), dtype=self.starts.dtype,
                                    device=self.starts.device)
                 for j, members in self.graph.subsystems().items()}  # fmt: skip
@@ -116,7 +120,8 @@ class UnicycleTeam:
     def kernel_log_weights(self, kernel: Callable[..., Tensor], new_target: Tensor) -> dict[int, Tensor]:
         """``{j: log w̃ (F,)}``: ``kernel(component_targets=, new_target=)`` on subsystem ``j``'s
         stacked targets, every member's component target against every member's new one."""
-        _plane_points("new_target", new_target[None], 1)
+        check_like(new_target, "new_target", self.starts.dtype, self.starts.device, "the team's starts")
+        _plane_point("new_target", new_target)
         return {j: kernel(component_targets=self.component_targets.repeat(1, len(members)),
                           new_target=new_target.repeat(len(members)))
                 for j, members in self.graph.subsystems().items()}  # fmt: skip

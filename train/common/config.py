@@ -67,15 +67,21 @@ class ConfigWarning(UserWarning):
 
 
 @contextmanager
-def config_errors(key: str | None) -> Iterator[None]:
+def config_errors(key: str | None, names: dict[str, str] | None = None) -> Iterator[None]:
     """Turn the ``ValueError``/``TypeError`` a library call raises into a :class:`ConfigError`,
-    prefixed with the config ``key`` (None: the message names it already)."""
+    prefixed with the config ``key`` (None: the message names it already). ``names`` maps the
+    call's argument names to config keys: a message that starts with an argument's name is
+    given the key's name instead (the library names what is wrong, the entry point where it is set)."""
     try:
         yield
     except ConfigError:
         raise
     except (ValueError, TypeError) as err:
-        raise ConfigError(str(err) if key is None else f"{key}: {err}") from None
+        message = str(err)
+        for argument, config_key in (names or {}).items():
+            if message.startswith(f"{argument} "):
+                raise ConfigError(config_key + message[len(argument):]) from None
+        raise ConfigError(message if key is None else f"{key}: {message}") from None
 
 
 def instantiate(node, key: str, **kwargs):
