@@ -94,3 +94,10 @@ def test_configs_build_public_names_only():
         namespace, _, name = target.rpartition(".")
         assert namespace in PUBLIC, target
         assert name in importlib.import_module(namespace).__all__, target
+
+
+def test_every_module_has_its_mirror_test_file():
+    """``torch_lsoc/a/_b.py`` is tested in ``tests/a/test_b.py``."""
+    modules = [p for p in library_files() if p.name != "__init__.py"]
+    mirrors = {p: ROOT / "tests" / p.parent.relative_to(PACKAGE) / f"test_{p.stem.lstrip('_')}.py" for p in modules}
+    assert [str(p.relative_to(ROOT)) for p, test in mirrors.items() if not test.exists()] == []
