@@ -127,6 +127,8 @@ def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
     (["learned.team.lr=0"], "learned.team.lr must be positive"),
     (["learned.team.share=1.5"], "learned.team.share must be in"),
     (["learned.team.noise=[1.0]"], "learned.team.noise"),
+    (["+learned.starts.from_strat=0.1"], r"learned.starts must have the keys .*: unknown \['from_strat'\], missing \[\]"),
+    (["learned.network.depth=0"], "learned.network: width and depth must be >= 1"),
 ])  # fmt: skip
 def test_bad_learned_settings_are_one_clear_error(tmp_path, overrides, message):
     desirability = load_entry_point("desirability")

@@ -1,5 +1,8 @@
 """Studies: the paper's experiments (discrete and continuous) as Hydra-free functions, build → run every mode → a typed result.
 
+``discrete_study``, ``continuous_study`` and ``learned_training_study`` (the learned values of
+the continuous examples, trained with checkpoints that resume).
+
 A study takes a validated problem (built from :mod:`torch_lsoc.models`) and its random streams
 (the continuous study one :class:`NoiseStreams` for every draw, the discrete one the generator of
 its team episodes), and returns frozen dataclasses whose ``as_dict`` is what ``results.json`` holds. Shapes: ``E`` episodes, ``N`` agents, ``F`` tasks, ``n`` steps.
@@ -29,14 +32,29 @@ from ._discrete import (
     simulate_policies,
 )
 from ._learned import GRID, learned_modes, subsystem_models
+from ._learned_training import (
+    LearnedTraining,
+    LearnedTrainingResult,
+    StageSummary,
+    SubsystemTraining,
+    TrainingHooks,
+    TrainingStarts,
+    checkpoint_path,
+    learned_training_study,
+    reference_runs,
+    target_family,
+)
 from ._results import ContinuousResult, ModeResult, OpenLoopReference, along_track_bound, mode_result
 from ._streams import COMPOSITE, NoiseStreams
 from ._study import continuous_study
+from ._team_rounds import TeamRounds, team_success
 
 __all__ = [
-    "COMPOSITE", "GRID", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "StudyHooks", "SubsystemResult",
-    "TeamPolicy", "discrete_study", "episode_summary", "max_abs_finite", "simulate_policies", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES", "ContinuousProblem",
-    "ContinuousResult", "ModeResult", "ModeRuns", "NoiseStreams", "OpenLoopReference", "along_track_bound",
-    "continuous_study", "learned_modes", "mode_result", "open_loop_reference", "recorded_mixing", "sampled_modes",
-    "shared_plant_noise", "subsystem_models",
+    "COMPOSITE", "GRID", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES",
+    "ContinuousProblem", "ContinuousResult", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "LearnedTraining",
+    "LearnedTrainingResult", "ModeResult", "ModeRuns", "NoiseStreams", "OpenLoopReference", "StageSummary", "StudyHooks",
+    "SubsystemResult", "SubsystemTraining", "TeamPolicy", "TeamRounds", "TrainingHooks", "TrainingStarts",
+    "along_track_bound", "checkpoint_path", "continuous_study", "discrete_study", "episode_summary", "learned_modes",
+    "learned_training_study", "max_abs_finite", "mode_result", "open_loop_reference", "recorded_mixing", "reference_runs",
+    "sampled_modes", "shared_plant_noise", "simulate_policies", "subsystem_models", "target_family", "team_success",
 ]

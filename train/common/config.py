@@ -69,7 +69,8 @@ class ConfigWarning(UserWarning):
 @contextmanager
 def config_errors(key: str | None, names: dict[str, str] | None = None) -> Iterator[None]:
     """Turn the ``ValueError``/``TypeError`` a library call raises into a :class:`ConfigError`,
-    prefixed with the config ``key`` (None: the message names it already). ``names`` maps the
+    prefixed with the config ``key`` (None: the message names it already; ending in ``.``: the
+    message starts with a key below it). ``names`` maps the
     call's argument names to config keys: a message that starts with an argument's name is
     given the key's name instead (the library names what is wrong, the entry point where it is set)."""
     try:
@@ -81,7 +82,10 @@ def config_errors(key: str | None, names: dict[str, str] | None = None) -> Itera
         for argument, config_key in (names or {}).items():
             if message.startswith(f"{argument} "):
                 raise ConfigError(config_key + message[len(argument):]) from None
-        raise ConfigError(message if key is None else f"{key}: {message}") from None
+        if key is None:
+            raise ConfigError(message) from None
+        # A key ending in "." is the parent of the names the message starts with ("learned." + "region.low ...").
+        raise ConfigError(f"{key}{message}" if key.endswith(".") else f"{key}: {message}") from None
 
 
 def instantiate(node, key: str, **kwargs):

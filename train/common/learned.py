@@ -12,12 +12,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-from torch import Tensor
-
-from torch_lsoc.continuous import DistanceFinalCost, TargetDistanceFinalCost
+from torch_lsoc import studies
 from torch_lsoc.continuous.learned import load_value_network
-from torch_lsoc.studies import subsystem_models
+from torch_lsoc.studies import subsystem_models, target_family
 
 from .config import ConfigError
 from .results import RESULTS_NAME, read_results
@@ -26,30 +23,8 @@ LEARNED_DIR = "learned"
 
 
 def checkpoint_path(run_dir: Path, central: int, conditioned: bool = False, team_round: int = 0) -> Path:
-    """Subsystem ``central``'s checkpoint after the first training (``team_round=0``) or after round
-    ``team_round`` on the team's own closed loop (``learned/team_round_<r>/``)."""
-    folder = Path(run_dir) / LEARNED_DIR
-    if team_round:
-        folder = folder / f"team_round_{team_round}"
-    return folder / f"{'conditioned_' if conditioned else ''}subsystem_{central}.pt"
-
-
-def member_pattern(values, n_members: int, like: Tensor, key: str) -> Tensor:
-    """A per-member pattern of state values repeated over the members of a subsystem."""
-    out = torch.tensor(list(values), dtype=like.dtype, device=like.device)
-    if out.shape != (like.shape[-1] // n_members,):
-        raise ConfigError(f"{key} must give one value per member state coordinate ({like.shape[-1] // n_members}), got {list(values)}")
-    return out.repeat(n_members)
-
-
-def target_family(final_cost: DistanceFinalCost) -> TargetDistanceFinalCost | None:
-    """The paper's final cost with the targets as an input, when every task shares ``(d, c, α)``
-    (the tasks then differ in their targets only); ``None`` otherwise."""
-    parts = (final_cost.scale, final_cost.offset, final_cost.bonus)
-    if any(not bool((p == p[0]).all()) for p in parts):
-        return None
-    return TargetDistanceFinalCost(final_cost.n_members, *(p[0] for p in parts), nx_member=final_cost.nx_member,
-                                   dtype=final_cost.targets.dtype, device=final_cost.targets.device)
+    """Subsystem ``central``'s checkpoint in ``run_dir`` (see :func:`torch_lsoc.studies.checkpoint_path`)."""
+    return studies.checkpoint_path(Path(run_dir) / LEARNED_DIR, central, conditioned, team_round)
 
 
 def learned_run_config(run_dir: Path) -> dict:

@@ -11,7 +11,7 @@
 #   path-integral runs of every component task (at random steps, perturbed by reference_noise per
 #   member coordinate). The reference runs are also what the learned V is validated against.
 # team: rounds of further training on each subsystem's joint states along the team's own closed
-#   loop, where every agent follows its own subsystem's network (train/desirability_team.py): per
+#   loop, where every agent follows its own subsystem's network (torch_lsoc.studies.TeamRounds): per
 #   round, `episodes` team runs of every component task (of `targets` targets drawn from the
 #   conditioned box for the conditioned networks), then `steps` path-loss steps from the states of
 #   every round's runs so far (perturbed by `noise`; a `share` of the starts, the rest as `starts`)

@@ -1,0 +1,120 @@
+"""The learned-training study on a tiny team: what it trains and records, its validation against
+the reference runs, resuming from its checkpoints, and its refusals."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from torch_lsoc.continuous.learned import TrainingConfig, ValueTrainer
+from torch_lsoc.studies import (
+    LearnedTraining,
+    NoiseStreams,
+    TeamRounds,
+    TrainingHooks,
+    TrainingStarts,
+    checkpoint_path,
+    learned_training_study,
+    reference_runs,
+)
+
+from .test_continuous import problem
+
+F64 = torch.float64
+STARTS = TrainingStarts(reference_episodes=1, reference_noise=[1.0, 1.0, 0.1, 0.1], from_start=0.5,
+                        start_noise=[1.0, 1.0, 0.1, 0.1], from_region=0.25, region_latest=0.5)  # fmt: skip
+TEAM = TeamRounds(rounds=1, episodes=2, targets=2, steps=2, relative_entropy_steps=0, lr=1e-3, share=1.0,
+                  noise=[0.5, 0.5, 0.1, 0.1], closed_loop_noise=[0.1, 0.1, 0.0, 0.0], radius=2.5)  # fmt: skip
+
+
+def spec(**changes) -> LearnedTraining:
+    training = TrainingConfig(steps=4, paths=8, dt=0.5, relative_entropy_steps=2, relative_entropy_paths=4, checkpoint_every=2)
+    base = LearnedTraining(network={"width": 8, "depth": 1}, training=training, starts=STARTS,
+                           region=([5.0, 5.0, 0.0, -1.0], [40.0, 35.0, 3.0, 1.7]), conditioned=None, team=TEAM)  # fmt: skip
+    return replace(base, **changes)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("learned")
+    seen = {"started": [], "steps": {}, "team": []}
+    hooks = TrainingHooks(started=lambda tag, r, training: seen["started"].append((tag, r, training.steps)),
+                          step=lambda tag, step, record: seen["steps"].setdefault(tag, []).append(step),
+                          team_success=lambda kind, index, success: seen["team"].append((kind, index, len(success))))  # fmt: skip
+    result = learned_training_study(problem(), spec(), streams=NoiseStreams(0), folder=folder, hooks=hooks, progress=False)
+    return folder, result, seen
+
+
+def test_every_subsystem_trains_its_stages_and_writes_each_checkpoint(trained):
+    folder, result, seen = trained
+    assert list(result.subsystems) == ["subsystem_1", "subsystem_2", "subsystem_3"] and result.conditioned is False
+    for j in (1, 2, 3):
+        entry = result.subsystems[f"subsystem_{j}"]
+        # steps: both phases' (path loss, then relative entropy); the round: its path-loss steps only.
+        assert entry.steps == 4 + 2 and entry.relative_entropy_steps == 2 and [r["steps"] for r in entry.team_rounds] == [2]
+        assert checkpoint_path(folder, j).is_file() and entry.checkpoint == str(checkpoint_path(folder, j, team_round=1))
+        assert len(result.losses[f"subsystem_{j}"]) == 6 + 2  # every stage's steps, in order
+        # The hook's step counts over the stages: the round's steps follow the first training's.
+        steps = seen["steps"][f"subsystem_{j}"]
+        assert steps == sorted(steps) and steps[-1] >= 5
+    assert [(tag, r) for tag, r, _ in seen["started"]] == [(f"subsystem_{j}", 0) for j in (1, 2, 3)] + [
+        (f"subsystem_{j}", 1) for j in (1, 2, 3)]
+    assert seen["team"] == [("components", 0, 2), ("components", 1, 2)]  # before the round and after it, per task
+    assert [len(s) for s in result.team["components"]["success"]] == [2, 2]
+
+
+def test_results_json_holds_every_entry_and_the_validation_of_component_networks(trained):
+    _, result, _ = trained
+    out = result.as_dict({"name": "tiny"})
+    assert list(out) == ["subsystems", "conditioned", "team", "reference", "timings", "config"]
+    entry = out["subsystems"]["subsystem_1"]
+    assert list(entry) == ["train_s", "wall_s", "steps", "relative_entropy_steps", "final_loss", "final_loss_per_task",
+                           "final_relative_entropy", "team_rounds", "value_scale", "checkpoint", "V_rel_rms", "control_rel_l2"]
+    assert len(entry["V_rel_rms"]) == 2 and all(math.isfinite(v) for v in entry["V_rel_rms"] + entry["control_rel_l2"])
+    assert out["timings"]["train_s"] == pytest.approx(sum(e["train_s"] for e in out["subsystems"].values()), rel=1e-12)
+
+
+def test_the_sampled_value_it_validates_against_is_the_reference_runs_own(trained):
+    """``V_sampled`` is ``−λ log Ẑ`` of episode 0 of each component's reference run (same streams, same runs)."""
+    _, result, _ = trained
+    p = problem()
+    runs = reference_runs(p, 1, NoiseStreams(0))
+    for j in (1, 2, 3):
+        sampled = result.along_reference[f"subsystem_{j}"]["V_sampled"]
+        for f, run in enumerate(runs):
+            expected = (-p.noise.lam * run.log_z[:, 0, j - 1]).tolist()
+            assert sampled[f] == pytest.approx(expected, rel=1e-12)
+    assert result.times == pytest.approx([0.0, 0.5, 1.0, 1.5], abs=1e-12)
+
+
+def test_a_study_started_again_on_its_folder_trains_nothing(trained, monkeypatch):
+    folder, first, _ = trained
+
+    def no_step(*_):
+        raise AssertionError("a finished stage was trained again")
+
+    monkeypatch.setattr(ValueTrainer, "loss", no_step)
+    again = learned_training_study(problem(), spec(), streams=NoiseStreams(0), folder=folder, progress=False)
+    for tag, entry in first.subsystems.items():
+        assert again.subsystems[tag].summary == entry.summary
+    assert again.team == {"components": {**first.team["components"], "seconds": again.team["components"]["seconds"]}}
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"starts": "from_region"}, r"starts.from_region must be in \[0, 1\]"),
+    ({"starts": "sum"}, r"starts.from_start \+ from_region must be at most 1"),
+    ({"starts": "latest"}, r"starts.region_latest must be in \[0, 1\)"),
+    ({"region": ([5.0, 5.0], [40.0, 35.0, 3.0, 1.7])}, r"region.low must give one value per member state coordinate \(4\)"),
+    ({"network": {"width": 0}}, "network: "),
+    ({"team": replace(TEAM, lr=0.0)}, "team.lr must be positive"),
+    ({"team": replace(TEAM, noise=[1.0])}, r"team.noise must give one s.d. >= 0 per agent state coordinate \(4\)"),
+])  # fmt: skip
+def test_settings_that_do_not_fit_are_refused_before_any_work(tmp_path, changes, message):
+    starts = {"from_region": {"from_region": 1.5}, "sum": {"from_start": 0.7, "from_region": 0.5},
+              "latest": {"region_latest": 1.0}}  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+        if "starts" in changes:
+            replace(STARTS, **starts[changes["starts"]])
+        learned_training_study(problem(), spec(**changes), streams=NoiseStreams(0), folder=tmp_path, progress=False)
+    assert not list(tmp_path.iterdir())
