@@ -15,7 +15,6 @@ takes a run's saved components and basis instead of solving anything.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, field
 from enum import Enum
@@ -34,22 +33,27 @@ from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
-from torch import Tensor
 
 from torch_lsoc.discrete import (
     METHODS,
     Solution,
-    SolvedComponents,
     check_lam,
     check_options,
 )
 from torch_lsoc.models import GridTeam
-from torch_lsoc.studies import DiscreteProblem, StudyHooks, discrete_study
+from torch_lsoc.studies import (
+    ComponentsMismatch,
+    DiscreteProblem,
+    StudyHooks,
+    component_path,
+    discrete_study,
+    load_components,
+    save_components,
+)
 
 ENTRY = "discrete"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 COMPONENTS_DIR = "components"
-KINDS = {False: "tasks", True: "boundary basis"}  # a components file's metadata["kind"], by is_basis
 # results.json's "timings"; the other phases' times are printed and logged to tensorboard.
 TIMINGS = ("solve_components_s", "compose_s", "resolve_new_s")
 HPARAMS = (
@@ -164,41 +168,22 @@ def build(cfg: DictConfig) -> DiscreteProblem:
 
 
 def check_memory(world, graph, tasks: dict, dtype: torch.dtype, device: torch.device) -> None:
-    """Refuse, before allocating anything, a world whose largest subsystem's solves cannot fit.
-
-    Lower bound: a batched solve of ``n`` tasks holds its final costs, boundary values, iterate and
-    next iterate, ``4n`` joint tensors, and the run keeps the components' and the basis's ``log_z``.
-    """
-    goals = tasks.get("goals") or {}
+    """Refuse, before allocating anything, a world whose largest subsystem's solves cannot fit."""
     n_tasks = len(tasks.get("components") or []) or 1
-    itemsize = torch.finfo(dtype).bits // 8
-    worst = None
-    for central, members in graph.subsystems().items():
-        joint = (world.rows * world.cols) ** len(members)
-        n_boundary = math.prod(max(1, len(goals.get(a, ()))) for a in members)
-        need = joint * itemsize * (4 * n_boundary + 5 * n_tasks)
-        if worst is None or need > worst[0]:
-            worst = (need, central, members, joint, n_boundary)
-    need, central, members, joint, n_boundary = worst
-    cells = world.rows * world.cols
+    size = GridTeam.largest_solve(world, graph, tasks.get("goals") or {}, n_tasks, dtype)
     check_fits(
         "world",
-        need,
-        f"subsystem {central} (agents {', '.join(map(str, members))}) has {cells}^{len(members)} = {joint:.3g} joint states; "
-        f"its solves ({n_tasks} components, a basis of {n_boundary}) in {dtype}",
+        size.bytes,
+        f"subsystem {size.central} (agents {', '.join(map(str, size.members))}) has {world.n_cells}^{len(size.members)} = "
+        f"{size.joint:.3g} joint states; its solves ({n_tasks} components, a basis of {size.n_boundary}) in {dtype}",
         "use a smaller world, or a graph with smaller subsystems",
         device,
     )
 
 
 def warn_if_kappa_too_small(team: GridTeam, kappa: float) -> None:
-    """docs/discrete_experiment.md: κ must exceed a step's running cost, or stopping on a wrong goal cell (κ per
-    cell of distance) is cheaper than the step that would reach the target."""
-    low = {}
-    for j, sub in team.subsystems.items():
-        interior = sub.q[~sub.boundary]
-        if interior.numel() and kappa <= (q_min := interior.min().item()):
-            low[j] = q_min
+    """docs/discrete_experiment.md: κ must exceed a step's running cost (:meth:`GridTeam.kappa_below_step_cost`)."""
+    low = team.kappa_below_step_cost(kappa)
     if low:
         steps = ", ".join(f"{j} (>= {q:.3g})" for j, q in low.items())
         warnings.warn(
@@ -220,7 +205,7 @@ class RunHooks(StudyHooks):
         self.exp, self.run_dir, self.board, self.convergence = exp, run_dir, board, convergence
 
     def components_solved(self, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
-        save_solved(self.exp, self.run_dir, solved, basis)
+        save_components(self.exp, self.run_dir / COMPONENTS_DIR, solved, basis)
 
     def iteration(self, phase: str, central: int, iteration: int, change: float) -> None:
         self.board.series(f"residual/{phase.replace(' ', '_')}/subsystem_{central}")(iteration, change)
@@ -234,47 +219,23 @@ class RunHooks(StudyHooks):
         self.convergence.record("policy_evaluation", central, value.converged, detail, numbers, fix="")
 
 
-def component_path(run_dir: Path, central: int, basis: bool) -> Path:
-    return Path(run_dir) / COMPONENTS_DIR / f"{'basis' if basis else 'tasks'}_subsystem_{central}.pt"
-
-
-def save_solved(exp: DiscreteProblem, run_dir: Path, solved: dict[int, Solution], basis: dict[int, Solution]) -> None:
-    """Every subsystem's component and basis solutions, with their convergence in the metadata."""
-    targets = [{a: list(c[a]) for a in c} for c in exp.components]
-    for j, sub in exp.team.subsystems.items():
-        meta = {"members": list(sub.members), "kappa": exp.kappa, "targets": targets}
-        for is_basis, solution in ((False, solved[j]), (True, basis[j])):
-            info = {**meta, "kind": KINDS[is_basis], "converged": bool(solution.converged)}
-            SolvedComponents.from_solution(solution, info).save(component_path(run_dir, j, is_basis))
-
-
-def load_solved(
-    exp: DiscreteProblem, run_dir: Path, h_components: dict[int, Tensor], convergence: Convergence
-) -> tuple[dict, dict]:
+def load_solved(exp: DiscreteProblem, run_dir: Path, convergence: Convergence) -> tuple[dict, dict]:
     """The component and basis ``log_z`` saved by the run in ``run_dir``, checked to be readable,
-    converged (or allowed not to be), and to solve the configured problem:
+    of their kind, converged (or allowed not to be), and to solve the configured problem:
     ``({central: (F, *S)}, {central: (n_B, *S)})``."""
+    try:
+        saved = load_components(exp, Path(run_dir) / COMPONENTS_DIR)
+    except ComponentsMismatch as err:
+        raise ConfigError(f"compose_from: {err.path} solves another problem: its {SAVED_PARTS[err.part]} differs from this config's") from None
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(f"compose_from: {err}") from None
     components, basis = {}, {}
-    for j, sub in exp.team.subsystems.items():
-        for is_basis, out in ((False, components), (True, basis)):
-            path = component_path(run_dir, j, is_basis)
-            if not path.exists():
-                raise ConfigError(f"compose_from: {path} not found")
-            with config_errors("compose_from"):
-                saved = SolvedComponents.load(path, map_location=sub.q.device, allow_unconverged=True)
-            kind = saved.metadata.get("kind") if isinstance(saved.metadata, dict) else None
-            if kind != KINDS[is_basis]:
-                raise ConfigError(
-                    f"compose_from: {path} holds {kind!r} components where {KINDS[is_basis]!r} ones belong (files swapped or "
-                    f"renamed?); re-run the solving run"
-                )
-            differs = saved.mismatch(sub.passive, sub.q, sub.boundary, exp.lam, None if is_basis else h_components[j], sub.members)
-            if differs:
-                raise ConfigError(f"compose_from: {path} solves another problem: its {SAVED_PARTS[differs]} differs from this config's")
-            detail = f"{saved.metadata.get('solve', 'no solver details saved')}; loaded from {path}"
-            fix = "re-solve them (a run without compose_from, with a larger solver.max_iter)"
-            convergence.record("boundary_basis" if is_basis else "components", j, saved.converged, detail, fix=fix)
-            out[j] = saved.log_z.to(sub.q)
+    for (j, is_basis), components_file in saved.items():
+        path = component_path(Path(run_dir) / COMPONENTS_DIR, j, is_basis)
+        detail = f"{components_file.metadata.get('solve', 'no solver details saved')}; loaded from {path}"
+        fix = "re-solve them (a run without compose_from, with a larger solver.max_iter)"
+        convergence.record("boundary_basis" if is_basis else "components", j, components_file.converged, detail, fix=fix)
+        (basis if is_basis else components)[j] = components_file.log_z.to(exp.team.subsystems[j].q)
     return components, basis
 
 
@@ -299,7 +260,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     loaded = None
     if cfg.compose_from is not None:  # before anything is written: a mismatch is a configuration error
         with watch("load_components_s"):
-            loaded = load_solved(exp, Path(cfg.compose_from), exp.component_final_costs(), convergence)
+            loaded = load_solved(exp, Path(cfg.compose_from), convergence)
     with claimed(Path(run_dir), identity(ENTRY, cfg)):
         return experiment(exp, cfg, Path(run_dir), loaded, convergence, dict(watch.seconds))
 

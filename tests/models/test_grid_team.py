@@ -67,3 +67,22 @@ def test_without_a_dtype_the_team_is_in_torchs_default():
     team = GridTeam(GRID, GRAPH, GOALS, COSTS)
     assert team.subsystems[1].q.dtype == torch.get_default_dtype() == GRID.wind().dtype
     assert team.subsystems[1].passive.dtype == torch.get_default_dtype()
+
+
+def test_kappa_below_the_least_step_cost_is_named_per_subsystem():
+    grid = GridWorld(3, 3)
+    team = GridTeam(grid, AgentGraph(2, [(1, 2)]), {1: [(1, 1)], 2: [(3, 3)]}, {1: [GridObstacleCost(free=2.0)], 2: [GridObstacleCost(free=3.0)]},
+                    dtype=F64)  # fmt: skip
+    # Interior running costs: 2·2 = 4 (subsystem 1, both members free) and 3·3 = 9 (subsystem 2).
+    assert team.kappa_below_step_cost(10.0) == {}
+    assert team.kappa_below_step_cost(5.0) == {2: 9.0}
+    assert team.kappa_below_step_cost(4.0) == {1: 4.0, 2: 9.0}
+
+
+def test_the_largest_solve_is_the_biggest_subsystems_lower_bound():
+    grid, graph = GridWorld(5, 5), AgentGraph(3, [(1, 2), (2, 3)])
+    size = GridTeam.largest_solve(grid, graph, {1: [(1, 1)], 2: [(1, 1), (5, 5)], 3: [(5, 5)]}, 2, F64)
+    # Subsystem 2 holds all three agents: 25³ joint states, a basis of 1·2·1 boundary tasks.
+    assert (size.central, size.members, size.joint, size.n_boundary) == (2, (1, 2, 3), 25**3, 2)
+    assert size.bytes == 25**3 * 8 * (4 * 2 + 5 * 2)
+    assert GridTeam.largest_solve(grid, graph, {}, 2, torch.float32).bytes == 25**3 * 4 * (4 * 1 + 5 * 2)

@@ -7,8 +7,10 @@ of its goal cells) and final costs ``h = κ Σ_members ‖x_a - x_a^d‖₁`` fo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -90,6 +92,17 @@ class Subsystem:
         return self.members.index(self.central)
 
 
+class SolveSize(NamedTuple):
+    """A subsystem's solves: ``bytes`` (a lower bound), its ``central`` agent and ``members``, its
+    ``joint`` states and ``n_boundary`` basis tasks."""
+
+    bytes: int
+    central: int
+    members: tuple[int, ...]
+    joint: int
+    n_boundary: int
+
+
 class GridTeam:
     """A team of agents on one grid world with shared passive wind.
 
@@ -159,6 +172,33 @@ class GridTeam:
             dist = (coords - coords.new_tensor(targets[a])).abs().sum(1)
             total = total + member_view(dist, axis, k)
         return kappa * total.expand((self.grid.n_cells,) * k)
+
+    def kappa_below_step_cost(self, kappa: float) -> dict[int, float]:
+        """``{j: the least running cost of subsystem j's interior}`` where ``κ`` does not exceed it.
+
+        ``κ`` must exceed one step's running cost, or stopping on a wrong goal cell (``κ`` per cell
+        of distance) costs less than the step that would reach the target."""
+        low = {}
+        for j, sub in self.subsystems.items():
+            interior = sub.q[~sub.boundary]
+            if interior.numel() and kappa <= (q_min := interior.min().item()):
+                low[j] = q_min
+        return low
+
+    @staticmethod
+    def largest_solve(grid: GridWorld, graph: AgentGraph, goals: Mapping[int, Iterable], n_tasks: int, dtype: torch.dtype) -> SolveSize:
+        """The largest subsystem's solves, before anything is built: a lower bound on their bytes.
+
+        A batched solve of ``n`` tasks holds its final costs, boundary values, iterate and next
+        iterate, ``4n`` joint tensors, and a study keeps the components' and the basis's ``log_z``.
+        """
+        itemsize = torch.finfo(dtype).bits // 8
+        sizes = []
+        for central, members in graph.subsystems().items():
+            joint = grid.n_cells ** len(members)
+            n_boundary = math.prod(max(1, len(goals.get(a, ()))) for a in members)
+            sizes.append(SolveSize(joint * itemsize * (4 * n_boundary + 5 * n_tasks), central, members, joint, n_boundary))
+        return max(sizes, key=lambda size: size.bytes)
 
     def stacked_target(self, central: int, targets: Mapping[int, Iterable[int]], dtype=None) -> Tensor:
         """``(2k,)`` the members' target cells ``(r, c)`` stacked in member order."""

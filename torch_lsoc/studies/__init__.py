@@ -8,6 +8,7 @@ A study takes a validated problem (built from :mod:`torch_lsoc.models`) and its 
 its team episodes), and returns frozen dataclasses whose ``as_dict`` is what ``results.json`` holds. Shapes: ``E`` episodes, ``N`` agents, ``F`` tasks, ``n`` steps.
 """
 
+from ._components import KINDS, ComponentsMismatch, component_path, load_components, save_components
 from ._continuous import (
     OFFLINE_DISTURBANCES,
     OFFLINE_WEIGHTS,
@@ -50,11 +51,11 @@ from ._study import continuous_study
 from ._team_rounds import TeamRounds, team_success
 
 __all__ = [
-    "COMPOSITE", "GRID", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES",
-    "ContinuousProblem", "ContinuousResult", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "LearnedTraining",
+    "COMPOSITE", "GRID", "KINDS", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES",
+    "ComponentsMismatch", "ContinuousProblem", "ContinuousResult", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "LearnedTraining",
     "LearnedTrainingResult", "ModeResult", "ModeRuns", "NoiseStreams", "OpenLoopReference", "StageSummary", "StudyHooks",
     "SubsystemResult", "SubsystemTraining", "TeamPolicy", "TeamRounds", "TrainingHooks", "TrainingStarts",
-    "along_track_bound", "checkpoint_path", "continuous_study", "discrete_study", "episode_summary", "learned_modes",
-    "learned_training_study", "max_abs_finite", "mode_result", "open_loop_reference", "recorded_mixing", "reference_runs",
-    "sampled_modes", "shared_plant_noise", "simulate_policies", "subsystem_models", "target_family", "team_success",
+    "along_track_bound", "checkpoint_path", "component_path", "continuous_study", "discrete_study", "episode_summary", "learned_modes",
+    "learned_training_study", "load_components", "max_abs_finite", "mode_result", "open_loop_reference", "recorded_mixing", "reference_runs",
+    "sampled_modes", "save_components", "shared_plant_noise", "simulate_policies", "subsystem_models", "target_family", "team_success",
 ]
