@@ -87,10 +87,6 @@ class Subsystem:
     q: Tensor
     boundary: Tensor
 
-    @property
-    def central_axis(self) -> int:
-        return self.members.index(self.central)
-
 
 class SolveSize(NamedTuple):
     """A subsystem's solves: ``bytes`` (a lower bound), its ``central`` agent and ``members``, its
