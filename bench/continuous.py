@@ -20,6 +20,9 @@ the closed-loop cost is positive, so its ratio means something.
     This times the first step's full window; the experiment's later windows shrink towards t_f.
 (c) closed-loop cost of the shared task (new target (35, 20)) over seeds, same plant disturbance
     per seed on both sides: ratio mean(ours)/mean(theirs) with a paired bootstrap 95% CI.
+(d) ``linear_2_state``: a 2-state linear system (damped double integrator, one control, quadratic
+    costs, K = 500, horizon 15), where per-step overhead is all there is: update times and the
+    closed-loop cost ratio as in (c).
 """
 
 from __future__ import annotations
@@ -39,7 +42,10 @@ from torch_lsoc import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
     DistanceFinalCost,
+    LinearSDE,
     PathIntegralEstimator,
+    QuadraticCost,
+    QuadraticFinalCost,
     RecedingHorizonController,
     TeamDynamics,
     euler_maruyama_step,
@@ -66,6 +72,7 @@ class Workload:
                                         offsets=False)  # fmt: skip
         self.q, self.h8, self.scale = self.paper.running[2], self.paper.final[2], scale
         self.h1 = self.single_task(torch.tensor(NEW_TARGET, dtype=F64))
+        self.start, self.disturbance = START, torch.tensor(DISTURBANCE * 3, dtype=F64)
 
     def single_task(self, target):
         return self.paper.final_costs(target[None])[2]
@@ -141,18 +148,63 @@ def update_times(w: Workload, repeats: int) -> dict:
     }, repeats)
 
 
-def episode(w: Workload, act, n_steps: int, seed: int) -> float:
-    """Closed loop of the joint subsystem under the paper's disturbance; cost ∫(q + ½uᵀRu)dt + h."""
+def episode(w, act, n_steps: int, seed: int) -> float:
+    """Closed loop of ``w``'s system under its plant disturbance; cost ∫(q + ½uᵀRu)dt + h."""
     gen = torch.Generator().manual_seed(10_000 + seed)
-    sigma_p = torch.tensor(DISTURBANCE * 3, dtype=F64)
-    disturbance = torch.randn(n_steps, 6, generator=gen, dtype=F64) * sigma_p / math.sqrt(w.dt)
-    x, states, controls = START.clone(), [START], []
+    disturbance = torch.randn(n_steps, w.noise.nu, generator=gen, dtype=F64) * w.disturbance / math.sqrt(w.dt)
+    x, states, controls = w.start.clone(), [w.start], []
     for n in range(n_steps):
         u = act(x, n * w.dt)
         controls.append(u)
         x = euler_maruyama_step(w.team, x, n * w.dt, u + disturbance[n], w.dt)
         states.append(x)
     return path_cost(torch.stack(states), torch.stack(controls), w.dt, w.q, w.noise.control_weight, w.h1)[0].item()
+
+
+class LinearWorkload:
+    """A 2-state linear system (a damped double integrator, one control), quadratic costs, both sides alike."""
+
+    def __init__(self, n_rollouts: int = 500, horizon: int = 15, dt: float = 0.05, lam: float = 1.0):
+        self.K, self.T, self.dt, self.lam = n_rollouts, horizon, dt, lam
+        self.team = LinearSDE(torch.tensor([[0.0, 1.0], [0.0, -0.2]], dtype=F64), torch.tensor([[0.0], [1.0]], dtype=F64))
+        self.noise = ControlNoise(torch.tensor([1.0], dtype=F64), lam)
+        self.q = QuadraticCost(torch.diag(torch.tensor([1.0, 0.1], dtype=F64)))
+        self.h1 = QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), diagonal=torch.tensor([10.0, 1.0], dtype=F64))
+        self.start, self.disturbance = torch.tensor([1.0, 0.0], dtype=F64), torch.tensor([0.1], dtype=F64)
+
+    def ours(self, generator):
+        est = PathIntegralEstimator(self.team, self.noise, self.h1, horizon=self.T, dt=self.dt, n_rollouts=self.K,
+                                    running_cost=self.q, generator=generator)  # fmt: skip
+        return RecedingHorizonController(est)
+
+    def theirs(self):
+        return MPPI(
+            lambda s, a: euler_maruyama_step(self.team, s, 0.0, a, self.dt), lambda s, a: self.q(s) * self.dt, 2,
+            self.noise.covariance / self.dt, num_samples=self.K, horizon=self.T, lambda_=self.lam,
+            terminal_state_cost=lambda states, actions: self.h1(states[..., -1, :])[0],
+            U_init=torch.zeros(self.T, 1, dtype=F64), u_init=torch.zeros(1, dtype=F64),
+        )
+
+
+def linear_system(quick: bool) -> dict:
+    """(d) the 2-state linear system: update times and the closed-loop cost ratio with its CI."""
+    w = LinearWorkload()
+    repeats, seeds, steps = (10, 5, 40) if quick else (50, 20, 100)
+    ours, theirs = w.ours(torch.Generator().manual_seed(0)), w.theirs()
+    t = median_times({"ours": lambda: ours.act(w.start, 0.0), "theirs": lambda: theirs.command(w.start)}, repeats)
+    ours_cost, theirs_cost = [], []
+    for seed in range(seeds):
+        controller = w.ours(torch.Generator().manual_seed(seed))
+        ours_cost.append(episode(w, lambda x, t, c=controller: c.act(x, t).control, steps, seed))
+        torch.manual_seed(seed)  # pytorch-mppi samples from torch's global generator
+        mppi = w.theirs()
+        theirs_cost.append(episode(w, lambda x, t, m=mppi: m.command(x), steps, seed))
+    ratio, lo, hi = bootstrap_ratio(ours_cost, theirs_cost)
+    return {"workload": {"nx": 2, "nu": 1, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam}, "update_s": t,
+            "f1_ratio_theirs_over_ours": t["theirs"] / t["ours"],
+            "closed_loop": {"seeds": seeds, "steps": steps, "ours_mean_cost": statistics.fmean(ours_cost),
+                            "theirs_mean_cost": statistics.fmean(theirs_cost), "ratio_ours_over_theirs": ratio,
+                            "ratio_ci95": [lo, hi]}}  # fmt: skip
 
 
 def bootstrap_ratio(ours, theirs, n_boot=5000, seed=0):
@@ -211,6 +263,7 @@ def main():
         "closed_loop": {"seeds": seeds, "steps": steps, "ours_mean_cost": statistics.fmean(ours_cost),
                         "theirs_mean_cost": statistics.fmean(theirs_cost), "ratio_ours_over_theirs": ratio,
                         "ratio_ci95": [lo, hi]},
+        "linear_2_state": linear_system(quick),
     }))
 
 

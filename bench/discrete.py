@@ -15,7 +15,7 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
 3. scale: 4 agents on 7×7 (5.76 M joint states), wind, q = 4 per joint state + 10 per pair on one
    cell, every agent's goal cells the 4 corners, F = 4 tasks (all agents to corner f, κ = 100);
    built by broadcasting, solved in a child process whose ``ru_maxrss`` is its peak memory, from
-   the default start and from ``init="above"`` in float64, and from ``init="above"`` in float32
+   ``-inf`` (``init=None``) and from ``init="above"`` (what the default ``"auto"`` picks there) in float64, and from ``init="above"`` in float32
    (its ``log_z`` compared with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
    states), F = 2, the same costs.
 1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the

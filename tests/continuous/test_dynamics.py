@@ -1,5 +1,6 @@
-"""Dynamics: the linear SDE built in one dtype and converted to another."""
+"""Dynamics: the linear SDE built in one dtype and converted to another; whole horizons against the step loop."""
 
+import pytest
 import torch
 
 from torch_lsoc.continuous import LinearSDE
@@ -11,3 +12,37 @@ def test_linear_sde_follows_dtype_via_to():
     sde = LinearSDE.brownian(2, dtype=F64).to(torch.float32)
     assert sde.dtype == torch.float32 and sde.A.dtype == torch.float32
     assert sde.drift(torch.ones(3, 2), 0.0).dtype == torch.float32
+
+
+def step_loop(dynamics, x0, controls, t0, dt):
+    """Euler–Maruyama written out: the oracle of every ``integrate``."""
+    states = [x0.expand(*controls.shape[1:-1], dynamics.nx)]
+    for n in range(controls.shape[0]):
+        states.append(states[-1] + dt * (dynamics.drift(states[-1], t0 + n * dt) + dynamics.apply_control(states[-1], controls[n])))
+    return torch.stack(states)
+
+
+@pytest.mark.parametrize("horizon", [15, 200], ids=["closed_form", "step_loop"])  # (T+1)·nx = 32 and 402 states
+def test_a_linear_horizon_in_one_matmul_is_the_step_loop(horizon):
+    g = torch.Generator().manual_seed(0)
+    sde = LinearSDE(torch.tensor([[0.0, 1.0], [-2.0, -0.3]], dtype=F64), torch.tensor([[0.0], [1.0]], dtype=F64))
+    x0 = torch.randn(4, 2, generator=g, dtype=F64)
+    controls = torch.randn(horizon, 3, 4, 1, generator=g, dtype=F64)
+    states = sde.integrate(x0, controls, 0.0, 0.05)
+    assert states.shape == (horizon + 1, 3, 4, 2)
+    expected = step_loop(sde, x0, controls, 0.0, 0.05)
+    # Mⁿ and the sums round differently from n steps: a few ulps per step of |x| (here |x| < 20).
+    torch.testing.assert_close(states, expected, rtol=1e-12, atol=1e-12)
+    assert torch.equal(states[0], x0.expand(3, 4, 2))
+
+
+def test_the_closed_forms_cache_follows_the_step_and_the_dtype():
+    sde = LinearSDE(torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=F64), torch.eye(2, dtype=F64))
+    controls = torch.ones(5, 2, dtype=F64)
+    a, b = sde.integrate(torch.zeros(2, dtype=F64), controls, 0.0, 0.1), sde.integrate(torch.zeros(2, dtype=F64), controls, 0.0, 0.2)
+    torch.testing.assert_close(b, step_loop(sde, torch.zeros(2, dtype=F64), controls, 0.0, 0.2), rtol=1e-13, atol=1e-14)
+    assert not torch.allclose(a, b)
+    narrow = sde.to(torch.float32)  # shares the cached transfer matrix of float64, and must not use it
+    states = narrow.integrate(torch.zeros(2), controls.float(), 0.0, 0.2)
+    assert states.dtype == torch.float32
+    torch.testing.assert_close(states, b.float(), rtol=1e-6, atol=1e-6)

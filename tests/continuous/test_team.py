@@ -2,7 +2,7 @@
 
 import torch
 
-from torch_lsoc.continuous import LinearSDE, TeamDynamics
+from torch_lsoc.continuous import LinearSDE, TeamDynamics, euler_maruyama_step
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
@@ -32,3 +32,22 @@ def test_homogeneous_and_heterogeneous_paths_agree():
     fast, slow = TeamDynamics.replicate(Unicycle(), 3), TeamDynamics([Unicycle(), Unicycle(), Unicycle()])
     assert torch.equal(fast.drift(x, 0.0), slow.drift(x, 0.0))
     assert torch.equal(fast.apply_control(x, v), slow.apply_control(x, v))
+
+
+def test_a_teams_horizon_is_its_members_step_by_step_or_in_their_closed_form():
+    gen = torch.Generator().manual_seed(2)
+    x0 = torch.randn(5, 12, generator=gen, dtype=F64)
+    controls = torch.randn(7, 5, 6, generator=gen, dtype=F64)
+    fast, slow = TeamDynamics.replicate(Unicycle(), 3), TeamDynamics([Unicycle(), Unicycle(), Unicycle()])
+    by_steps = [x0]
+    for n in range(7):
+        by_steps.append(euler_maruyama_step(fast, by_steps[-1], 0.1 * n, controls[n], 0.1))
+    # The unicycle has no closed form: the same steps, the same numbers to the bit.
+    assert torch.equal(fast.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps))
+    assert torch.equal(slow.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps))
+    linear = TeamDynamics.replicate(LinearSDE(torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=F64), torch.eye(2, dtype=F64)), 3)
+    x0, controls = x0[:, :6], controls
+    by_steps = [x0]
+    for n in range(7):
+        by_steps.append(euler_maruyama_step(linear, by_steps[-1], 0.1 * n, controls[n], 0.1))
+    torch.testing.assert_close(linear.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps), rtol=1e-13, atol=1e-13)

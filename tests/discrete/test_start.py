@@ -85,7 +85,7 @@ def test_change_counts_a_state_that_falls_to_minus_inf():
         (torch.tensor([0.0, math.nan, 0.0], dtype=torch.float64), ValueError, "NaN or \\+inf at state 1"),
         (torch.tensor([0.0, math.inf, 0.0], dtype=torch.float64), ValueError, "NaN or \\+inf"),
         (torch.zeros(3), TypeError, "init is torch.float32"),
-        ("below", ValueError, "init must be a tensor or 'above'"),
+        ("below", ValueError, "init must be a tensor, 'above', 'auto' or None"),
         ([0.0, 0.0, 0.0], TypeError, "init must be a torch.Tensor"),
     ],
 )
@@ -93,3 +93,35 @@ def test_bad_starts(init, error, message):
     P = torch.tensor([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     with pytest.raises(error, match=message):
         solve(P, torch.zeros(3, dtype=torch.float64), torch.tensor([False, True, True]), torch.zeros(3, dtype=torch.float64), init=init)
+
+
+def test_auto_starts_above_on_large_problems_only(monkeypatch):
+    """``init="auto"``: ``-inf`` below the size threshold (the same sweeps as ``init=None``), ``"above"`` from it on."""
+    from torch_lsoc.discrete import _solve
+
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=3)
+    passive = KroneckerPassive(factors)
+    small = solve(passive, q, boundary, h)
+    assert small.history == solve(passive, q, boundary, h, init=None).history
+    monkeypatch.setattr(_solve, "AUTO_ABOVE_ENTRIES", h.numel())
+    large = solve(passive, q, boundary, h)
+    assert large.history == solve(passive, q, boundary, h, init="above").history != small.history
+    torch.testing.assert_close(large.log_z, small.log_z, rtol=1e-10, atol=1e-10)
+
+
+def test_newton_from_above_converges():
+    """Newton's first step from a super-solution lands far below; the steps after it rise to the
+    solution (slow mixing on a 6×6 grid, q = 0.0625: the fixed point hands over to Krylov)."""
+    from torch_lsoc import AgentGraph
+    from torch_lsoc.models import GridObstacleCost, GridTeam, GridWorld
+
+    corners = [(1, 1), (1, 6), (6, 1), (6, 6)]
+    costs = {1: [GridObstacleCost(weight=0.01)], 2: [GridObstacleCost(weight=0.01)]}
+    team = GridTeam(GridWorld(6, 6), AgentGraph(2, [(1, 2)]), {1: corners, 2: corners}, costs, dtype=torch.float64)
+    sub = team.subsystems[1]
+    h = torch.stack([team.final_cost(1, {1: c, 2: c}, 10.0) for c in corners[:2]])
+    above = solve(sub.passive, sub.q, sub.boundary, h, method="krylov", init="above")
+    below = solve(sub.passive, sub.q, sub.boundary, h, method="krylov", init=None)
+    assert above.converged and above.method == "krylov" and below.converged
+    # Both stop at error estimates below 1e-12 relative in log space.
+    torch.testing.assert_close(above.log_z, below.log_z, rtol=1e-10, atol=1e-10)

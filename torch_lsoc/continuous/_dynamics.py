@@ -38,6 +38,27 @@ class ControlAffineSDE(TensorHolder):
         """``f(x, t) + B(x) v``: ``(*B, nx), (*B, nu) -> (*B, nx)``; the Euler–Maruyama step's hot path."""
         return self.drift(x, t) + self.apply_control(x, v)
 
+    def integrate(self, x0: Tensor, controls: Tensor, t0: float, dt: float) -> Tensor:
+        """Euler–Maruyama over a whole open-loop horizon: ``x_{n+1} = x_n + (f(x_n, t_n) + B(x_n) v_n) dt``.
+
+        ``x0 (*B, nx)`` (broadcast to the controls' batch), ``controls (T, *B, nu)`` the applied
+        ``v = u + σΔw/dt`` -> ``states (T+1, *B, nx)``. This is the step loop; a model whose
+        horizon has a closed form overrides it with a few passes over all ``T`` steps at once
+        (the same states to rounding), which on small states is many times faster than ``T`` steps.
+        """
+        T = controls.shape[0]
+        states = x0.new_empty(T + 1, *controls.shape[1:-1], self.nx)
+        states[0] = x0
+        for n in range(T):
+            torch.add(states[n], self.velocity(states[n], t0 + n * dt, controls[n]), alpha=dt, out=states[n + 1])
+        return states
+
+
+# The closed form of a linear horizon is one matmul with a ((T+1)·nx, nx + T·nu) transfer matrix:
+# about T/2 times the step loop's flops, so it is used where the states are small (there the loop's
+# per-step overhead is what costs).
+LINEAR_CLOSED_FORM_MAX_STATES = 256
+
 
 class LinearSDE(ControlAffineSDE):
     """``dx = A x dt + B (u dt + σ dw)`` with constant ``A (nx, nx)`` and ``B (nx, nu)``.
@@ -76,6 +97,37 @@ class LinearSDE(ControlAffineSDE):
 
     def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
         return x @ self.A.T + v @ self.B.T
+
+    def integrate(self, x0: Tensor, controls: Tensor, t0: float, dt: float) -> Tensor:
+        """The horizon in one matmul: ``x_n = Mⁿ x_0 + Σ_{s<n} M^{n-1-s} B v_s dt`` with ``M = I + A dt``
+        (the step loop's states to rounding); the step loop where ``(T+1)·nx`` is large."""
+        T = controls.shape[0]
+        if (T + 1) * self.nx > LINEAR_CLOSED_FORM_MAX_STATES:
+            return super().integrate(x0, controls, t0, dt)
+        transfer = self._transfer(T, float(dt))  # ((T+1)·nx, nx + T·nu)
+        batch = controls.shape[1:-1]
+        inputs = torch.cat((x0.expand(*batch, self.nx), controls.movedim(0, -2).flatten(-2)), dim=-1)
+        return (inputs @ transfer.T).unflatten(-1, (T + 1, self.nx)).movedim(-2, 0)
+
+    def _transfer(self, T: int, dt: float) -> Tensor:
+        key = (T, dt, self.A.dtype, self.A.device)  # a copy made by .to() shares the cache, not its dtype
+        cached = getattr(self, "_transfer_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        nx, nu = self.nx, self.nu
+        M = torch.eye(nx, dtype=self.A.dtype, device=self.A.device) + self.A * dt
+        powers = [torch.eye(nx, dtype=self.A.dtype, device=self.A.device)]
+        for _ in range(T):
+            powers.append(M @ powers[-1])
+        drive = [P @ self.B * dt for P in powers]  # M^k B dt
+        transfer = self.A.new_zeros((T + 1) * nx, nx + T * nu)
+        for n in range(T + 1):
+            rows = slice(n * nx, (n + 1) * nx)
+            transfer[rows, :nx] = powers[n]
+            for s in range(n):
+                transfer[rows, nx + s * nu: nx + (s + 1) * nu] = drive[n - 1 - s]
+        self._transfer_cache = (key, transfer)
+        return transfer
 
     def __repr__(self) -> str:
         return f"LinearSDE(nx={self.nx}, nu={self.nu})"

@@ -83,7 +83,7 @@ class QuadraticFinalCost(TensorHolder):
         lead = x.ndim - 1
         d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
         q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
-        return 0.5 * ((q @ d.unsqueeze(-1)).squeeze(-1) * d).sum(-1)
+        return 0.5 * (((q @ d.unsqueeze(-1)).squeeze(-1) * d) @ d.new_ones(self.nx))  # see QuadraticCost
 
 
 class DistanceFinalCost(TensorHolder):

@@ -104,7 +104,8 @@ class RecedingHorizonController:
         if self.plan is None or self.plan.shape[1:-1] != batch or not self.warm_start:
             self.plan = x.new_zeros(self.horizon, *batch, self.nu)
         self.plan = self.plan[:steps]
-        components = self.estimator.estimate(x, t, proposal=self.plan, horizon=steps)
+        # The plan is this controller's own (zeros, or its last estimate shifted): no need to check it.
+        components = self.estimator._estimate(x, t, self.plan, steps, check_proposal=False)
         executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
         plan = executed.control_sequence[0]
         self.plan = torch.cat((plan[1:], torch.zeros_like(plan[:1])))

@@ -143,9 +143,14 @@ class PathIntegralEstimator:
 
         ``horizon`` (at most the estimator's) shortens this call's rollouts, e.g. to end at a fixed final time.
         """
+        return self._sample(x, t, proposal, store_states, horizon, check_proposal=True)
+
+    def _sample(self, x: Tensor, t: float, proposal: Proposal, store_states: bool, horizon: int | None,
+                check_proposal: bool) -> Rollouts:  # fmt: skip
         horizon = self.check_horizon(horizon)
         self.check_state(x)
-        self.check_proposal(x, proposal, horizon)
+        if check_proposal:
+            self.check_proposal(x, proposal, horizon)
         return sample_rollouts(
             self.dynamics, self.noise, x, dt=self.dt, horizon=horizon, n_rollouts=self.n_rollouts,
             t0=float(t), proposal=proposal, running_cost=self.running_cost, generator=self.generator,
@@ -158,12 +163,20 @@ class PathIntegralEstimator:
         Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost returned
         NaN), or ``-inf`` (every rollout has infinite cost) unless ``allow_unreachable``.
         """
-        estimate = path_integral_estimate(self.sample(x, t, proposal, horizon=horizon), self.final_cost, self.noise.lam)
+        return self._estimate(x, t, proposal, horizon, check_proposal=True)
+
+    def _estimate(self, x: Tensor, t: float, proposal: Proposal, horizon: int | None, check_proposal: bool) -> DesirabilityEstimate:
+        """:meth:`estimate`; ``check_proposal=False`` for a plan the caller made from this estimator's
+        own estimates (a receding-horizon controller's warm start: its shape and finiteness hold)."""
+        rollouts = self._sample(x, t, proposal, False, horizon, check_proposal)
+        estimate = path_integral_estimate(rollouts, self.final_cost, self.noise.lam)
         self._check_log_z(estimate.log_z)
         return estimate
 
     def _check_log_z(self, log_z: Tensor) -> None:
         """``log_z (F, *B)``: NaN is an error; ``-inf`` one unless ``allow_unreachable``."""
+        if bool(torch.isfinite(log_z).all()):  # one pass and one sync in the usual case
+            return
         nan, unreachable = torch.isnan(log_z), torch.isneginf(log_z)
         if bool(nan.any()):
             raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost returned NaN on a rollout")

@@ -77,8 +77,11 @@ def sample_rollouts(
         proposal: ``None`` (passive), an open-loop sequence ``(T, nu)`` or ``(T, *B, nu)``, or a
             feedback ``û(x, t): (*B, K, nx) -> (*B, K, nu)``.
         running_cost: ``q(x, t): (*B, K, nx) -> (*B, K)``, or ``None`` for none. A cost with a
-            true ``time_invariant`` attribute is evaluated once on all ``T`` steps' states after
-            the loop (one call instead of ``T``: on small batches the per-call overhead dominates).
+            true ``time_invariant`` attribute is evaluated once on all ``T`` steps' states
+            (one call instead of ``T``: on small batches the per-call overhead dominates).
+
+    An open-loop proposal's horizon is integrated in one call (:meth:`ControlAffineSDE.integrate`),
+    a feedback one step by step.
     """
     batch = x0.shape[:-1]
     T, K, nu = horizon, n_rollouts, noise.nu
@@ -86,37 +89,53 @@ def sample_rollouts(
     z = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device)
     noise_velocity = z * (noise.sigma_diagonal / math.sqrt(dt)) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
-    cost = x.new_zeros(*batch, K)
     girsanov = x.new_zeros(*batch, K)
-    states = x.new_empty(T + 1, *batch, K, x.shape[-1]) if store_states else None
-    cost_at_end = running_cost is not None and bool(getattr(running_cost, "time_invariant", False))
-    path = (states if states is not None else x.new_empty(T, *batch, K, x.shape[-1])) if cost_at_end else None
-    feedback = callable(proposal)
-    if feedback:
-        controls = x.new_empty(T, *batch, K, nu)
+    if callable(proposal):
+        states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0, dt)
     else:
         controls = noise_velocity
         if proposal is not None:
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
             controls = controls + u_hat
             girsanov = girsanov + (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
-                                   + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z).sum((0, -1)))
+                                   + math.sqrt(dt) * _noise_term(u_hat @ noise.weight_sigma, z))
+        # Open loop: the whole horizon at once (a model with a closed form takes a few passes, not T steps).
+        states = dynamics.integrate(x, controls, t0, dt)
+    if running_cost is None:
+        cost = x.new_zeros(*batch, K)
+    elif bool(getattr(running_cost, "time_invariant", False)):
+        cost = running_cost(states[:T], t0).sum(0)
+    else:
+        cost = x.new_zeros(*batch, K)
+        for i in range(T):
+            cost.add_(running_cost(states[i], t0 + i * dt))
+    x = states[T]
+    states = states if store_states else None
+    return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt))
+
+
+def _noise_term(drive: Tensor, z: Tensor) -> Tensor:
+    """``Σ_t drive_tᵀ z_t``: ``drive (T, *B, 1, nu)`` (or broadcast), ``z (T, *B, K, nu)`` -> ``(*B, K)``,
+    as one matmul over the flattened ``(T, nu)`` axes (a reduction over them is several times slower on CPU)."""
+    T, nu = z.shape[0], z.shape[-1]
+    flat_z = z.movedim(0, -2).flatten(-2)  # (*B, K, T·nu)
+    flat_drive = drive.expand(T, *z.shape[1:-2], 1, nu).movedim(0, -2).flatten(-2)  # (*B, 1, T·nu)
+    return (flat_z @ flat_drive.transpose(-1, -2)).squeeze(-1)
+
+
+def _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0: float, dt: float):
+    """Step by step under a feedback proposal ``û(x, t)``: ``(states, controls, girsanov)``."""
+    T = z.shape[0]
+    states = x.new_empty(T + 1, *x.shape)
+    controls = torch.empty_like(noise_velocity)
+    girsanov = x.new_zeros(x.shape[:-1])
     for i in range(T):
         t = t0 + i * dt
-        if states is not None:
-            states[i] = x
-        elif path is not None:
-            path[i] = x
-        if running_cost is not None and not cost_at_end:
-            cost.add_(running_cost(x, t))
-        if feedback:
-            u_hat = proposal(x, t)
-            girsanov = (girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1)
-                        + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z[i]).sum(-1))
-            controls[i] = u_hat + noise_velocity[i]
+        states[i] = x
+        u_hat = proposal(x, t)
+        girsanov = (girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1)
+                    + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z[i]).sum(-1))
+        controls[i] = u_hat + noise_velocity[i]
         x = euler_maruyama_step(dynamics, x, t, controls[i], dt)
-    if states is not None:
-        states[T] = x
-    if cost_at_end:
-        cost = running_cost(path[:T], t0).sum(0)
-    return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt))
+    states[T] = x
+    return states, controls, girsanov

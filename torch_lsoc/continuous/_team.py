@@ -77,5 +77,14 @@ class TeamDynamics(ControlAffineSDE):
             dim=-1,
         )
 
+    def integrate(self, x0: Tensor, controls: Tensor, t0: float, dt: float) -> Tensor:
+        """``(*B, M*nx_a), (T, *B, M*nu_a) -> (T+1, *B, M*nx_a)``: identical members integrate as one
+        batch (their own closed form where they have one); mixed members step by step."""
+        if not self._homogeneous:
+            return super().integrate(x0, controls, t0, dt)
+        shape = (self.n_members, -1)
+        x0 = x0.expand(*controls.shape[1:-1], self.nx)
+        return self.members[0].integrate(x0.unflatten(-1, shape), controls.unflatten(-1, shape), t0, dt).flatten(-2)
+
     def __repr__(self) -> str:
         return f"TeamDynamics({list(self.members)})"

@@ -30,6 +30,14 @@ KRYLOV_WARMUP = 30
 # auto decides from the contraction measured over this many sweeps after the reachable set has
 # settled: the first ratios after a start from -inf overstate it (new paths still arriving).
 RATE_SAMPLES = 5
+# Newton's corrections shrink from any start except the first: that step lands on a
+# sub-solution, far below from a start above (measured: 0.98, then 21 on 8×8² from "above"), and
+# the next ones rise from there. Only small corrections that stop shrinking are round-off.
+ROUND_OFF_STEP = 1e-8
+# init="auto" starts from "above" at this many (task, joint state) entries and more: there the
+# exact repair of -inf states dominates the early sweeps; below it, and where mixing is slow, the
+# start from -inf is as fast or faster (measured, see solve).
+AUTO_ABOVE_ENTRIES = 1 << 20
 
 
 @dataclass
@@ -99,7 +107,7 @@ def solve(
     method: str = "auto",
     allow_unreachable: bool = False,
     callback: Callable[[int, float], None] | None = None,
-    init: Tensor | str | None = None,
+    init: Tensor | str | None = "auto",
 ) -> Solution:
     """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
 
@@ -120,7 +128,12 @@ def solve(
         callback: called as ``callback(iteration, change)`` after every iteration.
         init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
             e.g. an earlier solution of a nearby problem); ``"above"``: every task's largest
-            boundary ``-h/λ`` everywhere; default: ``-inf`` everywhere.
+            boundary ``-h/λ`` everywhere; ``None``: ``-inf`` everywhere; ``"auto"`` (the default):
+            ``"above"`` where ``F`` times the joint states reach :data:`AUTO_ABOVE_ENTRIES`, else
+            ``None``. From above the early sweeps find a finite successor at almost every state,
+            so they take the fast joint path instead of the exact per-state repair (4 agents on
+            7×7: 61.7 s against 378 s from ``-inf``); from ``-inf`` a Newton phase starts from a
+            sub-solution and needs fewer steps (slow mixing on 12×12²: 164 against 357).
 
     Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
     once no state turns finite any more cannot exit: that is the unreachable-state check. A
@@ -145,6 +158,8 @@ def solve(
     tol = tolerance("solve", problem.q.dtype) if tol is None else float(tol)
     notify = callback or (lambda it, change: None)
 
+    if isinstance(init, str) and init == "auto":
+        init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES else None
     start = None if init is None else warm_start(problem, init, allow_unreachable)
     run = FixedPointRun(problem, allow_unreachable, start)
     use_krylov = method == "krylov"
@@ -171,8 +186,8 @@ def solve(
         size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
         history.append(size)
         notify(len(history), size)
-        if len(krylov.history) > 1 and size >= krylov.history[-2]:
-            break  # corrections stopped shrinking: round-off level
+        if len(krylov.history) > 1 and size >= krylov.history[-2] and size < ROUND_OFF_STEP:
+            break  # small corrections stopped shrinking: round-off level
     return _finish(
         krylov.log_z, problem, len(run.history) + krylov.matvecs, krylov.error_estimate, tol, "krylov", history
     )

@@ -44,7 +44,7 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     shape = problem.state_shape
     if isinstance(init, str):
         if init != "above":
-            raise ValueError(f"init must be a tensor or 'above', got {init!r}")
+            raise ValueError(f"init must be a tensor, 'above', 'auto' or None, got {init!r}")
         lead = (-1,) + (1,) * len(shape)
         init = problem.boundary_log_z.amax(1).reshape(lead).expand(problem.log_z_boundary.shape)
     if not isinstance(init, Tensor):
