@@ -40,14 +40,18 @@ def test_a_teams_horizon_is_its_members_step_by_step_or_in_their_closed_form():
     controls = torch.randn(7, 5, 6, generator=gen, dtype=F64)
     fast, slow = TeamDynamics.replicate(Unicycle(), 3), TeamDynamics([Unicycle(), Unicycle(), Unicycle()])
     by_steps = [x0]
-    for n in range(7):
-        by_steps.append(euler_maruyama_step(fast, by_steps[-1], 0.1 * n, controls[n], 0.1))
-    # The unicycle has no closed form: the same steps, the same numbers to the bit.
-    assert torch.equal(fast.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps))
-    assert torch.equal(slow.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps))
+    for n in range(7):  # the unicycle's Euler step written out: x + dt (v cos φ, v sin φ, a, ω) per member
+        x = by_steps[-1].unflatten(-1, (3, 4))
+        v = controls[n].unflatten(-1, (3, 2))
+        velocity = torch.stack((x[..., 2] * torch.cos(x[..., 3]), x[..., 2] * torch.sin(x[..., 3]), v[..., 0], v[..., 1]), -1)
+        by_steps.append((x + 0.1 * velocity).flatten(-2))
+    # A step loop either way: the two differ only where x + dt·v rounds once or twice (float64, |x| < 10).
+    torch.testing.assert_close(fast.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps), rtol=1e-14, atol=1e-14)
+    assert torch.equal(slow.integrate(x0, controls, 0.0, 0.1), fast.integrate(x0, controls, 0.0, 0.1))
     linear = TeamDynamics.replicate(LinearSDE(torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=F64), torch.eye(2, dtype=F64)), 3)
     x0, controls = x0[:, :6], controls
     by_steps = [x0]
     for n in range(7):
         by_steps.append(euler_maruyama_step(linear, by_steps[-1], 0.1 * n, controls[n], 0.1))
+    # The closed form (powers of I + A dt, one matmul) against the steps: a few ulps per step (float64).
     torch.testing.assert_close(linear.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps), rtol=1e-13, atol=1e-13)

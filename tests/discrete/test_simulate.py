@@ -128,3 +128,14 @@ def test_per_episode_starts_run_like_repeated_starts_and_bad_starts_are_refused(
         run_team(pols, starts, targets[:2])
     with pytest.raises(ValueError, match=r"x0 must have shape \(N,\) or \(E, N\)"):
         run_team(pols, starts.reshape(1, 1, 3), targets)
+
+
+def test_starts_that_are_not_state_indices_are_refused(team_and_solutions):
+    team, sols = team_and_solutions
+    pols, starts, targets = _policies(team, sols, 0), _cells(team, STARTS), _cells(team, [(3, 3), (3, 3), (5, 4)])
+    with pytest.raises(TypeError, match="x0 must hold integer state indices, got torch.float32"):
+        run_team(pols, starts.float(), targets)
+    with pytest.raises(ValueError, match=r"targets\[2\] = 25 is not a state of agent 3 \(0..24\)"):
+        run_team(pols, starts, torch.tensor([0, 0, 25]))
+    with pytest.raises(ValueError, match=r"x0\[1, 0\] = -1 is not a state of agent 1"):
+        run_team(pols, torch.stack([starts, torch.tensor([-1, 0, 0])]), targets)

@@ -84,5 +84,6 @@ def test_the_largest_solve_is_the_biggest_subsystems_lower_bound():
     size = GridTeam.largest_solve(grid, graph, {1: [(1, 1)], 2: [(1, 1), (5, 5)], 3: [(5, 5)]}, 2, F64)
     # Subsystem 2 holds all three agents: 25³ joint states, a basis of 1·2·1 boundary tasks.
     assert (size.central, size.members, size.joint, size.n_boundary) == (2, (1, 2, 3), 25**3, 2)
+    # The documented lower bound: 4 joint tensors per basis task and 5 per component task.
     assert size.bytes == 25**3 * 8 * (4 * 2 + 5 * 2)
     assert GridTeam.largest_solve(grid, graph, {}, 2, torch.float32).bytes == 25**3 * 4 * (4 * 1 + 5 * 2)

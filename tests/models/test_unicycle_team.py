@@ -65,6 +65,7 @@ def test_lists_take_the_starts_dtype_or_torchs_default():
         ({"starts": STARTS[:2]}, r"starts must be one finite \(x, y, v, φ\) per agent: \(3, 4\), got \(2, 4\)"),
         ({"goal": torch.zeros(3, dtype=F64)}, r"goal must be one point \(x, y\): shape \(2,\), got \(3,\)"),
         ({"goal": torch.zeros(1, 2, dtype=F64)}, r"goal must be one point \(x, y\): shape \(2,\), got \(1, 2\)"),
+        ({"starts": torch.full((3, 4), math.nan, dtype=F64)}, r"starts must be finite, got \[\[nan"),
         ({"component_targets": torch.zeros(0, 2, dtype=F64)}, r"component_targets must be \[\[x, y\], ...\] points"),
         ({"component_targets": torch.tensor([[math.nan, 1.0]], dtype=F64)}, "component_targets must be finite"),
         ({"goal": GOAL.float()}, "goal is torch.float32 on cpu, but starts is torch.float64 on cpu: convert one of them"),

@@ -55,9 +55,8 @@ def test_every_subsystem_trains_its_stages_and_writes_each_checkpoint(trained):
         assert entry.steps == 4 + 2 and entry.relative_entropy_steps == 2 and [r["steps"] for r in entry.team_rounds] == [2]
         assert checkpoint_path(folder, j).is_file() and entry.checkpoint == str(checkpoint_path(folder, j, team_round=1))
         assert len(result.losses[f"subsystem_{j}"]) == 6 + 2  # every stage's steps, in order
-        # The hook's step counts over the stages: the round's steps follow the first training's.
-        steps = seen["steps"][f"subsystem_{j}"]
-        assert steps == sorted(steps) and steps[-1] >= 5
+        # The hook's step counts over the stages: the round's 2 steps follow the first training's 6.
+        assert seen["steps"][f"subsystem_{j}"] == list(range(1, 9))
     assert [(tag, r) for tag, r, _ in seen["started"]] == [(f"subsystem_{j}", 0) for j in (1, 2, 3)] + [
         (f"subsystem_{j}", 1) for j in (1, 2, 3)]
     assert seen["team"] == [("components", 0, 2), ("components", 1, 2)]  # before the round and after it, per task
@@ -72,19 +71,21 @@ def test_results_json_holds_every_entry_and_the_validation_of_component_networks
     assert list(entry) == ["train_s", "wall_s", "steps", "relative_entropy_steps", "final_loss", "final_loss_per_task",
                            "final_relative_entropy", "team_rounds", "value_scale", "checkpoint", "V_rel_rms", "control_rel_l2"]
     assert len(entry["V_rel_rms"]) == 2 and all(math.isfinite(v) for v in entry["V_rel_rms"] + entry["control_rel_l2"])
-    assert out["timings"]["train_s"] == pytest.approx(sum(e["train_s"] for e in out["subsystems"].values()), rel=1e-12)
+    assert out["reference"]["episodes"] == 1 and out["timings"]["reference_s"] == out["reference"]["seconds"] > 0
 
 
-def test_the_sampled_value_it_validates_against_is_the_reference_runs_own(trained):
-    """``V_sampled`` is ``−λ log Ẑ`` of episode 0 of each component's reference run (same streams, same runs)."""
+def test_the_sampled_value_it_validates_against_is_the_path_integral_controllers_first_estimate(trained):
+    """At ``t = 0``, ``V_sampled`` of subsystem 1 is ``−λ log Ẑ`` of a path-integral controller of
+    task ``f`` acting from the start, built anew from the reference stream (agent 1 acts first)."""
     _, result, _ = trained
     p = problem()
-    runs = reference_runs(p, 1, NoiseStreams(0))
-    for j in (1, 2, 3):
-        sampled = result.along_reference[f"subsystem_{j}"]["V_sampled"]
-        for f, run in enumerate(runs):
-            expected = (-p.noise.lam * run.log_z[:, 0, j - 1]).tolist()
-            assert sampled[f] == pytest.approx(expected, rel=1e-12)
+    start = p.starts[[a - 1 for a in p.graph.subsystems()[1]]].flatten()
+    for f in range(p.n_tasks):
+        controller = p.build_controllers(NoiseStreams(0).generator("reference_controller", f), task=f)[1]
+        expected = -p.noise.lam * controller.act(start, 0.0).log_z
+        # The same draws in the same order: the same estimate to round-off (float64).
+        assert result.along_reference["subsystem_1"]["V_sampled"][f][0] == pytest.approx(float(expected), rel=1e-12)
+    assert len(reference_runs(p, 1, NoiseStreams(0))) == p.n_tasks
     assert result.times == pytest.approx([0.0, 0.5, 1.0, 1.5], abs=1e-12)
 
 
@@ -102,19 +103,26 @@ def test_a_study_started_again_on_its_folder_trains_nothing(trained, monkeypatch
 
 
 @pytest.mark.parametrize(("changes", "message"), [
-    ({"starts": "from_region"}, r"starts.from_region must be in \[0, 1\]"),
-    ({"starts": "sum"}, r"starts.from_start \+ from_region must be at most 1"),
-    ({"starts": "latest"}, r"starts.region_latest must be in \[0, 1\)"),
+    ({"from_region": 1.5}, r"starts.from_region must be in \[0, 1\]"),
+    ({"from_start": 0.7, "from_region": 0.5}, r"starts.from_start \+ from_region must be at most 1"),
+    ({"region_latest": 1.0}, r"starts.region_latest must be in \[0, 1\)"),
+    ({"reference_episodes": 0}, "starts.reference_episodes must be a positive integer"),
+])  # fmt: skip
+def test_bad_start_shares_are_refused_naming_them(changes, message):
+    with pytest.raises(ValueError, match=message):
+        replace(STARTS, **changes)
+
+
+@pytest.mark.parametrize(("changes", "message"), [
     ({"region": ([5.0, 5.0], [40.0, 35.0, 3.0, 1.7])}, r"region.low must give one value per member state coordinate \(4\)"),
-    ({"network": {"width": 0}}, "network: "),
+    ({"starts": replace(STARTS, start_noise=[1.0])}, r"starts.start_noise must give one value per member state coordinate"),
+    ({"network": {"width": 0}}, "network: width and depth must be >= 1"),
     ({"team": replace(TEAM, lr=0.0)}, "team.lr must be positive"),
     ({"team": replace(TEAM, noise=[1.0])}, r"team.noise must give one s.d. >= 0 per agent state coordinate \(4\)"),
 ])  # fmt: skip
 def test_settings_that_do_not_fit_are_refused_before_any_work(tmp_path, changes, message):
-    starts = {"from_region": {"from_region": 1.5}, "sum": {"from_start": 0.7, "from_region": 0.5},
-              "latest": {"region_latest": 1.0}}  # fmt: skip
+    state = torch.random.get_rng_state()
     with pytest.raises(ValueError, match=message):
-        if "starts" in changes:
-            replace(STARTS, **starts[changes["starts"]])
         learned_training_study(problem(), spec(**changes), streams=NoiseStreams(0), folder=tmp_path, progress=False)
     assert not list(tmp_path.iterdir())
+    assert torch.equal(torch.random.get_rng_state(), state)  # checking built a network without drawing from the caller's generator

@@ -81,7 +81,8 @@ def sample_rollouts(
             (one call instead of ``T``: on small batches the per-call overhead dominates).
 
     An open-loop proposal's horizon is integrated in one call (:meth:`ControlAffineSDE.integrate`),
-    a feedback one step by step.
+    a feedback one step by step; either way every step's states ``(T+1, *B, K, nx)`` are held
+    while the rollouts run (the memory of ``store_states``, which only decides whether they are returned).
     """
     batch = x0.shape[:-1]
     T, K, nu = horizon, n_rollouts, noise.nu

@@ -104,9 +104,17 @@ def run_team(
         raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
+    n_states = {a: pol.q.shape[pol.members.index(a)] for pol in policies.values() for a in pol.members}
+    limit = torch.tensor([n_states[a] for a in range(1, n_agents + 1)], device=x0.device)
     for name, cells in (("x0", x0), ("targets", targets)):
         if cells.device != device:
             raise TypeError(f"{name} is on {cells.device}, but the policies are on {device}: build them there")
+        if cells.is_floating_point() or cells.is_complex() or cells.dtype == torch.bool:
+            raise TypeError(f"{name} must hold integer state indices, got {cells.dtype}")
+        outside = (cells < 0) | (cells >= limit.to(cells.device))
+        if bool(outside.any()):
+            index = tuple(int(i) for i in outside.nonzero()[0])
+            raise ValueError(f"{name}{list(index)} = {int(cells[index])} is not a state of agent {index[-1] + 1} (0..{int(limit[index[-1]]) - 1})")
     positions = x0.long().expand(episodes, n_agents).clone()
     frozen = torch.zeros(episodes, n_agents, dtype=torch.bool, device=device)
     freeze_steps = torch.full((episodes, n_agents), -1, dtype=torch.long, device=device)

@@ -82,8 +82,10 @@ class UnicycleTeam:
         goal, targets = (v if isinstance(v, Tensor) else starts.new_tensor(v) for v in (goal, component_targets))
         for name, value in (("goal", goal), ("component_targets", targets)):
             check_like(value, name, starts.dtype, starts.device, "starts")
-        if starts.shape != (graph.n_agents, Unicycle.nx) or not bool(torch.isfinite(starts).all()):
+        if starts.shape != (graph.n_agents, Unicycle.nx):
             raise ValueError(f"starts must be one finite (x, y, v, φ) per agent: ({graph.n_agents}, 4), got {tuple(starts.shape)}")
+        if not bool(torch.isfinite(starts).all()):
+            raise ValueError(f"starts must be finite, got {starts.tolist()}")
         _plane_point("goal", goal)
         _plane_points("component_targets", targets)
         pairs = [tuple(int(a) for a in p) for p in pairs]

@@ -72,9 +72,11 @@ def _agent_pattern(name: str, values, nx: int, like: Tensor) -> Tensor:
 
 
 def _named(key: str, build: Callable[[], Any]) -> None:
-    """Build something only to see that it can be built: its refusal is prefixed with ``key``."""
+    """Build something only to see that it can be built: its refusal is prefixed with ``key``
+    (the global generator, which a network's initial weights draw from, is left as it was)."""
     try:
-        build()
+        with torch.random.fork_rng(devices=[]):
+            build()
     except (ValueError, TypeError) as err:
         raise type(err)(f"{key}: {err}") from None
 
@@ -270,9 +272,11 @@ class _Study:
         p = self.problem
         dynamics, _ = self.models[j]
         kind, final = (ConditionedValueNetwork, target_family(p.final[j])) if conditioned else (ValueNetwork, p.final[j])
-        torch.manual_seed(self.spec.training.seed + 100 * j + (50 if conditioned else 0))
-        return kind(final, lam=p.noise.lam, t_final=p.duration, actuated=actuated_coordinates(dynamics, p.starts.new_ones(1, dynamics.nx)),
-                    dtype=p.starts.dtype, device=p.starts.device, **self.spec.network)  # fmt: skip
+        # Its initial weights from its own seed, without touching the caller's global generator.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.spec.training.seed + 100 * j + (50 if conditioned else 0))
+            return kind(final, lam=p.noise.lam, t_final=p.duration, dtype=p.starts.dtype, device=p.starts.device,
+                        actuated=actuated_coordinates(dynamics, p.starts.new_ones(1, dynamics.nx)), **self.spec.network)  # fmt: skip
 
     def train(self, j: int, conditioned: bool, starts, closed_loop_starts, network=None, team_round: int = 0,
               step_offset: int = 0) -> tuple[Any, TrainingHistory]:  # fmt: skip

@@ -40,7 +40,7 @@ def test_exploration_is_the_ar1_recursion_of_its_draws_with_the_stationary_sprea
     expected = iid.clone()
     for n in range(1, shape[0]):
         expected[n] = rho * expected[n - 1] + math.sqrt(1 - rho**2) * iid[n]
-    torch.testing.assert_close(ar, expected, rtol=1e-14, atol=1e-15)
+    torch.testing.assert_close(ar, expected, rtol=1e-14, atol=1e-15)  # the same recursion, round-off only
     # Stationary: s.d. std at every step, lag-1 correlation ρ. 20 000 paths: the s.d. estimate's own
     # s.e. is 1/√(2·20 000) = 0.5 %, the correlation's √((1 + ρ²)/20 000) = 0.009; 3 % and 0.05 are > 5 s.e.
     many = exploration_noise((5, 20_000, 2), std, rho, torch.Generator().manual_seed(2), like)
@@ -57,10 +57,12 @@ def test_uncontrolled_paths_are_the_noise_and_wait_at_their_start():
                                   generator=torch.Generator().manual_seed(3), controlled=False)  # fmt: skip
     assert paths.states.shape == (6, 2, 2) and paths.controls.shape == paths.noise.shape == (5, 2, 2)
     assert torch.equal(paths.controls, torch.zeros_like(paths.controls))
+    # The noise drawn first from the generator, the Brownian increments of every step.
+    assert torch.equal(paths.noise, torch.randn((5, 2, 2), generator=torch.Generator().manual_seed(3), dtype=F64))
     torch.testing.assert_close(paths.times, torch.arange(6, dtype=F64) * dt, rtol=0, atol=1e-15)
     steps = paths.states[1:] - paths.states[:-1]  # dx = σ Δw = σ √dt z where the path has started
     expected = torch.where(paths.active.unsqueeze(-1), paths.noise * noise.sigma_diagonal * math.sqrt(dt), 0.0)
-    torch.testing.assert_close(steps, expected, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(steps, expected, rtol=1e-12, atol=1e-15)  # a difference of two states: float64 round-off
     assert torch.equal(paths.states[:4, 1], x0[1].expand(4, 2))
 
 
@@ -80,4 +82,4 @@ def test_controlled_paths_apply_the_followed_tasks_lsoc_control(limit):
     if limit is not None:
         expected = expected.clamp(-limit, limit)
         assert bool((paths.controls.abs() <= limit).all())
-    torch.testing.assert_close(paths.controls, expected, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(paths.controls, expected, rtol=1e-12, atol=1e-15)  # the same products, round-off only
