@@ -41,7 +41,7 @@ def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None) ->
     buffers.give(diff)
     buffers.give(denominator)
     # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
-    fell = torch.isneginf(new) & torch.isfinite(old)
+    fell = torch.isneginf(new) & (old > -math.inf)  # old is finite or -inf: one comparison
     return torch.where(fell.flatten(1).any(1), math.inf, out)
 
 
