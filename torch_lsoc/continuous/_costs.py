@@ -113,13 +113,12 @@ class QuadraticCost(TensorHolder):
         self.nx = self.Q.shape[0]
         self.target = torch.zeros_like(self.Q[0]) if target is None else as_float("target", target, self.Q.dtype, self.Q.device)
         check_shape("target", self.target, (self.nx,))
-        self.ones = torch.ones_like(self.target)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
         d = x - self.target
         # A matmul with ones, not .sum(-1): on CPU a reduction over a short trailing axis is the
         # slow kind (measured 4.7× slower on (15, 500, 2) states).
-        return 0.5 * (((d @ self.Q) * d) @ self.ones)
+        return 0.5 * (((d @ self.Q) * d) @ d.new_ones(self.nx))
 
 
 class SumCost(TensorHolder):

@@ -90,11 +90,10 @@ def sample_rollouts(
     z = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device)
     noise_velocity = z * (noise.sigma_diagonal / math.sqrt(dt)) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
-    girsanov = x.new_zeros(*batch, K)
     if callable(proposal):
         states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0, dt)
     else:
-        controls = noise_velocity
+        controls, girsanov = noise_velocity, x.new_zeros(*batch, K)
         if proposal is not None:
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
             controls = controls + u_hat

@@ -111,7 +111,7 @@ def run_team(
             raise TypeError(f"{name} is on {cells.device}, but the policies are on {device}: build them there")
         if cells.is_floating_point() or cells.is_complex() or cells.dtype == torch.bool:
             raise TypeError(f"{name} must hold integer state indices, got {cells.dtype}")
-        outside = (cells < 0) | (cells >= limit.to(cells.device))
+        outside = (cells < 0) | (cells >= limit)
         if bool(outside.any()):
             index = tuple(int(i) for i in outside.nonzero()[0])
             raise ValueError(f"{name}{list(index)} = {int(cells[index])} is not a state of agent {index[-1] + 1} (0..{int(limit[index[-1]]) - 1})")

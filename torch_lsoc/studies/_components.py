@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from torch import Tensor
-
 from ..discrete import Solution, SolvedComponents
 from ._discrete import DiscreteProblem
 
@@ -41,15 +39,14 @@ def save_components(problem: DiscreteProblem, folder: Path, solved: dict[int, So
             SolvedComponents.from_solution(solution, info).save(component_path(folder, j, is_basis))
 
 
-def load_components(problem: DiscreteProblem, folder: Path, h_components: dict[int, Tensor] | None = None
-                    ) -> dict[tuple[int, bool], SolvedComponents]:  # fmt: skip
+def load_components(problem: DiscreteProblem, folder: Path) -> dict[tuple[int, bool], SolvedComponents]:
     """``{(central, is_basis): saved}`` from ``folder``, unconverged ones included (their ``converged`` says).
 
     Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for one that cannot be read or
-    holds the other kind, and :class:`ComponentsMismatch` for one of another problem (final costs
-    ``h_components {j: (F, *S)}`` checked too; default: the problem's own).
+    holds the other kind, and :class:`ComponentsMismatch` for one of another problem (its
+    component final costs included).
     """
-    h_components = problem.component_final_costs() if h_components is None else h_components
+    h_components = problem.component_final_costs()
     out = {}
     for j, sub in problem.team.subsystems.items():
         for is_basis in (False, True):

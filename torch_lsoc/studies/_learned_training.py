@@ -290,7 +290,7 @@ class _Study:
         if conditioned:
             low, high = self.spec.conditioned
             tasks = BoxTasks(low, high, repeat=len(self.members[j]), dtype=self.problem.starts.dtype, device=self.problem.starts.device)
-        tag = tensor_tag(j, conditioned)
+        tag = network_tag(j, conditioned)
         region = None
         if fresh:
             region = self.region_box(j).sample(REGION_SAMPLES, self.streams.generator("region"))[0]
@@ -325,7 +325,7 @@ class _Study:
         return out
 
 
-def tensor_tag(j: int, conditioned: bool) -> str:
+def network_tag(j: int, conditioned: bool) -> str:
     """The name of subsystem ``j``'s network in results, checkpoints and logs."""
     return f"{'conditioned_' if conditioned else ''}subsystem_{j}"
 
@@ -371,7 +371,7 @@ def learned_training_study(problem: ContinuousProblem, spec: LearnedTraining, *,
                                  lambda index, success, kind=kind: hooks.team_success(kind, index, success))  # fmt: skip
             team[kind] = {"success": rounds["success"], "seconds": rounds["seconds"]}
         for j in problem.graph.agents:
-            tag = tensor_tag(j, conditioned)
+            tag = network_tag(j, conditioned)
             (history, _), last = stages[j][0], stages[j][-1][0]
             losses[tag] = [v for h, _ in stages[j] for v in h.loss]
             validation = {} if conditioned else study.along_reference(networks[j], j, references)
