@@ -13,7 +13,8 @@ RMS error of ``V`` over the RMS of ``V`` on those paths, the closed-loop cost ag
 policy's under the same noise (ratio of means, paired bootstrap 95 % CI), and the training time.
 (d) speed: one learned control step for all ``F`` tasks and the Theorem 2 composite for 20 episodes
     against one path-integral update at train/continuous.py's default controller (K = 64, the
-    whole 100-step window), both on subsystem {1, 2, 3} of the paper's Example 2; median times.
+    whole 100-step window), both on subsystem {1, 2, 3} of the paper's Example 2; median times of
+    interleaved measurements (20 learned steps, then one update, 30 times).
 """
 
 from __future__ import annotations
@@ -222,16 +223,17 @@ def speed(repeats: int) -> dict:
     sampled = RecedingHorizonController(PathIntegralEstimator(team, noise, h, horizon=100, dt=0.2, n_rollouts=64, running_cost=q,
                                                               generator=torch.Generator().manual_seed(0)), log_weights=torch.log(torch.tensor([0.5, 0.5])))
 
-    def median(fn):
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
+    def seconds(fn, calls):
+        start = time.perf_counter()
+        for _ in range(calls):
             fn()
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
+        return (time.perf_counter() - start) / calls
 
-    learned_s = median(lambda: learned.act(x, 0.0))
-    sampled_s = median(lambda: (sampled.reset(), sampled.act(x, 0.0)))
+    learned_step, update = (lambda: learned.act(x, 0.0)), (lambda: (sampled.reset(), sampled.act(x, 0.0)))
+    learned_step(), update()  # warm-up
+    # Interleaved, so that a slow spell of the shared machine falls on both sides alike.
+    pairs = [(seconds(learned_step, 20), seconds(update, 1)) for _ in range(repeats)]
+    learned_s, sampled_s = (statistics.median(side) for side in zip(*pairs, strict=True))
     return {"speed": {"learned_step_s": learned_s, "path_integral_update_s": sampled_s, "ratio": sampled_s / learned_s,
                       "episodes": 20, "K": 64, "horizon": 100}}
 
@@ -247,7 +249,7 @@ def main() -> None:
     out.update(closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05, 1 if q else 4))
     out.update(closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
     out.update(mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(speed(3 if q else 10))
+    out.update(speed(3 if q else 30))
     out["machine"]["load_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out))
 

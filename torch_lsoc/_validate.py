@@ -95,6 +95,8 @@ def as_float(name: str, value, dtype=None, device=None) -> Tensor:
 
 def _resolved(device) -> torch.device:
     """``device`` with its index filled in (``"cuda"`` is the current ``cuda:0``), as a tensor reports it."""
+    if isinstance(device, torch.device) and (device.type == "cpu" or device.index is not None):
+        return device  # already as a tensor reports it: no allocation on the hot path
     return torch.empty(0, device=device).device
 
 

@@ -46,3 +46,13 @@ def test_the_closed_forms_cache_follows_the_step_and_the_dtype():
     states = narrow.integrate(torch.zeros(2), controls.float(), 0.0, 0.2)
     assert states.dtype == torch.float32
     torch.testing.assert_close(states, b.float(), rtol=1e-6, atol=1e-6)
+
+
+def test_a_linear_sdes_control_of_a_gradient_is_b_transposed_times_it():
+    gen = torch.Generator().manual_seed(3)
+    sde = LinearSDE(torch.randn(3, 3, generator=gen, dtype=F64), torch.randn(3, 2, generator=gen, dtype=F64))
+    x, g = torch.randn(5, 3, generator=gen, dtype=F64), torch.randn(4, 5, 3, generator=gen, dtype=F64)
+    expected = torch.einsum("xu,fbx->fbu", sde.B, g)
+    torch.testing.assert_close(sde.control_adjoint(x, g), expected, rtol=1e-14, atol=1e-14)
+    # The base class's general form, through B(x), gives the same.
+    torch.testing.assert_close(super(LinearSDE, sde).control_adjoint(x, g), expected, rtol=1e-14, atol=1e-14)

@@ -17,6 +17,8 @@ def test_team_is_block_diagonal_and_matches_members():
         b = team.control_matrix(x)
         assert b.shape == (5, 7, team.nx, team.nu)
         assert torch.allclose(team.apply_control(x, v), (b @ v.unsqueeze(-1)).squeeze(-1), atol=1e-14)
+        g = torch.randn(2, 5, 7, team.nx, generator=gen, dtype=F64)  # a leading task axis, as controls of F gradients have
+        torch.testing.assert_close(team.control_adjoint(x, g), (b.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1), rtol=1e-14, atol=1e-14)
         for m, xs, us in zip(team.members, team.state_slices, team.control_slices, strict=True):
             assert torch.equal(team.drift(x, 0.0)[..., xs], m.drift(x[..., xs], 0.0))
             assert torch.equal(b[..., xs, us], m.control_matrix(x[..., xs]))
@@ -32,6 +34,8 @@ def test_homogeneous_and_heterogeneous_paths_agree():
     fast, slow = TeamDynamics.replicate(Unicycle(), 3), TeamDynamics([Unicycle(), Unicycle(), Unicycle()])
     assert torch.equal(fast.drift(x, 0.0), slow.drift(x, 0.0))
     assert torch.equal(fast.apply_control(x, v), slow.apply_control(x, v))
+    g = torch.randn(3, 4, 12, generator=gen, dtype=F64)
+    assert torch.equal(fast.control_adjoint(x, g), slow.control_adjoint(x, g))
 
 
 def test_a_teams_horizon_is_its_members_step_by_step_or_in_their_closed_form():

@@ -17,3 +17,5 @@ def test_unicycle_drift_and_control_matrix():
     assert b.shape == (2, 4, 2) and b.dtype == F64
     v = torch.tensor([[0.3, -0.1], [1.0, 2.0]], dtype=F64)
     assert torch.equal(Unicycle().apply_control(x, v), (b @ v.unsqueeze(-1)).squeeze(-1))
+    g = torch.randn(3, 2, 4, dtype=F64)  # F = 3 gradients at the two states
+    assert torch.equal(Unicycle().control_adjoint(x, g), (b.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1))

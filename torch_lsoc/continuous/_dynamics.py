@@ -34,6 +34,11 @@ class ControlAffineSDE(TensorHolder):
         """``B(x) v``: ``(*B, nx), (*B, nu) -> (*B, nx)``. Subclasses override it with a cheaper form."""
         return (self.control_matrix(x) @ v.unsqueeze(-1)).squeeze(-1)
 
+    def control_adjoint(self, x: Tensor, g: Tensor) -> Tensor:
+        """``B(x)ᵀ g``: ``(*B, nx), (*S, *B, nx) -> (*S, *B, nu)`` (leading task axes broadcast); the
+        control of a gradient. Subclasses override it with a cheaper form."""
+        return (self.control_matrix(x).transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)
+
     def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
         """``f(x, t) + B(x) v``: ``(*B, nx), (*B, nu) -> (*B, nx)``; the Euler–Maruyama step's hot path."""
         return self.drift(x, t) + self.apply_control(x, v)
@@ -94,6 +99,9 @@ class LinearSDE(ControlAffineSDE):
 
     def apply_control(self, x: Tensor, v: Tensor) -> Tensor:
         return v @ self.B.T
+
+    def control_adjoint(self, x: Tensor, g: Tensor) -> Tensor:
+        return g @ self.B
 
     def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
         return x @ self.A.T + v @ self.B.T

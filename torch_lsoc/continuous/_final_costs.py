@@ -8,6 +8,7 @@ on the shared rollouts. :class:`ComposedFinalCost` is Theorem 2's composite
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as nnf
 from torch import Tensor
 
 from .._compose import compose_final_cost
@@ -26,8 +27,8 @@ def _distance_cost_and_grad(offset: Tensor, scale: Tensor, c: Tensor, bonus: Ten
     distance = torch.linalg.vector_norm(offset, dim=-1)
     h = (0.5 * scale * (distance - c) + bonus).sum(-1)
     unit = offset / distance.clamp_min(torch.finfo(offset.dtype).tiny).unsqueeze(-1)
-    grad = offset.new_zeros(*offset.shape[:-1], nx_member)
-    grad[..., position_dims] = (0.5 * scale).unsqueeze(-1) * unit
+    position_grad = (0.5 * scale).unsqueeze(-1) * unit
+    grad = nnf.pad(position_grad, (position_dims.start, nx_member - position_dims.stop))  # zeros off the positions
     return h, grad.flatten(-2)
 
 

@@ -7,6 +7,7 @@ autograd, for all ``F`` tasks in one batched backward pass.
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
@@ -17,6 +18,18 @@ from ._estimate import DesirabilityEstimate
 from ._noise import ControlNoise
 
 
+@contextmanager
+def autograd_on():
+    """Autograd on, also inside inference mode (a learned model's control step), where it is off."""
+    with torch.inference_mode(False), torch.enable_grad():
+        yield
+
+
+def ordinary(x: Tensor) -> Tensor:
+    """``x``, or an ordinary copy of an inference-mode tensor (which autograd cannot record)."""
+    return x.clone() if x.is_inference() else x
+
+
 def task_gradients(fn: Callable[[Tensor], Tensor], x: Tensor, n_tasks: int) -> tuple[Tensor, Tensor]:
     """``fn(x) (F, *B)`` and its per-task gradient ``∂fn^f/∂x (F, *B, nx)``, detached.
 
@@ -25,7 +38,8 @@ def task_gradients(fn: Callable[[Tensor], Tensor], x: Tensor, n_tasks: int) -> t
     is that of its sum over the batch): cheaper than a batched (vmapped) backward for the few
     tasks of a subsystem.
     """
-    with torch.enable_grad():
+    with autograd_on():
+        x = ordinary(x)
         if n_tasks == 1:
             xg = x.detach().requires_grad_(True)
             values = fn(xg)
@@ -47,8 +61,7 @@ def _check_tasks(values: Tensor, n_tasks: int, x: Tensor) -> None:
 
 def lsoc_control(grad_log_z: Tensor, x: Tensor, dynamics: ControlAffineSDE, noise: ControlNoise) -> Tensor:
     """``u = σσᵀ B(x)ᵀ ∇ log Z``: ``(F, *B, nx)`` at ``x (*B, nx)`` -> ``(F, *B, nu)``."""
-    b = dynamics.control_matrix(x)
-    return (b.transpose(-1, -2) @ grad_log_z.unsqueeze(-1)).squeeze(-1) @ noise.covariance.T
+    return dynamics.control_adjoint(x, grad_log_z) @ noise.covariance.T
 
 
 class GradientDesirability:

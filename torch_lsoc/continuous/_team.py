@@ -67,6 +67,15 @@ class TeamDynamics(ControlAffineSDE):
             dim=-1,
         )
 
+    def control_adjoint(self, x: Tensor, g: Tensor) -> Tensor:
+        """``B(x)ᵀ g``: ``(*B, nx), (*S, *B, nx) -> (*S, *B, nu)``, member by member."""
+        if self._homogeneous:
+            shape = (self.n_members, -1)
+            return self.members[0].control_adjoint(x.unflatten(-1, shape), g.unflatten(-1, shape)).flatten(-2)
+        return torch.cat(
+            [m.control_adjoint(x[..., xs], g[..., xs]) for m, xs in zip(self.members, self.state_slices, strict=True)], dim=-1
+        )
+
     def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
         """``(*B, nx), (*B, nu) -> (*B, nx)``, member by member."""
         if self._homogeneous:

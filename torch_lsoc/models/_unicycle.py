@@ -40,6 +40,10 @@ class Unicycle(ControlAffineSDE):
         """``(*B, 4), (*B, 2) -> (*B, 4)``: ``(0, 0, v_a, v_ω)``."""
         return nnf.pad(v, (2, 0))
 
+    def control_adjoint(self, x: Tensor, g: Tensor) -> Tensor:
+        """``(*B, 4), (*S, *B, 4) -> (*S, *B, 2)``: the speed and heading components of ``g``."""
+        return g[..., 2:]
+
     def velocity(self, x: Tensor, t: float, v: Tensor) -> Tensor:
         """``(*B, 4), (*B, 2) -> (*B, 4)``: ``(v cos φ, v sin φ, a, ω)`` in one stack (the hot path)."""
         speed, heading = x[..., 2], x[..., 3]

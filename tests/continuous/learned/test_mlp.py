@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from torch_lsoc.continuous.learned import ACTIVATIONS, GradientMLP
+from torch_lsoc.continuous.learned._mlp import mlp_forward_and_input_grad, summed_layers
 
 F64 = torch.float64
 
@@ -45,6 +46,22 @@ def test_input_gradient_is_differentiable_in_the_weights():
     weight = params["mlp.hidden.1.weight"].detach().clone().requires_grad_(True)
     assert torch.autograd.gradcheck(input_grad, (weight,))
     assert torch.autograd.gradgradcheck(input_grad, (weight,))
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+def test_two_mlps_summed_into_one_give_their_scaled_sum_and_its_gradient(depth):
+    torch.manual_seed(2)
+    first = GradientMLP(5, 3, width=8, depth=depth, grad_inputs=4, dtype=F64)
+    second = GradientMLP(3, 3, width=8, depth=depth, grad_inputs=2, dtype=F64)  # reads inputs 1, 3 and 4
+    columns = torch.tensor([1, 3, 4])
+    z = torch.randn(6, 5, dtype=F64)
+    out, grad = mlp_forward_and_input_grad(summed_layers(first, second, columns, 0.25), "silu", z, 4)
+    out_a, grad_a = first.forward_and_input_grad(z)
+    out_b, grad_b = second.forward_and_input_grad(z[:, columns])
+    torch.testing.assert_close(out, 0.25 * out_a + out_b, rtol=1e-14, atol=1e-14)
+    expected = 0.25 * grad_a
+    expected[..., [1, 3]] += grad_b  # the second network's state inputs are inputs 1 and 3
+    torch.testing.assert_close(grad, expected, rtol=1e-14, atol=1e-14)
 
 
 def test_bad_arguments_are_refused():

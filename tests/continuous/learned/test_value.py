@@ -116,3 +116,71 @@ def test_renormalisation_keeps_the_function(actuated):
     assert net.value_scale == 7.0 and abs(net.x_mean[0].item() - 5) < 1
     for a, b in zip(before, after, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def split_network():
+    torch.manual_seed(3)
+    net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, actuated=[False, True, True],
+                       actuated_scale=0.1, dtype=F64)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return net
+
+
+def graph_and_step(net, x, t):
+    """The value and gradient as training computes them (the two MLPs apart) and as a control step does (summed)."""
+    with torch.no_grad():
+        apart = net.value_and_grad(x, t)
+    with torch.inference_mode():
+        summed = net.value_and_grad(x, t)
+    return apart, summed
+
+
+def test_a_control_step_runs_the_split_value_as_one_summed_mlp_with_the_same_function():
+    net = split_network()
+    x = torch.randn(7, 3, dtype=F64)
+    (value, grad), (value_step, grad_step) = graph_and_step(net, x, 0.4)
+    assert not torch.equal(grad, net.final_value_and_grad(x)[1])  # the networks add something
+    # The same sums in another order: float64 round-off, relative to the sizes involved.
+    torch.testing.assert_close(value_step, value, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(grad_step, grad, rtol=1e-13, atol=1e-13)
+    with torch.inference_mode():
+        torch.testing.assert_close(net.value(x, 0.4), value, rtol=1e-13, atol=1e-13)
+
+
+def test_the_summed_mlp_follows_an_optimiser_step_a_load_and_a_dtype_change():
+    net = split_network()
+    x = torch.randn(7, 3, dtype=F64)
+    graph_and_step(net, x, 0.4)  # builds the summed layers
+    optimiser = torch.optim.SGD(net.parameters(), lr=0.1)
+    net.value_and_grad(x, 0.4)[1].pow(2).sum().backward()
+    optimiser.step()
+    (_, grad), (_, grad_step) = graph_and_step(net, x, 0.4)
+    torch.testing.assert_close(grad_step, grad, rtol=1e-13, atol=1e-13)
+    state = {k: v + 0.2 if v.is_floating_point() else v for k, v in split_network().state_dict().items()}
+    net.load_state_dict(state)
+    (_, grad), (_, grad_step) = graph_and_step(net, x, 0.4)
+    torch.testing.assert_close(grad_step, grad, rtol=1e-13, atol=1e-13)
+    net.float()
+    (_, grad), (_, grad_step) = graph_and_step(net, x.float(), 0.4)
+    assert grad_step.dtype == torch.float32
+    torch.testing.assert_close(grad_step, grad, rtol=1e-5, atol=1e-5)  # float32 round-off
+
+
+def test_a_conditioned_split_values_control_step_is_its_graph():
+    torch.manual_seed(4)
+    family = TargetDistanceFinalCost(2, scale=80.0, dtype=F64)
+    net = ConditionedValueNetwork(family, lam=0.0125, t_final=20.0, width=16, actuated=[False, False, True, True] * 2,
+                                  actuated_scale=0.01, dtype=F64)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    fixed = net.tasks(torch.tensor([[35.0, 28.0] * 2, [35.0, 14.0] * 2], dtype=F64))
+    x = torch.randn(5, 8, dtype=F64) * 5 + 20
+    with torch.no_grad():
+        value, grad = fixed.value_and_grad(x, 3.0)
+    with torch.inference_mode():
+        value_step, grad_step = fixed.value_and_grad(x, 3.0)
+    torch.testing.assert_close(value_step, value, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(grad_step, grad, rtol=1e-13, atol=1e-13)

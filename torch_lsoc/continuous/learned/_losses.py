@@ -45,7 +45,7 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
     x = paths.states[:-1]
     params = None if paths.params is None else paths.params.unsqueeze(0)
     value, grad_v = network.value_and_grad_unchecked(x, paths.times[:-1].unsqueeze(-1), params)
-    bt_grad = torch.einsum("fnbx,nbxu->fnbu", grad_v, dynamics.control_matrix(x))
+    bt_grad = dynamics.control_adjoint(x, grad_v)  # Bᵀ∇V (F, N, B, nu)
     scaled = bt_grad @ noise.sigma  # σᵀBᵀ∇V as rows
     q = running_cost(x, 0.0) if getattr(running_cost, "time_invariant", False) else (
         torch.stack([running_cost(x[n], float(paths.times[n])) for n in range(N)]) if running_cost is not None else 0.0)

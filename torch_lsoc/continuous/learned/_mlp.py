@@ -11,18 +11,24 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch.nn.functional import linear
 
 ACTIVATIONS = ("silu", "tanh", "softplus")
+
+# A 0-dim tensor instead of the number 1: the same values in any dtype and on any device (it takes
+# the other operand's), without wrapping a Python scalar on every call (at a control step's small
+# batches that wrapping costs as much as the arithmetic).
+_ONE = torch.ones((), dtype=torch.float64)
 
 
 def activation_and_slope(name: str, a: Tensor) -> tuple[Tensor, Tensor]:
     """``(act(a), act'(a))`` of a named activation."""
     if name == "silu":
         s = torch.sigmoid(a)
-        return a * s, s * (1 + a * (1 - s))
+        return a * s, s * (_ONE + a * (_ONE - s))
     if name == "tanh":
         h = torch.tanh(a)
-        return h, 1 - h * h
+        return h, _ONE - h * h
     return nn.functional.softplus(a), torch.sigmoid(a)
 
 
@@ -48,22 +54,58 @@ class GradientMLP(nn.Module):
         self.activation = activation
         self.grad_inputs = d_in if grad_inputs is None else int(grad_inputs)
 
+    @property
+    def layers(self) -> list[tuple[Tensor, Tensor]]:
+        """``(weight, bias)`` of every hidden layer, then the head's."""
+        return [(layer.weight, layer.bias) for layer in (*self.hidden, self.head)]
+
     def forward(self, z: Tensor) -> Tensor:
         """``(P, d) -> (P, F)``."""
-        for layer in self.hidden:
-            z = activation_and_slope(self.activation, layer(z))[0]
-        return self.head(z)
+        return mlp_forward(self.layers, self.activation, z)
 
     def forward_and_input_grad(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """``(P, d) -> (P, F), (P, F, grad_inputs)``: the outputs and ``∂out_f/∂z_i``."""
-        slopes = []
-        for layer in self.hidden:
-            z, slope = activation_and_slope(self.activation, layer(z))
-            slopes.append(slope)
-        out = self.head(z)
-        # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).
-        g = self.head.weight.unsqueeze(0)
-        for i in range(len(self.hidden) - 1, 0, -1):
-            g = (g * slopes[i].unsqueeze(1)) @ self.hidden[i].weight
-        first = self.hidden[0].weight[:, : self.grad_inputs]
-        return out, (g * slopes[0].unsqueeze(1)) @ first
+        return mlp_forward_and_input_grad(self.layers, self.activation, z, self.grad_inputs)
+
+
+# The layers are applied as functions, not called as modules: at a control step's batch the module
+# call's hook machinery costs about as much as the product.
+def mlp_forward(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor) -> Tensor:
+    """An MLP given as ``(weight, bias)`` per layer (the last one linear): ``(P, d) -> (P, F)``."""
+    for weight, bias in layers[:-1]:
+        z = activation_and_slope(activation, linear(z, weight, bias))[0]
+    return linear(z, *layers[-1])
+
+
+def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, grad_inputs: int) -> tuple[Tensor, Tensor]:
+    """:func:`mlp_forward` and ``∂out_f/∂z_i`` for the first ``grad_inputs`` inputs: ``(P, F), (P, F, grad_inputs)``."""
+    slopes = []
+    for weight, bias in layers[:-1]:
+        z, slope = activation_and_slope(activation, linear(z, weight, bias))
+        slopes.append(slope)
+    out = linear(z, *layers[-1])
+    # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).
+    g = layers[-1][0].unsqueeze(0)
+    for i in range(len(slopes) - 1, 0, -1):
+        g = (g * slopes[i].unsqueeze(1)) @ layers[i][0]
+    return out, (g * slopes[0].unsqueeze(1)) @ layers[0][0][:, :grad_inputs]
+
+
+def summed_layers(first: GradientMLP, second: GradientMLP, columns: Tensor, first_scale: float) -> list[tuple[Tensor, Tensor]]:
+    """One MLP, twice as wide, that computes ``first_scale · first(z) + second(z[..., columns])``.
+
+    The hidden layers are stacked (block-diagonal after the first, whose second block reads only
+    ``columns`` of the input) and the heads added. It gives the same function as the two networks
+    run apart, to rounding, in half as many tensor operations: what costs at small batches.
+    """
+    layers = []
+    for i, (a, b) in enumerate(zip(first.layers[:-1], second.layers[:-1], strict=True)):
+        if i == 0:
+            reads = a[0].new_zeros(b[0].shape[0], a[0].shape[1]).index_copy_(1, columns, b[0])
+            weight = torch.cat((a[0], reads))
+        else:
+            weight = torch.block_diag(a[0], b[0])
+        layers.append((weight, torch.cat((a[1], b[1]))))
+    (head_a, bias_a), (head_b, bias_b) = first.layers[-1], second.layers[-1]
+    layers.append((torch.cat((first_scale * head_a, head_b), dim=1), first_scale * bias_a + bias_b))
+    return layers

@@ -40,10 +40,12 @@ class LearnedDesirability:
 
     def estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
         """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)``."""
-        with torch.no_grad():
+        # Inference mode rather than no_grad: no version counters either, about a tenth of a small
+        # batch's step. Its outputs are used at once, outside it, by functional ops only.
+        with torch.inference_mode():
             v, grad_v = self.value.value_and_grad(x, t)
-        lam = self.value.lam
-        return DesirabilityEstimate(log_z=-v / lam, control=lsoc_control(-grad_v / lam, x, self.dynamics, self.noise))
+        minus_lam = -self.value.lam  # one division each, the same values as −v/λ
+        return DesirabilityEstimate(log_z=v / minus_lam, control=lsoc_control(grad_v / minus_lam, x, self.dynamics, self.noise))
 
 
 def composite_log_z(value, log_weights: Tensor) -> Callable[[Tensor, float], Tensor]:

@@ -18,15 +18,17 @@ import torch
 from torch import Tensor, nn
 
 from ..._validate import check_positive_float
-from .._gradient import task_gradients
-from ._mlp import GradientMLP
+from .._gradient import autograd_on, ordinary, task_gradients
+from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_layers
 
 
 def check_times(t, t_final: float, like: Tensor) -> Tensor:
     """``t`` (a number or a tensor broadcastable to the batch) as a tensor like ``like``, inside ``[0, t_f]``."""
-    t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
     slack = 1e-9 * max(1.0, t_final)
-    low, high = t.min().item(), t.max().item()
+    number = isinstance(t, (int, float))
+    t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
+    # A number is checked as given: no reduction, and no device sync.
+    low, high = (float(t), float(t)) if number else (t.min().item(), t.max().item())
     if not (low >= -slack and high <= t_final + slack):
         raise ValueError(f"t must be in [0, t_f] = [0, {t_final:g}], got values in [{low:g}, {high:g}]")
     return t
@@ -64,6 +66,8 @@ class _LearnedValue(nn.Module):
         self.actuated_scale = check_positive_float("actuated_scale", actuated_scale)
         self.register_buffer("actuated", mask.to(device))
         self.unactuated_index = (~mask).nonzero().flatten().tolist()
+        # Not part of the state dict: it is derived from the mask, which the architecture records.
+        self.register_buffer("unactuated_positions", (~mask).nonzero().flatten().to(device), persistent=False)
         mlp = {"width": width, "depth": depth, "activation": activation, "dtype": dtype, "device": device}
         self.mlp = GradientMLP(nx + 1 + n_params, n_out, grad_inputs=nx, **mlp)
         self.mlp_unactuated = (GradientMLP(len(self.unactuated_index) + 1 + n_params, n_out, grad_inputs=len(self.unactuated_index), **mlp)
@@ -148,7 +152,8 @@ class _LearnedValue(nn.Module):
 
     def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool) -> tuple[Tensor, Tensor | None]:
         """``s·τ/t_f·N`` and its ``x``-gradient: ``(F, *B)``, ``(F, *B, nx)``; inputs trusted."""
-        batch = torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1])
+        batch = (x.shape[:-1] if t.ndim == 0 and params is None  # one time, as at a control step: nothing to broadcast
+                 else torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1]))
         x_hat = ((x - self.x_mean) / self.x_scale).expand(*batch, self.nx)
         rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
         if params is not None:
@@ -156,27 +161,51 @@ class _LearnedValue(nn.Module):
         tau = self.t_final - t
         shape = tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
         factor = (self.value_scale * shape).expand(batch)
-        split = self.mlp_unactuated is not None
-        out, dx = self._run(self.mlp, torch.cat([x_hat, *rest], -1), batch, grad)
-        if split:
+        z = torch.cat([x_hat, *rest], -1)
+        if self.mlp_unactuated is None:
+            out, dx = self._run(self.mlp.layers, z, batch, grad)
+        elif torch.is_inference_mode_enabled():  # a control step: the two MLPs as one (half the operations)
+            out, dx = self._run(self._summed_layers(), z, batch, grad)
+        else:  # training: each MLP its own graph
+            out, dx = self._run(self.mlp.layers, z, batch, grad)
             out, dx = self.actuated_scale * out, None if dx is None else self.actuated_scale * dx
             index = self.unactuated_index
-            out_u, dx_u = self._run(self.mlp_unactuated, torch.cat([x_hat[..., index], *rest], -1), batch, grad)
+            out_u, dx_u = self._run(self.mlp_unactuated.layers, torch.cat([x_hat[..., index], *rest], -1), batch, grad, len(index))
             out = out + out_u
             if grad:
-                dx = dx.index_add(-1, torch.tensor(index, device=dx.device), dx_u)
+                dx = dx.index_add(-1, self.unactuated_positions, dx_u)
         if not grad:
             return factor * out, None
         return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
 
-    @staticmethod
-    def _run(mlp: GradientMLP, z: Tensor, batch, grad: bool) -> tuple[Tensor, Tensor | None]:
-        """``mlp`` on ``z (*B, d)``: ``(F, *B)`` and, with ``grad``, ``∂/∂ẑ (F, *B, grad_inputs)``."""
+    def _assemble(self, h: Tensor, dh: Tensor | None, n: Tensor, dn: Tensor | None, t: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``V = w h + n`` and ``∇V = w ∇h + ∇n`` with ``w`` the final cost's weight at ``t``."""
+        if self.final_blend is None:  # w = 1: no multiplication to pay for
+            return h + n, None if dh is None else dh + dn
+        w = self.final_weight(t)
+        return w * h + n, None if dh is None else w.unsqueeze(-1) * dh + dn
+
+    def _summed_layers(self) -> list[tuple[Tensor, Tensor]]:
+        """:func:`summed_layers` of the two MLPs, rebuilt only when a parameter has changed (an
+        optimiser step or a load bumps its version; a move to another dtype or device, its storage)."""
+        tensors = [w for pair in self.mlp.layers + self.mlp_unactuated.layers for w in pair]
+        key = tuple((w._version, w.data_ptr()) for w in tensors)
+        cached = getattr(self, "_summed_cache", None)
+        if cached is None or cached[0] != key:
+            n_rest = self.mlp.hidden[0].in_features - self.nx
+            columns = torch.cat((self.unactuated_positions, torch.arange(self.nx, self.nx + n_rest, device=self.device)))
+            cached = self._summed_cache = (key, summed_layers(self.mlp, self.mlp_unactuated, columns, self.actuated_scale))
+        return cached[1]
+
+    def _run(self, layers: list[tuple[Tensor, Tensor]], z: Tensor, batch, grad: bool, grad_inputs: int | None = None) -> tuple[Tensor, Tensor | None]:
+        """The MLP ``layers`` on ``z (*B, d)``: ``(F, *B)`` and, with ``grad``, ``∂/∂ẑ (F, *B, grad_inputs)``
+        (``nx`` by default)."""
         flat = z.reshape(-1, z.shape[-1])
         if not grad:
-            return mlp(flat).T.reshape(-1, *batch), None
-        out, dz = mlp.forward_and_input_grad(flat)
-        return out.T.reshape(-1, *batch), dz.transpose(0, 1).reshape(-1, *batch, mlp.grad_inputs)
+            return mlp_forward(layers, self.mlp.activation, flat).T.reshape(-1, *batch), None
+        grad_inputs = self.nx if grad_inputs is None else grad_inputs
+        out, dz = mlp_forward_and_input_grad(layers, self.mlp.activation, flat, grad_inputs)
+        return out.T.reshape(-1, *batch), dz.transpose(0, 1).reshape(-1, *batch, grad_inputs)
 
 
 def actuated_coordinates(dynamics, x: Tensor) -> Tensor:
@@ -217,10 +246,7 @@ class ValueNetwork(_LearnedValue):
 
     def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor | None = None, grad: bool = True):
         h, dh = self.final_value_and_grad(x) if grad else (self.final_value(x), None)
-        n, dn = self._network(x, t, None, grad)
-        w = self.final_weight(t)
-        w_grad = w if isinstance(w, float) else torch.as_tensor(w).unsqueeze(-1)
-        return w * h + n, None if dh is None else w_grad * dh + dn
+        return self._assemble(h, dh, *self._network(x, t, None, grad), t)
 
     def value_and_grad(self, x: Tensor, t) -> tuple[Tensor, Tensor]:
         """``V (F, *B)`` and ``∇_x V (F, *B, nx)`` at states ``x (*B, nx)`` and times ``t`` in ``[0, t_f]``."""
@@ -264,18 +290,15 @@ class ConditionedValueNetwork(_LearnedValue):
         if hasattr(self.final_cost, "value_and_grad"):
             h, dh = self.final_cost.value_and_grad(x, params)
             return h.unsqueeze(0), dh.unsqueeze(0)
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
+        with autograd_on():
+            xg = ordinary(x).detach().requires_grad_(True)
             h = self.final_cost(xg, params)
             (dh,) = torch.autograd.grad(h.sum(), xg)
         return h.detach().unsqueeze(0), dh.unsqueeze(0)
 
     def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor, grad: bool = True):
         h, dh = self.final_value_and_grad(x, params) if grad else (self.final_value(x, params), None)
-        n, dn = self._network(x, t, params, grad)
-        w = self.final_weight(t)
-        w_grad = w if isinstance(w, float) else torch.as_tensor(w).unsqueeze(-1)
-        return w * h + n, None if dh is None else w_grad * dh + dn
+        return self._assemble(h, dh, *self._network(x, t, params, grad), t)
 
     def _check_params(self, params: Tensor, x: Tensor) -> None:
         if params.shape[-1:] != (self.n_params,) or params.dtype != x.dtype or params.device != x.device:
