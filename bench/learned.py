@@ -52,6 +52,7 @@ from torch_lsoc.continuous.learned import (
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F32 = torch.float32
+SECTIONS = ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d", "speed")
 
 
 class Brownian:
@@ -241,15 +242,22 @@ def speed(repeats: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a smoke run: tiny schedules, no accuracy claims")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=SECTIONS, help="run these sections alone")
     args = parser.parse_args()
     q = args.quick
     out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
-    out.update(closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4))
-    out.update(speed(3 if q else 30))
+    sections = {
+        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
+                                             1 if q else 4),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+        "speed": lambda: speed(3 if q else 30),
+    }
+    for name in SECTIONS:
+        if name in args.only:
+            out.update(sections[name]())
     out["machine"]["load_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out))
 

@@ -41,7 +41,6 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
     # Blocks of a few fibres, so that one product spans many blocks, some repaired, some not;
     # stencil products at any size.
     monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_BLOCK", 64)
-    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
     monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     n = rows * cols
     blocked = [n // 2] if n > 3 else []
@@ -65,7 +64,6 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
 
 
 def test_stencil_float32_far_states(monkeypatch):
-    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
     monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     wind = GridWorld(5, 5).wind(torch.float32)
     K = KroneckerPassive([GridStencil(wind, 5, 5)] * 2)
@@ -78,9 +76,9 @@ def test_stencil_float32_far_states(monkeypatch):
     torch.testing.assert_close(out.double(), ref, rtol=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize("min_elements", [0, 1 << 20])  # stencil products, or dense matmuls for small ones
-def test_stencil_solve_matches_dense_direct_solve(monkeypatch, min_elements):
-    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", min_elements)
+@pytest.mark.parametrize("dense_max_states", [0, 128])  # stencil products, or dense matmuls for small factors
+def test_stencil_solve_matches_dense_direct_solve(monkeypatch, dense_max_states):
+    monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", dense_max_states)
     P = blocked_wind(3, 4, [5])
     K = KroneckerPassive([GridStencil(P, 3, 4), GridStencil(GridWorld(3, 4).wind(torch.float64), 3, 4)])
     g = torch.Generator().manual_seed(2)
@@ -117,7 +115,8 @@ def test_stencil_rejects_other_moves():
 
 @pytest.mark.parametrize("stencil", [True, False])
 def test_joint_fast_path_matches_dense_logsumexp(monkeypatch, stencil):
-    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", 0)
+    if stencil:  # stencil products; general factors take the dense matmul
+        monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     # Values within a few hundred of each other: one shift per task serves all modes.
     wind = GridWorld(3, 4).wind(torch.float64)
     factors = [GridStencil(blocked_wind(3, 4, [5]), 3, 4), GridStencil(wind, 3, 4)] if stencil else [PassiveFactor(wind)] * 2
@@ -138,9 +137,9 @@ def test_joint_fast_path_matches_dense_logsumexp(monkeypatch, stencil):
     torch.testing.assert_close(out, _dense_reference(log_v, K), rtol=1e-13, atol=1e-12)
 
 
-@pytest.mark.parametrize("min_elements", [0, 1 << 20])
-def test_team_solves_unchanged_against_general_factors(monkeypatch, min_elements):
-    monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_MIN_ELEMENTS", min_elements)
+@pytest.mark.parametrize("dense_max_states", [0, 128])
+def test_team_solves_unchanged_against_general_factors(monkeypatch, dense_max_states):
+    monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", dense_max_states)
     # GridTeam builds stencil factors; the same subsystems with general factors take the
     # gathered/dense per-mode paths of PassiveFactor. Both stop at 1e-12 relative in log space.
     team = paper_team()

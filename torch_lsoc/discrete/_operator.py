@@ -46,14 +46,13 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 # can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
 # 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
 STENCIL_BLOCK = 1 << 20
-# On the per-mode path a stencil factor with at most DENSE_MAX_STATES states is applied like a
-# general one: on 4 agents × 7×7 from -inf, where the early sweeps repair most states, the whole
-# solve took 463 s with the stencil's blockwise repair against 314 s for the gathered repair
-# without a joint path (both under load). On the joint path too, below this many elements: one
-# dense matmul beats 5 shifted ops where per-op overhead dominates (the paper's subsystem,
-# 31 250 elements: 1.3 ms against 2.2 ms per sweep; on 4 agents × 7×7, 23 M elements, the
-# stencil is 1.35× faster than the matmul).
-STENCIL_MIN_ELEMENTS = 1 << 20
+# A stencil factor with at most DENSE_MAX_STATES states is applied like a general one, as a dense
+# matmul into a reused buffer. On the per-mode path: on 4 agents × 7×7 from -inf, where the early
+# sweeps repair most states, the whole solve took 463 s with the stencil's blockwise repair
+# against 314 s for the gathered repair (both under load). On the joint path: 4 agents × 7×7,
+# 23 M doubles, each of the 4 mode products took 0.06-0.08 s as a matmul against 0.13-0.14 s as
+# 5 shifted multiply-adds (which read and write the whole tensor 5 times); on the paper's
+# subsystem, 31 250 elements, 1.3 ms against 2.2 ms per sweep.
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
 # The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
@@ -94,20 +93,21 @@ def finite(log_v: Tensor) -> Tensor:
     161 ms on 23 M doubles)."""
     return log_v > -math.inf
 
-def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None) -> Tensor:
-    """``Σ_x' p(x'|x) values[:, x', :]`` for ``values (pre, S, post)``, in linear space."""
-    if dense is not None:
-        pre, n, post = values.shape
-        if post == 1:  # last mode: one GEMM, not `pre` tiny matrix-vector products
-            return (values.view(pre, n) @ dense.T).view(pre, n, 1)
-        if pre == 1:
-            return (dense @ values.view(n, post)).view(1, n, post)
-        return torch.matmul(dense, values)
+def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None, out: Tensor | None = None) -> Tensor:
+    """``Σ_x' p(x'|x) values[:, x', :]`` for ``values (pre, S, post)``, in linear space, into
+    ``out`` (contiguous, shaped like ``values``) where given. A fresh full-size output costs page
+    faults on every call: on 23 M doubles the matmul took 0.24 s into a fresh one, 0.06 s into a reused one."""
     pre, n, post = values.shape
+    if dense is not None:
+        if post == 1:  # last mode: one GEMM, not `pre` tiny matrix-vector products
+            return torch.matmul(values.view(pre, n), dense.T, out=None if out is None else out.view(pre, n)).view(pre, n, 1)
+        if pre == 1:
+            return torch.matmul(dense, values.view(n, post), out=None if out is None else out.view(n, post)).view(1, n, post)
+        return torch.matmul(dense, values, out=out)
     d = factor.max_successors
     index = factor.successors.reshape(-1)
     p = factor.log_p.exp().reshape(1, n, d, 1)
-    out = torch.empty_like(values)
+    out = torch.empty_like(values) if out is None else out
     step = max(1, CHUNK_ELEMENTS // (n * d * pre))
     for j in range(0, post, step):
         block = values[:, :, j : j + step]
@@ -141,25 +141,36 @@ def _exact_all(factor: PassiveFactor, v: Tensor) -> Tensor:
     return out
 
 
-def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tensor | None = None) -> Tensor:
-    """``logsumexp_{x'} (log p(x'|x) + log_v[..., x', ...])`` along ``dim``; same shape out."""
+def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tensor | None = None,
+                     buffers: Buffers | None = None) -> Tensor:
+    """``logsumexp_{x'} (log p(x'|x) + log_v[..., x', ...])`` along ``dim``; same shape out (taken
+    from ``buffers`` where given)."""
     shape = log_v.shape
     n = factor.n_states
     v = log_v.reshape(math.prod(shape[:dim]), n, math.prod(shape[dim + 1 :]))
     shift = v.amax(1, keepdim=True)
     shift = torch.where(finite(shift), shift, 0)
+    e, target = (None, None) if buffers is None else (buffers.take(log_v).view(v.shape), buffers.take(log_v).view(v.shape))
     # Floored so exp stays a normal number (subnormal arithmetic is ~100× slower); a floored
     # term is < e^(FLOOR - SAFE) of any sum that is not repaired below.
-    linear_sum = _linear_product(factor, (v - shift).clamp_min_(EXP_FLOOR[log_v.dtype]).exp_(), dense)
+    e = torch.sub(v, shift, out=e).clamp_min_(EXP_FLOOR[log_v.dtype]).exp_()
+    linear_sum = _linear_product(factor, e, dense, target)
+    if buffers is not None:
+        buffers.give(e.view(shape))
     safe_sum = math.exp(SAFE_LOG_SUM[log_v.dtype])
     small = bool(linear_sum.amin() < safe_sum)  # one reduction instead of a mask, usually
     unsafe = linear_sum < safe_sum if small else None
     out = linear_sum.log_().add_(shift)
-    if small:
-        # Most small sums belong to states with no finite successor yet (early sweeps from
-        # -inf): one indicator product tells them apart from true underflows.
+    if small and int(unsafe.sum()) <= REPAIR_ALL_FRACTION * unsafe.numel():
+        # A few: each recomputed from its own successors (-inf where none is finite), with no
+        # further pass over the whole tensor.
+        positions = unsafe.reshape(-1).nonzero().squeeze(1)
+        out.view(-1)[positions] = _exact_at(factor, v, positions)
+    elif small:
+        # Many, most of them states with no finite successor yet (early sweeps from -inf): one
+        # indicator product tells them apart from true underflows.
         has_finite_successor = _linear_product(factor, finite(v).to(v.dtype), dense) > 0
-        out = torch.where(unsafe & ~has_finite_successor, -math.inf, out)
+        out.masked_fill_(unsafe & ~has_finite_successor, -math.inf)
         repair = unsafe & has_finite_successor
         count = int(repair.sum())
         if count > REPAIR_ALL_FRACTION * repair.numel():
@@ -207,23 +218,21 @@ def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tens
     return out
 
 
-def _use_stencil(factor: PassiveFactor, v: Tensor) -> bool:
-    return isinstance(factor, GridStencil) and (v.numel() >= STENCIL_MIN_ELEMENTS or factor.n_states > DENSE_MAX_STATES)
-
-
 def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buffers) -> Tensor:
     """``Σ_ȳ p̄(ȳ|x̄) e(ȳ)`` mode by mode in linear space; ``e`` (owned) goes back to ``buffers``."""
     shape = e.shape
     for a, factor in enumerate(passive.factors):
         dim, n = lead + a, factor.n_states
         pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
-        if _use_stencil(factor, e):
-            out = factor.linear_product(e.view(pre, n, post), buffers.take(e).view(pre, n, post)).view(shape)
+        target = buffers.take(e).view(pre, n, post)
+        if n <= DENSE_MAX_STATES:
+            out = _linear_product(factor, e.view(pre, n, post), factor.dense(), target)
+        elif isinstance(factor, GridStencil):
+            out = factor.linear_product(e.view(pre, n, post), target)
         else:
-            dense = factor.dense() if n <= DENSE_MAX_STATES else None
-            out = _linear_product(factor, e.view(pre, n, post), dense).view(shape)
+            out = _linear_product(factor, e.view(pre, n, post), None, target)
         buffers.give(e)
-        e = out
+        e = out.view(shape)
     return e
 
 
@@ -272,7 +281,7 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
             out = stencil_apply_factor(log_v, factor, lead + a, buffers.take(log_v))
         else:
             dense = factor.dense() if factor.n_states <= DENSE_MAX_STATES else None
-            out = log_apply_factor(log_v, factor, lead + a, dense)
+            out = log_apply_factor(log_v, factor, lead + a, dense, buffers)
         if owned is not None:
             buffers.give(owned)
         log_v = owned = out
