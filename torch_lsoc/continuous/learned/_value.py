@@ -188,7 +188,12 @@ class _LearnedValue(nn.Module):
     def _summed_layers(self) -> list[tuple[Tensor, Tensor]]:
         """:func:`summed_layers` of the two MLPs, rebuilt only when a parameter has changed (an
         optimiser step or a load bumps its version; a move to another dtype or device, its storage)."""
-        tensors = [w for pair in self.mlp.layers + self.mlp_unactuated.layers for w in pair]
+        # Through each layer's parameter dict (a replaced parameter is seen), not module attribute
+        # lookups: those cost more than the rest of this check.
+        linears = self.__dict__.get("_linears")
+        if linears is None:
+            linears = self._linears = (*self.mlp.hidden, self.mlp.head, *self.mlp_unactuated.hidden, self.mlp_unactuated.head)
+        tensors = [layer._parameters[name] for layer in linears for name in ("weight", "bias")]
         key = tuple((w._version, w.data_ptr()) for w in tensors)
         cached = getattr(self, "_summed_cache", None)
         if cached is None or cached[0] != key:
