@@ -109,6 +109,18 @@ def test_auto_starts_above_on_large_problems_only(monkeypatch):
     torch.testing.assert_close(large.log_z, small.log_z, rtol=1e-10, atol=1e-10)
 
 
+def test_auto_starts_above_where_every_interior_cost_bounds_the_contraction():
+    """``init="auto"`` on a small problem whose interior ``q/λ`` is at least 1 everywhere starts above
+    (the fixed point contracts by ``e^-1`` or more per sweep there); just below that it starts from ``-inf``."""
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=3)
+    passive = KroneckerPassive(factors)
+    q = q - q[~boundary].min() + 1.0  # the smallest interior q is exactly 1
+    fast = solve(passive, q, boundary, h, lam=1.0)
+    assert fast.history == solve(passive, q, boundary, h, lam=1.0, init="above").history
+    slow = solve(passive, q, boundary, h, lam=1.01)  # q/λ just below 1 at one state
+    assert slow.history == solve(passive, q, boundary, h, lam=1.01, init=None).history
+
+
 def test_newton_from_above_converges():
     """Newton's first step from a super-solution lands far below; the steps after it rise to the
     solution (slow mixing on a 6×6 grid, q = 0.0625: the fixed point hands over to Krylov)."""

@@ -38,6 +38,12 @@ ROUND_OFF_STEP = 1e-8
 # exact repair of -inf states dominates the early sweeps; below it, and where mixing is slow, the
 # start from -inf is as fast or faster (measured, see solve).
 AUTO_ABOVE_ENTRIES = 1 << 20
+# ... and at any size where every interior q/λ is at least this: the linear operator
+# diag(e^{-q/λ}) P then contracts by e^{-1} or more per sweep, so the fixed point mixes fast and
+# never hands over to Newton (where a start from -inf needs fewer steps), while the early sweeps
+# from above all take the joint fast path (the paper's subsystem: 38.7 against 46 ms, F = 64 in
+# one batch 0.72 against 1.29 s).
+AUTO_ABOVE_MIN_Q = 1.0
 
 
 @dataclass
@@ -129,7 +135,8 @@ def solve(
         init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
             e.g. an earlier solution of a nearby problem); ``"above"``: every task's largest
             boundary ``-h/λ`` everywhere; ``None``: ``-inf`` everywhere; ``"auto"`` (the default):
-            ``"above"`` where ``F`` times the joint states reach :data:`AUTO_ABOVE_ENTRIES`, else
+            ``"above"`` where ``F`` times the joint states reach :data:`AUTO_ABOVE_ENTRIES` or where
+            every interior ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (fast mixing), else
             ``None``. From above the early sweeps find a finite successor at almost every state,
             so they take the fast joint path instead of the exact per-state repair (4 agents on
             7×7: 61.7 s against 378 s from ``-inf``); from ``-inf`` a Newton phase starts from a
@@ -159,7 +166,7 @@ def solve(
     notify = callback or (lambda it, change: None)
 
     if isinstance(init, str) and init == "auto":
-        init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES else None
+        init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES or fast_mixing(problem) else None
     start = None if init is None else warm_start(problem, init, allow_unreachable)
     run = FixedPointRun(problem, allow_unreachable, start)
     use_krylov = method == "krylov"
@@ -191,6 +198,12 @@ def solve(
     return _finish(
         krylov.log_z, problem, len(run.history) + krylov.matvecs, krylov.error_estimate, tol, "krylov", history
     )
+
+
+def fast_mixing(problem: FirstExitProblem) -> bool:
+    """Every interior state's ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (a contraction bound that holds for any ``P``)."""
+    interior_q = problem.q[problem.interior]
+    return interior_q.numel() > 0 and bool(interior_q.min() / problem.lam >= AUTO_ABOVE_MIN_Q)
 
 
 def predicted_iterations(run: FixedPointRun, tol: float) -> float:
