@@ -139,7 +139,7 @@ def solve(
             every interior ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (fast mixing), else
             ``None``. From above the early sweeps find a finite successor at almost every state,
             so they take the fast joint path instead of the exact per-state repair (4 agents on
-            7×7: 61.7 s against 378 s from ``-inf``); from ``-inf`` a Newton phase starts from a
+            7×7: 28.3 s against 196 s from ``-inf``); from ``-inf`` a Newton phase starts from a
             sub-solution and needs fewer steps (slow mixing on 12×12²: 164 against 357).
 
     Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``

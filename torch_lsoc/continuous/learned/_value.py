@@ -25,10 +25,10 @@ from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_l
 def check_times(t, t_final: float, like: Tensor) -> Tensor:
     """``t`` (a number or a tensor broadcastable to the batch) as a tensor like ``like``, inside ``[0, t_f]``."""
     slack = 1e-9 * max(1.0, t_final)
-    number = isinstance(t, (int, float))
+    number = float(t) if isinstance(t, (int, float)) else None
     t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
     # A number is checked as given: no reduction, and no device sync.
-    low, high = (float(t), float(t)) if number else (t.min().item(), t.max().item())
+    low, high = (number, number) if number is not None else (t.min().item(), t.max().item())
     if not (low >= -slack and high <= t_final + slack):
         raise ValueError(f"t must be in [0, t_f] = [0, {t_final:g}], got values in [{low:g}, {high:g}]")
     return t
