@@ -16,6 +16,7 @@ from torch_lsoc.continuous import (
     SumCost,
     TargetDistanceFinalCost,
 )
+from torch_lsoc.continuous._costs import planar_norm
 from torch_lsoc.continuous._gradient import task_gradients
 
 from .oracles import F64
@@ -30,6 +31,14 @@ def test_paper_running_cost_terms():
     assert torch.allclose(goal(X), torch.tensor([0.9 * (d1 - 1.0) + 2.0 * 5.0], dtype=F64))
     assert torch.allclose(pair(X), torch.tensor([0.0], dtype=F64))
     assert torch.allclose(SumCost(goal, pair)(X), goal(X) + pair(X))
+
+
+def test_planar_norm_is_the_norm_and_keeps_its_gradient_at_zero():
+    d = torch.randn(20, 64, 3, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    torch.testing.assert_close(planar_norm(d), torch.linalg.vector_norm(d, dim=-1), rtol=1e-15, atol=0)
+    at_zero = torch.zeros(2, 2, dtype=F64, requires_grad=True)
+    planar_norm(at_zero).sum().backward()
+    assert torch.equal(at_zero.grad, torch.zeros(2, 2, dtype=F64))  # the root of a sum of squares would give NaN here
 
 
 def test_distance_final_cost_per_task_and_member():

@@ -155,6 +155,15 @@ def test_ess_formula_matches_direct_computation():
     assert effective_sample_size(torch.tensor([0.0, -1e4, -1e4], dtype=F64)).item() == pytest.approx(1.0, rel=1e-12)
 
 
+def test_the_estimates_ess_is_that_of_its_log_weights(generator):
+    est = brownian_estimator(generator, n_rollouts=3000)
+    rollouts = est.sample(torch.tensor([[0.3, 0.2], [-1.0, 0.5]], dtype=F64), proposal=torch.full((est.horizon, 2), 0.3, dtype=F64))
+    e = path_integral_estimate(rollouts, est.final_cost, LAM)
+    log_w = -(rollouts.running_cost + rollouts.girsanov_cost + est.final_cost(rollouts.final_states)) / LAM
+    assert e.ess.shape == (2, 2)
+    torch.testing.assert_close(e.ess, effective_sample_size(log_w), rtol=1e-12, atol=0)
+
+
 def test_tasks_batched_equal_per_task(generator):
     est = brownian_estimator(generator, n_rollouts=2000)
     rollouts = est.sample(X, proposal=torch.full((est.horizon, 2), 0.3, dtype=F64))

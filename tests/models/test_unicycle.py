@@ -2,8 +2,10 @@
 
 import math
 
+import pytest
 import torch
 
+from torch_lsoc.continuous import ControlAffineSDE
 from torch_lsoc.models import Unicycle
 
 F64 = torch.float64
@@ -19,3 +21,21 @@ def test_unicycle_drift_and_control_matrix():
     assert torch.equal(Unicycle().apply_control(x, v), (b @ v.unsqueeze(-1)).squeeze(-1))
     g = torch.randn(3, 2, 4, dtype=F64)  # F = 3 gradients at the two states
     assert torch.equal(Unicycle().control_adjoint(x, g), (b.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1))
+
+
+@pytest.mark.parametrize("dtype, tol", [(F64, 1e-13), (torch.float32, 2e-5)])
+def test_the_closed_form_horizon_is_the_step_loop(dtype, tol):
+    gen = torch.Generator().manual_seed(0)
+    controls = (3 * torch.randn(30, 64, 3, 2, generator=gen, dtype=F64)).to(dtype)
+    starts = (  # one start per rollout, one start shared by stride-0 expansion (how rollouts come), one start broadcast
+        torch.randn(64, 3, 4, generator=gen, dtype=F64).to(dtype),
+        torch.randn(3, 4, generator=gen, dtype=F64).to(dtype).expand(64, 3, 4),
+        torch.tensor([1.0, -2.0, 0.5, 3.0], dtype=dtype),
+    )
+    for x0 in starts:
+        states = Unicycle().integrate(x0, controls, 0.0, 0.1)
+        expected = ControlAffineSDE.integrate(Unicycle(), x0, controls, 0.0, 0.1)  # the base class's step loop
+        assert states.shape == (31, 64, 3, 4) and states.dtype == dtype
+        # The prefix sums group the additions differently from the steps: rounding only (|x| < 100 here).
+        torch.testing.assert_close(states, expected, rtol=tol, atol=tol * 100)
+        assert torch.equal(states[0], x0.expand(64, 3, 4))

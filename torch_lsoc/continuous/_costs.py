@@ -18,6 +18,18 @@ def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: s
     return x.unflatten(-1, (n_members, nx_member))[..., position_dims]
 
 
+def planar_norm(d: Tensor) -> Tensor:
+    """``‖d‖`` over a trailing axis of 2: ``(..., 2) -> (...)``.
+
+    As the root of a matmul with ones: on CPU a reduction over a short trailing axis is the slow
+    kind (``vector_norm`` measured 2.5× slower on ``(20, 512, 1, 2)``). Under autograd it is
+    ``vector_norm``, whose gradient at 0 is 0 (the root's is not).
+    """
+    if d.requires_grad:
+        return torch.linalg.vector_norm(d, dim=-1)
+    return ((d * d) @ d.new_ones(2)).sqrt_()
+
+
 class _PositionCost(TensorHolder):
     time_invariant = True  # q(x, t) = q(x): rollouts may evaluate all steps in one call
 
@@ -30,9 +42,22 @@ class _PositionCost(TensorHolder):
         self.position_dims = slice(lo, hi + 1)
 
     def _columns(self, members: Tensor) -> Tensor:
-        """Flat state columns of the positions of ``members (...)``: ``(..., 2)``, for one ``index_select``."""
+        """Flat state columns of the positions of ``members (...)``: ``(..., 2)``."""
         start = self.position_dims.start
         return members.unsqueeze(-1) * self.nx_member + start + torch.arange(2, device=members.device)
+
+    def _linear_map(self, plus: Tensor, minus: Tensor | None, like: Tensor) -> Tensor:
+        """``(nx, 2G)``: ``x @ map`` stacks the ``G`` planar vectors ``p_plus − p_minus`` (or ``p_plus``).
+
+        One matmul where an index_select and a subtraction cost two passes each over all rollout
+        states (its entries are 0 and ±1, so every vector is exactly the difference it names).
+        """
+        out = like.new_zeros(self.nx, plus.numel() * 2)
+        rows = torch.arange(out.shape[1], device=like.device)
+        out[self._columns(plus).reshape(-1), rows] = 1.0
+        if minus is not None:
+            out[self._columns(minus).reshape(-1), rows] = -1.0
+        return out
 
 
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -62,12 +87,13 @@ class GoalDistanceCost(_PositionCost):
             raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
-        self.columns = self._columns(self.members).reshape(-1)
+        self.positions = self._linear_map(self.members, None, self.goals)
+        self.flat_goals = self.goals.reshape(-1)
         self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        p = x.index_select(-1, self.columns).unflatten(-1, self.goals.shape)
-        return torch.linalg.vector_norm(p - self.goals, dim=-1) @ self.weights - self.constant
+        offsets = (x @ self.positions - self.flat_goals).unflatten(-1, self.goals.shape)
+        return planar_norm(offsets) @ self.weights - self.constant
 
 
 class PairDistanceCost(_PositionCost):
@@ -87,12 +113,11 @@ class PairDistanceCost(_PositionCost):
         self.pairs = self.pairs.to(like.device)
         self.weights = _term_vector("weights", like, self.pairs.shape[0], like)
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
-        self.columns = self._columns(self.pairs).reshape(-1)
+        self.differences = self._linear_map(self.pairs[:, 0], self.pairs[:, 1], like)
         self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        p = x.index_select(-1, self.columns).unflatten(-1, (-1, 2, 2))
-        return torch.linalg.vector_norm(p[..., 0, :] - p[..., 1, :], dim=-1) @ self.weights - self.constant
+        return planar_norm((x @ self.differences).unflatten(-1, (-1, 2))) @ self.weights - self.constant
 
 
 class QuadraticCost(TensorHolder):

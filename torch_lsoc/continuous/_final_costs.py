@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .._compose import compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
-from ._costs import member_positions
+from ._costs import member_positions, planar_norm
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -115,7 +115,7 @@ class DistanceFinalCost(TensorHolder):
         lead = x.ndim - 1
         p = member_positions(x, self.n_members, self.nx_member, self.position_dims).unsqueeze(0)
         shape = (self.n_tasks,) + (1,) * lead
-        distance = torch.linalg.vector_norm(p - self.targets.reshape(*shape, self.n_members, 2), dim=-1)
+        distance = planar_norm(p - self.targets.reshape(*shape, self.n_members, 2))
         per_member = 0.5 * self.scale.reshape(*shape, 1) * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)
         return per_member.sum(-1)
 

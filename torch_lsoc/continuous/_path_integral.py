@@ -21,7 +21,7 @@ from .._validate import (
     check_positive_int,
 )
 from ._dynamics import ControlAffineSDE
-from ._estimate import DesirabilityEstimate, effective_sample_size
+from ._estimate import DesirabilityEstimate
 from ._noise import ControlNoise
 from ._rollout import Proposal, Rollouts, sample_rollouts
 
@@ -40,23 +40,37 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
     """
     log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
-    n_tasks, batch, K = log_w.shape[0], log_w.shape[1:-1], log_w.shape[-1]
+    K = log_w.shape[-1]
     log_norm = torch.logsumexp(log_w, dim=-1)
     unreachable = torch.isneginf(log_norm).unsqueeze(-1)
     log_sample_weights = torch.where(unreachable, -math.log(K), log_w - log_norm.unsqueeze(-1))
-    T, nu = rollouts.controls.shape[0], rollouts.controls.shape[-1]
-    sequence = torch.einsum(
-        "fbk,tbkn->ftbn",
-        log_sample_weights.exp().reshape(n_tasks, -1, K),
-        rollouts.controls.reshape(T, -1, K, nu),
-    ).reshape(n_tasks, T, *batch, nu)
+    weights = log_sample_weights.exp()
+    sequence = _weighted_controls(weights, rollouts.controls)
+    # ESS = (Σ e^l)² / Σ e^{2l} = 1 / Σ w² of the normalised weights (effective_sample_size, from the w at hand).
+    ess = torch.where(unreachable.squeeze(-1), 0.0, 1.0 / (weights * weights).sum(-1))
     return DesirabilityEstimate(
         log_z=log_norm - math.log(K),
         control=sequence[:, 0],
-        ess=torch.where(unreachable.squeeze(-1), 0.0, effective_sample_size(log_w)),
+        ess=ess,
         control_sequence=sequence,
         log_sample_weights=log_sample_weights,
     )
+
+
+def _weighted_controls(weights: Tensor, controls: Tensor) -> Tensor:
+    """``Σ_k w^f_k v_{k,t}``: ``weights (F, *B, K)``, ``controls (T, *B, K, nu)`` -> ``(F, T, *B, nu)``.
+
+    From one start state (the receding-horizon case) it is one batched matmul over the steps with
+    the weights broadcast, which reads the controls where they lie; einsum would first copy them
+    into a ``K``-major layout.
+    """
+    n_tasks, batch, K = weights.shape[0], weights.shape[1:-1], weights.shape[-1]
+    T, nu = controls.shape[0], controls.shape[-1]
+    if math.prod(batch) == 1:
+        per_step = torch.bmm(weights.reshape(1, n_tasks, K).expand(T, n_tasks, K), controls.reshape(T, K, nu))
+        return per_step.transpose(0, 1).reshape(n_tasks, T, *batch, nu)
+    return torch.einsum("fbk,tbkn->ftbn", weights.reshape(n_tasks, -1, K), controls.reshape(T, -1, K, nu)).reshape(
+        n_tasks, T, *batch, nu)
 
 
 class PathIntegralEstimator:

@@ -86,19 +86,19 @@ def sample_rollouts(
     """
     batch = x0.shape[:-1]
     T, K, nu = horizon, n_rollouts, noise.nu
-    # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt, built in one pass.
+    # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt.
     z = torch.randn((T, *batch, K, nu), generator=generator, dtype=x0.dtype, device=x0.device)
-    noise_velocity = z * (noise.sigma_diagonal / math.sqrt(dt)) if noise.diagonal else z @ (noise.sigma.T / math.sqrt(dt))
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
     if callable(proposal):
-        states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0, dt)
+        states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, _noise_velocity(noise, z, dt), proposal, t0, dt)
     else:
-        controls, girsanov = noise_velocity, x.new_zeros(*batch, K)
-        if proposal is not None:
+        if proposal is None:
+            controls, girsanov = _noise_velocity(noise, z, dt), x.new_zeros(*batch, K)
+        else:
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
-            controls = controls + u_hat
-            girsanov = girsanov + (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
-                                   + math.sqrt(dt) * _noise_term(u_hat @ noise.weight_sigma, z))
+            controls = _noise_velocity(noise, z, dt, plus=u_hat)
+            girsanov = (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
+                        + math.sqrt(dt) * _noise_term(u_hat @ noise.weight_sigma, z))
         # Open loop: the whole horizon at once (a model with a closed form takes a few passes, not T steps).
         states = dynamics.integrate(x, controls, t0, dt)
     if running_cost is None:
@@ -114,13 +114,22 @@ def sample_rollouts(
     return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt))
 
 
+def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None) -> Tensor:
+    """``σ z / √dt`` (``+ plus``, broadcast), in one pass where ``σ`` is diagonal."""
+    if not noise.diagonal:
+        out = z @ (noise.sigma.T / math.sqrt(dt))
+        return out if plus is None else out.add_(plus)
+    scale = noise.sigma_diagonal / math.sqrt(dt)
+    return z * scale if plus is None else torch.addcmul(plus, z, scale)
+
+
 def _noise_term(drive: Tensor, z: Tensor) -> Tensor:
-    """``Σ_t drive_tᵀ z_t``: ``drive (T, *B, 1, nu)`` (or broadcast), ``z (T, *B, K, nu)`` -> ``(*B, K)``,
-    as one matmul over the flattened ``(T, nu)`` axes (a reduction over them is several times slower on CPU)."""
-    T, nu = z.shape[0], z.shape[-1]
-    flat_z = z.movedim(0, -2).flatten(-2)  # (*B, K, T·nu)
-    flat_drive = drive.expand(T, *z.shape[1:-2], 1, nu).movedim(0, -2).flatten(-2)  # (*B, 1, T·nu)
-    return (flat_z @ flat_drive.transpose(-1, -2)).squeeze(-1)
+    """``Σ_t drive_tᵀ z_t``: ``drive (T, *B, 1, nu)`` (or broadcast), ``z (T, *B, K, nu)`` -> ``(*B, K)``.
+
+    One batched matrix-vector product per step, then a sum over the (leading, contiguous) time
+    axis: no copy of ``z``, and no reduction over the short trailing ``nu`` axis (the slow kind on CPU).
+    """
+    return (z @ drive.transpose(-1, -2)).squeeze(-1).sum(0)
 
 
 def _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0: float, dt: float):

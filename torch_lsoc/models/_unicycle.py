@@ -6,11 +6,21 @@ enters the control channels, so ``B = [[0, 0], [0, 0], [1, 0], [0, 1]]``.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
 from ..continuous import ControlAffineSDE
+
+
+@functools.lru_cache(maxsize=16)
+def _prefix_sum_matrix(T: int, dt: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(T+1, T+1)``: ``M @ (x_0, v_0, …, v_{T-1})`` is ``(x_0, x_0 + dt v_0, x_0 + dt (v_0 + v_1), …)``."""
+    out = torch.tril(torch.full((T + 1, T + 1), dt, dtype=dtype, device=device))
+    out[:, 0] = 1.0
+    return out
 
 
 class Unicycle(ControlAffineSDE):
@@ -48,6 +58,30 @@ class Unicycle(ControlAffineSDE):
         """``(*B, 4), (*B, 2) -> (*B, 4)``: ``(v cos φ, v sin φ, a, ω)`` in one stack (the hot path)."""
         speed, heading = x[..., 2], x[..., 3]
         return torch.stack((speed * torch.cos(heading), speed * torch.sin(heading), v[..., 0], v[..., 1]), dim=-1)
+
+    def integrate(self, x0: Tensor, controls: Tensor, t0: float, dt: float) -> Tensor:
+        """The Euler–Maruyama horizon in closed form: ``(*B, 4), (T, *B, 2) -> (T+1, *B, 4)``.
+
+        Speed and heading are driven by the controls alone, so their states are prefix sums
+        ``x_0 + dt Σ_{s<n} v_s``: one matmul of ``(x_0, v_0, …, v_{T-1})`` with a lower-triangular
+        matrix. The positions are then prefix sums of ``dt · v_n (cos φ_n, sin φ_n)``, and the whole
+        state is one more such matmul of the start and the per-step increments. That replaces ``T``
+        steps of several small ops each (the step loop's states to rounding: the sums are grouped
+        differently).
+        """
+        T, batch = controls.shape[0], controls.shape[1:-1]
+        prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
+        x0 = x0.expand(*batch, 4)
+        increments = x0.new_empty(T + 1, *batch, 4)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
+        increments[0] = x0
+        speed_heading = prefix @ torch.cat((x0[..., 2:].unsqueeze(0), controls)).view(T + 1, -1)
+        speed_heading = speed_heading.view(T + 1, *batch, 2)[:T]
+        steps = increments[1:]
+        torch.cos(speed_heading[..., 1], out=steps[..., 0])
+        torch.sin(speed_heading[..., 1], out=steps[..., 1])
+        steps[..., :2] *= speed_heading[..., :1]
+        steps[..., 2:] = controls
+        return (prefix @ increments.view(T + 1, -1)).view(T + 1, *batch, 4)
 
     def __repr__(self) -> str:
         return "Unicycle()"
