@@ -24,7 +24,7 @@ def _distance_cost_and_grad(offset: Tensor, scale: Tensor, c: Tensor, bonus: Ten
     """``Σ_m [(d/2)(‖o_m‖ − c) + α]`` of member offsets ``o (*B, M, 2)`` from their targets, and its
     gradient in the stacked state ``(*B, M*nx_member)`` (zeros off the positions; ``0`` on a target,
     as autograd gives). ``scale``, ``c``, ``bonus`` broadcast against ``(*B, M)``."""
-    distance = torch.linalg.vector_norm(offset, dim=-1)
+    distance = planar_norm(offset)
     h = (0.5 * scale * (distance - c) + bonus).sum(-1)
     unit = offset / distance.clamp_min(torch.finfo(offset.dtype).tiny).unsqueeze(-1)
     position_grad = (0.5 * scale).unsqueeze(-1) * unit

@@ -7,12 +7,20 @@ enters the control channels, so ``B = [[0, 0], [0, 0], [1, 0], [0, 1]]``.
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
 from ..continuous import ControlAffineSDE
+
+# On CPU the closed form wins where a step is small (measured: 1.6–2.0× the step loop at 512 × 3
+# unicycles and 20 steps, 9–13× at 64 × 3 and 100 steps) and stops winning at about 4000 unicycles
+# per step (0.9–1.1× at 20 × 64 × 3): there both are bound by passes over memory, and the
+# triangular matmuls' work grows with the horizon. Elsewhere kernel launches per step are what
+# costs, so the closed form is used at any size.
+CLOSED_FORM_MAX_ROWS = 2048
 
 
 @functools.lru_cache(maxsize=16)
@@ -70,6 +78,8 @@ class Unicycle(ControlAffineSDE):
         differently).
         """
         T, batch = controls.shape[0], controls.shape[1:-1]
+        if controls.device.type == "cpu" and math.prod(batch) > CLOSED_FORM_MAX_ROWS:
+            return super().integrate(x0, controls, t0, dt)
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
         x0 = x0.expand(*batch, 4)
         increments = x0.new_empty(T + 1, *batch, 4)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
