@@ -50,7 +50,9 @@ class _PositionCost(TensorHolder):
         """``(nx, 2G)``: ``x @ map`` stacks the ``G`` planar vectors ``p_plus − p_minus`` (or ``p_plus``).
 
         One matmul where an index_select and a subtraction cost two passes each over all rollout
-        states (its entries are 0 and ±1, so every vector is exactly the difference it names).
+        states (its entries are 0 and ±1, so every vector is exactly the difference it names). An
+        infinite coordinate anywhere in a state makes its cost NaN (0 · inf), which the estimators
+        name as an error.
         """
         out = like.new_zeros(self.nx, plus.numel() * 2)
         rows = torch.arange(out.shape[1], device=like.device)
