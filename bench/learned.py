@@ -247,12 +247,12 @@ def main() -> None:
     q = args.quick
     out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
     sections = {
-        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
-        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1),
+        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1),
         "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
-                                             1 if q else 4),
-        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
-        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1 if q else 4),
+                                             1),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1),
+        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1),
         "speed": lambda: speed(3 if q else 30),
     }
     for name in SECTIONS:
