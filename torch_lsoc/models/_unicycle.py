@@ -15,9 +15,10 @@ from torch import Tensor
 
 from ..continuous import ControlAffineSDE
 
-# On CPU the closed form wins where a step is small (measured: 1.6–2.0× the step loop at 512 × 3
-# unicycles and 20 steps, 9–13× at 64 × 3 and 100 steps) and stops winning at about 4000 unicycles
-# per step (0.9–1.1× at 20 × 64 × 3): there both are bound by passes over memory, and the
+# On CPU the closed form wins where a step is small (measured against the step loop: 1.55× in
+# float64 and 2.03× in float32 at 512 × 3 unicycles and 20 steps, 8.9× and 12.9× at 64 × 3 and 100
+# steps) and stops winning in float64 at about 4000 unicycles per step (0.91–1.07× at 20 × 64 × 3
+# and 25–100 steps; float32 still 1.14–2.16×): there both are bound by passes over memory, and the
 # triangular matmuls' work grows with the horizon. Elsewhere kernel launches per step are what
 # costs, so the closed form is used at any size.
 CLOSED_FORM_MAX_ROWS = 2048
