@@ -126,11 +126,12 @@ class Riccati:
         return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
 
 
-def train(problem, steps: int, width: int, paths: int, dt: float, reuse: int, seed: int = 0):
+def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0):
     torch.manual_seed(seed)
     network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32)
     starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.9 * problem.t_final, dtype=F32)
-    config = TrainingConfig(steps=steps, paths=paths, reuse=reuse, dt=dt, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
+    # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
+    config = TrainingConfig(steps=steps, paths=paths, dt=dt, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
     start = time.perf_counter()
     history = trainer.train()
@@ -181,9 +182,9 @@ def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, se
             "cost_ratio": (cost.mean() / cost_opt.mean()).item(), "cost_ratio_ci95": [ratios[4], ratios[-5]]}
 
 
-def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
+def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float) -> dict:
     print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
-    network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
+    network, seconds, loss = train(problem, steps, width, paths, dt)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
     def control(x, t):
@@ -193,10 +194,10 @@ def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: floa
     return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, "final_loss": loss}}
 
 
-def mixture(steps: int, width: int, paths: int, dt: float, reuse: int) -> dict:
+def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
     problem = Brownian(2, goals=[[1.0, 0.5], [-1.0, -0.5]])
     print(f"mixture_2d: training {steps} steps", file=sys.stderr, flush=True)
-    network, seconds, loss = train(problem, steps, width, paths, dt, reuse)
+    network, seconds, loss = train(problem, steps, width, paths, dt)
     log_w = torch.log(torch.tensor([0.5, 0.5]))
     policy = ComposedPolicy(LearnedDesirability(network, problem.dynamics, problem.noise), log_w)
     composite = composite_log_z(network, log_w)
@@ -247,12 +248,11 @@ def main() -> None:
     q = args.quick
     out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
     sections = {
-        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, 1),
-        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1),
-        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
-                                             1),
-        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, 1),
-        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, 1),
+        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05),
+        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
+        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
+        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05),
         "speed": lambda: speed(3 if q else 30),
     }
     for name in SECTIONS:
