@@ -184,3 +184,36 @@ def test_a_conditioned_split_values_control_step_is_its_graph():
         value_step, grad_step = fixed.value_and_grad(x, 3.0)
     torch.testing.assert_close(value_step, value, rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(grad_step, grad, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("activation", ["silu", "tanh", "softplus"])
+@pytest.mark.parametrize("final_blend", [None, 0.5])
+@pytest.mark.parametrize("actuated", [None, [False, True, True]])
+def test_a_control_step_is_the_value_and_its_autograd_gradient(activation, final_blend, actuated):
+    """A control step folds the normalisation, the time input and the value scale into the layers; it
+    must give the training graph's value and the autograd gradient of that value, for every form."""
+    torch.manual_seed(5)
+    net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, activation=activation, final_blend=final_blend,
+                       actuated=actuated, actuated_scale=0.1, dtype=F64)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+        net.fit_normalisation(torch.randn(100, 3, dtype=F64) * 2 + 1, torch.randn(100, dtype=F64) * 3, torch.zeros(100, dtype=F64))
+    x = torch.randn(4, 2, 3, dtype=F64)
+    for t in (0.0, 0.7, 2.0):
+        xg = x.clone().requires_grad_(True)
+        value = net.value(xg, t)
+        grad = torch.stack([torch.autograd.grad(value[f].sum(), xg, retain_graph=True)[0] for f in range(2)])
+        with torch.inference_mode():
+            value_step, grad_step = net.value_and_grad(x, t)
+        # The same function in another order of sums: float64 round-off relative to the sizes involved.
+        torch.testing.assert_close(value_step, value.detach(), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(grad_step, grad, rtol=1e-12, atol=1e-12)
+    # A new normalisation (buffers changed in place) is followed, not served from the step's cache.
+    net.fit_normalisation(torch.randn(100, 3, dtype=F64) - 3, torch.randn(100, dtype=F64) * 9, torch.zeros(100, dtype=F64))
+    with torch.no_grad():
+        value, grad = net.value_and_grad(x, 0.7)
+    with torch.inference_mode():
+        value_step, grad_step = net.value_and_grad(x, 0.7)
+    torch.testing.assert_close(value_step, value, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grad_step, grad, rtol=1e-12, atol=1e-12)

@@ -77,11 +77,22 @@ def mlp_forward(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor)
     return linear(z, *layers[-1])
 
 
-def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, grad_inputs: int) -> tuple[Tensor, Tensor]:
-    """:func:`mlp_forward` and ``∂out_f/∂z_i`` for the first ``grad_inputs`` inputs: ``(P, F), (P, F, grad_inputs)``."""
+def _silu_and_slope_fused(a: Tensor) -> tuple[Tensor, Tensor]:
+    """``silu(a)`` and its slope ``s + silu(a)(1 − s)``: one operation fewer than :func:`activation_and_slope`,
+    the same to rounding (not used in training, whose results are kept bitwise)."""
+    s = torch.sigmoid(a)
+    out = a * s
+    return out, torch.addcmul(s, out, _ONE - s)
+
+
+def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, grad_inputs: int,
+                               fused_slope: bool = False) -> tuple[Tensor, Tensor]:
+    """:func:`mlp_forward` and ``∂out_f/∂z_i`` for the first ``grad_inputs`` inputs: ``(P, F), (P, F, grad_inputs)``
+    (``fused_slope``: SiLU's slope in fewer operations, for a control step)."""
     slopes = []
     for weight, bias in layers[:-1]:
-        z, slope = activation_and_slope(activation, linear(z, weight, bias))
+        a = linear(z, weight, bias)
+        z, slope = _silu_and_slope_fused(a) if fused_slope and activation == "silu" else activation_and_slope(activation, a)
         slopes.append(slope)
     out = linear(z, *layers[-1])
     # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).

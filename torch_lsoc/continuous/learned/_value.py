@@ -152,8 +152,9 @@ class _LearnedValue(nn.Module):
 
     def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool) -> tuple[Tensor, Tensor | None]:
         """``s·τ/t_f·N`` and its ``x``-gradient: ``(F, *B)``, ``(F, *B, nx)``; inputs trusted."""
-        batch = (x.shape[:-1] if t.ndim == 0 and params is None  # one time, as at a control step: nothing to broadcast
-                 else torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1]))
+        if t.ndim == 0 and params is None and grad and torch.is_inference_mode_enabled():
+            return self._control_step(x, t)
+        batch = torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1])
         x_hat = ((x - self.x_mean) / self.x_scale).expand(*batch, self.nx)
         rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
         if params is not None:
@@ -178,6 +179,46 @@ class _LearnedValue(nn.Module):
             return factor * out, None
         return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
 
+    def _control_step(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`_network` at one time ``t`` with the input gradient, in inference mode: the MLP of
+        :meth:`_folded_layers`, so the normalisation, the time input and the value scale cost no
+        operation of their own (at a control step's small batch each costs about as much as a layer)."""
+        (w_x, w_t, b_0), *layers = self._folded_layers()
+        batch = x.shape[:-1]
+        out, dx = mlp_forward_and_input_grad([(w_x, torch.addcmul(b_0, w_t, t)), *layers], self.mlp.activation,
+                                             x.reshape(-1, self.nx), self.nx, fused_slope=True)
+        tau = self.t_final - t
+        shape = tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
+        return (out.T * shape).reshape(-1, *batch), (dx.transpose(0, 1) * shape).reshape(-1, *batch, self.nx)
+
+    def _folded_layers(self) -> list[tuple[Tensor, Tensor]]:
+        """The MLP of a control step (:meth:`_summed_layers` where the value is split) as a function
+        of the raw state: ``[(W_x, w_t, b_0), *hidden, head]`` with the first layer's pre-activation
+        ``W_x x + w_t t + b_0`` equal to ``W (x̂, t̂) + b`` and the head scaled by ``s``; rebuilt when a
+        parameter or a normalisation buffer has changed."""
+        buffers = (self.x_mean, self.x_scale, self.value_scale)
+        key = (self._parameter_key(), *((b._version, b.data_ptr()) for b in buffers))
+        cached = self.__dict__.get("_folded_cache")
+        if cached is None or cached[0] != key:
+            layers = self.mlp.layers if self.mlp_unactuated is None else self._summed_layers()
+            (weight, bias), head = layers[0], layers[-1]
+            w_x = weight[:, : self.nx] / self.x_scale  # (x − μ)/σ_x folded in
+            w_time = weight[:, self.nx]  # t̂ = 2t/t_f − 1
+            first = (w_x, w_time * (2 / self.t_final), bias - w_x @ self.x_mean - w_time)
+            cached = self._folded_cache = (key, [first, *layers[1:-1], (self.value_scale * head[0], self.value_scale * head[1])])
+        return cached[1]
+
+    def _parameter_key(self) -> tuple:
+        """Identifies the parameters' values: an optimiser step or a load bumps a version; a move to
+        another dtype or device gives new storage."""
+        # Through each layer's parameter dict (a replaced parameter is seen), not module attribute
+        # lookups: those cost more than the rest of this check.
+        linears = self.__dict__.get("_linears")
+        if linears is None:
+            nets = (self.mlp,) if self.mlp_unactuated is None else (self.mlp, self.mlp_unactuated)
+            linears = self._linears = tuple(layer for net in nets for layer in (*net.hidden, net.head))
+        return tuple((w._version, w.data_ptr()) for layer in linears for w in (layer._parameters["weight"], layer._parameters["bias"]))
+
     def _assemble(self, h: Tensor, dh: Tensor | None, n: Tensor, dn: Tensor | None, t: Tensor) -> tuple[Tensor, Tensor | None]:
         """``V = w h + n`` and ``∇V = w ∇h + ∇n`` with ``w`` the final cost's weight at ``t``."""
         if self.final_blend is None:  # w = 1: no multiplication to pay for
@@ -188,14 +229,8 @@ class _LearnedValue(nn.Module):
     def _summed_layers(self) -> list[tuple[Tensor, Tensor]]:
         """:func:`summed_layers` of the two MLPs, rebuilt only when a parameter has changed (an
         optimiser step or a load bumps its version; a move to another dtype or device, its storage)."""
-        # Through each layer's parameter dict (a replaced parameter is seen), not module attribute
-        # lookups: those cost more than the rest of this check.
-        linears = self.__dict__.get("_linears")
-        if linears is None:
-            linears = self._linears = (*self.mlp.hidden, self.mlp.head, *self.mlp_unactuated.hidden, self.mlp_unactuated.head)
-        tensors = [layer._parameters[name] for layer in linears for name in ("weight", "bias")]
-        key = tuple((w._version, w.data_ptr()) for w in tensors)
-        cached = getattr(self, "_summed_cache", None)
+        key = self._parameter_key()
+        cached = self.__dict__.get("_summed_cache")
         if cached is None or cached[0] != key:
             n_rest = self.mlp.hidden[0].in_features - self.nx
             columns = torch.cat((self.unactuated_positions, torch.arange(self.nx, self.nx + n_rest, device=self.device)))
