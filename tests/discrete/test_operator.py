@@ -43,3 +43,25 @@ def test_a_reused_pool_gives_the_same_numbers_as_a_fresh_one():
         log_v = torch.randn(3, 5, 6, 4, generator=g, dtype=F64) * 20
         assert torch.equal(log_passive_apply(log_v, passive, pool), log_passive_apply(log_v, passive, Buffers()))
     assert len(pool.free) <= 4  # the pool keeps at most POOL_SIZE tensors
+
+
+def test_float32_past_its_exp_range_takes_the_joint_path_in_float64(monkeypatch):
+    """A float32 spread wider than float32's exp range (here ±100 nats) fails the float32 joint path; the
+    product then runs in float64 and is float32's rounding of the exact one, in every later call too."""
+    from torch_lsoc.discrete import _operator
+
+    passive, g = operator()
+    calls = []
+    wide = _operator._wide_joint_apply
+    monkeypatch.setattr(_operator, "_wide_joint_apply", lambda *a: calls.append(1) or wide(*a))
+    pool = Buffers()
+    for _ in range(2):
+        log_v = torch.randn(2, 5, 6, 4, generator=g, dtype=F64) * 100
+        log_v[0, 1] = -math.inf
+        expected = _dense_reference(log_v, passive)
+        out = log_passive_apply(log_v.float(), passive.to(dtype=torch.float32), pool)
+        assert out.dtype == torch.float32 and torch.equal(torch.isfinite(out), torch.isfinite(expected))
+        finite = torch.isfinite(expected)
+        # The inputs' float32 rounding (|log_v| <= 400: 2.4e-5 absolute) carried through, then one more rounding.
+        assert bool(((out.double() - expected).abs()[finite] <= 1e-4 * (1 + expected.abs()[finite])).all())
+    assert pool.go_wide and len(calls) == 2

@@ -137,3 +137,46 @@ def test_newton_from_above_converges():
     assert above.converged and above.method == "krylov" and below.converged
     # Both stop at error estimates below 1e-12 relative in log space.
     torch.testing.assert_close(above.log_z, below.log_z, rtol=1e-10, atol=1e-10)
+
+
+def test_may_fall_only_where_a_finite_interior_state_has_no_finite_successor():
+    from torch_lsoc.discrete._fixed_point import may_fall
+    from torch_lsoc.discrete._start import warm_start
+
+    # 0 -> 1 -> 2 (boundary): state 0 finite with state 1 at -inf can fall; a start finite on the chain cannot.
+    P = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    problem = make_problem(P, torch.ones(3, dtype=torch.float64), torch.tensor([False, False, True]), torch.zeros(3, dtype=torch.float64))
+    assert may_fall(problem, torch.tensor([[0.0, -math.inf, 0.0]], dtype=torch.float64))
+    assert not may_fall(problem, torch.tensor([[0.0, 5.0, 0.0]], dtype=torch.float64))
+    assert not may_fall(problem, torch.tensor([[-math.inf, 5.0, 0.0]], dtype=torch.float64))
+    assert warm_start(problem, torch.tensor([0.0, -math.inf, 0.0], dtype=torch.float64), False)[1]
+    assert not warm_start(problem, torch.tensor([0.0, 5.0, 0.0], dtype=torch.float64), False)[1]
+    K, q, boundary, h, _ = _problem()
+    start, gaps = warm_start(make_problem(K, q, boundary, h), "above", False)
+    assert not gaps and not may_fall(make_problem(K, q, boundary, h), start)
+
+
+@pytest.mark.parametrize("start", [None, "above", "partly -inf"])
+def test_the_change_without_its_skipped_passes_is_the_same(start):
+    """Where the solver skips the NaN and fall passes, the change is the full computation's."""
+    from torch_lsoc.discrete._fixed_point import FixedPointRun, bellman_update
+    from torch_lsoc.discrete._start import warm_start
+
+    K, q, boundary, h, ref = _problem()
+    problem = make_problem(K, q, boundary, h)
+    init = {"above": "above", "partly -inf": torch.where(torch.rand(ref.shape, generator=torch.Generator().manual_seed(2)) < 0.5, ref, -math.inf)}.get(start)
+    start_, gaps = (None, False) if init is None else warm_start(problem, init, False)
+    run = FixedPointRun(problem, False, start_)
+    assert gaps or not run.may_fall  # the warm start's flag is never less cautious than the check
+    # Independently, on the dense matrix: a finite interior state all of whose successors are -inf.
+    finite = (run.log_z > -math.inf).reshape(run.log_z.shape[0], -1)
+    has_finite_successor = (finite.to(torch.float64) @ (K.dense() > 0).to(torch.float64).T) > 0
+    assert run.may_fall == bool((problem.interior.reshape(-1) & finite & ~has_finite_successor).any())
+    if start != "partly -inf":
+        assert not run.may_fall  # from -inf the iterates rise; from above every state is finite
+    assert run.any_neg_inf == (start != "above")
+    for _ in range(6):
+        new = bellman_update(problem, run.log_z)
+        full = relative_change(new, run.log_z)
+        torch.testing.assert_close(relative_change(new, run.log_z, may_fall=run.may_fall, any_neg_inf=run.any_neg_inf), full, rtol=0, atol=0)
+        run.step()

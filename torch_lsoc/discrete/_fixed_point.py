@@ -15,6 +15,7 @@ from torch import Tensor
 
 from ._operator import Buffers, log_passive_apply
 from ._problem import FirstExitProblem, format_state
+from ._support import successor_in
 
 # Successive-change ratios kept to estimate the contraction rate ρ (their max: conservative).
 RATE_WINDOW = 3
@@ -30,19 +31,37 @@ def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | 
     return new
 
 
-def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None) -> Tensor:
+def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None, *, may_fall: bool = True,
+                    any_neg_inf: bool = True) -> Tensor:
     """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
-    ``0`` where it stayed ``-inf``."""
+    ``0`` where it stayed ``-inf``.
+
+    ``may_fall=False`` and ``any_neg_inf=False`` promise that no finite state of ``old`` is ``-inf``
+    in ``new`` and that no state of either is ``-inf``: each skips passes over the whole tensor.
+    """
     # Few whole-tensor passes into reused buffers (this runs every sweep on the whole log_z).
     buffers = Buffers() if buffers is None else buffers
     diff, denominator = buffers.take(new), buffers.take(new)
     torch.sub(new, old, out=diff).abs_().div_(torch.abs(new, out=denominator).add_(1))
-    out = torch.nan_to_num_(diff, nan=0.0, posinf=math.inf).flatten(1).amax(1)
+    if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
+        torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
+    out = diff.flatten(1).amax(1)
     buffers.give(diff)
     buffers.give(denominator)
+    if not may_fall:
+        return out
     # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
     fell = torch.isneginf(new) & (old > -math.inf)  # old is finite or -inf: one comparison
     return torch.where(fell.flatten(1).any(1), math.inf, out)
+
+
+def may_fall(problem: FirstExitProblem, start: Tensor) -> bool:
+    """Whether a finite state of an iterate from ``start`` may turn ``-inf``: only where some finite
+    interior state has no finite successor. Otherwise no finite state ever has only ``-inf``
+    successors (by induction over the sweeps), e.g. from ``-inf``, where the iterates only rise,
+    or from a start finite on every state that can exit."""
+    finite = start > -math.inf
+    return bool((problem.interior & finite & ~successor_in(finite, problem.passive)).any())
 
 
 def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
@@ -60,12 +79,17 @@ def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
 class FixedPointRun:
     """Iterates ``T`` and keeps the bookkeeping (history, rate estimate, error estimate)."""
 
-    def __init__(self, problem: FirstExitProblem, allow_unreachable: bool, init: Tensor | None = None):
+    def __init__(self, problem: FirstExitProblem, allow_unreachable: bool, init: Tensor | None = None,
+                 init_may_fall: bool | None = None):
         self.problem = problem
         self.allow_unreachable = allow_unreachable
         # A given start has had its unreachable states checked and set to -inf already.
         self.checked = init is not None
         self.log_z = problem.log_z_boundary.clone() if init is None else init
+        # Settled once, so that every sweep's change takes no pass it does not need
+        # (``init_may_fall``: known already, e.g. from the warm start).
+        self.may_fall = init is not None and (may_fall(problem, init) if init_may_fall is None else init_may_fall)
+        self.any_neg_inf = init is None or self.may_fall or bool(torch.isneginf(init).any())
         self.buffers = Buffers()
         self.history: list[float] = []
         self.ratios: list[float] = []
@@ -95,7 +119,7 @@ class FixedPointRun:
 
     def step(self) -> float:
         new = bellman_update(self.problem, self.log_z, self.buffers)
-        delta = float(relative_change(new, self.log_z, self.buffers).max())
+        delta = float(relative_change(new, self.log_z, self.buffers, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf).max())
         self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):

@@ -74,12 +74,21 @@ class Buffers:
         self.free: list[Tensor] = []
         self.joint_misses = 0  # consecutive failures of the joint fast path
         self.joint_skip = 0  # calls left that go straight to the per-mode path
+        self.go_wide = False  # float32 only: the joint path runs in float64
 
     def take(self, like: Tensor) -> Tensor:
         for i, t in enumerate(self.free):
             if t.shape == like.shape and t.dtype == like.dtype and t.device == like.device:
                 return self.free.pop(i)
         return torch.empty(like.shape, dtype=like.dtype, device=like.device)
+
+    @property
+    def wide(self) -> Buffers:
+        """A pool of its own for float64 copies of float32 tensors (mixed in one pool they would
+        keep evicting each other)."""
+        if "_wide" not in self.__dict__:
+            self._wide = Buffers()
+        return self._wide
 
     def give(self, t: Tensor) -> None:
         if len(self.free) < POOL_SIZE:
@@ -256,6 +265,28 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     return linear_sum.log_().add_(shift).masked_fill_(unsafe, -math.inf)
 
 
+def _wide_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
+    """:func:`_joint_apply` of a float32 ``log_v`` computed in float64, rounded back; ``None`` as there.
+
+    float32's ``exp`` spans about 87 nats, and the fast path trusts 58 of them: once a sweep's
+    values spread wider than that (4 agents on 7×7: 166 nats between a task's best and worst
+    state), most sums are too small to trust. float64 trusts 550 and costs one conversion each
+    way, against the per-mode path's fibre-wise shifts and repairs (measured: 0.75 s against 1.8 s
+    a sweep there).
+    """
+    wide = buffers.wide
+    if wide.__dict__.get("source") is not passive:  # the float64 factors, built once per solve
+        wide.source, wide.passive = passive, passive.to(dtype=torch.float64)
+    v = wide.take(torch.empty((), dtype=torch.float64, device=log_v.device).expand(log_v.shape)).copy_(log_v)
+    out = _joint_apply(v, wide.passive, wide)
+    wide.give(v)
+    if out is None:
+        return None
+    narrow = buffers.take(log_v).copy_(out)
+    wide.give(out)
+    return narrow
+
+
 def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None) -> Tensor:
     """``log G[exp(log_v)]`` over the trailing ``k`` state dims of ``log_v (*B, S_1..S_k)``.
 
@@ -265,7 +296,11 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     """
     buffers = Buffers() if buffers is None else buffers
     if buffers.joint_skip == 0:
-        out = _joint_apply(log_v, passive, buffers)
+        # Once float32's range has failed, the values only spread further: float64 from then on.
+        out = None if buffers.go_wide else _joint_apply(log_v, passive, buffers)
+        if out is None and log_v.dtype == torch.float32:
+            buffers.go_wide = True
+            out = _wide_joint_apply(log_v, passive, buffers)
         if out is not None:
             buffers.joint_misses = 0
             return out

@@ -167,15 +167,15 @@ def solve(
 
     if isinstance(init, str) and init == "auto":
         init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES or fast_mixing(problem) else None
-    start = None if init is None else warm_start(problem, init, allow_unreachable)
-    run = FixedPointRun(problem, allow_unreachable, start)
+    start, may_fall = (None, False) if init is None else warm_start(problem, init, allow_unreachable)
+    run = FixedPointRun(problem, allow_unreachable, start, may_fall)
     use_krylov = method == "krylov"
     while True:
         if len(run.history) >= max_iter:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers)
         notify(len(run.history) + 1, run.step())
         if run.error_estimate <= tol or run.stagnated:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers)
         if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
             use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
         if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
@@ -219,8 +219,9 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     return math.log(tol / estimate) / math.log(rho)
 
 
-def _finish(log_z, problem, iterations, error_estimate, tol, method, history) -> Solution:
-    residual = float(relative_change(bellman_update(problem, log_z), log_z).max())
+def _finish(log_z, problem, iterations, error_estimate, tol, method, history, buffers=None) -> Solution:
+    # The solver's buffers where it has them: its pooled tensors, and what the joint path learned.
+    residual = float(relative_change(bellman_update(problem, log_z, buffers), log_z, buffers).max())
     return Solution(
         log_z=log_z,
         iterations=iterations,

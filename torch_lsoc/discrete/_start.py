@@ -34,9 +34,12 @@ def reachable(problem: FirstExitProblem) -> Tensor:
         mask = grown
 
 
-def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable: bool) -> Tensor:
+def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable: bool) -> tuple[Tensor, bool]:
     """The first iterate from a user's ``init (F, S_1..S_k)`` or ``(S_1..S_k)``: ``-h/λ`` on the
-    boundary, ``init`` on the interior states that can exit, ``-inf`` on those that cannot.
+    boundary, ``init`` on the interior states that can exit, ``-inf`` on those that cannot; and
+    whether a finite state may turn ``-inf`` in a later iterate (see :func:`~._fixed_point.may_fall`):
+    not where ``init`` is finite on every state that can exit, since each of those has a successor
+    that can.
 
     ``init="above"``: every task's largest ``-h/λ`` on its boundary, a super-solution
     (``T(c) = c - q/λ <= c`` on the interior), so the iterates fall monotonically.
@@ -62,4 +65,5 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     start = torch.where(can_exit, init, -math.inf)
     if not allow_unreachable:
         raise_if_unreachable(problem, torch.where(can_exit, 0.0, -math.inf))
-    return torch.where(problem.boundary, problem.log_z_boundary, start).contiguous()
+    gaps = bool((can_exit & problem.interior & torch.isneginf(init)).any())
+    return torch.where(problem.boundary, problem.log_z_boundary, start).contiguous(), gaps
