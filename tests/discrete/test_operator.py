@@ -65,3 +65,26 @@ def test_float32_past_its_exp_range_takes_the_joint_path_in_float64(monkeypatch)
         # The inputs' float32 rounding (|log_v| <= 400: 2.4e-5 absolute) carried through, then one more rounding.
         assert bool(((out.double() - expected).abs()[finite] <= 1e-4 * (1 + expected.abs()[finite])).all())
     assert pool.go_wide and len(calls) == 2
+
+
+def test_float32_joint_path_trusts_sums_down_to_e_minus_138_of_the_max(monkeypatch):
+    """With its shift 80 below the max, float32's joint path holds a spread of 100 nats by itself
+    (once the spread passed 58 it had to leave float32), exactly, and without overflow at the max."""
+    from torch_lsoc.discrete import _operator
+
+    def no_wide(*a):
+        raise AssertionError("the float32 joint path should have held this spread")
+
+    monkeypatch.setattr(_operator, "_wide_joint_apply", no_wide)
+    # Moves to neighbouring cells only, and a ramp of 9 nats per cell: the far end's successors are
+    # all 90-99 below the max, so a shift at the max cannot hold them in float32.
+    g = torch.Generator().manual_seed(3)
+    passive = KroneckerPassive([GridStencil(GridWorld(1, 12).wind(F64), 1, 12), random_stochastic(3, generator=g)])
+    ramp = 50.0 - 9.0 * torch.arange(12, dtype=F64)
+    log_v = (ramp.reshape(1, 12, 1) + torch.rand(2, 12, 3, generator=g, dtype=F64)).contiguous()
+    pool = Buffers()
+    out = log_passive_apply(log_v.float(), passive.to(dtype=torch.float32), pool)
+    expected = _dense_reference(log_v, passive)
+    assert pool.joint_misses == 0 and not pool.go_wide and bool(torch.isfinite(out).all())
+    # float32 rounding of inputs up to 51 (3.8e-6 absolute) carried through, then one more rounding.
+    assert bool(((out.double() - expected).abs() <= 2e-5 * (1 + expected.abs())).all())

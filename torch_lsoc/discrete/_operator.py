@@ -1,12 +1,14 @@
 """Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``.
 
-Joint fast path first: shift ``log_v`` once per task (its max), ``exp`` (floored at ``e^-650``;
-f32 ``e^-78``), apply every member's factor in linear space (a dense matmul, a gathered sum, or
-for a :class:`GridStencil` on large tensors 5 shifted multiply-adds), ``log``, unshift: one exp
-and one log per state and product. A floored term adds at most ``e^-650`` to a sum, so wherever
-the sum is above ``e^-550`` (f32: ``e^-58``) the result is exact to ``e^-100`` (f32: ``e^-20``)
-relative; a smaller sum is exact only where no joint successor is finite (``-inf``). Anywhere
-else the product is recomputed mode by mode (one member's factor at a time):
+Joint fast path first: shift ``log_v`` once per task (its max; in float32 80 below it, so the
+largest term is ``e^80``), ``exp`` (floored at ``e^-650``; f32 ``e^-78``), apply every member's
+factor in linear space (a dense matmul, a gathered sum, or for a :class:`GridStencil` on large
+tensors 5 shifted multiply-adds), ``log``, unshift: one exp and one log per state and product. A
+floored term adds at most ``e^-650`` to a sum, so wherever the sum is above ``e^-550`` (f32:
+``e^-58``) the result is exact to ``e^-100`` (f32: ``e^-20``) relative; a smaller sum is exact only
+where no joint successor is finite (``-inf``). A float32 tensor whose values spread too far for
+that is then tried in float64, and anywhere else the product is recomputed mode by mode (one
+member's factor at a time):
 
 - fast: shift every fibre (the ``S_a`` states that differ only in this member) by its max,
   ``exp``, multiply by the factor in linear space, ``log``, unshift.
@@ -60,6 +62,10 @@ POOL_SIZE = 4
 # After m failures in a row the joint path is skipped for 2^m - 1 calls (at most JOINT_MAX_SKIP).
 JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
 JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
+# The joint shift sits this far below each task's max: the largest term is then e^80 (float32's
+# largest is e^88.7, and a product with stochastic factors never exceeds its largest term), so
+# float32 trusts sums down to e^-138 of the max instead of e^-58. float64 needs no headroom.
+JOINT_HEADROOM = {torch.float32: 80.0, torch.float64: 0.0}
 JOINT_MAX_SKIP = 63
 
 
@@ -250,7 +256,7 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     where some sum is too small to trust (the caller then takes the per-mode path)."""
     lead = log_v.ndim - len(passive.factors)
     shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
-    shift = torch.nan_to_num_(shift, neginf=0.0)
+    shift = torch.nan_to_num_(shift, neginf=0.0).sub_(JOINT_HEADROOM[log_v.dtype])
     e = torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]).exp_()
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
