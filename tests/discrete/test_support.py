@@ -1,15 +1,19 @@
 """Which joint states have a successor in a mask: against the dense joint matrix, for general and stencil factors."""
 
+import pytest
 import torch
 
-from torch_lsoc.discrete import GridStencil, KroneckerPassive
+from torch_lsoc.discrete import GridStencil, KroneckerPassive, _support
 from torch_lsoc.discrete._support import successor_in
 from torch_lsoc.models import GridWorld
 
 from .oracles import random_stochastic
 
 
-def test_successor_in_is_the_dense_supports_or():
+@pytest.mark.parametrize("path", ["support matmul", "gathers and stencil shifts"])
+def test_successor_in_is_the_dense_supports_or(path, monkeypatch):
+    if path != "support matmul":  # the path of large masks
+        monkeypatch.setattr(_support, "SUPPORT_DENSE_MAX_ELEMENTS", 0)
     g = torch.Generator().manual_seed(5)
     wind = GridWorld(3, 4, obstacles=[(2, 2)]).wind(torch.float64)
     factors = [random_stochastic(5, density=0.3, generator=g), GridStencil(wind, 3, 4)]
@@ -19,3 +23,15 @@ def test_successor_in_is_the_dense_supports_or():
         mask = torch.rand(2, 5, 12, generator=g) < 0.1 * (trial + 1)
         expected = (dense.float() @ mask.reshape(2, -1).T.float()).T > 0  # any successor in the mask
         assert torch.equal(successor_in(mask, passive), expected.reshape(2, 5, 12))
+
+
+def test_the_support_matrix_keeps_an_edge_whose_probability_underflows_in_dense():
+    """An edge of probability e^-800 is a successor: reachability must not lose it to exp's underflow."""
+    from torch_lsoc.discrete import PassiveFactor
+    from torch_lsoc.discrete._support import support_matrix
+
+    factor = PassiveFactor.from_lists(torch.tensor([[0, 1], [1, 1]]), torch.tensor([[0.0, -800.0], [0.0, -torch.inf]], dtype=torch.float64))
+    assert factor.dense()[0, 1] == 0  # exp(-800) underflows
+    assert support_matrix(factor).tolist() == [[1.0, 1.0], [0.0, 1.0]]
+    mask = torch.tensor([[False, True]])
+    assert successor_in(mask, KroneckerPassive([factor])).tolist() == [[True, True]]

@@ -15,10 +15,36 @@ from ._passive import KroneckerPassive, PassiveFactor
 from ._stencil import GridStencil, shifted
 
 
+# Factors up to this many states, on masks up to this many elements, are applied as one float32
+# matmul with their 0/1 support (successor counts, exact in float32 up to 2^24): on the paper's
+# subsystem (3 × 25 cells) the stencil's 5 shifted ANDs and ORs per mode made the warm start's
+# reachable set a quarter of the whole solve. On large masks the bool ops read a quarter of the bytes.
+SUPPORT_DENSE_MAX_STATES = 128
+SUPPORT_DENSE_MAX_ELEMENTS = 1 << 20
+
+
+def support_matrix(factor: PassiveFactor) -> Tensor:
+    """``(S, S)`` float32 0/1: ``x' ∈ succ(x)`` at ``[x, x']``, from the successor lists (not from
+    ``dense()``, whose probabilities could underflow to 0); built once per factor."""
+    cached = factor.__dict__.get("_support")
+    if cached is None:
+        cached = torch.zeros(factor.n_states, factor.n_states, dtype=torch.float32, device=factor.successors.device)
+        cached.scatter_add_(1, factor.successors, torch.isfinite(factor.log_p).to(torch.float32))
+        cached = factor._support = (cached > 0).to(torch.float32)
+    return cached
+
+
 def any_successor(mask: Tensor, factor: PassiveFactor, dim: int) -> Tensor:
     """``out[.., x, ..] = any_{x' ∈ succ(x)} mask[.., x', ..]`` along ``dim`` of a bool mask."""
     shape, n = mask.shape, factor.n_states
     m = mask.reshape(math.prod(shape[:dim]), n, -1)
+    if n <= SUPPORT_DENSE_MAX_STATES and mask.numel() <= SUPPORT_DENSE_MAX_ELEMENTS:
+        # One GEMM with this mode leading (a batched product of many small matrices costs more
+        # here than the two small copies).
+        pre, post = m.shape[0], m.shape[2]
+        lead = torch.empty((n, pre, post), dtype=torch.float32, device=m.device).copy_(m.transpose(0, 1))
+        counts = (support_matrix(factor) @ lead.view(n, -1)).view(n, pre, post).transpose(0, 1)
+        return (counts > 0).reshape(shape)
     if isinstance(factor, GridStencil):
         allowed = factor.weights > 0
         out = m & allowed[0]
