@@ -14,7 +14,6 @@ from torch import Tensor
 from ._passive import KroneckerPassive, PassiveFactor
 from ._stencil import GridStencil, shifted
 
-
 # Factors up to this many states, on masks up to this many elements, are applied as one float32
 # matmul with their 0/1 support (successor counts, exact in float32 up to 2^24): on the paper's
 # subsystem (3 × 25 cells) the stencil's 5 shifted ANDs and ORs per mode made the warm start's
