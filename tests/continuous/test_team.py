@@ -51,7 +51,9 @@ def test_a_teams_horizon_is_its_members_step_by_step_or_in_their_closed_form():
         by_steps.append((x + 0.1 * velocity).flatten(-2))
     # A step loop either way: the two differ only where x + dt·v rounds once or twice (float64, |x| < 10).
     torch.testing.assert_close(fast.integrate(x0, controls, 0.0, 0.1), torch.stack(by_steps), rtol=1e-14, atol=1e-14)
-    assert torch.equal(slow.integrate(x0, controls, 0.0, 0.1), fast.integrate(x0, controls, 0.0, 0.1))
+    # One member at a time or all at once: the same closed form on matmuls of other shapes, whose
+    # summation order may differ with the CPU's kernels (float64 round-off, |x| < 10).
+    torch.testing.assert_close(slow.integrate(x0, controls, 0.0, 0.1), fast.integrate(x0, controls, 0.0, 0.1), rtol=0, atol=1e-14)
     linear = TeamDynamics.replicate(LinearSDE(torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=F64), torch.eye(2, dtype=F64)), 3)
     x0, controls = x0[:, :6], controls
     by_steps = [x0]
