@@ -211,9 +211,6 @@ def test_a_control_step_is_the_value_and_its_autograd_gradient(activation, final
         torch.testing.assert_close(grad_step, grad, rtol=1e-12, atol=1e-12)
     # A new normalisation (buffers changed in place) is followed, not served from the step's cache.
     net.fit_normalisation(torch.randn(100, 3, dtype=F64) - 3, torch.randn(100, dtype=F64) * 9, torch.zeros(100, dtype=F64))
-    with torch.no_grad():
-        value, grad = net.value_and_grad(x, 0.7)
-    with torch.inference_mode():
-        value_step, grad_step = net.value_and_grad(x, 0.7)
+    (value, grad), (value_step, grad_step) = graph_and_step(net, x, 0.7)
     torch.testing.assert_close(value_step, value, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(grad_step, grad, rtol=1e-12, atol=1e-12)
