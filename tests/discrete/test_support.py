@@ -35,3 +35,13 @@ def test_the_support_matrix_keeps_an_edge_whose_probability_underflows_in_dense(
     assert support_matrix(factor).tolist() == [[1.0, 1.0], [0.0, 1.0]]
     mask = torch.tensor([[False, True]])
     assert successor_in(mask, KroneckerPassive([factor])).tolist() == [[True, True]]
+
+
+def test_a_moved_factor_builds_its_support_again():
+    from torch_lsoc.discrete import PassiveFactor
+    from torch_lsoc.discrete._support import support_matrix
+
+    factor = PassiveFactor(torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64))
+    before = support_matrix(factor)
+    moved = factor.to(dtype=torch.float32)
+    assert "_support" not in moved.__dict__ and torch.equal(support_matrix(moved), before)

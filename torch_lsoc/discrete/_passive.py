@@ -75,6 +75,7 @@ class PassiveFactor:
         clone = object.__new__(type(self))
         clone.__dict__.update(self.__dict__)
         clone._dense = None
+        clone.__dict__.pop("_support", None)  # the reachability support (_support.support_matrix): rebuilt on the new device
         clone.log_p = self.log_p.to(device=device, dtype=dtype)
         clone.successors = self.successors.to(device=clone.log_p.device)
         clone.dtype, clone.device = clone.log_p.dtype, clone.log_p.device
