@@ -28,7 +28,7 @@ from typing import Any
 from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import LEARNED_DIR
 from common.logging import TensorboardRun, print_outputs, run_name
-from common.plots import loss_curves, save_figure, success_by_round, value_along_path
+from common.plots import loss_curves, save_figure, success_by_round, team_closed_loop_costs, value_along_path
 from common.results import write_results
 from common.rundir import claimed, identity
 from continuous import CONFIGS, ContinuousConfig, build, shrink
@@ -42,6 +42,7 @@ from torch_lsoc.studies import (
     LearnedTraining,
     LearnedTrainingResult,
     NoiseStreams,
+    TeamClosedLoop,
     TeamRounds,
     TrainingHooks,
     TrainingStarts,
@@ -55,7 +56,7 @@ QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.ho
          "learned.starts.reference_episodes": 1, "learned.network.width": 16, "learned.training.dt": 0.2,
          "learned.training.relative_entropy_steps": 4, "learned.training.relative_entropy_paths": 16,
          "learned.team.rounds": 1, "learned.team.episodes": 2, "learned.team.targets": 2, "learned.team.steps": 4,
-         "learned.team.relative_entropy_steps": 4}
+         "learned.team.relative_entropy_steps": 4, "learned.team_closed_loop.steps": 3, "learned.team_closed_loop.paths": 8}
 
 
 @dataclass
@@ -76,7 +77,7 @@ def training_spec(exp: ContinuousProblem, cfg: DictConfig) -> LearnedTraining:
     learned = OmegaConf.to_container(cfg.learned, resolve=True)
     with config_errors("learned.training"):
         training = instantiate(cfg.learned.training, "learned.training")
-    team, conditioned = learned.get("team"), learned["conditioned"]
+    team, conditioned, closed_loop = learned.get("team"), learned["conditioned"], learned.get("team_closed_loop")
     _known_keys(learned["region"], {"low", "high"}, "learned.region")
     _known_keys(conditioned, {"enabled", "low", "high"}, "learned.conditioned")
     with config_errors("learned."):
@@ -86,6 +87,7 @@ def training_spec(exp: ContinuousProblem, cfg: DictConfig) -> LearnedTraining:
             region=(learned["region"]["low"], learned["region"]["high"]),
             conditioned=(conditioned["low"], conditioned["high"]) if conditioned["enabled"] else None,
             team=None if team is None else TeamRounds(**_known_keys(team, TeamRounds, "learned.team", {"radius"}), radius=cfg.radius),
+            team_closed_loop=None if closed_loop is None else TeamClosedLoop(**_known_keys(closed_loop, TeamClosedLoop, "learned.team_closed_loop")),
         )  # fmt: skip
         spec.check(exp)
     return spec
@@ -127,7 +129,13 @@ def board_hooks(board: TensorboardRun) -> TrainingHooks:
     def team_success(kind: str, index: int, success: list[float]) -> None:
         board.scalars({f"team_success/{kind}/run_{k + 1}": v for k, v in enumerate(success)}, index)
 
-    return TrainingHooks(started=started, step=step, team_success=team_success)
+    def closed_loop(kind: str, step: int, record: dict) -> None:
+        board.scalars({f"team_closed_loop/{kind}/loss": record["loss"], f"team_closed_loop/{kind}/lr": record["lr"],
+                       f"team_closed_loop/{kind}/grad_norm": record["grad_norm"],
+                       **{f"team_closed_loop/{kind}/cost/subsystem_{j}": v for j, v in record["cost"].items()},
+                       **{f"team_closed_loop/{kind}/path_loss/subsystem_{j}": v for j, v in record["residual"].items()}}, step)  # fmt: skip
+
+    return TrainingHooks(started=started, step=step, team_success=team_success, closed_loop=closed_loop)
 
 
 def train_all(exp: ContinuousProblem, spec: LearnedTraining, cfg: DictConfig, run_dir: Path) -> dict:
@@ -165,6 +173,11 @@ def write_figures(study: LearnedTrainingResult, cfg: DictConfig, run_dir: Path, 
                                   f"{cfg.name}: team success on each round's team runs (one line per task or target)")  # fmt: skip
         figures.append(save_figure(figure, run_dir / "figures" / "team_success.png"))
         board.figure("summary/team_success", figure)
+    if study.team_closed_loop:
+        figure = team_closed_loop_costs({kind: r["cost"] for kind, r in study.team_closed_loop.items()},
+                                        f"{cfg.name}: each subsystem's cost on the team's closed loop")  # fmt: skip
+        figures.append(save_figure(figure, run_dir / "figures" / "team_closed_loop.png"))
+        board.figure("summary/team_closed_loop", figure)
     figure = loss_curves(study.losses, f"{cfg.name}: path loss / value scale²")
     figures.append(save_figure(figure, run_dir / "figures" / "losses.png"))
     board.figure("summary/losses", figure)

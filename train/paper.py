@@ -25,9 +25,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 EXAMPLES = ("new_target", "final_cost")
 EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in ("desirability", "continuous"))]
-# About 12 min of training on 2 CPU cores for both examples (one reference episode per task: the validation only;
-# no rounds on the team closed loop);
-# the results of the full schedule are in docs/learned_experiment.md.
+# A short first training (one reference episode per task: the validation only; no rounds on the team's closed
+# loop), then the default last stage on the team's closed-loop cost (learned.team_closed_loop); the results of
+# this schedule and of the full one are in docs/learned_experiment.md.
 MAIN_JOB_SCHEDULE = ["learned.training.steps=200", "learned.training.relative_entropy_steps=50", "learned.training.checkpoint_every=100",
                      "learned.starts.reference_episodes=1", "learned.team.rounds=0"]
 

@@ -66,7 +66,7 @@ def test_every_subsystem_trains_its_stages_and_writes_each_checkpoint(trained):
 def test_results_json_holds_every_entry_and_the_validation_of_component_networks(trained):
     _, result, _ = trained
     out = result.as_dict({"name": "tiny"})
-    assert list(out) == ["subsystems", "conditioned", "team", "reference", "timings", "config"]
+    assert list(out) == ["subsystems", "conditioned", "team", "team_closed_loop", "reference", "timings", "config"]
     entry = out["subsystems"]["subsystem_1"]
     assert list(entry) == ["train_s", "wall_s", "steps", "relative_entropy_steps", "final_loss", "final_loss_per_task",
                            "final_relative_entropy", "team_rounds", "value_scale", "checkpoint", "V_rel_rms", "control_rel_l2"]
@@ -126,3 +126,4 @@ def test_settings_that_do_not_fit_are_refused_before_any_work(tmp_path, changes,
         learned_training_study(problem(), spec(**changes), streams=NoiseStreams(0), folder=tmp_path, progress=False)
     assert not list(tmp_path.iterdir())
     assert torch.equal(torch.random.get_rng_state(), state)  # checking built a network without drawing from the caller's generator
+

@@ -41,13 +41,16 @@ def test_learned_run_writes_checkpoints_results_figures_and_tensorboard(learned_
             assert len(entry["V_rel_rms"]) == len(entry["control_rel_l2"]) == 2
         # One round on the team's own closed loop (quick: 4 + 4 steps); its networks are the run's.
         assert [(r["steps"], r["relative_entropy_steps"]) for r in entry["team_rounds"]] == [(8, 4)]
-        assert (run_dir / "learned" / "team_round_1" / f"{tag}.pt").is_file() and "team_round_1" in entry["checkpoint"]
+        assert (run_dir / "learned" / "team_round_1" / f"{tag}.pt").is_file()
+        # The last stage, on the team's closed-loop cost, writes the final networks.
+        assert (run_dir / "learned" / "team_closed_loop" / f"{tag}.pt").is_file() and "team_closed_loop" in entry["checkpoint"]
     # Team success before the round and after it: per component task, or per drawn target.
     assert [len(r) for r in results["team"]["components"]["success"]] == [2, 2]
     assert [len(r) for r in results["team"]["conditioned"]["success"]] == [2, 2]
     assert json.loads((run_dir / "results.json").read_text())["subsystems"].keys() == results["subsystems"].keys()
     figures = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
-    assert figures == ["losses.png", "team_success.png", "value_subsystem_1.png", "value_subsystem_2.png", "value_subsystem_3.png"]
+    assert figures == ["losses.png", "team_closed_loop.png", "team_success.png", "value_subsystem_1.png", "value_subsystem_2.png",
+                       "value_subsystem_3.png"]
     assert list((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
 
 
@@ -95,7 +98,7 @@ def test_a_run_started_again_in_its_folder_resumes_every_stage_from_its_checkpoi
     assert results["team"]["components"]["success"] == first["team"]["components"]["success"]
 
 
-def test_learned_from_reads_the_last_rounds_networks(learned_run):
+def test_learned_from_reads_the_last_stages_networks(learned_run):
     from common.learned import load_learned
 
     run_dir, _ = learned_run
@@ -105,10 +108,29 @@ def test_learned_from_reads_the_last_rounds_networks(learned_run):
         networks = load_learned(run_dir, exp, conditioned=conditioned)
         for j, network in networks.items():
             prefix = "conditioned_" if conditioned else ""
-            saved = torch.load(run_dir / "learned" / "team_round_1" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
-            first = torch.load(run_dir / "learned" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
+            saved = torch.load(run_dir / "learned" / "team_closed_loop" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
+            round_1 = torch.load(run_dir / "learned" / "team_round_1" / f"{prefix}subsystem_{j}.pt", weights_only=True)["state_dict"]
             assert all(torch.equal(v, saved[k]) for k, v in network.state_dict().items())
-            assert not all(torch.equal(v, first[k]) for k, v in network.state_dict().items())  # the round trained
+            assert not all(torch.equal(v, round_1[k]) for k, v in network.state_dict().items())  # the last stage trained
+
+
+def test_without_the_last_stage_learned_from_reads_the_last_rounds_networks(tmp_path):
+    from common.learned import load_learned
+
+    from omegaconf import open_dict
+
+    desirability = load_entry_point("desirability")
+    run_dir = tmp_path / "run"
+    cfg = desirability.shrink(compose_entry("desirability"), (), desirability.QUICK)  # quick's settings, then no last stage
+    with open_dict(cfg):
+        cfg.quick, cfg.learned.team_closed_loop.steps = False, 0
+    desirability.run(cfg, run_dir)
+    assert not (run_dir / "learned" / "team_closed_loop").exists()
+    continuous = load_entry_point("continuous")
+    exp = continuous.build(continuous.shrink(compose_entry("continuous"), ()))
+    for j, network in load_learned(run_dir, exp).items():
+        saved = torch.load(run_dir / "learned" / "team_round_1" / f"subsystem_{j}.pt", weights_only=True)["state_dict"]
+        assert all(torch.equal(v, saved[k]) for k, v in network.state_dict().items())
 
 
 def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):

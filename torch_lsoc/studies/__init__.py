@@ -48,14 +48,15 @@ from ._learned_training import (
 from ._results import ContinuousResult, ModeResult, OpenLoopReference, along_track_bound, mode_result
 from ._streams import COMPOSITE, NoiseStreams
 from ._study import continuous_study
+from ._team_closed_loop import TeamClosedLoop, closed_loop_checkpoint
 from ._team_rounds import TeamRounds, team_success
 
 __all__ = [
     "COMPOSITE", "GRID", "KINDS", "OFFLINE_DISTURBANCES", "OFFLINE_WEIGHTS", "OPEN_LOOP_EPISODES",
     "ComponentsMismatch", "ContinuousProblem", "ContinuousResult", "DiscreteProblem", "DiscreteResult", "EpisodeSummary", "LearnedTraining",
     "LearnedTrainingResult", "ModeResult", "ModeRuns", "NoiseStreams", "OpenLoopReference", "StageSummary", "StudyHooks",
-    "SubsystemResult", "SubsystemTraining", "TeamPolicy", "TeamRounds", "TrainingHooks", "TrainingStarts",
-    "along_track_bound", "checkpoint_path", "component_path", "continuous_study", "discrete_study", "episode_summary", "learned_modes",
+    "SubsystemResult", "SubsystemTraining", "TeamClosedLoop", "TeamPolicy", "TeamRounds", "TrainingHooks", "TrainingStarts",
+    "along_track_bound", "checkpoint_path", "closed_loop_checkpoint", "component_path", "continuous_study", "discrete_study", "episode_summary", "learned_modes",
     "learned_training_study", "load_components", "max_abs_finite", "mode_result", "open_loop_reference", "recorded_mixing", "reference_runs",
     "sampled_modes", "save_components", "shared_plant_noise", "simulate_policies", "subsystem_models", "target_family", "team_success",
 ]

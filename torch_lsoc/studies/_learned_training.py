@@ -39,6 +39,7 @@ from ..continuous.learned import (
 from ._continuous import ContinuousProblem
 from ._learned import subsystem_models
 from ._streams import NoiseStreams
+from ._team_closed_loop import TeamClosedLoop, closed_loop_checkpoint, team_closed_loop_stage
 from ._team_rounds import TeamRounds, team_rounds, team_training
 
 REGION_SAMPLES = 4096  # states uniform in the region box: the inputs' normalisation
@@ -113,7 +114,8 @@ class LearnedTraining:
     activation, …); ``training`` the first training's :class:`TrainingConfig`; ``region (low,
     high)`` one agent's state box the inputs are normalised over; ``conditioned (low, high)`` the
     target box of the target-conditioned networks, or ``None`` for none; ``team`` the rounds on the
-    team's own closed loop, or ``None``."""
+    team's own closed loop, or ``None``; ``team_closed_loop`` the last stage, on the team's
+    closed-loop cost (:mod:`._team_closed_loop`), or ``None``."""
 
     network: dict
     training: TrainingConfig
@@ -121,6 +123,7 @@ class LearnedTraining:
     region: tuple[Any, Any]
     conditioned: tuple[Any, Any] | None = None
     team: TeamRounds | None = None
+    team_closed_loop: TeamClosedLoop | None = None
 
     def check(self, problem: ContinuousProblem) -> None:
         """Clear errors for settings that do not fit ``problem``, before any work."""
@@ -140,17 +143,21 @@ class LearnedTraining:
                                                dtype=like.dtype, device=like.device, **self.network))  # fmt: skip
         if self.team is not None:
             self.team.check(nx)
+        if self.team_closed_loop is not None:
+            self.team_closed_loop.check()
 
 
 @dataclass(frozen=True)
 class TrainingHooks:
     """What a caller sees of a training while it runs: ``started(tag, team_round, training)`` before
     each stage, ``step(tag, step, record)`` after every optimisation step (``step`` counts over the
-    stages of one network), ``team_success(kind, index, success)`` per round's team runs."""
+    stages of one network), ``team_success(kind, index, success)`` per round's team runs,
+    ``closed_loop(kind, step, record)`` after every step of the team closed-loop stage."""
 
     started: Callable[[str, int, TrainingConfig], None] = lambda tag, team_round, training: None
     step: Callable[[str, int, dict], None] = lambda tag, step, record: None
     team_success: Callable[[str, int, list[float]], None] = lambda kind, index, success: None
+    closed_loop: Callable[[str, int, dict], None] = lambda kind, step, record: None
 
 
 @dataclass(frozen=True)
@@ -207,6 +214,7 @@ class LearnedTrainingResult:
     losses: dict[str, list[float]] = field(default_factory=dict)
     along_reference: dict[str, dict] = field(default_factory=dict)
     times: list[float] = field(default_factory=list)
+    team_closed_loop: dict[str, dict] = field(default_factory=dict)  # per kind: the last stage's record
 
     def as_dict(self, config: dict) -> dict:
         """``results.json``: ``config`` is the run's resolved configuration."""
@@ -216,8 +224,11 @@ class LearnedTrainingResult:
             "conditioned": self.conditioned,
             # Per kind: each round's team success per task (or drawn target) before its training, and after the last.
             "team": self.team,
+            # Per kind: the team closed-loop stage's steps, seconds and, per step, its loss and each subsystem's cost and path loss.
+            "team_closed_loop": self.team_closed_loop,
             "reference": {"episodes": self.reference_episodes, "seconds": self.reference_s},
-            "timings": {"reference_s": self.reference_s, "train_s": sum(e["train_s"] for e in subsystems.values())},
+            "timings": {"reference_s": self.reference_s, "train_s": sum(e["train_s"] for e in subsystems.values())
+                        + sum(e["train_s"] for e in self.team_closed_loop.values())},
             "config": config,
         }
 
@@ -349,7 +360,7 @@ def learned_training_study(problem: ContinuousProblem, spec: LearnedTraining, *,
     start = time.perf_counter()
     references = reference_runs(problem, spec.starts.reference_episodes, streams)
     reference_s = time.perf_counter() - start
-    subsystems, losses, along, team = {}, {}, {}, {}
+    subsystems, losses, along, team, closed = {}, {}, {}, {}, {}
     kinds = [False] + ([True] if conditioned_wanted(problem, spec) else [])
     for conditioned in kinds:
         kind = "conditioned" if conditioned else "components"
@@ -370,6 +381,8 @@ def learned_training_study(problem: ContinuousProblem, spec: LearnedTraining, *,
             rounds = team_rounds(problem, spec, streams, networks, conditioned, first_starts, train,
                                  lambda index, success, kind=kind: hooks.team_success(kind, index, success))  # fmt: skip
             team[kind] = {"success": rounds["success"], "seconds": rounds["seconds"]}
+        if spec.team_closed_loop is not None and spec.team_closed_loop.steps > 0:
+            closed[kind] = team_closed_loop_stage(problem, spec, networks, conditioned, folder, hooks.closed_loop, progress)
         for j in problem.graph.agents:
             tag = network_tag(j, conditioned)
             (history, _), last = stages[j][0], stages[j][-1][0]
@@ -385,8 +398,9 @@ def learned_training_study(problem: ContinuousProblem, spec: LearnedTraining, *,
                 team_rounds=[{"steps": len(h.loss), "relative_entropy_steps": len(h.relative_entropy), "train_s": h.seconds,
                               **vars(StageSummary.of(h))} for h, _ in stages[j][1:]],
                 value_scale=networks[j].value_scale.item(),
-                checkpoint=str(checkpoint_path(folder, j, conditioned, len(stages[j]) - 1)),
+                checkpoint=str(closed_loop_checkpoint(folder, j, conditioned) if kind in closed
+                               else checkpoint_path(folder, j, conditioned, len(stages[j]) - 1)),
                 V_rel_rms=validation.get("V_rel_rms"), control_rel_l2=validation.get("control_rel_l2"),
             )  # fmt: skip
     return LearnedTrainingResult(subsystems, kinds[-1], team, spec.starts.reference_episodes, reference_s, losses, along,
-                                 references[0].times[:-1].tolist())  # fmt: skip
+                                 references[0].times[:-1].tolist(), closed)  # fmt: skip

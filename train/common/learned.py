@@ -3,7 +3,8 @@
 A run of train/desirability.py writes ``learned/subsystem_<j>.pt`` (the ``F`` component heads of
 subsystem ``j``) and, where trained, ``learned/conditioned_subsystem_<j>.pt`` (one target-conditioned
 head); with ``learned.team.rounds = R`` the networks after each round on the team's own closed
-loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s. Loading checks
+loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s, or, with
+``learned.team_closed_loop.steps > 0``, the networks after that last stage in ``learned/team_closed_loop/``. Loading checks
 each checkpoint against the configured problem (the library's fingerprint), so ``learned_from=``
 another problem's run is one clear line.
 """
@@ -48,10 +49,13 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
     Raises :class:`ConfigError` naming the file and what differs.
     """
     models = subsystem_models(exp.graph, exp.dynamics, exp.noise)
-    rounds = int(learned_run_config(run_dir)["learned"].get("team", {}).get("rounds", 0))  # the networks of the last round
+    learned = learned_run_config(run_dir)["learned"]
+    rounds = int(learned.get("team", {}).get("rounds", 0))  # the networks of the last round
+    closed_loop = int((learned.get("team_closed_loop") or {}).get("steps", 0)) > 0  # or of the team closed-loop stage after it
     out = {}
     for j, (dynamics, noise) in models.items():
-        path = checkpoint_path(run_dir, j, conditioned, rounds)
+        path = (studies.closed_loop_checkpoint(Path(run_dir) / LEARNED_DIR, j, conditioned) if closed_loop
+                else checkpoint_path(run_dir, j, conditioned, rounds))
         if not path.exists():
             if conditioned:
                 return None

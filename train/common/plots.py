@@ -216,6 +216,18 @@ def loss_curves(losses: Mapping[str, Sequence[float]], title: str = "") -> Figur
     return _line_plot_done(figure, ax, "optimisation step", "loss", title)
 
 
+def team_closed_loop_costs(costs: Mapping[str, Mapping[str, Sequence[float]]], title: str = "") -> Figure:
+    """The team closed-loop stage's cost per subsystem (``costs[kind][j]``: per step, over the value
+    scale), one line each, on a linear scale (the paper's costs are offset and may be negative)."""
+    figure = Figure(figsize=(6.4, 3.8))
+    ax = figure.add_subplot()
+    for i, (kind, per_subsystem) in enumerate(costs.items()):
+        for k, (j, values) in enumerate(per_subsystem.items()):
+            ax.plot(np.arange(1, len(values) + 1), values, color=f"C{i}", linestyle=("-", "--", ":", "-.")[k % 4], linewidth=1,
+                    label=f"{kind}, subsystem {j}")
+    return _line_plot_done(figure, ax, "optimisation step", "team closed-loop cost / value scale", title)
+
+
 def success_by_round(success: Mapping[str, Sequence[Sequence[float]]], title: str = "") -> Figure:
     """Team success per round (``success[name][r][k]``: before round ``r + 1``, the last after the
     last round), one line per run ``k`` of each name."""

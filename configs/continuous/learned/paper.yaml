@@ -62,6 +62,16 @@ team:
   share: 1.0
   noise: [1.0, 1.0, 0.2, 0.2]
   closed_loop_noise: [0.5, 0.5, 0.1, 0.1]
+# team_closed_loop: the last stage, every subsystem's network together on the team's own closed
+#   loop (torch_lsoc.studies.TeamClosedLoop): `steps` Adam steps (lr -> lr_final, cosine) of `paths`
+#   team paths from the episode's start (perturbed by starts.start_noise), every agent on its own
+#   subsystem's network, minimising the sum of the subsystems' costs plus each network's path loss;
+#   steps: 0 skips it.
+team_closed_loop:
+  steps: 150
+  paths: 128
+  lr: 3.0e-4
+  lr_final: 3.0e-6
 region:
   low: [5.0, 5.0, 0.0, -1.0]
   high: [40.0, 35.0, 3.0, 1.7]

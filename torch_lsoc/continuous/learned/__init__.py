@@ -11,6 +11,7 @@ from ._paths import TrainingPaths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
 from ._sampling import BoxStarts, BoxTasks, GaussianStarts, MixedStarts, TrajectoryStarts
 from ._team import component_team_runs, team_starts
+from ._team_closed_loop import TeamClosedLoopHistory, TeamClosedLoopTrainer, team_closed_loop_costs
 from ._training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueTrainer
 from ._value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
 
@@ -19,4 +20,5 @@ __all__ = [
     "LearnedDesirability", "MixedStarts", "TaskValues", "TrainingConfig", "TrainingDiverged", "TrainingHistory",
     "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "closed_loop_costs", "component_team_runs", "composite_log_z", "load_value_network", "path_loss",
     "problem_fingerprint", "read_checkpoint", "relative_entropy_loss", "sample_training_paths", "save_checkpoint", "step_terms", "team_starts",
+    "TeamClosedLoopHistory", "TeamClosedLoopTrainer", "team_closed_loop_costs",
 ]
