@@ -116,7 +116,6 @@ def test_learned_from_reads_the_last_stages_networks(learned_run):
 
 def test_without_the_last_stage_learned_from_reads_the_last_rounds_networks(tmp_path):
     from common.learned import load_learned
-
     from omegaconf import open_dict
 
     desirability = load_entry_point("desirability")

@@ -36,7 +36,7 @@ from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
 from ._losses import path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
-from ._training import TrainingDiverged
+from ._training import TrainingDiverged, step_done
 
 
 def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, noise: ControlNoise, values: Mapping[int, object],
@@ -239,12 +239,7 @@ class TeamClosedLoopTrainer:
             if self.callback is not None:
                 self.callback(self.step, {"loss": loss.item(), "cost": cost, "residual": residual, "grad_norm": grad_norm.item(),
                                           "lr": self.schedule.get_last_lr()[0]})  # fmt: skip
-            bar.update()
-            bar.set_postfix(loss=f"{loss.item():.3g}", refresh=False)
-            if self.checkpoint_every and self.step % self.checkpoint_every == 0:
-                self.history.seconds += time.perf_counter() - started
-                started = time.perf_counter()
-                self.save()
+            started = step_done(self, bar, loss.item(), self.checkpoint_every, started)
         bar.close()
         self.history.seconds += time.perf_counter() - started
         self.save()

@@ -142,6 +142,20 @@ class TrainingHistory:
     seconds: float = 0.0
 
 
+def step_done(trainer, bar, loss: float, checkpoint_every: int, started: float) -> float:
+    """After an optimisation step of ``trainer`` (with ``step``, ``history.seconds`` and ``save()``):
+    the progress bar, and every ``checkpoint_every`` steps the training time so far and a checkpoint.
+    Returns when the next stretch of training time starts."""
+    bar.update()
+    bar.set_postfix(loss=f"{loss:.3g}", refresh=False)
+    if checkpoint_every and trainer.step % checkpoint_every == 0:
+        now = time.perf_counter()
+        trainer.history.seconds += now - started
+        trainer.save()
+        return now
+    return started
+
+
 class ValueTrainer:
     """Trains a :class:`~._value.ValueNetwork` or :class:`~._value.ConditionedValueNetwork`.
 
@@ -398,12 +412,7 @@ class ValueTrainer:
                 getattr(self.history, key).append(record[key])
             if self.callback is not None:
                 self.callback(self.step, record)
-            bar.update()
-            bar.set_postfix(loss=f"{record['loss']:.3g}", refresh=False)
-            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                self.history.seconds += time.perf_counter() - started
-                started = time.perf_counter()
-                self.save()
+            started = step_done(self, bar, record["loss"], cfg.checkpoint_every, started)
         bar.close()
         self.history.seconds += time.perf_counter() - started
         self.save()
