@@ -7,8 +7,8 @@
 
 Each experiment is its own Hydra run (its own run directory, results.json, figures and
 tensorboard logs); this script only runs them in turn and stops at the first failure. Per
-continuous example, train/desirability.py first trains the learned values on a short schedule
-(MAIN_JOB_SCHEDULE; the documented full schedule is configs/continuous/learned/paper.yaml's) into
+continuous example, train/desirability.py first trains the learned values on the default schedule
+(MAIN_JOB_SCHEDULE: configs/continuous/learned/paper.yaml's, with fewer validation episodes) into
 outputs/paper/<stamp>/desirability_<example>, and train/continuous.py then runs every mode,
 the learned ones included, with ``learned_from=`` that run.
 """
@@ -25,11 +25,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 EXAMPLES = ("new_target", "final_cost")
 EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in ("desirability", "continuous"))]
-# A short first training (one reference episode per task: the validation only; no rounds on the team's closed
-# loop), then the default last stage on the team's closed-loop cost (learned.team_closed_loop); the results of
-# this schedule and of the full one are in docs/learned_experiment.md.
-MAIN_JOB_SCHEDULE = ["learned.training.steps=200", "learned.training.relative_entropy_steps=50", "learned.training.checkpoint_every=100",
-                     "learned.starts.reference_episodes=1", "learned.team.rounds=0"]
+# The default schedule (configs/continuous/learned/paper.yaml) with one reference episode per task instead of
+# four: they only validate. Its results are in docs/learned_experiment.md.
+MAIN_JOB_SCHEDULE = ["learned.starts.reference_episodes=1"]
 
 
 def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:

@@ -175,9 +175,10 @@ def test_main_job_passes_overrides_to_every_experiment():
 
 @pytest.mark.parametrize("example", ["new_target", "final_cost"])
 def test_main_job_schedule_is_a_valid_training_config(example):
-    """The main job's short schedule composes and passes TrainingConfig's checks (it only runs in the main job)."""
+    """The main job's schedule (the default with fewer validation episodes) composes and passes TrainingConfig's checks."""
     paper, desirability = load_entry_point("paper"), load_entry_point("desirability")
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose("desirability", overrides=[f"experiment={example}", *paper.MAIN_JOB_SCHEDULE])
     training = desirability.instantiate(cfg.learned.training, "learned.training")
     assert (training.steps, training.relative_entropy_steps, cfg.learned.team.rounds) == (200, 50, 0)
+    assert cfg.learned.team_closed_loop.steps == 150 and cfg.learned.starts.reference_episodes == 1

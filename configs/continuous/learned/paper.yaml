@@ -15,7 +15,8 @@
 #   round, `episodes` team runs of every component task (of `targets` targets drawn from the
 #   conditioned box for the conditioned networks), then `steps` path-loss steps from the states of
 #   every round's runs so far (perturbed by `noise`; a `share` of the starts, the rest as `starts`)
-#   and `relative_entropy_steps` closed-loop steps from them (perturbed by `closed_loop_noise`), at lr.
+#   and `relative_entropy_steps` closed-loop steps from them (perturbed by `closed_loop_noise`), at lr;
+#   none by default (rounds: 0): on the paper's examples the last stage below does what they did not.
 # region: the box (per member: x, y, v, φ) the inputs are normalised over.
 network:
   width: 64
@@ -25,7 +26,7 @@ network:
   final_blend: null
 training:
   _target_: torch_lsoc.continuous.learned.TrainingConfig
-  steps: 900
+  steps: 200
   paths: 128
   reuse: 4
   dt: 0.4
@@ -40,7 +41,7 @@ training:
   restarts: 0.3
   restart_noise: [1.0, 1.0, 0.2, 0.2]
   renormalise_every: 0
-  relative_entropy_steps: 200
+  relative_entropy_steps: 50
   relative_entropy_paths: 128
   relative_entropy_lr: 1.0e-3
   checkpoint_every: 100
@@ -53,7 +54,7 @@ starts:
   from_region: 0.5
   region_latest: 0.9
 team:
-  rounds: 4
+  rounds: 0
   episodes: 32
   targets: 8
   steps: 100
