@@ -72,7 +72,8 @@ JOINT_MAX_SKIP = 63
 class Buffers:
     """A pool of full-size scratch tensors, reused across mode products and sweeps.
 
-    ``take(like)`` returns a contiguous tensor shaped like ``like`` (a pooled one if it fits);
+    ``take(like, dtype=None)`` returns a contiguous tensor shaped like ``like``, of its dtype or
+    ``dtype`` (a pooled one if it fits);
     ``give(t)`` hands one back: its owner must not read it afterwards.
     """
 
@@ -82,11 +83,12 @@ class Buffers:
         self.joint_skip = 0  # calls left that go straight to the per-mode path
         self.go_wide = False  # float32 only: the joint path runs in float64
 
-    def take(self, like: Tensor) -> Tensor:
+    def take(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+        dtype = like.dtype if dtype is None else dtype
         for i, t in enumerate(self.free):
-            if t.shape == like.shape and t.dtype == like.dtype and t.device == like.device:
+            if t.shape == like.shape and t.dtype == dtype and t.device == like.device:
                 return self.free.pop(i)
-        return torch.empty(like.shape, dtype=like.dtype, device=like.device)
+        return torch.empty(like.shape, dtype=dtype, device=like.device)
 
     @property
     def wide(self) -> Buffers:
@@ -283,7 +285,7 @@ def _wide_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     wide = buffers.wide
     if wide.__dict__.get("source") is not passive:  # the float64 factors, built once per solve
         wide.source, wide.passive = passive, passive.to(dtype=torch.float64)
-    v = wide.take(torch.empty((), dtype=torch.float64, device=log_v.device).expand(log_v.shape)).copy_(log_v)
+    v = wide.take(log_v, dtype=torch.float64).copy_(log_v)
     out = _joint_apply(v, wide.passive, wide)
     wide.give(v)
     if out is None:

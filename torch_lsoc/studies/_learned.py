@@ -18,19 +18,12 @@ import torch
 from torch import Tensor
 
 from .._compose import one_hot_log_weights
-from ..continuous import BlendedPolicy, ComposedFinalCost, ComposedPolicy, ControlNoise, TeamDynamics, run_team
-from ..continuous.learned import LearnedDesirability
+from ..continuous import BlendedPolicy, ComposedFinalCost, ComposedPolicy, run_team
+from ..continuous.learned import LearnedDesirability, subsystem_models
 from ._continuous import ContinuousProblem, ModeRuns
 from ._results import mode_result
 
 GRID = (4, 5)  # targets (columns in x, rows in y) of the conditioned grid
-
-
-def subsystem_models(graph, dynamics, noise: ControlNoise) -> dict[int, tuple[TeamDynamics, ControlNoise]]:
-    """``{central j: (joint dynamics, joint model noise)}``: one agent's model stacked over subsystem ``j``."""
-    sigma = torch.diagonal(noise.sigma)
-    return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(sigma.repeat(len(m)), noise.lam))
-            for j, m in graph.subsystems().items()}  # fmt: skip
 
 
 def learned_modes(

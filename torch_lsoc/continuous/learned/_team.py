@@ -21,8 +21,17 @@ from ..._graph import AgentGraph
 from .._closed_loop import TeamTrajectory, run_team
 from .._dynamics import ControlAffineSDE
 from .._mpc import ComposedPolicy
+from .._noise import ControlNoise
+from .._team import TeamDynamics
 from ._model import LearnedDesirability
 from ._sampling import TrajectoryStarts
+
+
+def subsystem_models(graph: AgentGraph, dynamics: ControlAffineSDE, noise: ControlNoise) -> dict[int, tuple[TeamDynamics, ControlNoise]]:
+    """``{central j: (joint dynamics, joint model noise)}``: one agent's model stacked over subsystem ``j``."""
+    sigma = torch.diagonal(noise.sigma)
+    return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(sigma.repeat(len(m)), noise.lam))
+            for j, m in graph.subsystems().items()}  # fmt: skip
 
 
 def component_team_runs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, values: Mapping[int, LearnedDesirability], x0: Tensor, *,

@@ -36,19 +36,21 @@ from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
 from ._losses import path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
+from ._team import subsystem_models
 from ._training import TrainingDiverged, step_done
 
 
 def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, noise: ControlNoise, values: Mapping[int, object],
                            running: Mapping[int, object], x0: Tensor, *, dt: float, n_steps: int, follows: Tensor,
-                           params: Mapping[int, Tensor] | None = None, generator: torch.Generator | None = None
-                           ) -> tuple[dict[int, Tensor], dict[int, TrainingPaths]]:  # fmt: skip
+                           params: Mapping[int, Tensor] | None = None, generator: torch.Generator | None = None,
+                           models: Mapping[int, tuple] | None = None) -> tuple[dict[int, Tensor], dict[int, TrainingPaths]]:  # fmt: skip
     """Simulate ``B`` team paths from ``x0 (B, A, nx_a)`` at ``t = 0`` under the model noise.
 
     Args:
         noise: one agent's model noise (every member's is the same).
         values: ``{agent j: subsystem j's value network}``; ``running``: ``{j: q_j}`` on the joint state.
         follows: ``(B,)`` the task each path follows; params: ``{j: (B, p)}`` for conditioned values.
+        models: :func:`~._team.subsystem_models` of the team, where the caller has them already.
     Returns:
         ``{j: (B,)}`` each subsystem's cost along its members' part of the paths (differentiable
         in every network's parameters) and ``{j: TrainingPaths}`` those parts, detached.
@@ -64,8 +66,7 @@ def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, 
     team = TeamDynamics.replicate(agent_dynamics, A)
     index = {j: [a - 1 for a in m] for j, m in members.items()}
     own = {j: index[j].index(j - 1) for j in members}  # agent j's place in its own subsystem
-    joint_noise = {j: ControlNoise(torch.diagonal(noise.sigma).repeat(len(m)), noise.lam) for j, m in members.items()}
-    joint_dynamics = {j: TeamDynamics.replicate(agent_dynamics, len(m)) for j, m in members.items()}
+    models = subsystem_models(graph, agent_dynamics, noise) if models is None else models
     params = params or {}
     times = torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device) * dt
     z = torch.randn((n_steps, B, A * nu_a), generator=generator, dtype=x0.dtype, device=x0.device)
@@ -80,12 +81,12 @@ def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, 
         for j in members:
             xj = agents_x[:, index[j]].flatten(1)
             _, grad_v = values[j].value_and_grad_unchecked(xj, times[n], params.get(j))
-            u = lsoc_control(-grad_v[follows, rows] / values[j].lam, xj, joint_dynamics[j], joint_noise[j])
+            u = lsoc_control(-grad_v[follows, rows] / values[j].lam, xj, *models[j])
             parts.append(u.view(B, len(index[j]), nu_a)[:, own[j]])
         u = torch.stack(parts, 1)  # (B, A, nu_a): every agent's own control
         for j in members:
             uj = u[:, index[j]].flatten(1)
-            step_cost = 0.5 * ((uj @ joint_noise[j].control_weight) * uj).sum(-1) + running[j](agents_x[:, index[j]].flatten(1), t)
+            step_cost = 0.5 * ((uj @ models[j][1].control_weight) * uj).sum(-1) + running[j](agents_x[:, index[j]].flatten(1), t)
             cost[j] = cost[j] + step_cost * dt
         x = euler_maruyama_step(team, x, t, u.flatten(1) + noise_velocity[n], dt)
         states.append(x)
@@ -153,6 +154,7 @@ class TeamClosedLoopTrainer:
         (self.n_tasks,) = self.n_tasks
         self.starts, self.tasks = starts, tasks
         self.members = graph.subsystems()
+        self.models = subsystem_models(graph, agent_dynamics, noise)
         self.parameters = [p for value in self.values.values() for p in value.parameters()]
         self.optimizer = torch.optim.Adam(self.parameters, lr=check_positive_float("lr", lr))
         self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.steps, eta_min=lr_final)
@@ -173,14 +175,13 @@ class TeamClosedLoopTrainer:
             drawn = self.tasks.sample(self.paths, self.generator)
             params = {j: drawn.repeat(1, len(m)) for j, m in self.members.items()}
         costs, paths = team_closed_loop_costs(self.graph, self.agent_dynamics, self.noise, self.values, self.running, x0, dt=self.dt,
-                                              n_steps=self.n_steps, follows=follows, params=params, generator=self.generator)  # fmt: skip
+                                              n_steps=self.n_steps, follows=follows, params=params, generator=self.generator,
+                                              models=self.models)  # fmt: skip
         own = own_paths(follows, self.n_tasks)
         total, cost_part, residual_part = 0.0, {}, {}
         for j, value in self.values.items():
             cost = ((own * costs[j]).sum(1) / own.sum(1).clamp_min(1)).sum() / value.value_scale
-            dynamics = TeamDynamics.replicate(self.agent_dynamics, len(self.members[j]))
-            joint_noise = ControlNoise(torch.diagonal(self.noise.sigma).repeat(len(self.members[j])), self.noise.lam)
-            v, increments, final = step_terms(value, dynamics, joint_noise, self.running[j], paths[j])
+            v, increments, final = step_terms(value, *self.models[j], self.running[j], paths[j])
             residual, _ = path_loss("path", v, increments, final, own.unsqueeze(1) & paths[j].active, value.value_scale)
             total = total + cost + residual
             cost_part[j], residual_part[j] = cost.item(), residual.item()

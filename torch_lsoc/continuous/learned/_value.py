@@ -94,6 +94,11 @@ class _LearnedValue(nn.Module):
     def device(self) -> torch.device:
         return self.x_mean.device
 
+    def _network_share(self, t: Tensor) -> Tensor:
+        """The weight of ``s·N`` in ``V`` at time ``t``: ``τ/t_f`` (additive form) or ``1 − exp(−τ/τ_b)`` (blended form)."""
+        tau = self.t_final - t
+        return tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
+
     def final_weight(self, t: Tensor) -> Tensor | float:
         """The weight of ``h`` in ``V`` at time ``t``: 1 (additive form) or ``exp(−τ/τ_b)`` (blended form)."""
         return 1.0 if self.final_blend is None else torch.exp(-(self.t_final - t) / self.final_blend)
@@ -159,9 +164,7 @@ class _LearnedValue(nn.Module):
         rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
         if params is not None:
             rest.append(((params - self.p_mean) / self.p_scale).expand(*batch, self.n_params))
-        tau = self.t_final - t
-        shape = tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
-        factor = (self.value_scale * shape).expand(batch)
+        factor = (self.value_scale * self._network_share(t)).expand(batch)
         z = torch.cat([x_hat, *rest], -1)
         if self.mlp_unactuated is None:
             out, dx = self._run(self.mlp.layers, z, batch, grad)
@@ -187,8 +190,7 @@ class _LearnedValue(nn.Module):
         batch = x.shape[:-1]
         out, dx = mlp_forward_and_input_grad([(w_x, torch.addcmul(b_0, w_t, t)), *layers], self.mlp.activation,
                                              x.reshape(-1, self.nx), self.nx, fused_slope=True)
-        tau = self.t_final - t
-        shape = tau / self.t_final if self.final_blend is None else 1 - torch.exp(-tau / self.final_blend)
+        shape = self._network_share(t)
         return (out.T * shape).reshape(-1, *batch), (dx.transpose(0, 1) * shape).reshape(-1, *batch, self.nx)
 
     def _folded_layers(self) -> list[tuple[Tensor, Tensor]]:
