@@ -52,6 +52,7 @@ from torch_lsoc.continuous.learned import (
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F32 = torch.float32
+SUBSTEPS = int(os.environ.get("BENCH_SUBSTEPS", 10))
 SECTIONS = ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d", "speed")
 
 
@@ -126,12 +127,12 @@ class Riccati:
         return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
 
 
-def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0):
+def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, substeps: int = SUBSTEPS, quadrature: str = "trapezoid"):
     torch.manual_seed(seed)
     network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32)
     starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.9 * problem.t_final, dtype=F32)
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
-    config = TrainingConfig(steps=steps, paths=paths, dt=dt, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
+    config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=substeps, quadrature=quadrature, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
     start = time.perf_counter()
     history = trainer.train()

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from .._validate import check_like, tolerance
-from ._expectation import evaluation_operator, policy_expectation
+from ._expectation import evaluation_operator, linear_expectation, policy_expectation
 from ._gmres import gmres
 from ._operator import log_passive_apply
 from ._passive import as_passive
@@ -80,7 +80,7 @@ def evaluate_policy(
     exit_cost = torch.where(boundary & ~infinite, h, 0)
     rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
 
-    apply = evaluation_operator(expect, (n_tasks, *shape), active)
+    apply = evaluation_operator(linear_expectation(potential, normaliser, passive) or expect, (n_tasks, *shape), active)
     rtol = tolerance("evaluate", q.dtype) if rtol is None else rtol
     interior_value, matvecs, first = gmres(apply, rhs, rtol=rtol, max_matvecs=max_matvecs)
     # One step of iterative refinement against the exact residual; its right-hand side is the

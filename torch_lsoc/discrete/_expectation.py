@@ -7,10 +7,12 @@ computed as one positive mode product in log space after a shift (see :func:`pol
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-from ._operator import Buffers, log_passive_apply
+from ._operator import JOINT_EXP_FLOOR, JOINT_SAFE_LOG_SUM, Buffers, _joint_linear, finite, log_passive_apply
 from ._passive import KroneckerPassive
 
 
@@ -41,6 +43,38 @@ def policy_expectation(potential: Tensor, passive: KroneckerPassive, buffers: Bu
         return mapped - shift
 
     return expect, normaliser
+
+
+def linear_expectation(potential: Tensor, normaliser: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None):
+    """``v ↦ E_u[v]`` for ``v`` of any sign in linear space, or ``None`` where the spread of
+    ``potential`` does not allow it; ``normaliser`` is :func:`policy_expectation`'s. The operator
+    GMRES applies.
+
+    ``E_u[v](x̄) = G[e^{φ - s} v](x̄) · e^{s - N(x̄)}`` with ``s`` each task's max of ``φ`` and
+    ``N = log G[e^φ]``: one multiply, the joint linear product and one multiply per call, against a
+    log, a log-space product and an exp. Its absolute error is ``~ eps · E_u[|v|]``, as the shifted
+    log-space form's ``eps · max(-v)``, wherever ``N - s`` stays above the joint path's trusted sum
+    (float64 ``-550``, float32 ``-58``: no state's normaliser is made of floored terms).
+    """
+    buffers = Buffers() if buffers is None else buffers
+    lead = potential.ndim - len(passive.factors)
+    shift = torch.nan_to_num(potential.amax(tuple(range(lead, potential.ndim)), keepdim=True), neginf=0.0)
+    reached = finite(normaliser)
+    if not bool(torch.where(reached, normaliser - shift, math.inf).amin() >= JOINT_SAFE_LOG_SUM[potential.dtype]):
+        return None
+    weights = torch.where(finite(potential), (potential - shift).clamp_min(JOINT_EXP_FLOOR[potential.dtype]).exp(), 0)
+    inverse = torch.where(reached, (shift - normaliser).exp(), 0)
+
+    def expect(v: Tensor) -> Tensor:
+        return _joint_linear(torch.mul(v, weights, out=buffers.take(v)), passive, lead, buffers).mul_(inverse)
+
+    return expect
+
+
+def signed_policy_expectation(potential: Tensor, passive: KroneckerPassive, buffers: Buffers | None = None):
+    """:func:`policy_expectation` for ``v`` of any sign: :func:`linear_expectation` where the spread allows."""
+    expect, normaliser = policy_expectation(potential, passive, buffers)
+    return linear_expectation(potential, normaliser, passive, buffers) or expect, normaliser
 
 
 def evaluation_operator(expect, shape: tuple[int, ...], active: Tensor):

@@ -19,7 +19,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._expectation import evaluation_operator, policy_expectation
+from ._expectation import evaluation_operator, signed_policy_expectation
 from ._fixed_point import bellman_update
 from ._gmres import gmres
 from ._operator import Buffers
@@ -51,7 +51,7 @@ class KrylovRun:
         active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
         residual = torch.where(active, (bellman_update(problem, log_z, self.buffers) - log_z).reshape(n_tasks, -1), 0)
         delta, used, linear_residual = gmres(
-            evaluation_operator(policy_expectation(log_z, problem.passive, self.buffers)[0], log_z.shape, active),
+            evaluation_operator(signed_policy_expectation(log_z, problem.passive, self.buffers)[0], log_z.shape, active),
             residual,
             rtol=rtol,
             restart=self.restart,

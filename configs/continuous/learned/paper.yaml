@@ -30,7 +30,9 @@ training:
   paths: 128
   reuse: 4
   dt: 0.4
+  substeps: 1
   loss: path
+  quadrature: left
   lr: 1.0e-3
   lr_final: 1.0e-5
   clip: 1.0

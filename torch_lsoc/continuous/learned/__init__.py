@@ -4,7 +4,7 @@ Shapes: ``F`` tasks, ``B`` any batch, ``N`` steps, ``nx``/``nu`` state and contr
 """
 
 from ._checkpoint import load_value_network, problem_fingerprint, read_checkpoint, save_checkpoint
-from ._losses import LOSSES, path_loss, step_terms
+from ._losses import LOSSES, QUADRATURES, path_loss, step_terms
 from ._mlp import ACTIVATIONS, GradientMLP
 from ._model import LearnedDesirability, composite_log_z
 from ._paths import TrainingPaths, sample_training_paths
@@ -16,7 +16,7 @@ from ._training import TrainingConfig, TrainingDiverged, TrainingHistory, ValueT
 from ._value import ConditionedValueNetwork, TaskValues, ValueNetwork, actuated_coordinates
 
 __all__ = [
-    "ACTIVATIONS", "LOSSES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",
+    "ACTIVATIONS", "LOSSES", "QUADRATURES", "BoxStarts", "BoxTasks", "ConditionedValueNetwork", "GaussianStarts", "GradientMLP",
     "LearnedDesirability", "MixedStarts", "TaskValues", "TrainingConfig", "TrainingDiverged", "TrainingHistory",
     "TrainingPaths", "TrajectoryStarts", "ValueNetwork", "ValueTrainer", "actuated_coordinates", "closed_loop_costs", "component_team_runs", "composite_log_z", "load_value_network", "path_loss",
     "problem_fingerprint", "read_checkpoint", "relative_entropy_loss", "sample_training_paths", "save_checkpoint", "step_terms", "subsystem_models", "team_starts",

@@ -6,6 +6,13 @@ step (Euler, left point),
     a_n = [q − ½ ‖σᵀBᵀ∇V‖²/λ − ∇VᵀB u] dt − ∇VᵀB σ Δw,       V(x_n, t_n) ≈ h(x_N) + Σ_{m≥n} a_m,
 
 with an error that vanishes with ``dt`` for the true ``V`` *on every path*, not only on average.
+Its mean, O(dt²) a step, adds up to an O(dt) error of the ``V`` the losses learn. With
+``quadrature="trapezoid"`` the ``dt`` part is the mean of its values at both ends of the step
+(the control ``u_n`` at both, as the path applied it): the mean error of the sum falls to O(dt²)
+while the noise part stays left-point (Itô). Together with training paths simulated on substeps
+(:mod:`._paths`) this removes the leading bias; on the damped-oscillator Riccati problem at
+``dt = 0.05`` the bias of the learned ``V`` is 5.3 % of its RMS with the left point, 2.3 % with
+the trapezoid and 0.23 % with the trapezoid on 10 substeps (docs/learned.md).
 
 - ``"path"`` (default): the mean over every step ``n`` of every path of the squared residual
   ``R_n = h(x_N) + Σ_{m≥n} a_m − V_θ(x_n, t_n)`` (the BSDE residual from each point to the end).
@@ -35,21 +42,33 @@ from .._noise import ControlNoise
 from ._paths import TrainingPaths
 
 LOSSES = ("path", "log_variance", "one_step")
+QUADRATURES = ("left", "trapezoid")
 
 
-def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths
-               ) -> tuple[Tensor, Tensor, Tensor]:
+def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths,
+               quadrature: str = "left") -> tuple[Tensor, Tensor, Tensor]:
     """``V_θ (F, N, B)`` at every step, the increments ``a (F, N, B)`` (zero before a path's start)
-    and the final costs ``h(x_N) (F, B)``."""
+    and the final costs ``h(x_N) (F, B)``; ``quadrature`` one of :data:`QUADRATURES` (the module's
+    docstring says what each bounds)."""
+    if quadrature not in QUADRATURES:
+        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
     N, dt = paths.controls.shape[0], float(paths.times[1] - paths.times[0])
-    x = paths.states[:-1]
+    ends = quadrature == "trapezoid"
+    x, times = (paths.states, paths.times) if ends else (paths.states[:-1], paths.times[:-1])
     params = None if paths.params is None else paths.params.unsqueeze(0)
-    value, grad_v = network.value_and_grad_unchecked(x, paths.times[:-1].unsqueeze(-1), params)
-    bt_grad = dynamics.control_adjoint(x, grad_v)  # Bᵀ∇V (F, N, B, nu)
+    value, grad_v = network.value_and_grad_unchecked(x, times.unsqueeze(-1), params)
+    bt_grad = dynamics.control_adjoint(x, grad_v)  # Bᵀ∇V (F, N(+1), B, nu)
     scaled = bt_grad @ noise.sigma  # σᵀBᵀ∇V as rows
     q = running_cost(x, 0.0) if getattr(running_cost, "time_invariant", False) else (
-        torch.stack([running_cost(x[n], float(paths.times[n])) for n in range(N)]) if running_cost is not None else 0.0)
-    drift = q - 0.5 * scaled.pow(2).sum(-1) / noise.lam - (bt_grad * paths.controls).sum(-1)
+        torch.stack([running_cost(x[n], float(times[n])) for n in range(x.shape[0])]) if running_cost is not None else 0.0)
+    own = q - 0.5 * scaled.pow(2).sum(-1) / noise.lam  # the dt part without the control term
+    if ends:
+        # Step n's control at both of its ends: ½[g(x_n, u_n) + g(x_{n+1}, u_n)].
+        own = own[:, :N] + own[:, 1:]
+        drift = 0.5 * (own - ((bt_grad[:, :N] + bt_grad[:, 1:]) * paths.controls).sum(-1))
+        value, scaled = value[:, :N], scaled[:, :N]
+    else:
+        drift = own - (bt_grad * paths.controls).sum(-1)
     increments = drift * dt - (scaled * paths.noise).sum(-1) * math.sqrt(dt)
     increments = torch.where(paths.active, increments, 0.0)
     return value, increments, network.final_value(paths.states[-1], paths.params)

@@ -4,7 +4,11 @@ The identity a learned value is trained on holds along paths of ``dx = f dt + B(
 for *any* adapted control ``u`` (docs/math.md §1), so the paths may follow the current network's
 control, perturbed to explore, and may be reused for several optimisation steps. Every path runs
 on one time grid ``t_n = n·dt`` to ``t_f``; a path that starts later waits at its start state
-until its start step (masked out of every loss). Shapes: ``N`` steps, ``B`` paths, ``F`` tasks.
+until its start step (masked out of every loss). With ``substeps = k`` each step of the grid is
+simulated as ``k`` Euler–Maruyama steps of ``dt/k`` under the step's control (the network is
+evaluated on the grid only): an Euler chain of step ``dt`` is not a sample of the SDE, and its
+mean drifts from the SDE's by O(dt²) a step, which the losses would learn as an O(dt) error of
+``V`` (docs/math.md §1). Shapes: ``N`` steps, ``B`` paths, ``F`` tasks.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ class TrainingPaths:
 
     Attributes:
         states: ``(N+1, B, nx)``; controls: ``(N, B, nu)`` applied controls ``u`` (without the
-            noise); noise: ``(N, B, nu)`` standard-normal increments (``Δw = √dt · noise``).
+            noise); noise: ``(N, B, nu)`` standard-normal increments of each grid step
+            (``Δw = √dt · noise``, the sum over its substeps).
         times: ``(N+1,)``; start: ``(B,)`` each path's start step; params: ``(B, p)`` task
             parameters (conditioned networks) or ``None``; follows: ``(B,)`` the task whose
             control each path follows.
@@ -69,20 +74,24 @@ def exploration_noise(shape: tuple[int, ...], std: Tensor, rho: float, generator
 def sample_training_paths(network, dynamics: ControlAffineSDE, noise: ControlNoise, x0: Tensor, start: Tensor, *,
                           dt: float, n_steps: int, params: Tensor | None, follows: Tensor, exploration: Tensor,
                           correlation: float, generator: torch.Generator, controlled: bool = True,
-                          control_limit: Tensor | None = None) -> TrainingPaths:
+                          control_limit: Tensor | None = None, substeps: int = 1) -> TrainingPaths:
     """Simulate ``B`` paths from ``x0 (B, nx)`` at start steps ``start (B,)``.
 
     Path ``b`` applies task ``follows_b``'s learned control ``σσᵀBᵀ∇log Z_θ`` (``controlled``;
     else none) plus exploration of s.d. ``exploration (nu,)`` and per-step correlation ``correlation``.
     ``control_limit (nu,)`` bounds the learned part per channel: early in training a network's
     control can be far too large and throw the paths out of the region of interest, and the
-    identity the losses use holds for the bounded control as for any other.
+    identity the losses use holds for the bounded control as for any other. ``substeps``: Euler
+    steps per grid step (the module's docstring says why).
     """
     B, nu = x0.shape[0], noise.nu
     times = torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device) * dt
-    z = torch.randn((n_steps, B, nu), generator=generator, dtype=x0.dtype, device=x0.device)
+    fine = torch.randn((n_steps, substeps, B, nu) if substeps > 1 else (n_steps, B, nu), generator=generator, dtype=x0.dtype,
+                       device=x0.device)
     push = exploration_noise((n_steps, B, nu), exploration, correlation, generator, x0)
-    noise_velocity = z @ (noise.sigma.T / math.sqrt(dt))
+    h = dt / substeps
+    noise_velocity = fine @ (noise.sigma.T / math.sqrt(h))
+    z = fine.sum(1) / math.sqrt(substeps) if substeps > 1 else fine
     states = x0.new_empty(n_steps + 1, B, x0.shape[-1])
     controls = torch.empty_like(push)
     rows = torch.arange(B, device=x0.device)
@@ -97,6 +106,11 @@ def sample_training_paths(network, dynamics: ControlAffineSDE, noise: ControlNoi
             controls[n] = u + push[n]
         else:
             controls[n] = push[n]
-        moved = euler_maruyama_step(dynamics, x, float(times[n]), controls[n] + noise_velocity[n], dt)
+        if substeps == 1:
+            moved = euler_maruyama_step(dynamics, x, float(times[n]), controls[n] + noise_velocity[n], dt)
+        else:
+            moved = x
+            for j in range(substeps):
+                moved = euler_maruyama_step(dynamics, moved, float(times[n]) + j * h, controls[n] + noise_velocity[n, j], h)
         x = states[n + 1] = torch.where((n >= start).unsqueeze(-1), moved, x)
     return TrainingPaths(states, controls, z, times, start, params, follows)

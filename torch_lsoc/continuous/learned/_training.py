@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int
 from ._checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
-from ._losses import LOSSES, path_loss, step_terms
+from ._losses import LOSSES, QUADRATURES, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
 
@@ -40,7 +40,10 @@ class TrainingConfig:
         steps: optimisation steps; paths: paths per rollout batch; reuse: optimisation steps per
             batch (the identity holds for any recorded control, so a batch may serve several).
         dt: the training time step (``t_f`` must be a multiple of it).
-        loss: one of :data:`~._losses.LOSSES`.
+        substeps: Euler steps of ``dt/substeps`` per training step in the training paths (the
+            network is evaluated every ``dt``; :mod:`._paths` says why more than one).
+        loss: one of :data:`~._losses.LOSSES`; quadrature: one of :data:`~._losses.QUADRATURES`,
+            how the ``dt`` part of each step's increment is integrated (:mod:`._losses`).
         lr, lr_final: Adam's learning rate, decayed by a cosine to ``lr_final``.
         clip: the gradient-norm clipping threshold.
         exploration: s.d. per control channel of the perturbation added to the learned control
@@ -73,7 +76,9 @@ class TrainingConfig:
     paths: int = 256
     reuse: int = 1
     dt: float = 0.02
+    substeps: int = 1
     loss: str = "path"
+    quadrature: str = "trapezoid"
     lr: float = 3e-3
     lr_final: float = 3e-5
     clip: float = 10.0
@@ -97,7 +102,7 @@ class TrainingConfig:
             value = getattr(self, key)
             if value is not None and not isinstance(value, (int, float)):
                 object.__setattr__(self, key, tuple(float(v) for v in value))
-        for key in ("steps", "paths", "reuse", "relative_entropy_paths"):
+        for key in ("steps", "paths", "reuse", "relative_entropy_paths", "substeps"):
             check_positive_int(key, getattr(self, key))
         if isinstance(self.relative_entropy_steps, bool) or not isinstance(self.relative_entropy_steps, int) or self.relative_entropy_steps < 0:
             raise ValueError(f"relative_entropy_steps must be a non-negative integer, got {self.relative_entropy_steps!r}")
@@ -105,6 +110,8 @@ class TrainingConfig:
             check_positive_float(key, getattr(self, key))
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.quadrature not in QUADRATURES:
+            raise ValueError(f"quadrature must be one of {QUADRATURES}, got {self.quadrature!r}")
         if not 0 <= self.restarts < 1:
             raise ValueError(f"restarts must be in [0, 1), got {self.restarts}")
         if not self.exploration_time >= 0:
@@ -245,7 +252,7 @@ class ValueTrainer:
         return sample_training_paths(
             net, self.dynamics, self.noise, x0, start, dt=cfg.dt, n_steps=self.n_steps, params=params, follows=follows,
             exploration=self.exploration, correlation=self.correlation, generator=self.generator, controlled=controlled,
-            control_limit=self.control_limit)
+            control_limit=self.control_limit, substeps=cfg.substeps)
 
     def closed_loop(self) -> tuple[Tensor, Tensor, Tensor]:
         """The second phase's loss on a new batch of closed-loop paths: relative entropy plus the
@@ -283,7 +290,7 @@ class ValueTrainer:
         """Normalise the network's inputs and value scale from a first batch of uncontrolled paths."""
         paths = self.sample(controlled=False)
         with torch.no_grad():
-            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature)
             # Cost to go from each path's start (of an uncontrolled path: a scale, not the value).
             rows = torch.arange(paths.start.shape[0], device=paths.start.device)
             start_states = paths.states[paths.start, rows]
@@ -299,7 +306,7 @@ class ValueTrainer:
     def renormalise(self, paths: TrainingPaths) -> None:
         """Refit the network's normalisation to ``paths`` (states and cost-to-go scale), keeping its function."""
         with torch.no_grad():
-            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+            _, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature)
             to_go = final.unsqueeze(1) + increments.flip(1).cumsum(1).flip(1)  # (F, N, B)
             if self.network.final_blend is None:
                 to_go = to_go - self.network.final_value(paths.states[:-1], None if paths.params is None else paths.params.unsqueeze(0))
@@ -310,7 +317,7 @@ class ValueTrainer:
             self.optimizer.state.pop(param, None)
 
     def loss(self, paths: TrainingPaths):
-        value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths)
+        value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature)
         active = paths.active
         if self.config.own_paths and self.network.n_tasks > 1:
             active = active.unsqueeze(0) & own_paths(paths.follows, self.network.n_tasks).unsqueeze(1)
@@ -337,7 +344,8 @@ class ValueTrainer:
         training = payload.get("training")
         if training is None:
             raise ValueError(f"{self.checkpoint} holds a network without training state: it cannot be resumed")
-        saved = {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
+        # Checkpoints from before a setting existed were trained as its old behaviour.
+        saved = {"substeps": 1, "quadrature": "left"} | {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
         if saved != asdict(self.config):
             ours = asdict(self.config)
             changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
