@@ -1,6 +1,7 @@
 """Bench: learned values against closed forms, and a learned control step against a path-integral update.
 
-One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss:
+One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss with the
+trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
 (a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
     (σ = λ = α = 1, T = 1), starts ``x0 ~ N(0, I)``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
@@ -52,7 +53,6 @@ from torch_lsoc.continuous.learned import (
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F32 = torch.float32
-SUBSTEPS = int(os.environ.get("BENCH_SUBSTEPS", 10))
 SECTIONS = ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d", "speed")
 
 
@@ -66,6 +66,7 @@ class Brownian:
         self.noise = ControlNoise(torch.full((n,), sigma, dtype=F32), lam)
         self.final_cost = QuadraticFinalCost(self.goals.to(F32), alpha)
         self.running_cost = None
+        self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
@@ -93,6 +94,7 @@ class Riccati:
         self.noise = ControlNoise(torch.tensor([self.sigma], dtype=F32), self.lam)
         self.final_cost = QuadraticFinalCost(torch.zeros(1, 2, dtype=F32), matrix=self.Qf.to(F32))
         self.running_cost = QuadraticCost(self.Q.to(F32))
+        self.substeps = 10  # an Euler chain with drift is biased by O(dt) (docs/math.md §1)
         R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
         S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
         f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
@@ -127,12 +129,12 @@ class Riccati:
         return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
 
 
-def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, substeps: int = SUBSTEPS, quadrature: str = "trapezoid"):
+def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0):
     torch.manual_seed(seed)
     network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32)
     starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.9 * problem.t_final, dtype=F32)
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
-    config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=substeps, quadrature=quadrature, lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
+    config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
     start = time.perf_counter()
     history = trainer.train()

@@ -29,3 +29,27 @@ def test_the_matvec_cap_returns_the_best_so_far_with_its_residual():
     assert matvecs == 6
     true_rel = (b - x @ M.T).norm(dim=1) / b.norm(dim=1)
     torch.testing.assert_close(rel, true_rel, rtol=1e-6, atol=1e-14)  # the reported residual is the real one
+
+
+def test_a_slowly_mixing_chain_is_solved_to_the_tolerance_with_its_true_residual():
+    """A lazy random walk on a 200-state path that leaks 1e-3 a step: Krylov vectors lose their
+    orthogonality fast, so the second Gram–Schmidt pass runs; the residual GMRES reports must be
+    the true one and the solution the direct solve's."""
+    n = 200
+    walk = torch.zeros(n, n, dtype=F64)
+    idx = torch.arange(n)
+    walk[idx, idx] = 0.5
+    walk[idx[1:], idx[:-1]] = 0.25
+    walk[idx[:-1], idx[1:]] = 0.25
+    walk[0, 0] += 0.25
+    walk[-1, -1] += 0.25
+    M = torch.eye(n, dtype=F64) - 0.999 * walk
+    b = torch.randn(2, n, generator=torch.Generator().manual_seed(2), dtype=F64)
+    x, matvecs, rel = gmres(lambda v: v @ M.T, b, rtol=1e-11, restart=40)
+    exact = torch.linalg.solve(M, b.T).T
+    assert bool((rel <= 1e-11).all())
+    true_rel = (b - x @ M.T).norm(dim=1) / b.norm(dim=1)
+    assert bool((true_rel <= 1e-10).all())
+    # The forward error is bounded by the condition number (1.0e3 here) times the relative residual.
+    cond = torch.linalg.cond(M).item()
+    assert bool(((x - exact).norm(dim=1) / exact.norm(dim=1) <= cond * true_rel).all())
