@@ -10,9 +10,9 @@ Its mean, O(dt²) a step, adds up to an O(dt) error of the ``V`` the losses lear
 ``quadrature="trapezoid"`` the ``dt`` part is the mean of its values at both ends of the step
 (the control ``u_n`` at both, as the path applied it): the mean error of the sum falls to O(dt²)
 while the noise part stays left-point (Itô). Together with training paths simulated on substeps
-(:mod:`._paths`) this removes the leading bias; on the damped-oscillator Riccati problem at
-``dt = 0.05`` the bias of the learned ``V`` is 5.3 % of its RMS with the left point, 2.3 % with
-the trapezoid and 0.23 % with the trapezoid on 10 substeps (docs/learned_experiment.md).
+(:mod:`._paths`) this removes the leading bias: on a damped oscillator at ``dt = 0.05`` the true
+``V``'s mean residual over the path is 6.5 % of ``V(x_0)`` with the left point, 2.3 % with the
+trapezoid and 0.07 % with the trapezoid on 10 substeps (docs/math.md §1; the tests measure it).
 
 - ``"path"`` (default): the mean over every step ``n`` of every path of the squared residual
   ``R_n = h(x_N) + Σ_{m≥n} a_m − V_θ(x_n, t_n)`` (the BSDE residual from each point to the end).

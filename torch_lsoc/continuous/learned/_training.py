@@ -40,8 +40,9 @@ class TrainingConfig:
         steps: optimisation steps; paths: paths per rollout batch; reuse: optimisation steps per
             batch (the identity holds for any recorded control, so a batch may serve several).
         dt: the training time step (``t_f`` must be a multiple of it).
-        substeps: Euler steps of ``dt/substeps`` per training step in the training paths (the
-            network is evaluated every ``dt``; :mod:`._paths` says why more than one).
+        substeps: Euler steps of ``dt/substeps`` per training step in the path-loss phase's
+            training paths (the network is evaluated every ``dt``; :mod:`._paths` says why more
+            than one). The relative-entropy phase simulates its closed loop on ``dt``.
         loss: one of :data:`~._losses.LOSSES`; quadrature: one of :data:`~._losses.QUADRATURES`,
             how the ``dt`` part of each step's increment is integrated (:mod:`._losses`).
         lr, lr_final: Adam's learning rate, decayed by a cosine to ``lr_final``.
