@@ -59,7 +59,7 @@ def team_closed_loop_stage(problem: ContinuousProblem, spec, networks: dict, con
     trainer = TeamClosedLoopTrainer(
         problem.graph, problem.dynamics, problem.noise, networks, problem.running, GaussianStarts(like.flatten(), noise),
         steps=stage.steps, paths=stage.paths, lr=stage.lr, lr_final=stage.lr_final, clip=spec.training.clip, dt=spec.training.dt,
-        tasks=tasks, seed=spec.training.seed + 7000 + int(conditioned), checkpoint=Path(folder) / STAGE_DIR / f"state_{kind}.pt",
+        quadrature=spec.training.quadrature, tasks=tasks, seed=spec.training.seed + 7000 + int(conditioned), checkpoint=Path(folder) / STAGE_DIR / f"state_{kind}.pt",
         checkpoint_every=spec.training.checkpoint_every, callback=lambda step, record: callback(kind, step, record))  # fmt: skip
     start = time.perf_counter()
     try:

@@ -34,7 +34,7 @@ from .._gradient import lsoc_control
 from .._noise import ControlNoise
 from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
-from ._losses import path_loss, step_terms
+from ._losses import QUADRATURES, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
 from ._training import TrainingDiverged, step_done
@@ -124,6 +124,7 @@ class TeamClosedLoopTrainer:
         steps, paths, lr, lr_final, clip, dt: Adam with a cosine schedule from ``lr`` to ``lr_final``
             over ``steps`` steps of ``paths`` new team paths each, gradient norm clipped at ``clip``,
             time step ``dt`` (``t_f`` a multiple of it).
+        quadrature: how the path-loss part integrates each step's ``dt`` term (:data:`~._losses.QUADRATURES`).
         tasks: for conditioned values, a sampler of one agent's task parameters ``(B, p_a)`` (each
             subsystem's are its members' repeated), or ``None`` (paths follow tasks ``b mod F``).
         checkpoint: a file for the training state (written atomically every ``checkpoint_every``
@@ -133,7 +134,7 @@ class TeamClosedLoopTrainer:
 
     def __init__(self, graph: AgentGraph, agent_dynamics: ControlAffineSDE, noise: ControlNoise, values: Mapping[int, object],
                  running: Mapping[int, object], starts, *, steps: int, paths: int, lr: float, lr_final: float, clip: float, dt: float,
-                 tasks=None, seed: int = 0, checkpoint: str | Path | None = None, checkpoint_every: int = 0,
+                 quadrature: str = "trapezoid", tasks=None, seed: int = 0, checkpoint: str | Path | None = None, checkpoint_every: int = 0,
                  callback: Callable[[int, dict], None] | None = None):  # fmt: skip
         self.graph, self.agent_dynamics, self.noise, self.values, self.running = graph, agent_dynamics, noise, dict(values), dict(running)
         for j, value in self.values.items():
@@ -145,6 +146,9 @@ class TeamClosedLoopTrainer:
         (t_final,) = t_final
         self.steps, self.paths = check_positive_int("steps", steps), check_positive_int("paths", paths)
         self.dt, self.clip = check_positive_float("dt", dt), check_positive_float("clip", clip)
+        if quadrature not in QUADRATURES:
+            raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
+        self.quadrature = quadrature
         self.n_steps = round(t_final / self.dt)
         if self.n_steps < 1 or abs(self.n_steps * self.dt - t_final) > 1e-9 * t_final:
             raise ValueError(f"t_final = {t_final} must be a positive multiple of dt = {dt}")
@@ -181,7 +185,7 @@ class TeamClosedLoopTrainer:
         total, cost_part, residual_part = 0.0, {}, {}
         for j, value in self.values.items():
             cost = ((own * costs[j]).sum(1) / own.sum(1).clamp_min(1)).sum() / value.value_scale
-            v, increments, final = step_terms(value, *self.models[j], self.running[j], paths[j])
+            v, increments, final = step_terms(value, *self.models[j], self.running[j], paths[j], self.quadrature)
             residual, _ = path_loss("path", v, increments, final, own.unsqueeze(1) & paths[j].active, value.value_scale)
             total = total + cost + residual
             cost_part[j], residual_part[j] = cost.item(), residual.item()
