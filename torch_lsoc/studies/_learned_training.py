@@ -35,9 +35,9 @@ from ..continuous.learned import (
     ValueNetwork,
     ValueTrainer,
     actuated_coordinates,
+    subsystem_models,
 )
 from ._continuous import ContinuousProblem
-from ._learned import subsystem_models
 from ._streams import NoiseStreams
 from ._team_closed_loop import TeamClosedLoop, closed_loop_checkpoint, team_closed_loop_stage
 from ._team_rounds import TeamRounds, team_rounds, team_training

@@ -19,7 +19,6 @@ import torch
 
 from ..continuous.learned import BoxTasks, GaussianStarts, TeamClosedLoopTrainer, TrainingDiverged, save_checkpoint
 from ._continuous import ContinuousProblem
-from ._learned import subsystem_models
 
 STAGE_DIR = "team_closed_loop"
 
@@ -66,9 +65,9 @@ def team_closed_loop_stage(problem: ContinuousProblem, spec, networks: dict, con
         history = trainer.train(progress=progress)
     except TrainingDiverged as err:
         raise TrainingDiverged(f"{kind} (team closed loop): {err}") from None
-    models = subsystem_models(problem.graph, problem.dynamics, problem.noise)
     for j, network in networks.items():
-        save_checkpoint(closed_loop_checkpoint(folder, j, conditioned), network, dynamics=models[j][0], noise=models[j][1],
+        dynamics, model_noise = trainer.models[j]
+        save_checkpoint(closed_loop_checkpoint(folder, j, conditioned), network, dynamics=dynamics, noise=model_noise,
                         running_cost=problem.running[j])  # fmt: skip
     return {"steps": stage.steps, "paths": stage.paths, "train_s": history.seconds, "wall_s": time.perf_counter() - start,
             "loss": history.loss, "cost": {str(j): v for j, v in history.cost.items()},

@@ -45,13 +45,18 @@ LOSSES = ("path", "log_variance", "one_step")
 QUADRATURES = ("left", "trapezoid")
 
 
+def check_quadrature(quadrature: str) -> str:
+    if quadrature not in QUADRATURES:
+        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
+    return quadrature
+
+
 def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths,
                quadrature: str = "left") -> tuple[Tensor, Tensor, Tensor]:
     """``V_θ (F, N, B)`` at every step, the increments ``a (F, N, B)`` (zero before a path's start)
     and the final costs ``h(x_N) (F, B)``; ``quadrature`` one of :data:`QUADRATURES` (the module's
     docstring says what each bounds)."""
-    if quadrature not in QUADRATURES:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
+    check_quadrature(quadrature)
     N, dt = paths.controls.shape[0], float(paths.times[1] - paths.times[0])
     ends = quadrature == "trapezoid"
     x, times = (paths.states, paths.times) if ends else (paths.states[:-1], paths.times[:-1])

@@ -34,7 +34,7 @@ from .._gradient import lsoc_control
 from .._noise import ControlNoise
 from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
-from ._losses import QUADRATURES, path_loss, step_terms
+from ._losses import check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
 from ._training import TrainingDiverged, step_done
@@ -146,9 +146,7 @@ class TeamClosedLoopTrainer:
         (t_final,) = t_final
         self.steps, self.paths = check_positive_int("steps", steps), check_positive_int("paths", paths)
         self.dt, self.clip = check_positive_float("dt", dt), check_positive_float("clip", clip)
-        if quadrature not in QUADRATURES:
-            raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
-        self.quadrature = quadrature
+        self.quadrature = check_quadrature(quadrature)
         self.n_steps = round(t_final / self.dt)
         if self.n_steps < 1 or abs(self.n_steps * self.dt - t_final) > 1e-9 * t_final:
             raise ValueError(f"t_final = {t_final} must be a positive multiple of dt = {dt}")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int
 from ._checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
-from ._losses import LOSSES, QUADRATURES, path_loss, step_terms
+from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
 
@@ -111,8 +111,7 @@ class TrainingConfig:
             check_positive_float(key, getattr(self, key))
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.quadrature not in QUADRATURES:
-            raise ValueError(f"quadrature must be one of {QUADRATURES}, got {self.quadrature!r}")
+        check_quadrature(self.quadrature)
         if not 0 <= self.restarts < 1:
             raise ValueError(f"restarts must be in [0, 1), got {self.restarts}")
         if not self.exploration_time >= 0:
