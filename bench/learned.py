@@ -3,10 +3,11 @@
 One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss with the
 trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
 (a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
-    (σ = λ = α = 1, T = 1), starts ``x0 ~ N(0, I)``;
+    (σ = λ = α = 1, T = 1), training paths from ``x0 ~ N(0, I)``, half at ``t = 0`` and half at a time
+    uniform in ``[0, 0.9 T]`` (the same for (b) and (c)), evaluation paths from ``x0 ~ N(0, I)`` at ``t = 0``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
-    solution (RK4 on a fine grid) is the oracle;
+    solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``;
 (c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
     goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
 For each: the relative L2 error of the learned control along the learned policy's own paths, the
@@ -44,6 +45,7 @@ from torch_lsoc.continuous import (
 from torch_lsoc.continuous.learned import (
     GaussianStarts,
     LearnedDesirability,
+    MixedStarts,
     TrainingConfig,
     ValueNetwork,
     ValueTrainer,
@@ -67,6 +69,7 @@ class Brownian:
         self.final_cost = QuadraticFinalCost(self.goals.to(F32), alpha)
         self.running_cost = None
         self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
+        self.final_blend = None  # the additive form: the network's share vanishes with τ, and so does its error
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
@@ -95,6 +98,9 @@ class Riccati:
         self.final_cost = QuadraticFinalCost(torch.zeros(1, 2, dtype=F32), matrix=self.Qf.to(F32))
         self.running_cost = QuadraticCost(self.Q.to(F32))
         self.substeps = 10  # an Euler chain with drift is biased by O(dt) (docs/math.md §1)
+        # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
+        # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel (docs/learned_experiment.md).
+        self.final_blend = 0.1 * t_final
         R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
         S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
         f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
@@ -131,8 +137,13 @@ class Riccati:
 
 def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0):
     torch.manual_seed(seed)
-    network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32)
-    starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.9 * problem.t_final, dtype=F32)
+    network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32,
+                           final_blend=problem.final_blend)
+    # Half the paths start at t = 0, half at a time uniform in [0, 0.9 t_f]. From uniform start times alone,
+    # the paths active at time t are a fraction t/(0.9 t_f) of the batch: the early times, where the
+    # network's share of V is largest, would see the fewest (docs/learned_experiment.md gives the errors).
+    starts = MixedStarts([GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=latest * problem.t_final, dtype=F32)
+                          for latest in (0.9, 0.0)])
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
     config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)

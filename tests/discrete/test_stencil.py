@@ -41,6 +41,7 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
     # Blocks of a few fibres, so that one product spans many blocks, some repaired, some not;
     # stencil products at any size.
     monkeypatch.setattr("torch_lsoc.discrete._operator.STENCIL_BLOCK", 64)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.JOINT_STENCIL_BLOCK", 64)
     monkeypatch.setattr("torch_lsoc.discrete._operator.DENSE_MAX_STATES", 0)
     n = rows * cols
     blocked = [n // 2] if n > 3 else []
@@ -61,6 +62,28 @@ def test_stencil_mode_products_match_dense_logsumexp(monkeypatch, device, rows, 
     assert torch.equal(finite, torch.isfinite(out))
     # Round-off of a few operations on values up to 1e5 in magnitude.
     torch.testing.assert_close(out[finite], ref[finite], rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_joint_path_applies_small_stencils_blockwise(monkeypatch, dtype):
+    # Factors small enough for a dense matmul, on a tensor above the size where the joint path
+    # takes the stencil instead: blocks of a few fibres, every mode, against the dense product.
+    monkeypatch.setattr("torch_lsoc.discrete._operator.JOINT_STENCIL_MIN", 0)
+    monkeypatch.setattr("torch_lsoc.discrete._operator.JOINT_STENCIL_BLOCK", 40)
+    K = KroneckerPassive([GridStencil(blocked_wind(4, 5, [6, 13]), 4, 5), GridStencil(GridWorld(3, 3).wind(torch.float64), 3, 3),
+                          GridStencil(blocked_wind(2, 3, [4]), 2, 3)])
+    log_v = torch.randn(3, 20, 9, 6, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 5
+    log_v[1, 2] = -math.inf
+    buffers = Buffers()
+    out = log_passive_apply(log_v.to(dtype), K.to(dtype=dtype), buffers)
+    assert buffers.joint_misses == 0  # the joint fast path, not the per-mode one
+    ref = _dense_reference(log_v.to(dtype).double(), K)
+    assert torch.equal(torch.isfinite(ref), torch.isfinite(out))
+    # float64: round-off of a few operations on |log v| <= 30; float32: a few ulps of the shifted
+    # logs, which reach about 110 with the 80-nat headroom (ulp 7.6e-6).
+    atol = {torch.float64: 1e-13, torch.float32: 3e-5}[dtype]
+    finite = torch.isfinite(ref)
+    torch.testing.assert_close(out.double()[finite], ref[finite], rtol=1e-13, atol=atol)
 
 
 def test_stencil_float32_far_states(monkeypatch):

@@ -48,6 +48,12 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 # can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
 # 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
 STENCIL_BLOCK = 1 << 20
+# The joint fast path applies a stencil factor of at most DENSE_MAX_STATES states as 5 shifted
+# multiply-adds per block of JOINT_STENCIL_BLOCK elements (whole fibres; on CPU, so that the 5 passes
+# over a block stay in cache) once the tensor has JOINT_STENCIL_MIN elements; below that, one dense
+# matmul (one operation against five per block). Measured on the 2-core machine: see the README.
+JOINT_STENCIL_BLOCK = 1 << 19
+JOINT_STENCIL_MIN = 1 << 20
 # A stencil factor with at most DENSE_MAX_STATES states is applied like a general one, as a dense
 # matmul into a reused buffer. On the per-mode path: on 4 agents × 7×7 from -inf, where the early
 # sweeps repair most states, the whole solve took 463 s with the stencil's blockwise repair
@@ -198,10 +204,11 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     return out.view(shape)
 
 
-def _blocks(v: Tensor) -> tuple[int, list[tuple[slice, slice]]]:
-    """Blocks of whole fibres of ``v (pre, S, post)``: their size and ``(pre, post)`` slices."""
+def _blocks(v: Tensor, block: int | None = None) -> tuple[int, list[tuple[slice, slice]]]:
+    """Blocks of whole fibres of ``v (pre, S, post)`` of about ``block`` elements (default
+    :data:`STENCIL_BLOCK`; off the CPU the whole tensor): their size and ``(pre, post)`` slices."""
     pre, n, post = v.shape
-    block = STENCIL_BLOCK if v.device.type == "cpu" else v.numel()
+    block = (STENCIL_BLOCK if block is None else block) if v.device.type == "cpu" else v.numel()
     rows = max(1, block // (n * post))
     width = post if rows > 1 else max(1, min(post, block // n))
     slices = [(slice(i, i + rows), slice(j, j + width)) for i in range(0, pre, rows) for j in range(0, post, width)]
@@ -242,10 +249,13 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
         dim, n = lead + a, factor.n_states
         pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
         target = buffers.take(e).view(pre, n, post)
-        if n <= DENSE_MAX_STATES:
+        if isinstance(factor, GridStencil) and (n > DENSE_MAX_STATES or e.numel() >= JOINT_STENCIL_MIN):
+            source = e.view(pre, n, post)
+            for i, j in _blocks(source, JOINT_STENCIL_BLOCK)[1]:
+                factor.linear_product(source[i, :, j], target[i, :, j])
+            out = target
+        elif n <= DENSE_MAX_STATES:
             out = _linear_product(factor, e.view(pre, n, post), factor.dense(), target)
-        elif isinstance(factor, GridStencil):
-            out = factor.linear_product(e.view(pre, n, post), target)
         else:
             out = _linear_product(factor, e.view(pre, n, post), None, target)
         buffers.give(e)
