@@ -48,19 +48,20 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 # can wait milliseconds for its second thread (measured: 2^16-element blocks made a product
 # 10× slower). On other devices a block is the whole tensor (a per-block check would be a sync).
 STENCIL_BLOCK = 1 << 20
-# The joint fast path applies a stencil factor of at most DENSE_MAX_STATES states as 5 shifted
-# multiply-adds per block of JOINT_STENCIL_BLOCK elements (whole fibres; on CPU, so that the 5 passes
-# over a block stay in cache) once the tensor has JOINT_STENCIL_MIN elements; below that, one dense
-# matmul (one operation against five per block). Measured on the 2-core machine: see the README.
+# The joint fast path applies a stencil factor as 5 shifted multiply-adds per block of
+# JOINT_STENCIL_BLOCK elements (whole fibres; on CPU, so that the 5 passes over a block stay in
+# cache) once the tensor has JOINT_STENCIL_MIN elements; a smaller factor on a smaller tensor by one
+# dense matmul (one operation against five per block). Measured on the idle 2-core machine, float64,
+# 4 agents × 7×7 (23 M elements), each of the 4 mode products: 50-83 ms as a matmul, 54-93 ms as
+# 5 passes over the whole tensor, 32-48 ms in blocks of 2^19 (2^15: 97-106 ms, the ops' parallel
+# regions dominate; 2^21: 51-85 ms); float32 22-26 ms against 32-43 ms. On the paper's subsystem
+# with F = 64 (10^6 elements) the two were within the machine's noise (0.17-0.19 s and 0.19-0.21 s).
 JOINT_STENCIL_BLOCK = 1 << 19
 JOINT_STENCIL_MIN = 1 << 20
-# A stencil factor with at most DENSE_MAX_STATES states is applied like a general one, as a dense
-# matmul into a reused buffer. On the per-mode path: on 4 agents × 7×7 from -inf, where the early
-# sweeps repair most states, the whole solve took 463 s with the stencil's blockwise repair
-# against 314 s for the gathered repair (both under load). On the joint path: 4 agents × 7×7,
-# 23 M doubles, each of the 4 mode products took 0.06-0.08 s as a matmul against 0.13-0.14 s as
-# 5 shifted multiply-adds (which read and write the whole tensor 5 times); on the paper's
-# subsystem, 31 250 elements, 1.3 ms against 2.2 ms per sweep.
+# A stencil factor with at most DENSE_MAX_STATES states is applied like a general one on the
+# per-mode path, as a dense matmul: on 4 agents × 7×7 from -inf, where the early sweeps repair most
+# states, the whole solve took 463 s with the stencil's blockwise repair against 314 s for the
+# gathered repair (both under load).
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
 # The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
