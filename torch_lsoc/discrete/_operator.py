@@ -38,6 +38,10 @@ from ._support import any_successor, successor_in
 # product to about 8 bytes × this in float64, whatever the joint state size.
 CHUNK_ELEMENTS = 1 << 23
 # Factors up to this many states are applied by a dense matmul (faster than gathers there).
+# A stencil factor with at most DENSE_MAX_STATES states is applied like a general one on the
+# per-mode path, as a dense matmul: on 4 agents × 7×7 from -inf, where the early sweeps repair most
+# states, the whole solve took 463 s with the stencil's blockwise repair against 314 s for the
+# gathered repair (both under load).
 DENSE_MAX_STATES = 128
 SAFE_LOG_SUM = {torch.float32: -60.0, torch.float64: -600.0}
 # Above this fraction of states to repair, one chunked gathered pass over all states is cheaper.
@@ -58,10 +62,6 @@ STENCIL_BLOCK = 1 << 20
 # with F = 64 (10^6 elements) the two were within the machine's noise (0.17-0.19 s and 0.19-0.21 s).
 JOINT_STENCIL_BLOCK = 1 << 19
 JOINT_STENCIL_MIN = 1 << 20
-# A stencil factor with at most DENSE_MAX_STATES states is applied like a general one on the
-# per-mode path, as a dense matmul: on 4 agents × 7×7 from -inf, where the early sweeps repair most
-# states, the whole solve took 463 s with the stencil's blockwise repair against 314 s for the
-# gathered repair (both under load).
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
 # The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
