@@ -54,8 +54,9 @@ EXP_FLOOR = {torch.float32: -80.0, torch.float64: -700.0}
 STENCIL_BLOCK = 1 << 20
 # The joint fast path applies a stencil factor as 5 shifted multiply-adds per block of
 # JOINT_STENCIL_BLOCK elements (whole fibres; on CPU, so that the 5 passes over a block stay in
-# cache) once the tensor has JOINT_STENCIL_MIN elements; a smaller factor on a smaller tensor by one
-# dense matmul (one operation against five per block). Measured on the idle 2-core machine, float64,
+# cache) once the tensor has JOINT_STENCIL_MIN elements; a smaller factor on a smaller tensor, or
+# off the CPU (where one matmul is one kernel against five passes; not measured), by one dense
+# matmul (one operation against five per block). Measured on the idle 2-core machine, float64,
 # 4 agents × 7×7 (23 M elements), each of the 4 mode products: 50-83 ms as a matmul, 54-93 ms as
 # 5 passes over the whole tensor, 32-48 ms in blocks of 2^19 (2^15: 97-106 ms, the ops' parallel
 # regions dominate; 2^21: 51-85 ms); float32 22-26 ms against 32-43 ms. On the paper's subsystem
@@ -250,7 +251,8 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
         dim, n = lead + a, factor.n_states
         pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
         target = buffers.take(e).view(pre, n, post)
-        if isinstance(factor, GridStencil) and (n > DENSE_MAX_STATES or e.numel() >= JOINT_STENCIL_MIN):
+        large_on_cpu = e.device.type == "cpu" and e.numel() >= JOINT_STENCIL_MIN
+        if isinstance(factor, GridStencil) and (n > DENSE_MAX_STATES or large_on_cpu):
             source = e.view(pre, n, post)
             for i, j in _blocks(source, JOINT_STENCIL_BLOCK)[1]:
                 factor.linear_product(source[i, :, j], target[i, :, j])
