@@ -78,6 +78,20 @@ def test_change_counts_a_state_that_falls_to_minus_inf():
     assert relative_change(torch.tensor([[0.0, 2.0, -1.0]], dtype=torch.float64), old).item() == math.inf
 
 
+@pytest.mark.parametrize("block", [7, 1 << 19])  # many column blocks (one of them short), or one
+def test_change_is_the_per_task_max_over_every_block(monkeypatch, block):
+    monkeypatch.setattr("torch_lsoc.discrete._fixed_point.CHANGE_BLOCK", block)
+    g = torch.Generator().manual_seed(0)
+    old = torch.randn(3, 5, 9, generator=g, dtype=torch.float64) * 10
+    new = old + torch.randn(3, 5, 9, generator=g, dtype=torch.float64)
+    old[2], new[2] = -math.inf, -math.inf  # a task that stays -inf: no change
+    old[1, 4, 8] = -math.inf  # turned finite in the last block: an infinite change
+    expected = ((new - old).abs() / (1 + new.abs())).flatten(1)
+    expected = torch.nan_to_num(expected, nan=0.0, posinf=math.inf).amax(1)
+    assert expected[1] == math.inf and expected[2] == 0
+    torch.testing.assert_close(relative_change(new, old), expected, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize(
     "init, error, message",
     [

@@ -21,6 +21,8 @@ from ._support import successor_in
 RATE_WINDOW = 3
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
+# Elements of one block of the change's passes on CPU (the joint stencil products' block size).
+CHANGE_BLOCK = 1 << 19
 
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
@@ -31,23 +33,28 @@ def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | 
     return new
 
 
-def relative_change(new: Tensor, old: Tensor, buffers: Buffers | None = None, *, may_fall: bool = True,
-                    any_neg_inf: bool = True) -> Tensor:
+def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_inf: bool = True) -> Tensor:
     """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
     ``0`` where it stayed ``-inf``.
 
     ``may_fall=False`` and ``any_neg_inf=False`` promise that no finite state of ``old`` is ``-inf``
     in ``new`` and that no state of either is ``-inf``: each skips passes over the whole tensor.
     """
-    # Few whole-tensor passes into reused buffers (this runs every sweep on the whole log_z).
-    buffers = Buffers() if buffers is None else buffers
-    diff, denominator = buffers.take(new), buffers.take(new)
-    torch.sub(new, old, out=diff).abs_().div_(torch.abs(new, out=denominator).add_(1))
-    if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
-        torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
-    out = diff.flatten(1).amax(1)
-    buffers.give(diff)
-    buffers.give(denominator)
+    # This runs every sweep on the whole log_z: on CPU in column blocks of CHANGE_BLOCK elements,
+    # so that its 5 passes over a block stay in cache; elsewhere in one block.
+    new_flat, old_flat = new.reshape(new.shape[0], -1), old.reshape(old.shape[0], -1)
+    n = new_flat.shape[1]
+    width = max(1, CHANGE_BLOCK // new_flat.shape[0]) if new.device.type == "cpu" else n
+    scratch = new_flat.new_empty(2, new_flat.shape[0], min(width, n))
+    out = None
+    for j in range(0, n, width):
+        a, b = new_flat[:, j : j + width], old_flat[:, j : j + width]
+        diff, denominator = scratch[0, :, : a.shape[1]], scratch[1, :, : a.shape[1]]
+        torch.sub(a, b, out=diff).abs_().div_(torch.abs(a, out=denominator).add_(1))
+        if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
+            torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
+        block = diff.amax(1)
+        out = block if out is None else torch.maximum(out, block, out=out)
     if not may_fall:
         return out
     # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
@@ -119,7 +126,7 @@ class FixedPointRun:
 
     def step(self) -> float:
         new = bellman_update(self.problem, self.log_z, self.buffers)
-        delta = float(relative_change(new, self.log_z, self.buffers, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf).max())
+        delta = float(relative_change(new, self.log_z, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf).max())
         self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):

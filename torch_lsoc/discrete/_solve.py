@@ -221,7 +221,7 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
 
 def _finish(log_z, problem, iterations, error_estimate, tol, method, history, buffers=None) -> Solution:
     # The solver's buffers where it has them: its pooled tensors, and what the joint path learned.
-    residual = float(relative_change(bellman_update(problem, log_z, buffers), log_z, buffers).max())
+    residual = float(relative_change(bellman_update(problem, log_z, buffers), log_z).max())
     return Solution(
         log_z=log_z,
         iterations=iterations,
