@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._operator import Buffers, log_passive_apply
+from ._operator import JOINT_STENCIL_BLOCK, Buffers, log_passive_apply
 from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
 
@@ -21,8 +21,8 @@ from ._support import successor_in
 RATE_WINDOW = 3
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
-# Elements of one block of the change's passes on CPU (the joint stencil products' block size).
-CHANGE_BLOCK = 1 << 19
+# Elements of one block of the change's passes on CPU: cache-sized, as the joint stencil products'.
+CHANGE_BLOCK = JOINT_STENCIL_BLOCK
 
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
