@@ -115,3 +115,32 @@ def test_time_invariant_running_cost_evaluated_once_equals_per_step_sum(store_st
     assert torch.equal(once.final_states, per_step.final_states)
     torch.testing.assert_close(once.running_cost, per_step.running_cost, rtol=1e-13, atol=1e-12)
     assert not SumCost(q, lambda x, t: x[..., 0] * t).time_invariant
+
+
+@pytest.mark.parametrize("n", [1023, 200_001])  # below the vectorised transform's threshold, and an odd size above it
+def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
+    from torch_lsoc.continuous._rollout import standard_normal
+
+    z = standard_normal((n,), torch.Generator().manual_seed(5), F64, torch.device("cpu"))
+    assert z.shape == (n,) and z.dtype == F64 and bool(torch.isfinite(z).all())
+    assert torch.equal(z, standard_normal((n,), torch.Generator().manual_seed(5), F64, torch.device("cpu")))
+    # Mean, variance and fourth moment of N(0, 1) within 5 standard errors (1/√n, √(2/n), √(96/n)).
+    assert abs(z.mean().item()) < 5 / math.sqrt(n)
+    assert abs(z.var().item() - 1.0) < 5 * math.sqrt(2 / n)
+    assert abs(z.pow(4).mean().item() - 3.0) < 5 * math.sqrt(96 / n)
+    # The normal CDF at a few points: binomial standard errors √(p(1 − p)/n).
+    for c in (-2.0, -0.5, 0.0, 1.0, 2.5):
+        p = 0.5 * (1 + math.erf(c / math.sqrt(2)))
+        assert abs((z <= c).double().mean().item() - p) < 5 * math.sqrt(p * (1 - p) / n)
+
+
+def test_standard_normal_pairs_are_independent_and_float32_is_torch_randn():
+    from torch_lsoc.continuous._rollout import standard_normal
+
+    n = 100_000
+    z = standard_normal((2, n), torch.Generator().manual_seed(6), F64, torch.device("cpu"))
+    # The two halves are the cos and sin of the same pairs: uncorrelated, and so are their squares.
+    for a, b in ((z[0], z[1]), (z[0] ** 2, z[1] ** 2)):
+        assert abs(torch.corrcoef(torch.stack((a, b)))[0, 1].item()) < 5 / math.sqrt(n)
+    f32 = standard_normal((3, 5000), torch.Generator().manual_seed(7), torch.float32, torch.device("cpu"))
+    assert torch.equal(f32, torch.randn((3, 5000), generator=torch.Generator().manual_seed(7), dtype=torch.float32))
