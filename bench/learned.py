@@ -7,7 +7,8 @@ trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
     uniform in ``[0, 0.9 T]`` (the same for (b) and (c)), evaluation paths from ``x0 ~ N(0, I)`` at ``t = 0``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
-    solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``;
+    solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``,
+    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000);
 (c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
     goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
 For each: the relative L2 error of the learned control along the learned policy's own paths, the
@@ -265,7 +266,7 @@ def main() -> None:
         "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05),
         "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
         "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05),
-        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 9000, 32 if q else 128, 32 if q else 256, 0.05),
         "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05),
         "speed": lambda: speed(3 if q else 30),
     }

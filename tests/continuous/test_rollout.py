@@ -117,7 +117,7 @@ def test_time_invariant_running_cost_evaluated_once_equals_per_step_sum(store_st
     assert not SumCost(q, lambda x, t: x[..., 0] * t).time_invariant
 
 
-@pytest.mark.parametrize("n", [1023, 200_001])  # below the vectorised transform's threshold, and an odd size above it
+@pytest.mark.parametrize("n", [8191, 200_001])  # below the vectorised transform's threshold, and an odd size above it
 def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
     from torch_lsoc.continuous._rollout import standard_normal
 

@@ -18,8 +18,9 @@ from ._noise import ControlNoise
 
 Proposal = Tensor | Callable[[Tensor, float], Tensor] | None
 
-# Below this many draws the few extra operations of the vectorised transform cost more than they save.
-BOX_MULLER_MIN = 1024
+# Below this many draws the vectorised transform's few extra operations cost more than they save
+# (break-even measured near 4096 draws on 2 threads and 5000 on 1).
+BOX_MULLER_MIN = 8192
 
 
 @dataclass(frozen=True)
@@ -124,9 +125,9 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     On CPU in float64, ``torch.randn`` turns its uniforms into normals one pair at a time in scalar
     code, on one thread; here the same Box–Muller transform ``√(−2 log(1 − u₁)) (cos 2πu₂, sin 2πu₂)``
     runs as vectorised tensor operations on torch's uniforms (``u ∈ [0, 1)``, so the logarithm is
-    finite): exact normals, in 0.6–0.67 of ``torch.randn``'s time for 20 × 512 × 6 draws on 2 threads
-    (1.07–1.33 ms against 1.73–2.16 ms, interleaved in one process). Elsewhere (float32 has a
-    vectorised ``randn`` on CPU; CUDA's is fast) it is ``torch.randn``.
+    finite): exact normals, in 0.56 of ``torch.randn``'s time for 20 × 512 × 6 draws on 2 threads
+    (1.07 against 1.91 ms on the idle machine) and 0.73 on 1 thread. Elsewhere (fewer draws;
+    float32, whose ``randn`` is vectorised on CPU; CUDA) it is ``torch.randn``.
     """
     n = math.prod(shape)
     if torch.device(device).type != "cpu" or dtype != torch.float64 or n < BOX_MULLER_MIN:
