@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, sample_rollouts
+from torch_lsoc.continuous._rollout import BOX_MULLER_MIN, standard_normal
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
@@ -117,10 +118,8 @@ def test_time_invariant_running_cost_evaluated_once_equals_per_step_sum(store_st
     assert not SumCost(q, lambda x, t: x[..., 0] * t).time_invariant
 
 
-@pytest.mark.parametrize("n", [8191, 200_001])  # below the vectorised transform's threshold, and an odd size above it
+@pytest.mark.parametrize("n", [BOX_MULLER_MIN - 1, 200_001])  # below the vectorised transform's threshold, and an odd size above it
 def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
-    from torch_lsoc.continuous._rollout import standard_normal
-
     z = standard_normal((n,), torch.Generator().manual_seed(5), F64, torch.device("cpu"))
     assert z.shape == (n,) and z.dtype == F64 and bool(torch.isfinite(z).all())
     assert torch.equal(z, standard_normal((n,), torch.Generator().manual_seed(5), F64, torch.device("cpu")))
@@ -135,8 +134,6 @@ def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
 
 
 def test_standard_normal_pairs_are_independent_and_float32_is_torch_randn():
-    from torch_lsoc.continuous._rollout import standard_normal
-
     n = 100_000
     z = standard_normal((2, n), torch.Generator().manual_seed(6), F64, torch.device("cpu"))
     # The two halves are the cos and sin of the same pairs: uncorrelated, and so are their squares.

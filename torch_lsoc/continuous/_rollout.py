@@ -130,7 +130,7 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     float32, whose ``randn`` is vectorised on CPU; CUDA) it is ``torch.randn``.
     """
     n = math.prod(shape)
-    if torch.device(device).type != "cpu" or dtype != torch.float64 or n < BOX_MULLER_MIN:
+    if device.type != "cpu" or dtype != torch.float64 or n < BOX_MULLER_MIN:
         return torch.randn(shape, generator=generator, dtype=dtype, device=device)
     half = (n + 1) // 2
     u = torch.rand(2, half, generator=generator, dtype=dtype)
