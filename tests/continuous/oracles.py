@@ -65,3 +65,17 @@ class BrownianValue:
                 values = values + self.shift(xg, t)
             grads = torch.stack([torch.autograd.grad(values[f].sum(), xg, retain_graph=True)[0] for f in range(self.n_tasks)])
         return values.detach(), grads
+
+
+class AnalyticBrownianValue(BrownianValue):
+    """:class:`BrownianValue` with ``V`` and ``∇V = λα(x − g)/s`` in closed form, by plain tensor
+    operations (so forward-mode differentiation sees them): ``∇²V = (λα/s) I``, ``s = λ + ασ²τ``."""
+
+    def value_and_grad_unchecked(self, x, t, params=None, grad=True):
+        t = torch.as_tensor(t, dtype=x.dtype)
+        lead = (-1,) + (1,) * (x.ndim - 1)
+        alpha = self.alphas.reshape(lead)
+        s = self.lam + alpha * self.sigma**2 * (self.t_final - t)  # (F, *B) after broadcasting
+        d = x.unsqueeze(0) - self.goals.reshape(self.n_tasks, *(1,) * (x.ndim - 1), self.nx)
+        value = self.lam * (0.5 * self.nx * torch.log(s / self.lam) + alpha * d.pow(2).sum(-1) / (2 * s))
+        return value, self.lam * alpha.unsqueeze(-1) * d / s.unsqueeze(-1)

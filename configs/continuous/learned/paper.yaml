@@ -33,6 +33,7 @@ training:
   substeps: 1
   loss: path
   quadrature: left
+  ito_correction: false
   lr: 1.0e-3
   lr_final: 1.0e-5
   clip: 1.0

@@ -1,10 +1,12 @@
 """Training a learned value: it learns a closed form, resumes exactly, and fails loudly."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 
+import torch_lsoc.continuous.learned._losses as losses
 from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticCost, QuadraticFinalCost
 from torch_lsoc.continuous.learned import (
     GaussianStarts,
@@ -87,6 +89,29 @@ def test_a_killed_run_resumes_to_the_same_network(tmp_path):
     assert len(history.loss) == 12
 
 
+@pytest.mark.parametrize("exact_channels", [2, 0])
+def test_a_killed_run_with_the_ito_correction_resumes_to_the_same_network(tmp_path, monkeypatch, exact_channels):
+    """Both ways of forming the remainder, the probes' (0 exact channels) drawn from the saved stream."""
+    monkeypatch.setattr(losses, "ITO_EXACT_CHANNELS", exact_channels)
+    config = TrainingConfig(steps=8, paths=16, dt=0.1, checkpoint_every=2, ito_correction=True)
+    saved, history = kill_and_resume(config, tmp_path, kill_step=5)
+    assert saved["step"] == 4
+    assert len(history.loss) == 8
+
+
+def test_a_checkpoint_from_before_the_ito_correction_resumes_without_it(tmp_path):
+    network, dynamics, noise, starts = brownian()
+    path = tmp_path / "value.pt"
+    config = TrainingConfig(steps=4, paths=8, dt=0.25)
+    ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).train()
+    payload = read_checkpoint(path)
+    del payload["training"]["config"]["ito_correction"]  # what a checkpoint written before the setting holds
+    torch.save(payload, path)
+    assert ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).resume()
+    with pytest.raises(ValueError, match=r"another configuration \(ito_correction differ"):
+        ValueTrainer(network, dynamics, noise, None, starts, replace(config, ito_correction=True), checkpoint=path).resume()
+
+
 def test_a_checkpoint_is_never_half_written(tmp_path, monkeypatch):
     network, dynamics, noise, starts = brownian()
     path = tmp_path / "value.pt"
@@ -131,6 +156,8 @@ def test_bad_configurations_are_refused_before_work():
                             ({"reuse": 3, "checkpoint_every": 4}, "multiple of reuse"), ({"restarts": 1.0}, r"restarts must be in \[0, 1\)")]:
         with pytest.raises(ValueError, match=message):
             TrainingConfig(**kwargs)
+    with pytest.raises(TypeError, match="ito_correction must be True or False"):
+        TrainingConfig(ito_correction=1)
     with pytest.raises(ValueError, match="must be a positive multiple of dt"):
         ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(dt=0.3))
     with pytest.raises(ValueError, match="noise.lam = 2.0 differs"):

@@ -25,6 +25,18 @@ trapezoid and 0.07 % with the trapezoid on 10 substeps (docs/math.md §1; the te
   own second-order term into the gradient; measured, it learns slower than ``"path"`` (the docs
   give the comparison).
 
+With ``ito_correction``, each step's increment also loses a mean-zero estimate of its Itô
+remainder ``c_n = ½(ξᵀ∇²V_θ ξ − tr(∇²V_θ BσσᵀBᵀ) dt)``, ``ξ = BσΔw``, with the network's own
+Hessian at the step's left end (forward-mode products, no parameter gradient). For the true ``V``
+that remainder is most of ``R_n`` (its variance grows like ``dt`` a step, as the noise the loss
+is meant to average out); ``c_n`` has mean zero given ``x_n`` for any Hessian it uses, so the
+losses keep their minimiser and lose that noise. It costs forward-mode Hessian-vector products:
+one per noise channel up to :data:`ITO_EXACT_CHANNELS` channels (the remainder exactly), two
+above (along ``ξ`` and along ``Bσr`` for a Rademacher probe ``r``: the trace estimate is exact on
+the diagonal of ``σᵀBᵀ∇²VBσ``, so only its off-diagonal part stays in the loss). A final cost
+whose gradient comes from autograd (no closed-form ``value_and_grad``) adds nothing to the
+Hessian used: the estimate is then still mean-zero, only less complete.
+
 Gradients flow through ``V_θ`` and ``∇V_θ``, never through the sampled path. Every loss is divided
 by the network's squared value scale, so its size means the same at any ``λ``. Shapes: ``F``
 tasks, ``N`` steps, ``B`` paths.
@@ -33,8 +45,10 @@ tasks, ``N`` steps, ``B`` paths.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
+import torch.autograd.forward_ad as fwad
 from torch import Tensor
 
 from .._dynamics import ControlAffineSDE
@@ -43,6 +57,8 @@ from ._paths import TrainingPaths
 
 LOSSES = ("path", "log_variance", "one_step")
 QUADRATURES = ("left", "trapezoid")
+# Up to this many noise channels the Itô remainder is formed exactly (module docstring).
+ITO_EXACT_CHANNELS = 2
 
 
 def check_quadrature(quadrature: str) -> str:
@@ -52,10 +68,12 @@ def check_quadrature(quadrature: str) -> str:
 
 
 def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths,
-               quadrature: str = "left") -> tuple[Tensor, Tensor, Tensor]:
+               quadrature: str = "left", ito_correction: bool = False,
+               generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """``V_θ (F, N, B)`` at every step, the increments ``a (F, N, B)`` (zero before a path's start)
     and the final costs ``h(x_N) (F, B)``; ``quadrature`` one of :data:`QUADRATURES` (the module's
-    docstring says what each bounds)."""
+    docstring says what each bounds); ``ito_correction``: the increments less :func:`ito_remainders`
+    (whose probes, above :data:`ITO_EXACT_CHANNELS` channels, come from ``generator``)."""
     check_quadrature(quadrature)
     N, dt = paths.controls.shape[0], float(paths.times[1] - paths.times[0])
     ends = quadrature == "trapezoid"
@@ -75,8 +93,46 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
     else:
         drift = own - (bt_grad * paths.controls).sum(-1)
     increments = drift * dt - (scaled * paths.noise).sum(-1) * math.sqrt(dt)
+    if ito_correction:
+        increments = increments - ito_remainders(network, dynamics, noise, paths.states[:-1], paths.times[:-1].unsqueeze(-1),
+                                                 params, paths.noise, dt, generator)
     increments = torch.where(paths.active, increments, 0.0)
     return value, increments, network.final_value(paths.states[-1], paths.params)
+
+
+def hessian_vector_products(network, x: Tensor, t: Tensor, params: Tensor | None, directions: Tensor) -> Tensor:
+    """``∇²V_θ d (F, D, *B, nx)`` at states ``x (*B, nx)`` along ``directions (D, *B, nx)``, by forward-mode
+    differentiation of the network's input gradient; no parameter gradient."""
+    with warnings.catch_warnings():
+        # torch's first forward-mode use scripts its own decompositions with the deprecated
+        # torch.jit.script: a warning about torch, not about anything of the caller's.
+        warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=DeprecationWarning)
+        with torch.no_grad(), fwad.dual_level():
+            dual = fwad.make_dual(x.expand_as(directions).contiguous(), directions.contiguous())
+            _, grad_v = network.value_and_grad_unchecked(dual, t, params)
+            tangent = fwad.unpack_dual(grad_v).tangent
+    # No tangent: the gradient does not depend on the state (e.g. an untrained network on a linear h).
+    return torch.zeros_like(grad_v) if tangent is None else tangent
+
+
+def ito_remainders(network, dynamics: ControlAffineSDE, noise: ControlNoise, x: Tensor, t: Tensor, params: Tensor | None,
+                   z: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
+    """``(F, N, B)`` mean-zero estimates of each step's Itô remainder ``½(ξᵀ∇²V_θ ξ − tr(∇²V_θ BσσᵀBᵀ) dt)``,
+    ``ξ = Bσ√dt z``, at the left states ``x (N, B, nx)``, times ``t`` and standard-normal increments
+    ``z (N, B, nu)`` (the module's docstring says how they are formed)."""
+    nu = noise.nu
+    if nu <= ITO_EXACT_CHANNELS:
+        # M = σᵀBᵀ∇²VBσ from one product per channel: the remainder ½ dt (zᵀMz − tr M) exactly.
+        columns = torch.stack([dynamics.apply_control(x, noise.sigma[:, j].expand(*x.shape[:-1], nu)) for j in range(nu)])
+        hb = hessian_vector_products(network, x, t, params, columns)  # (F, nu, N, B, nx)
+        m = (hb.unsqueeze(1) * columns.unsqueeze(1)).sum(-1)  # (F, nu, nu, N, B): M_ij = b_iᵀ H b_j
+        quadratic = torch.einsum("nbi,fijnb,nbj->fnb", z, m, z)
+        trace = torch.diagonal(m, dim1=1, dim2=2).sum(-1)
+        return 0.5 * dt * (quadratic - trace)
+    probe = torch.randint(0, 2, z.shape, generator=generator, device=z.device).to(z.dtype).mul_(2).sub_(1)
+    directions = torch.stack([dynamics.apply_control(x, z @ noise.sigma.T), dynamics.apply_control(x, probe @ noise.sigma.T)])
+    forms = (hessian_vector_products(network, x, t, params, directions) * directions).sum(-1)  # (F, 2, N, B)
+    return 0.5 * dt * (forms[:, 0] - forms[:, 1])
 
 
 def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, active: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:

@@ -45,6 +45,9 @@ class TrainingConfig:
             than one). The relative-entropy phase simulates its closed loop on ``dt``.
         loss: one of :data:`~._losses.LOSSES`; quadrature: one of :data:`~._losses.QUADRATURES`,
             how the ``dt`` part of each step's increment is integrated (:mod:`._losses`).
+        ito_correction: subtract from each step's increment a mean-zero estimate of its Itô
+            remainder, formed with the network's own Hessian (:mod:`._losses`): less noise in the
+            loss, for one to two forward-mode Hessian-vector products per point.
         lr, lr_final: Adam's learning rate, decayed by a cosine to ``lr_final``.
         clip: the gradient-norm clipping threshold.
         exploration: s.d. per control channel of the perturbation added to the learned control
@@ -80,6 +83,7 @@ class TrainingConfig:
     substeps: int = 1
     loss: str = "path"
     quadrature: str = "trapezoid"
+    ito_correction: bool = False
     lr: float = 3e-3
     lr_final: float = 3e-5
     clip: float = 10.0
@@ -112,6 +116,8 @@ class TrainingConfig:
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         check_quadrature(self.quadrature)
+        if not isinstance(self.ito_correction, bool):
+            raise TypeError(f"ito_correction must be True or False, got {self.ito_correction!r}")
         if not 0 <= self.restarts < 1:
             raise ValueError(f"restarts must be in [0, 1), got {self.restarts}")
         if not self.exploration_time >= 0:
@@ -317,7 +323,8 @@ class ValueTrainer:
             self.optimizer.state.pop(param, None)
 
     def loss(self, paths: TrainingPaths):
-        value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature)
+        value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature,
+                                              self.config.ito_correction, self.generator)
         active = paths.active
         if self.config.own_paths and self.network.n_tasks > 1:
             active = active.unsqueeze(0) & own_paths(paths.follows, self.network.n_tasks).unsqueeze(1)
@@ -345,7 +352,7 @@ class ValueTrainer:
         if training is None:
             raise ValueError(f"{self.checkpoint} holds a network without training state: it cannot be resumed")
         # Checkpoints from before a setting existed were trained as its old behaviour.
-        saved = {"substeps": 1, "quadrature": "left"} | {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
+        saved = {"substeps": 1, "quadrature": "left", "ito_correction": False} | {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
         if saved != asdict(self.config):
             ours = asdict(self.config)
             changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
