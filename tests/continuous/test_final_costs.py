@@ -1,10 +1,10 @@
-"""Final costs: Theorem 2's composite in closed form, and the distance cost's hand-written gradient against autograd."""
+"""Final costs: Theorem 2's composite in closed form, and the hand-written gradients against autograd."""
 
 import math
 
 import torch
 
-from torch_lsoc.continuous import ComposedFinalCost, DistanceFinalCost
+from torch_lsoc.continuous import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
 
 from .oracles import F64
 
@@ -27,5 +27,16 @@ def test_the_distance_cost_gradient_is_autograds_away_from_the_targets():
     value, grad = h.value_and_grad(x.detach())
     torch.testing.assert_close(value, h(x).detach(), rtol=1e-15, atol=0)
     for f in range(3):
+        (auto,) = torch.autograd.grad(h(x)[f].sum(), x)
+        torch.testing.assert_close(grad[f], auto, rtol=1e-13, atol=1e-14)
+
+
+def test_the_quadratic_cost_gradient_is_autograds_for_a_non_symmetric_matrix():
+    g = torch.Generator().manual_seed(1)
+    h = QuadraticFinalCost(torch.randn(2, 3, generator=g, dtype=F64), matrix=torch.randn(2, 3, 3, generator=g, dtype=F64))
+    x = torch.randn(4, 5, 3, generator=g, dtype=F64, requires_grad=True)
+    value, grad = h.value_and_grad(x.detach())
+    torch.testing.assert_close(value, h(x).detach(), rtol=1e-14, atol=1e-15)
+    for f in range(2):
         (auto,) = torch.autograd.grad(h(x)[f].sum(), x)
         torch.testing.assert_close(grad[f], auto, rtol=1e-13, atol=1e-14)

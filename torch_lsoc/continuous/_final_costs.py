@@ -86,6 +86,16 @@ class QuadraticFinalCost(TensorHolder):
         q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
         return 0.5 * (((q @ d.unsqueeze(-1)).squeeze(-1) * d) @ d.new_ones(self.nx))  # see QuadraticCost
 
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``h (F, *B)`` and ``∇h = ½(Q_f + Q_fᵀ)(x − g_f) (F, *B, nx)`` in closed form (plain tensor
+        operations: a learned value's Hessian products differentiate it in forward mode); ``∇h`` in
+        ``x``'s dtype, as autograd gives it."""
+        lead = x.ndim - 1
+        d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
+        q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
+        qd, dq = (q @ d.unsqueeze(-1)).squeeze(-1), (d.unsqueeze(-2) @ q).squeeze(-2)  # Q d and Qᵀ d
+        return 0.5 * ((qd * d) @ d.new_ones(self.nx)), (0.5 * (qd + dq)).to(x.dtype)
+
 
 class DistanceFinalCost(TensorHolder):
     """The paper's final cost, per member summed: ``h^f = Σ_m [(d_f/2)(‖p_m − p^{d,f}_m‖ − c_f) + α_f]``.

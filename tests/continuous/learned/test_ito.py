@@ -8,7 +8,15 @@ import torch
 
 import torch_lsoc.continuous.learned._losses as losses
 from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticFinalCost
-from torch_lsoc.continuous.learned import ValueNetwork, path_loss, sample_training_paths, step_terms
+from torch_lsoc.continuous.learned import (
+    GaussianStarts,
+    TrainingConfig,
+    ValueNetwork,
+    ValueTrainer,
+    path_loss,
+    sample_training_paths,
+    step_terms,
+)
 from torch_lsoc.continuous.learned._losses import hessian_vector_products, ito_remainders
 
 from ..oracles import F64, AnalyticBrownianValue, BrownianValue
@@ -65,26 +73,45 @@ def test_the_correction_removes_most_of_the_true_values_path_loss():
     assert corrected < 0.05 * plain
 
 
-def network(seed=0):
+def network(seed=0, blend=None):
     torch.manual_seed(seed)
     final = QuadraticFinalCost(GOALS, ALPHAS)
-    net = ValueNetwork(final, lam=LAM, t_final=T, width=16, dtype=F64)
+    net = ValueNetwork(final, lam=LAM, t_final=T, width=16, dtype=F64, final_blend=blend)
     for p in net.parameters():
         torch.nn.init.normal_(p, std=0.5)  # a value far from quadratic
     return net
 
 
-def test_network_hessian_products_match_double_backward():
-    net = network()
+@pytest.mark.parametrize("blend", [None, 0.3])
+def test_network_hessian_products_match_double_backward(blend):
+    """Forward mode through the network's input gradient and the final cost's closed-form one,
+    against reverse mode twice through the value; and an untrained network (``V = w(t)·h``)
+    against ``∇²h`` of the final cost's own evaluation."""
     g = torch.Generator().manual_seed(2)
     x, t = torch.randn(5, 3, generator=g, dtype=F64), torch.rand(5, generator=g, dtype=F64)
     d = torch.randn(2, 5, 3, generator=g, dtype=F64)
-    got = hessian_vector_products(net, x, t, None, d)  # (F, D, 5, 3)
-    for f in range(2):
-        for k in range(5):
-            hessian = torch.autograd.functional.hessian(lambda y, f=f, k=k: net.value_and_grad_unchecked(y, t[k])[0][f], x[k])
-            for j in range(2):
-                torch.testing.assert_close(got[f, j, k], hessian @ d[j, k], rtol=1e-10, atol=1e-12)
+    untrained = ValueNetwork(QuadraticFinalCost(GOALS, ALPHAS), lam=LAM, t_final=T, width=8, dtype=F64, final_blend=blend)
+    for net in (network(blend=blend), untrained):
+        got = hessian_vector_products(net, x, t, None, d)  # (F, D, 5, 3)
+        for f in range(2):
+            for k in range(5):
+                if net is untrained:
+                    hessian = net.final_weight(t[k]) * torch.autograd.functional.hessian(lambda y, f=f, net=net: net.final_cost(y)[f], x[k])
+                else:
+                    hessian = torch.autograd.functional.hessian(lambda y, f=f, k=k, net=net: net.value_and_grad_unchecked(y, t[k])[0][f], x[k])
+                for j in range(2):
+                    torch.testing.assert_close(got[f, j, k], hessian @ d[j, k], rtol=1e-10, atol=1e-12)
+
+
+def test_the_correction_needs_a_closed_form_final_gradient():
+    class AutogradOnly(QuadraticFinalCost):
+        value_and_grad = property(lambda self: (_ for _ in ()).throw(AttributeError))  # hasattr: False
+
+    net = ValueNetwork(AutogradOnly(GOALS, ALPHAS), lam=LAM, t_final=T, width=8, dtype=F64)
+    starts = GaussianStarts(torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64))
+    with pytest.raises(ValueError, match="ito_correction needs a final cost with a closed-form value_and_grad.*AutogradOnly has none"):
+        ValueTrainer(net, DYNAMICS, NOISE, None, starts, TrainingConfig(dt=0.1, ito_correction=True))
+    ValueTrainer(net, DYNAMICS, NOISE, None, starts, TrainingConfig(dt=0.1))  # without it, fine
 
 
 def test_the_estimate_has_mean_zero_for_any_value(branch):

@@ -33,9 +33,10 @@ is meant to average out); ``c_n`` has mean zero given ``x_n`` for any Hessian it
 losses keep their minimiser and lose that noise. It costs forward-mode Hessian-vector products:
 one per noise channel up to :data:`ITO_EXACT_CHANNELS` channels (the remainder exactly), two
 above (along ``ξ`` and along ``Bσr`` for a Rademacher probe ``r``: the trace estimate is exact on
-the diagonal of ``σᵀBᵀ∇²VBσ``, so only its off-diagonal part stays in the loss). A final cost
-whose gradient comes from autograd (no closed-form ``value_and_grad``) adds nothing to the
-Hessian used: the estimate is then still mean-zero, only less complete.
+the diagonal of ``σᵀBᵀ∇²VBσ``, so only its off-diagonal part stays in the loss). The final cost
+must give its gradient in closed form (``value_and_grad``): one from autograd is detached, and
+the Hessian would miss its part (mean zero still, but on the additive form ``h + τ/t_f·s·N``,
+where ``∇²h`` is most of ``∇²V``, a poor estimate that adds noise instead of removing it).
 
 Gradients flow through ``V_θ`` and ``∇V_θ``, never through the sampled path. Every loss is divided
 by the network's squared value scale, so its size means the same at any ``λ``. Shapes: ``F``

@@ -209,6 +209,10 @@ class ValueTrainer:
         if tasks is not None and tasks.n_params != network.n_params:
             raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
         check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost)
+        if config.ito_correction and not hasattr(network.final_cost, "value_and_grad"):
+            # Its gradient would come from autograd, detached: the Hessian products would miss h's part.
+            raise ValueError(f"ito_correction needs a final cost with a closed-form value_and_grad (the Hessian products "
+                             f"differentiate it in forward mode); {type(network.final_cost).__name__} has none")
         self.n_steps = round(network.t_final / config.dt)
         if self.n_steps < 1 or abs(self.n_steps * config.dt - network.t_final) > 1e-9 * network.t_final:
             raise ValueError(f"t_final = {network.t_final} must be a positive multiple of dt = {config.dt}")
