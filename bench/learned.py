@@ -8,7 +8,8 @@ trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
     solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``,
-    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000);
+    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000) with the Itô
+    correction (``TrainingConfig.ito_correction``);
 (c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
     goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
 For each: the relative L2 error of the learned control along the learned policy's own paths, the
@@ -71,6 +72,7 @@ class Brownian:
         self.running_cost = None
         self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
         self.final_blend = None  # the additive form: the network's share vanishes with τ, and so does its error
+        self.ito_correction = False
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
@@ -102,6 +104,9 @@ class Riccati:
         # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
         # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel (docs/learned_experiment.md).
         self.final_blend = 0.1 * t_final
+        # One noise channel: the Itô remainder is formed exactly from one Hessian product a point (docs/math.md §1);
+        # 2.53 % / 0.80 % against 3.00 % / 0.92 % without it, at 1.7× the training time (docs/learned_experiment.md).
+        self.ito_correction = True
         R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
         S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
         f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
@@ -146,7 +151,8 @@ def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0)
     starts = MixedStarts([GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=latest * problem.t_final, dtype=F32)
                           for latest in (0.9, 0.0)])
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
-    config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed)
+    config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed,
+                            ito_correction=problem.ito_correction)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
     start = time.perf_counter()
     history = trainer.train()
