@@ -28,8 +28,8 @@ trapezoid and 0.07 % with the trapezoid on 10 substeps (docs/math.md §1; the te
 With ``ito_correction``, each step's increment also loses a mean-zero estimate of its Itô
 remainder ``c_n = ½(ξᵀ∇²V_θ ξ − tr(∇²V_θ BσσᵀBᵀ) dt)``, ``ξ = BσΔw``, with the network's own
 Hessian at the step's left end (forward-mode products, no parameter gradient). For the true ``V``
-that remainder is most of ``R_n`` (its variance grows like ``dt`` a step, as the noise the loss
-is meant to average out); ``c_n`` has mean zero given ``x_n`` for any Hessian it uses, so the
+that remainder is most of ``R_n`` (a variance of order ``dt²`` a step, ``dt`` over the rest of a
+path: noise the loss would otherwise have to average out); ``c_n`` has mean zero given ``x_n`` for any Hessian it uses, so the
 losses keep their minimiser and lose that noise. It costs forward-mode Hessian-vector products:
 one per noise channel up to :data:`ITO_EXACT_CHANNELS` channels (the remainder exactly), two
 above (along ``ξ`` and along ``Bσr`` for a Rademacher probe ``r``: the trace estimate is exact on
