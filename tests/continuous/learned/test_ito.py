@@ -14,12 +14,11 @@ from torch_lsoc.continuous.learned import (
     ValueNetwork,
     ValueTrainer,
     path_loss,
-    sample_training_paths,
     step_terms,
 )
 from torch_lsoc.continuous.learned._losses import hessian_vector_products, ito_remainders
 
-from ..oracles import F64, AnalyticBrownianValue, BrownianValue
+from ..oracles import F64, AnalyticBrownianValue, brownian_training_paths
 
 SIGMA, LAM, T = 0.8, 1.0, 1.0
 GOALS = torch.tensor([[1.0, -0.5, 0.2], [-1.0, 1.0, 0.0]], dtype=F64)
@@ -29,13 +28,7 @@ NOISE = ControlNoise(torch.full((3,), SIGMA, dtype=F64), LAM)
 
 
 def paths(dt, n_paths=2000, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    steps = round(T / dt)
-    x0 = torch.randn(n_paths, 3, generator=g, dtype=F64)
-    start = torch.randint(0, steps, (n_paths,), generator=g)
-    return sample_training_paths(BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T), DYNAMICS, NOISE, x0, start, dt=dt, n_steps=steps,
-                                 params=None, follows=torch.arange(n_paths) % 2, exploration=torch.full((3,), 0.3, dtype=F64),
-                                 correlation=0.5, generator=g)
+    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)[0]
 
 
 @pytest.fixture(params=["exact", "probe"])

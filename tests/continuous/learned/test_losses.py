@@ -3,9 +3,9 @@
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE
-from torch_lsoc.continuous.learned import path_loss, sample_training_paths, step_terms
+from torch_lsoc.continuous.learned import path_loss, step_terms
 
-from ..oracles import F64, BrownianValue
+from ..oracles import F64, BrownianValue, brownian_training_paths
 
 SIGMA, LAM, T = 0.8, 1.0, 1.0
 GOALS = torch.tensor([[1.0, -0.5], [-1.0, 1.0]], dtype=F64)
@@ -16,14 +16,7 @@ NOISE = ControlNoise(torch.full((2,), SIGMA, dtype=F64), LAM)
 
 def paths(dt, n_paths=4000, seed=0):
     """Paths under the true optimal controls (half follow each task), starting at random steps."""
-    g = torch.Generator().manual_seed(seed)
-    steps = round(T / dt)
-    x0 = torch.randn(n_paths, 2, generator=g, dtype=F64)
-    start = torch.randint(0, steps, (n_paths,), generator=g)
-    follows = torch.arange(n_paths) % 2
-    return sample_training_paths(BrownianValue(GOALS, ALPHAS, SIGMA, LAM, T), DYNAMICS, NOISE, x0, start, dt=dt, n_steps=steps,
-                                 params=None, follows=follows, exploration=torch.full((2,), 0.3, dtype=F64), correlation=0.5,
-                                 generator=g)
+    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)[0]
 
 
 def loss(kind, value, batch):
