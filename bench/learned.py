@@ -8,10 +8,10 @@ trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
     solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``,
-    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000). It and n = 100
-    are trained with the Itô correction (``TrainingConfig.ito_correction``);
+    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000);
 (c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
     goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
+Every problem is trained with the Itô correction of the loss (``TrainingConfig.ito_correction``).
 For each: the relative L2 error of the learned control along the learned policy's own paths, the
 RMS error of ``V`` over the RMS of ``V`` on those paths, the closed-loop cost against the optimal
 policy's under the same noise (ratio of means, paired bootstrap 95 % CI), and the training time.
@@ -72,9 +72,10 @@ class Brownian:
         self.running_cost = None
         self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
         self.final_blend = None  # the additive form: the network's share vanishes with τ, and so does its error
-        # At n = 100 the Itô remainder's variance (½ n (λα/s)² σ⁴ dt² a step) is most of the loss: removed
-        # there (n = 100: 5.94 % against 7.3 %, at 2.2× the training time; docs/learned_experiment.md).
-        self.ito_correction = n >= 100
+        # The Itô remainder (variance ½ n (λα/s)² σ⁴ dt² a step) is most of the loss: removed (n = 1: 0.85 %
+        # against 1.09 %, n = 10: 1.23 % against 1.94 %, n = 100: 5.94 % against 7.3 %, at 2–2.5× the
+        # training time; docs/learned_experiment.md).
+        self.ito_correction = True
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
