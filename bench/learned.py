@@ -72,10 +72,6 @@ class Brownian:
         self.running_cost = None
         self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
         self.final_blend = None  # the additive form: the network's share vanishes with τ, and so does its error
-        # The Itô remainder (variance ½ n (λα/s)² σ⁴ dt² a step) is most of the loss: removed (n = 1: 0.85 %
-        # against 1.09 %, n = 10: 1.23 % against 1.94 %, n = 100: 5.94 % against 7.3 %, at 2–2.5× the
-        # training time; docs/learned_experiment.md).
-        self.ito_correction = True
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
@@ -107,9 +103,6 @@ class Riccati:
         # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
         # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel (docs/learned_experiment.md).
         self.final_blend = 0.1 * t_final
-        # One noise channel: the Itô remainder is formed exactly from one Hessian product a point (docs/math.md §1);
-        # 2.53 % / 0.80 % against 3.00 % / 0.92 % without it, at 1.7× the training time (docs/learned_experiment.md).
-        self.ito_correction = True
         R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
         S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
         f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
@@ -154,8 +147,9 @@ def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0)
     starts = MixedStarts([GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=latest * problem.t_final, dtype=F32)
                           for latest in (0.9, 0.0)])
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
+    # The Itô correction lowered every problem's errors, at up to 2.8× the training time (docs/learned_experiment.md).
     config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed,
-                            ito_correction=problem.ito_correction)
+                            ito_correction=True)
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
     start = time.perf_counter()
     history = trainer.train()

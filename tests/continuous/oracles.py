@@ -3,6 +3,9 @@
 
 import torch
 
+from torch_lsoc.continuous import ControlNoise, LinearSDE
+from torch_lsoc.continuous.learned import sample_training_paths
+
 F64 = torch.float64
 
 
@@ -84,17 +87,13 @@ class AnalyticBrownianValue(BrownianValue):
 def brownian_training_paths(goals, alphas, sigma, lam, t_final, dt, n_paths, seed=0):
     """Training paths of ``dx = σ dw`` in ``n = goals.shape[1]`` dimensions under :class:`BrownianValue`'s
     optimal controls (path ``b`` follows task ``b mod F``), from ``N(0, I)`` at random start steps,
-    with exploration of s.d. 0.3 and correlation 0.5: ``(paths, dynamics, noise)``."""
-    from torch_lsoc.continuous import ControlNoise, LinearSDE
-    from torch_lsoc.continuous.learned import sample_training_paths
-
+    with exploration of s.d. 0.3 and correlation 0.5."""
     n = goals.shape[1]
     dynamics, noise = LinearSDE.brownian(n, dtype=goals.dtype), ControlNoise(torch.full((n,), sigma, dtype=goals.dtype), lam)
     g = torch.Generator().manual_seed(seed)
     steps = round(t_final / dt)
     x0 = torch.randn(n_paths, n, generator=g, dtype=goals.dtype)
     start = torch.randint(0, steps, (n_paths,), generator=g)
-    paths = sample_training_paths(BrownianValue(goals, alphas, sigma, lam, t_final), dynamics, noise, x0, start, dt=dt,
-                                  n_steps=steps, params=None, follows=torch.arange(n_paths) % goals.shape[0],
-                                  exploration=torch.full((n,), 0.3, dtype=goals.dtype), correlation=0.5, generator=g)
-    return paths, dynamics, noise
+    return sample_training_paths(BrownianValue(goals, alphas, sigma, lam, t_final), dynamics, noise, x0, start, dt=dt,
+                                 n_steps=steps, params=None, follows=torch.arange(n_paths) % goals.shape[0],
+                                 exploration=torch.full((n,), 0.3, dtype=goals.dtype), correlation=0.5, generator=g)

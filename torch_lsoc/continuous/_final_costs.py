@@ -80,21 +80,23 @@ class QuadraticFinalCost(TensorHolder):
         check_finite(form, w)
         self.weight = w
 
-    def __call__(self, x: Tensor) -> Tensor:
+    def _offsets_and_weights(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x − g_f (F, *B, nx)`` and ``Q_f`` shaped to broadcast against it."""
         lead = x.ndim - 1
         d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
-        q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
+        return d, self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        d, q = self._offsets_and_weights(x)
         return 0.5 * (((q @ d.unsqueeze(-1)).squeeze(-1) * d) @ d.new_ones(self.nx))  # see QuadraticCost
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``h (F, *B)`` and ``∇h = ½(Q_f + Q_fᵀ)(x − g_f) (F, *B, nx)`` in closed form (plain tensor
         operations: a learned value's Hessian products differentiate it in forward mode); ``∇h`` in
         ``x``'s dtype, as autograd gives it."""
-        lead = x.ndim - 1
-        d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
-        q = self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
-        qd, dq = (q @ d.unsqueeze(-1)).squeeze(-1), (d.unsqueeze(-2) @ q).squeeze(-2)  # Q d and Qᵀ d
-        return 0.5 * ((qd * d) @ d.new_ones(self.nx)), (0.5 * (qd + dq)).to(x.dtype)
+        d, q = self._offsets_and_weights(x)
+        grad = (0.5 * (q + q.transpose(-1, -2)) @ d.unsqueeze(-1)).squeeze(-1)  # dᵀQd = dᵀ·sym(Q)·d
+        return 0.5 * ((grad * d) @ d.new_ones(self.nx)), grad.to(x.dtype)
 
 
 class DistanceFinalCost(TensorHolder):

@@ -28,7 +28,7 @@ NOISE = ControlNoise(torch.full((3,), SIGMA, dtype=F64), LAM)
 
 
 def paths(dt, n_paths=2000, seed=0):
-    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)[0]
+    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)
 
 
 @pytest.fixture(params=["exact", "probe"])

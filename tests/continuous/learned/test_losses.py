@@ -16,7 +16,7 @@ NOISE = ControlNoise(torch.full((2,), SIGMA, dtype=F64), LAM)
 
 def paths(dt, n_paths=4000, seed=0):
     """Paths under the true optimal controls (half follow each task), starting at random steps."""
-    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)[0]
+    return brownian_training_paths(GOALS, ALPHAS, SIGMA, LAM, T, dt, n_paths, seed)
 
 
 def loss(kind, value, batch):

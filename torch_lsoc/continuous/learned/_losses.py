@@ -122,17 +122,19 @@ def ito_remainders(network, dynamics: ControlAffineSDE, noise: ControlNoise, x: 
     ``ξ = Bσ√dt z``, at the left states ``x (N, B, nx)``, times ``t`` and standard-normal increments
     ``z (N, B, nu)`` (the module's docstring says how they are formed)."""
     nu = noise.nu
-    if nu <= ITO_EXACT_CHANNELS:
-        # M = σᵀBᵀ∇²VBσ from one product per channel: the remainder ½ dt (zᵀMz − tr M) exactly.
-        columns = torch.stack([dynamics.apply_control(x, noise.sigma[:, j].expand(*x.shape[:-1], nu)) for j in range(nu)])
-        hb = hessian_vector_products(network, x, t, params, columns)  # (F, nu, N, B, nx)
-        m = (hb.unsqueeze(1) * columns.unsqueeze(1)).sum(-1)  # (F, nu, nu, N, B): M_ij = b_iᵀ H b_j
+    exact = nu <= ITO_EXACT_CHANNELS
+    if exact:  # each channel on its own: M = σᵀBᵀ∇²VBσ, and the remainder ½ dt (zᵀMz − tr M) exactly
+        drives = torch.eye(nu, dtype=z.dtype, device=z.device).reshape(nu, 1, 1, nu).expand(nu, *z.shape)
+    else:  # the step's own noise, and a Rademacher probe for the trace
+        probe = torch.randint(0, 2, z.shape, generator=generator, device=z.device).to(z.dtype).mul_(2).sub_(1)
+        drives = torch.stack([z, probe])
+    directions = dynamics.apply_control(x.expand(drives.shape[0], *x.shape), drives @ noise.sigma.T)  # Bσ·drive (D, N, B, nx)
+    products = hessian_vector_products(network, x, t, params, directions)  # (F, D, N, B, nx)
+    if exact:
+        m = (products.unsqueeze(1) * directions.unsqueeze(1)).sum(-1)  # (F, nu, nu, N, B): M_ij = b_iᵀ H b_j
         quadratic = torch.einsum("nbi,fijnb,nbj->fnb", z, m, z)
-        trace = torch.diagonal(m, dim1=1, dim2=2).sum(-1)
-        return 0.5 * dt * (quadratic - trace)
-    probe = torch.randint(0, 2, z.shape, generator=generator, device=z.device).to(z.dtype).mul_(2).sub_(1)
-    directions = torch.stack([dynamics.apply_control(x, z @ noise.sigma.T), dynamics.apply_control(x, probe @ noise.sigma.T)])
-    forms = (hessian_vector_products(network, x, t, params, directions) * directions).sum(-1)  # (F, 2, N, B)
+        return 0.5 * dt * (quadratic - torch.diagonal(m, dim1=1, dim2=2).sum(-1))
+    forms = (products * directions).sum(-1)  # (F, 2, N, B)
     return 0.5 * dt * (forms[:, 0] - forms[:, 1])
 
 
