@@ -19,6 +19,7 @@ policy's under the same noise (ratio of means, paired bootstrap 95 % CI), and th
     against one path-integral update at train/continuous.py's default controller (K = 64, the
     whole 100-step window), both on subsystem {1, 2, 3} of the paper's Example 2; median times of
     interleaved measurements (20 learned steps, then one update, 30 times).
+The process keeps freed memory for reuse (``torch_lsoc.keep_freed_memory``), as the training entry points do.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import time
 
 import torch
 
-from torch_lsoc import AgentGraph
+from torch_lsoc import AgentGraph, keep_freed_memory
 from torch_lsoc.continuous import (
     ComposedPolicy,
     ControlNoise,
@@ -263,6 +264,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a smoke run: tiny schedules, no accuracy claims")
     parser.add_argument("--only", nargs="+", choices=SECTIONS, default=SECTIONS, help="run these sections alone")
     args = parser.parse_args()
+    keep_freed_memory()  # a training step's temporaries reused, not faulted in again: a sixth of its time (torch_lsoc._allocator)
     q = args.quick
     out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
     sections = {

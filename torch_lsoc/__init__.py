@@ -6,6 +6,7 @@ state/control dimensions, ``B`` any leading batch. The library stores ``log_z``,
 """
 
 from . import continuous, discrete, models
+from ._allocator import keep_freed_memory
 from ._compose import (
     compose_controls,
     compose_final_cost,
@@ -26,6 +27,7 @@ __all__ = [
     "continuous",
     "discrete",
     "kernel_log_weights",
+    "keep_freed_memory",
     "kernel_weights",
     "log_mixing_weights",
     "mixing_weights",

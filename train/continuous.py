@@ -36,6 +36,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 
+from torch_lsoc import keep_freed_memory
 from torch_lsoc.continuous import (
     ControlNoise,
 )
@@ -317,4 +318,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    keep_freed_memory()  # rollouts' and training passes' temporaries reused, not faulted in again
     main()

@@ -36,6 +36,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from torch_lsoc import keep_freed_memory
 from torch_lsoc.continuous.learned import TrainingDiverged
 from torch_lsoc.studies import (
     ContinuousProblem,
@@ -204,4 +205,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    keep_freed_memory()  # a training pass's temporaries reused, not faulted in again (torch_lsoc._allocator)
     main()

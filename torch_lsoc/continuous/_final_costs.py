@@ -80,22 +80,26 @@ class QuadraticFinalCost(TensorHolder):
         check_finite(form, w)
         self.weight = w
 
-    def _offsets_and_weights(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``x − g_f (F, *B, nx)`` and ``Q_f`` shaped to broadcast against it."""
-        lead = x.ndim - 1
-        d = x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * lead, self.nx)
-        return d, self.weight.reshape(self.n_tasks, *(1,) * lead, self.nx, self.nx)
+    def _offsets(self, x: Tensor) -> Tensor:
+        """``x − g_f (F, *B, nx)``."""
+        return x.unsqueeze(0) - self.targets.reshape(self.n_tasks, *(1,) * (x.ndim - 1), self.nx)
+
+    def _times(self, d: Tensor, matrix: Tensor) -> Tensor:
+        """``M_f d`` for offsets ``d (F, *B, nx)`` and matrices ``M (F, nx, nx)``: one ``(B, nx) @ (nx, nx)``
+        product per task over the flattened batch. Broadcasting ``M`` against the batch instead makes
+        a batched matrix-vector product per point, ~20× slower at nx = 100."""
+        return (d.reshape(self.n_tasks, -1, self.nx) @ matrix.transpose(-1, -2)).reshape(d.shape)
 
     def __call__(self, x: Tensor) -> Tensor:
-        d, q = self._offsets_and_weights(x)
-        return 0.5 * (((q @ d.unsqueeze(-1)).squeeze(-1) * d) @ d.new_ones(self.nx))  # see QuadraticCost
+        d = self._offsets(x)
+        return 0.5 * ((self._times(d, self.weight) * d) @ d.new_ones(self.nx))  # see QuadraticCost
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``h (F, *B)`` and ``∇h = ½(Q_f + Q_fᵀ)(x − g_f) (F, *B, nx)`` in closed form (plain tensor
         operations: a learned value's Hessian products differentiate it in forward mode); ``∇h`` in
         ``x``'s dtype, as autograd gives it."""
-        d, q = self._offsets_and_weights(x)
-        grad = (0.5 * (q + q.transpose(-1, -2)) @ d.unsqueeze(-1)).squeeze(-1)  # dᵀQd = dᵀ·sym(Q)·d
+        d = self._offsets(x)
+        grad = self._times(d, 0.5 * (self.weight + self.weight.transpose(-1, -2)))  # dᵀQd = dᵀ·sym(Q)·d
         return 0.5 * ((grad * d) @ d.new_ones(self.nx)), grad.to(x.dtype)
 
 

@@ -10,6 +10,7 @@ for controls without any autograd at all. Shapes: ``P`` points, ``d`` inputs, ``
 from __future__ import annotations
 
 import torch
+import torch.autograd.forward_ad as fwad
 from torch import Tensor, nn
 from torch.nn.functional import linear
 
@@ -30,6 +31,16 @@ def activation_and_slope(name: str, a: Tensor) -> tuple[Tensor, Tensor]:
         h = torch.tanh(a)
         return h, _ONE - h * h
     return nn.functional.softplus(a), torch.sigmoid(a)
+
+
+def activation_curvature(name: str, a: Tensor, act: Tensor, slope: Tensor) -> Tensor:
+    """``act''(a)`` from :func:`activation_and_slope`'s ``act(a)`` and ``act'(a)``."""
+    if name == "silu":  # s(1 − s)(2 + a(1 − 2s)), with s = act/a written as σ(a) again
+        s = torch.sigmoid(a)
+        return s * (_ONE - s) * (2 * _ONE + a * (_ONE - 2 * s))
+    if name == "tanh":
+        return -2 * act * slope
+    return slope * (_ONE - slope)
 
 
 class GradientMLP(nn.Module):
@@ -88,18 +99,75 @@ def _silu_and_slope_fused(a: Tensor) -> tuple[Tensor, Tensor]:
 def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, grad_inputs: int,
                                fused_slope: bool = False) -> tuple[Tensor, Tensor]:
     """:func:`mlp_forward` and ``∂out_f/∂z_i`` for the first ``grad_inputs`` inputs: ``(P, F), (P, F, grad_inputs)``
-    (``fused_slope``: SiLU's slope in fewer operations, for a control step)."""
-    slopes = []
+    (``fused_slope``: SiLU's slope in fewer operations, for a control step).
+
+    A dual ``z`` (forward-mode AD) outside grad mode, as in a Hessian-vector product, takes
+    :class:`_ForwardTangents`: the same values, and tangents from a hand-written rule that costs
+    about a third of what forward mode pays through the operations one by one.
+    """
+    if not torch.is_grad_enabled() and fwad.unpack_dual(z).tangent is not None:
+        return _ForwardTangents.apply(z, activation, grad_inputs, *(w for layer in layers for w in layer))
+    return _forward_and_input_grad(layers, activation, z, grad_inputs, fused_slope)[:2]
+
+
+def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int, fused_slope: bool = False):
+    """:func:`mlp_forward_and_input_grad`'s values, and per hidden layer its pre-activation, activation,
+    slope and the back-propagated ``∂out/∂(layer output)`` (what the tangent rule reuses)."""
+    pre, acts, slopes = [], [], []
     for weight, bias in layers[:-1]:
         a = linear(z, weight, bias)
         z, slope = _silu_and_slope_fused(a) if fused_slope and activation == "silu" else activation_and_slope(activation, a)
+        pre.append(a)
+        acts.append(z)
         slopes.append(slope)
     out = linear(z, *layers[-1])
     # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).
     g = layers[-1][0].unsqueeze(0)
+    back = [g]
     for i in range(len(slopes) - 1, 0, -1):
         g = (g * slopes[i].unsqueeze(1)) @ layers[i][0]
-    return out, (g * slopes[0].unsqueeze(1)) @ layers[0][0][:, :grad_inputs]
+        back.append(g)
+    return out, (g * slopes[0].unsqueeze(1)) @ layers[0][0][:, :grad_inputs], pre, acts, slopes, back[::-1]
+
+
+class _ForwardTangents(torch.autograd.Function):
+    """:func:`mlp_forward_and_input_grad` with a hand-written forward-mode rule (no backward: used
+    outside grad mode only). With ``a_k``, ``s_k = act'(a_k)`` and ``g_k`` the layers'
+    pre-activations, slopes and back-propagated gradients, a tangent ``ż`` gives
+    ``ȧ_1 = W_1ż``, ``ȧ_{k+1} = W_{k+1}(s_k ȧ_k)``, ``ȯut = W_o(s_L ȧ_L)`` forwards and
+    ``ė_k = ġ_k s_k + g_k act''(a_k) ȧ_k``, ``ġ_{k−1} = ė_k W_k`` backwards (``ġ_L = 0``), the
+    gradient's tangent ``ė_1 W_1``: two products per layer, against forward mode's one per
+    operation of the reverse pass."""
+
+    @staticmethod
+    def forward(ctx, z, activation, grad_inputs, *flat):
+        layers = list(zip(flat[::2], flat[1::2], strict=True))
+        out, grad, pre, acts, slopes, back = _forward_and_input_grad(layers, activation, z, grad_inputs)
+        ctx.activation, ctx.grad_inputs, ctx.depth = activation, grad_inputs, len(pre)
+        ctx.set_materialize_grads(False)  # the weights' tangents arrive as None, not as zeros
+        ctx.save_for_forward(*flat, *pre, *acts, *slopes, *back)
+        return out, grad
+
+    @staticmethod
+    def jvp(ctx, z_dot, _activation, _grad_inputs, *flat_dots):
+        if any(d is not None for d in flat_dots):
+            raise NotImplementedError("the hand-written tangent rule differentiates along the input only, not the weights")
+        saved, L = ctx.saved_tensors, ctx.depth
+        n_flat = len(saved) - 4 * L
+        weights = saved[:n_flat:2]
+        pre, acts, slopes, back = (saved[n_flat + i * L:n_flat + (i + 1) * L] for i in range(4))
+        a_dot, curvature_dots = z_dot @ weights[0].T, []
+        for k in range(L):
+            curvature_dots.append(activation_curvature(ctx.activation, pre[k], acts[k], slopes[k]) * a_dot)
+            a_dot = (slopes[k] * a_dot) @ weights[k + 1].T
+        out_dot = a_dot
+        g_dot = None
+        for k in range(L - 1, -1, -1):
+            e_dot = back[k] * curvature_dots[k].unsqueeze(1)
+            if g_dot is not None:
+                e_dot = e_dot + g_dot * slopes[k].unsqueeze(1)
+            g_dot = e_dot @ (weights[k][:, : ctx.grad_inputs] if k == 0 else weights[k])
+        return out_dot, g_dot
 
 
 def summed_layers(first: GradientMLP, second: GradientMLP, columns: Tensor, first_scale: float) -> list[tuple[Tensor, Tensor]]:
