@@ -23,6 +23,8 @@ the closed-loop cost is positive, so its ratio means something.
 (d) ``linear_2_state``: a 2-state linear system (damped double integrator, one control, quadratic
     costs, K = 500, horizon 15), where per-step overhead is all there is: update times and the
     closed-loop cost ratio as in (c).
+The process keeps freed memory for reuse (``torch_lsoc.keep_freed_memory``, as train/continuous.py
+does; ``--default-allocator``: not): the update's whole-horizon temporaries are not faulted in on every call.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from functools import partial
 import torch
 from pytorch_mppi import MPPI, MPPI_Batched
 
-from torch_lsoc import AgentGraph
+from torch_lsoc import AgentGraph, keep_freed_memory
 from torch_lsoc.continuous import (
     ControlNoise,
     DistanceFinalCost,
@@ -219,8 +221,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small K, few repeats, 5 seeds, short episodes")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's allocator as it is (by default freed memory is kept, as train/continuous.py does)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    # Process-wide, so both sides run with it; pytorch-mppi steps with small tensors and hardly allocates large ones.
+    kept = False if args.default_allocator else keep_freed_memory()
     # Timings at 2 threads are only meaningful on an otherwise idle machine: OpenMP barriers on
     # shared cores cost milliseconds per op. The load averages go into the JSON line to show it.
     load_start = os.getloadavg()[0]
@@ -247,7 +253,7 @@ def main():
     ratio, lo, hi = bootstrap_ratio(ours_cost, theirs_cost)
 
     print(json.dumps({
-        "bench": "continuous", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(),
+        "bench": "continuous", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(), "keep_freed_memory": kept,
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "workload": {"subsystem": [1, 2, 3], "nx": 12, "nu": 6, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam},
         "f1_update_s": {"ours": t_ours1, "theirs": t_theirs1},

@@ -8,6 +8,7 @@ from .conftest import quick_json_line
 def test_quick_bench_prints_one_json_line_of_ratios():
     out = quick_json_line("continuous")
     assert out["bench"] == "continuous" and out["quick"] is True and out["dtype"] == "float64"
+    assert isinstance(out["keep_freed_memory"], bool)
     for key in ("f1_ratio_theirs_over_ours", "f8_ratio_theirs_over_ours"):
         assert out[key] > 0 and out["experiment_defaults"][key] > 0
     loop = out["closed_loop"]
