@@ -35,7 +35,7 @@ def activation_and_slope(name: str, a: Tensor) -> tuple[Tensor, Tensor]:
 
 def activation_curvature(name: str, a: Tensor, act: Tensor, slope: Tensor) -> Tensor:
     """``act''(a)`` from :func:`activation_and_slope`'s ``act(a)`` and ``act'(a)``."""
-    if name == "silu":  # s(1 − s)(2 + a(1 − 2s)), with s = act/a written as σ(a) again
+    if name == "silu":  # s(1 − s)(2 + a(1 − 2s)) with s = σ(a)
         s = torch.sigmoid(a)
         return s * (_ONE - s) * (2 * _ONE + a * (_ONE - 2 * s))
     if name == "tanh":
@@ -102,8 +102,8 @@ def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: 
     (``fused_slope``: SiLU's slope in fewer operations, for a control step).
 
     A dual ``z`` (forward-mode AD) outside grad mode, as in a Hessian-vector product, takes
-    :class:`_ForwardTangents`: the same values, and tangents from a hand-written rule that costs
-    about a third of what forward mode pays through the operations one by one.
+    :class:`_ForwardTangents`: the same values, and tangents from a hand-written rule (measured at
+    about two thirds of the time forward mode takes through the operations one by one).
     """
     if not torch.is_grad_enabled() and fwad.unpack_dual(z).tangent is not None:
         return _ForwardTangents.apply(z, activation, grad_inputs, *(w for layer in layers for w in layer))
