@@ -37,6 +37,8 @@ def test_the_quadratic_cost_gradient_is_autograds_for_a_non_symmetric_matrix():
     x = torch.randn(4, 5, 3, generator=g, dtype=F64, requires_grad=True)
     value, grad = h.value_and_grad(x.detach())
     torch.testing.assert_close(value, h(x).detach(), rtol=1e-14, atol=1e-15)
+    d = x.detach().unsqueeze(0) - h.targets[:, None, None]  # an independent form: ½ Σ_ij d_i Q_ij d_j per point
+    torch.testing.assert_close(value, 0.5 * torch.einsum("fabi,fij,fabj->fab", d, h.weight, d), rtol=1e-13, atol=1e-14)
     for f in range(2):
         (auto,) = torch.autograd.grad(h(x)[f].sum(), x)
         torch.testing.assert_close(grad[f], auto, rtol=1e-13, atol=1e-14)
