@@ -3,7 +3,7 @@
 One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss with the
 trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
 (a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
-    (σ = λ = α = 1, T = 1), training paths from ``x0 ~ N(0, I)``, half at ``t = 0`` and half at a time
+    (σ = λ = α = 1, T = 1; at n = 100 three hidden layers, elsewhere two), training paths from ``x0 ~ N(0, I)``, half at ``t = 0`` and half at a time
     uniform in ``[0, 0.9 T]`` (the same for (b) and (c)), evaluation paths from ``x0 ~ N(0, I)`` at ``t = 0``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
@@ -138,9 +138,9 @@ class Riccati:
         return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
 
 
-def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0):
+def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, depth: int = 2):
     torch.manual_seed(seed)
-    network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, dtype=F32,
+    network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, depth=depth, dtype=F32,
                            final_blend=problem.final_blend)
     # Half the paths start at t = 0, half at a time uniform in [0, 0.9 t_f]. From uniform start times alone,
     # the paths active at time t are a fraction t/(0.9 t_f) of the batch: the early times, where the
@@ -201,16 +201,16 @@ def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, se
             "cost_ratio": (cost.mean() / cost_opt.mean()).item(), "cost_ratio_ci95": [ratios[4], ratios[-5]]}
 
 
-def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float) -> dict:
+def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2) -> dict:
     print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
-    network, seconds, loss = train(problem, steps, width, paths, dt)
+    network, seconds, loss = train(problem, steps, width, paths, dt, depth=depth)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
     def control(x, t):
         e = model.estimate(x, t)
         return e.control[0], -problem.lam * e.log_z[0]
 
-    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, "final_loss": loss}}
+    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, "depth": depth, "final_loss": loss}}
 
 
 def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
@@ -270,7 +270,10 @@ def main() -> None:
     sections = {
         "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05),
         "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
-        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05),
+        # Three hidden layers at n = 100: two of 256 units fit V − h (a quadratic form in 100 inputs times a
+        # function of time) to 6.4 % in the control even by regression on the closed form (docs/learned_experiment.md).
+        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
+                                             depth=3),
         "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 9000, 32 if q else 128, 32 if q else 256, 0.05),
         "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05),
         "speed": lambda: speed(3 if q else 30),
