@@ -23,8 +23,8 @@ the closed-loop cost is positive, so its ratio means something.
 (d) ``linear_2_state``: a 2-state linear system (damped double integrator, one control, quadratic
     costs, K = 500, horizon 15), where per-step overhead is all there is: update times and the
     closed-loop cost ratio as in (c).
-The process keeps freed memory for reuse (``torch_lsoc.keep_freed_memory``, as train/continuous.py
-does; ``--default-allocator``: not): the update's whole-horizon temporaries are not faulted in on every call.
+``--keep-freed-memory``: the process keeps freed memory for reuse (``torch_lsoc.keep_freed_memory``, as
+train/continuous.py does), both sides alike; it speeds up ``MPPI_Batched`` more than the library's update.
 """
 
 from __future__ import annotations
@@ -221,12 +221,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small K, few repeats, 5 seeds, short episodes")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (by default freed memory is kept, as train/continuous.py does)")
+    parser.add_argument("--keep-freed-memory", action="store_true",
+                        help="keep freed memory for reuse, as train/continuous.py does (process-wide: both sides run with it)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    # Process-wide, so both sides run with it; pytorch-mppi steps with small tensors and hardly allocates large ones.
-    kept = False if args.default_allocator else keep_freed_memory()
+    kept = keep_freed_memory() if args.keep_freed_memory else False
     # Timings at 2 threads are only meaningful on an otherwise idle machine: OpenMP barriers on
     # shared cores cost milliseconds per op. The load averages go into the JSON line to show it.
     load_start = os.getloadavg()[0]
