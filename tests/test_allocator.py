@@ -9,17 +9,21 @@ import pytest
 # and frees a 64 MB tensor: above glibc's largest dynamic mmap threshold (32 MB), so by default it
 # is mapped afresh (16 384 pages faulted in) every pass.
 CHILD = """
-import resource, sys, torch
+import resource, statistics, torch
 from torch_lsoc import keep_freed_memory
 def faults_per_pass():
     a = torch.ones(16 * 1024 * 1024)
     b = a * 2  # the first pass maps what later passes may reuse
     del b
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(10):
+    faults = []
+    for _ in range(20):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         b = a * 2
         del b
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    # The median pass: with freed memory kept, a pass now and then still faults its 64 MB in afresh
+    # (0 to 3 passes of 10 in eight runs of this child), so a mean over passes would be flaky.
+    return statistics.median(faults)
 default = faults_per_pass()
 applied = keep_freed_memory() and keep_freed_memory()  # twice: the same thresholds again
 print(default, faults_per_pass(), applied)

@@ -110,15 +110,17 @@ def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: 
     return _forward_and_input_grad(layers, activation, z, grad_inputs, fused_slope)[:2]
 
 
-def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int, fused_slope: bool = False):
-    """:func:`mlp_forward_and_input_grad`'s values, and per hidden layer its pre-activation, activation,
-    slope and the back-propagated ``∂out/∂(layer output)`` (what the tangent rule reuses)."""
+def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int, fused_slope: bool = False, keep: bool = False):
+    """:func:`mlp_forward_and_input_grad`'s values and, with ``keep``, per hidden layer its pre-activation,
+    activation, slope and the back-propagated ``∂out/∂(layer output)`` (what the tangent rule reuses;
+    without ``keep`` nothing outlives its layer that the values do not need)."""
     pre, acts, slopes = [], [], []
     for weight, bias in layers[:-1]:
         a = linear(z, weight, bias)
         z, slope = _silu_and_slope_fused(a) if fused_slope and activation == "silu" else activation_and_slope(activation, a)
-        pre.append(a)
-        acts.append(z)
+        if keep:
+            pre.append(a)
+            acts.append(z)
         slopes.append(slope)
     out = linear(z, *layers[-1])
     # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).
@@ -126,8 +128,10 @@ def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int
     back = [g]
     for i in range(len(slopes) - 1, 0, -1):
         g = (g * slopes[i].unsqueeze(1)) @ layers[i][0]
-        back.append(g)
-    return out, (g * slopes[0].unsqueeze(1)) @ layers[0][0][:, :grad_inputs], pre, acts, slopes, back[::-1]
+        if keep:
+            back.append(g)
+    grad = (g * slopes[0].unsqueeze(1)) @ layers[0][0][:, :grad_inputs]
+    return out, grad, (pre, acts, slopes, back[::-1]) if keep else None
 
 
 class _ForwardTangents(torch.autograd.Function):
@@ -142,7 +146,7 @@ class _ForwardTangents(torch.autograd.Function):
     @staticmethod
     def forward(ctx, z, activation, grad_inputs, *flat):
         layers = list(zip(flat[::2], flat[1::2], strict=True))
-        out, grad, pre, acts, slopes, back = _forward_and_input_grad(layers, activation, z, grad_inputs)
+        out, grad, (pre, acts, slopes, back) = _forward_and_input_grad(layers, activation, z, grad_inputs, keep=True)
         ctx.activation, ctx.grad_inputs, ctx.depth = activation, grad_inputs, len(pre)
         ctx.set_materialize_grads(False)  # the weights' tangents arrive as None, not as zeros
         ctx.save_for_forward(*flat, *pre, *acts, *slopes, *back)
