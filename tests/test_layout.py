@@ -13,8 +13,9 @@ PACKAGE = ROOT / "torch_lsoc"
 # The library's public namespaces: entry points, benches and configs name nothing deeper.
 PUBLIC = ("torch_lsoc", "torch_lsoc.discrete", "torch_lsoc.continuous", "torch_lsoc.continuous.learned", "torch_lsoc.models",
           "torch_lsoc.studies")
-# Beyond the standard library, the library itself needs torch, and tqdm for the progress of long work.
-LIBRARY_DEPENDENCIES = {"torch", "tqdm", "torch_lsoc"}
+# Beyond the standard library, the library itself needs torch, tqdm for the progress of long work,
+# and numpy for its faster CPU exp and log kernels (torch_lsoc/_cpu_kernels.py).
+LIBRARY_DEPENDENCIES = {"torch", "tqdm", "numpy", "torch_lsoc"}
 
 
 def imported_modules(path: Path) -> list[str]:
@@ -38,7 +39,7 @@ def library_files() -> list[Path]:
 
 
 @pytest.mark.parametrize("path", library_files(), ids=lambda p: str(p.relative_to(ROOT)))
-def test_the_library_imports_the_standard_library_torch_and_tqdm_only(path):
+def test_the_library_imports_the_standard_library_torch_tqdm_and_numpy_only(path):
     allowed = LIBRARY_DEPENDENCIES | set(sys.stdlib_module_names)
     assert [m for m in imported_modules(path) if m.split(".")[0] not in allowed] == []
 

@@ -10,9 +10,17 @@ from torch_lsoc.models import GridWorld
 from .oracles import random_stochastic
 
 
-@pytest.mark.parametrize("path", ["support matmul", "gathers and stencil shifts"])
+def per_mode(mask, passive):
+    """The mode-by-mode path (what the per-mode exact repair calls) on its own."""
+    for a, factor in enumerate(passive.factors):
+        mask = _support.any_successor(mask, factor, mask.ndim - len(passive.factors) + a)
+    return mask
+
+
+@pytest.mark.parametrize("path", ["joint support GEMMs", "per-mode support matmul", "gathers and stencil shifts"])
 def test_successor_in_is_the_dense_supports_or(path, monkeypatch):
-    if path != "support matmul":  # the path of large masks
+    successor_in = _support.successor_in if path == "joint support GEMMs" else per_mode
+    if path == "gathers and stencil shifts":  # the path of large masks
         monkeypatch.setattr(_support, "SUPPORT_DENSE_MAX_ELEMENTS", 0)
     g = torch.Generator().manual_seed(5)
     wind = GridWorld(3, 4, obstacles=[(2, 2)]).wind(torch.float64)
@@ -23,6 +31,11 @@ def test_successor_in_is_the_dense_supports_or(path, monkeypatch):
         mask = torch.rand(2, 5, 12, generator=g) < 0.1 * (trial + 1)
         expected = (dense.float() @ mask.reshape(2, -1).T.float()).T > 0  # any successor in the mask
         assert torch.equal(successor_in(mask, passive), expected.reshape(2, 5, 12))
+        assert torch.equal(successor_in(mask[0], passive), expected[0].reshape(5, 12))  # no lead axis
+    three = KroneckerPassive([factors[1], factors[0], factors[1]])  # the rotation through three modes
+    mask = torch.rand(3, 12, 5, 12, generator=g) < 0.05
+    expected = (three.dense().float() @ mask.reshape(3, -1).T.float()).T > 0
+    assert torch.equal(successor_in(mask, three), expected.reshape(3, 12, 5, 12))
 
 
 def test_the_support_matrix_keeps_an_edge_whose_probability_underflows_in_dense():

@@ -73,7 +73,12 @@ def may_fall(problem: FirstExitProblem, start: Tensor) -> bool:
 
 def raise_if_unreachable(problem: FirstExitProblem, log_z: Tensor) -> None:
     """Raise on an interior state with ``log_z = -inf`` once the reachable set has settled."""
-    stuck = (problem.interior & torch.isneginf(log_z)).flatten(1)
+    raise_if_stuck(problem, problem.interior & torch.isneginf(log_z))
+
+
+def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
+    """Raise on the first state of the ``(F, S..)`` mask ``stuck``: interior states that cannot exit."""
+    stuck = stuck.flatten(1)
     if bool(stuck.any()):
         task, flat = stuck.nonzero()[0].tolist()
         count = int(stuck.sum())
@@ -124,9 +129,13 @@ class FixedPointRun:
     def stagnated(self) -> bool:
         return self.since_best >= STAGNATION
 
+    def change(self, new: Tensor, old: Tensor) -> Tensor:
+        """:func:`relative_change` with what this run knows of its iterates (and so of ``T`` of its last one)."""
+        return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf)
+
     def step(self) -> float:
         new = bellman_update(self.problem, self.log_z, self.buffers)
-        delta = float(relative_change(new, self.log_z, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf).max())
+        delta = float(self.change(new, self.log_z).max())
         self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):

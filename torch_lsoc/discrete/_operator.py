@@ -32,6 +32,7 @@ from torch import Tensor
 
 from ._passive import KroneckerPassive, PassiveFactor
 from ._stencil import GridStencil
+from .._cpu_kernels import exp_, log_
 from ._support import any_successor, successor_in
 
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
@@ -178,14 +179,14 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     e, target = (None, None) if buffers is None else (buffers.take(log_v).view(v.shape), buffers.take(log_v).view(v.shape))
     # Floored so exp stays a normal number (subnormal arithmetic is ~100× slower); a floored
     # term is < e^(FLOOR - SAFE) of any sum that is not repaired below.
-    e = torch.sub(v, shift, out=e).clamp_min_(EXP_FLOOR[log_v.dtype]).exp_()
+    e = exp_(torch.sub(v, shift, out=e).clamp_min_(EXP_FLOOR[log_v.dtype]))
     linear_sum = _linear_product(factor, e, dense, target)
     if buffers is not None:
         buffers.give(e.view(shape))
     safe_sum = math.exp(SAFE_LOG_SUM[log_v.dtype])
     small = bool(linear_sum.amin() < safe_sum)  # one reduction instead of a mask, usually
     unsafe = linear_sum < safe_sum if small else None
-    out = linear_sum.log_().add_(shift)
+    out = log_(linear_sum).add_(shift)
     if small and int(unsafe.sum()) <= REPAIR_ALL_FRACTION * unsafe.numel():
         # A few: each recomputed from its own successors (-inf where none is finite), with no
         # further pass over the whole tensor.
@@ -229,11 +230,11 @@ def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tens
         vb, ob = v[i, :, j], o[i, :, j]
         e, s, t = (buf[: vb.numel()].view(vb.shape) for buf in scratch)
         shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
-        torch.sub(vb, shift, out=e).clamp_min_(floor).exp_()
+        exp_(torch.sub(vb, shift, out=e).clamp_min_(floor))
         factor.linear_product(e, s)
         small = bool(s.amin() < safe_sum)
         unsafe = s < safe_sum if small else None
-        torch.add(s.log_(), shift, out=ob)
+        torch.add(log_(s), shift, out=ob)
         if small:
             # As in the general path: most small sums are states with no finite successor yet.
             reached = any_successor(finite(vb), factor, 1)
@@ -272,18 +273,18 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     lead = log_v.ndim - len(passive.factors)
     shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
     shift = torch.nan_to_num_(shift, neginf=0.0).sub_(JOINT_HEADROOM[log_v.dtype])
-    e = torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]).exp_()
+    e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
     if not bool(linear_sum.amin() < safe_sum):
-        return linear_sum.log_().add_(shift)
+        return log_(linear_sum).add_(shift)
     # A small sum is exact where no joint successor is finite (-inf, e.g. not yet reached from
     # a start at -inf): only the others need the per-mode path.
     unsafe = linear_sum < safe_sum
     if bool((unsafe & successor_in(finite(log_v), passive)).any()):
         buffers.give(linear_sum)
         return None
-    return linear_sum.log_().add_(shift).masked_fill_(unsafe, -math.inf)
+    return log_(linear_sum).add_(shift).masked_fill_(unsafe, -math.inf)
 
 
 def _wide_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:

@@ -56,7 +56,7 @@ class FirstExitProblem:
     def n_tasks(self) -> int:
         return self.log_z_boundary.shape[0]
 
-    @property
+    @functools.cached_property
     def interior(self) -> Tensor:
         return ~self.boundary
 

@@ -172,10 +172,10 @@ def solve(
     use_krylov = method == "krylov"
     while True:
         if len(run.history) >= max_iter:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers, run.change)
         notify(len(run.history) + 1, run.step())
         if run.error_estimate <= tol or run.stagnated:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers, run.change)
         if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
             use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
         if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
@@ -202,8 +202,8 @@ def solve(
 
 def fast_mixing(problem: FirstExitProblem) -> bool:
     """Every interior state's ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (a contraction bound that holds for any ``P``)."""
-    interior_q = problem.q[problem.interior]
-    return interior_q.numel() > 0 and bool(interior_q.min() / problem.lam >= AUTO_ABOVE_MIN_Q)
+    least = float(problem.q.masked_fill(problem.boundary, math.inf).amin())  # q is finite: inf iff no interior
+    return math.isfinite(least) and least / problem.lam >= AUTO_ABOVE_MIN_Q
 
 
 def predicted_iterations(run: FixedPointRun, tol: float) -> float:
@@ -219,9 +219,10 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     return math.log(tol / estimate) / math.log(rho)
 
 
-def _finish(log_z, problem, iterations, error_estimate, tol, method, history, buffers=None) -> Solution:
-    # The solver's buffers where it has them: its pooled tensors, and what the joint path learned.
-    residual = float(relative_change(bellman_update(problem, log_z, buffers), log_z).max())
+def _finish(log_z, problem, iterations, error_estimate, tol, method, history, buffers=None, change=relative_change) -> Solution:
+    # The solver's buffers and change where it has them: its pooled tensors, what the joint path
+    # learned, and which passes of the change its iterates need.
+    residual = float(change(bellman_update(problem, log_z, buffers), log_z).max())
     return Solution(
         log_z=log_z,
         iterations=iterations,

@@ -15,22 +15,25 @@ import torch
 from torch import Tensor
 
 from .._validate import check_like
-from ._fixed_point import raise_if_unreachable
+from ._fixed_point import raise_if_stuck
 from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
 
 
 def reachable(problem: FirstExitProblem) -> Tensor:
     """``(F, S_1..S_k)`` bool: the states from which a finite-cost exit is reachable."""
-    shape, passive = problem.state_shape, problem.passive
-    exits = (problem.boundary & torch.isfinite(problem.log_z_boundary)).reshape(problem.n_tasks, -1)
-    patterns, which = torch.unique(exits, dim=0, return_inverse=True)  # tasks share most patterns
+    shape, passive, n_tasks = problem.state_shape, problem.passive, problem.n_tasks
+    exits = (problem.boundary & torch.isfinite(problem.log_z_boundary)).reshape(n_tasks, -1)
+    if n_tasks == 1 or bool((exits == exits[:1]).all()):  # the usual case: one pattern for every task
+        patterns, which = exits[:1], None
+    else:  # tasks share most patterns
+        patterns, which = torch.unique(exits, dim=0, return_inverse=True)
     mask = patterns.reshape((-1, *shape))
     interior = problem.interior
     while True:
         grown = mask | (interior & successor_in(mask, passive))
         if torch.equal(grown, mask):
-            return mask[which]
+            return mask.expand(n_tasks, *shape) if which is None else mask[which]
         mask = grown
 
 
@@ -48,22 +51,30 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     if isinstance(init, str):
         if init != "above":
             raise ValueError(f"init must be a tensor, 'above', 'auto' or None, got {init!r}")
-        lead = (-1,) + (1,) * len(shape)
-        init = problem.boundary_log_z.amax(1).reshape(lead).expand(problem.log_z_boundary.shape)
+        # Finite: make_problem refuses a task that forbids every exit.
+        init, finite_init = problem.boundary_log_z.amax(1).reshape((-1,) + (1,) * len(shape)), True
+    else:
+        check_init(problem, init)
+        finite_init = False
+    can_exit = reachable(problem)
+    if not allow_unreachable:
+        raise_if_stuck(problem, problem.interior & ~can_exit)
+    start = torch.where(problem.boundary, problem.log_z_boundary, torch.where(can_exit, init, -math.inf))
+    gaps = not finite_init and bool((can_exit & problem.interior & torch.isneginf(init)).any())
+    return start.contiguous(), gaps
+
+
+def check_init(problem: FirstExitProblem, init) -> None:
+    """A user's ``init``: a tensor of the problem's dtype and device, ``(F, S..)``, ``(1, S..)`` or
+    ``(S..)``, finite or ``-inf``."""
+    shape = problem.state_shape
     if not isinstance(init, Tensor):
         raise TypeError(f"init must be a torch.Tensor, got {type(init).__name__}")
     check_like(init, "init", problem.q.dtype, problem.q.device)
-    if tuple(init.shape) == shape:
-        init = init.unsqueeze(0)
-    if tuple(init.shape[1:]) != shape or init.shape[0] not in (1, problem.n_tasks):
+    full = init.unsqueeze(0) if tuple(init.shape) == shape else init
+    if tuple(full.shape[1:]) != shape or full.shape[0] not in (1, problem.n_tasks):
         raise ValueError(f"init must be ({problem.n_tasks}, *{shape}) or {shape}, got {tuple(init.shape)}")
-    bad = torch.isnan(init) | (init == math.inf)
+    bad = torch.isnan(full) | (full == math.inf)
     if bool(bad.any()):
         flat = bad.flatten(1).any(0).nonzero()[0].item()
         raise ValueError(f"init must be finite or -inf: it is NaN or +inf at state {format_state(flat, shape)}")
-    can_exit = reachable(problem)
-    start = torch.where(can_exit, init, -math.inf)
-    if not allow_unreachable:
-        raise_if_unreachable(problem, torch.where(can_exit, 0.0, -math.inf))
-    gaps = bool((can_exit & problem.interior & torch.isneginf(init)).any())
-    return torch.where(problem.boundary, problem.log_z_boundary, start).contiguous(), gaps

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .._cpu_kernels import exp_, log_
 from ._passive import PassiveFactor
 
 # (row, col) steps of the 5 moves, in the order of ``GridStencil.weights``: stay, up, down, left, right.
@@ -101,9 +102,9 @@ class GridStencil(PassiveFactor):
             torch.add(v[:, src], lw[d, dst], out=t[:, dst])
             torch.maximum(m[:, dst], t[:, dst], out=m[:, dst])
         torch.nan_to_num_(m, neginf=0.0)  # no finite term: any finite shift gives exp(-inf) = 0
-        torch.add(v, lw[0], out=out).sub_(m).exp_()
+        exp_(torch.add(v, lw[0], out=out).sub_(m))
         for d, offset in self.moves:
             dst, src = shifted(offset, n)
-            tt = torch.add(v[:, src], lw[d, dst], out=t[:, dst]).sub_(m[:, dst]).exp_()
+            tt = exp_(torch.add(v[:, src], lw[d, dst], out=t[:, dst]).sub_(m[:, dst]))
             out[:, dst].add_(tt)
-        return out.log_().add_(m)
+        return log_(out).add_(m)

@@ -56,8 +56,30 @@ def any_successor(mask: Tensor, factor: PassiveFactor, dim: int) -> Tensor:
     return (gathered & valid).any(2).view(shape)
 
 
+def _dense_successor_in(mask: Tensor, passive: KroneckerPassive) -> Tensor:
+    """:func:`successor_in` as one GEMM per mode with no copies between them: each GEMM contracts
+    the trailing axis and writes it in front (``(M, S) → (S', M)``), so after ``k`` of them the
+    layout is ``(S_1'..S_k', *B)`` and the lead axes go back to the front as a view.
+
+    Successor counts are summed across modes without thresholding in between: they stay at most
+    the mask's element count (≤ 2^20), integers exact in float32, and a sum of non-negative
+    terms is positive exactly when one of them is.
+    """
+    shape = mask.shape
+    counts = mask.to(torch.float32).reshape(-1)
+    for factor in reversed(passive.factors):
+        n = factor.n_states
+        counts = (support_matrix(factor) @ counts.view(-1, n).T).reshape(-1)
+    lead = mask.ndim - len(passive.factors)
+    rotated = (counts > 0).view(passive.state_shape + shape[:lead])
+    return rotated.permute(*range(len(passive.factors), mask.ndim), *range(len(passive.factors)))
+
+
 def successor_in(mask: Tensor, passive: KroneckerPassive) -> Tensor:
     """``(*B, S_1..S_k)`` bool: states with a joint successor in ``mask (*B, S_1..S_k)``."""
+    small = all(f.n_states <= SUPPORT_DENSE_MAX_STATES for f in passive.factors)
+    if small and mask.numel() <= SUPPORT_DENSE_MAX_ELEMENTS:
+        return _dense_successor_in(mask, passive)
     lead = mask.ndim - len(passive.factors)
     for a, factor in enumerate(passive.factors):
         mask = any_successor(mask, factor, lead + a)

@@ -1,0 +1,65 @@
+"""numpy's in-place exp and log on CPU tensors: torch's values to within rounding, torch's special cases."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc._cpu_kernels import exp_, log_
+
+
+def wide_samples(dtype):
+    """Values over the whole finite range of exp's and log's arguments, and the special ones."""
+    info = torch.finfo(dtype)
+    top = math.log(info.max)
+    arguments = torch.linspace(-1.1 * top, 1.1 * top, 20_001, dtype=torch.float64).to(dtype)
+    magnitudes = torch.logspace(math.log10(info.tiny) - 5, math.log10(info.max), 20_001, dtype=torch.float64).to(dtype)
+    special = torch.tensor([0.0, -0.0, math.inf, -math.inf, math.nan, -1.0, 1.0, info.tiny / 4], dtype=dtype)
+    return torch.cat([arguments, magnitudes, special])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("ours,theirs", [(exp_, torch.exp), (log_, torch.log)], ids=["exp", "log"])
+def test_the_values_are_torchs_to_within_two_roundings(dtype, ours, theirs):
+    x = wide_samples(dtype)
+    expected = theirs(x)
+    out = x.clone()
+    pointer = out.data_ptr()
+    assert ours(out) is out and out.data_ptr() == pointer  # in place, on the tensor's own memory
+    same_class = (torch.isnan(out) == torch.isnan(expected)) & (torch.isinf(out) == torch.isinf(expected))
+    assert bool(same_class.all())  # NaN, ±inf and the zeros where torch gives them
+    finite = torch.isfinite(expected)
+    assert torch.equal(out[~finite & ~torch.isnan(expected)], expected[~finite & ~torch.isnan(expected)])
+    # Two roundings of the result bound the difference of two faithful implementations (plus
+    # torch.finfo.tiny where a result is subnormal and has fewer digits).
+    eps, tiny = torch.finfo(dtype).eps, torch.finfo(dtype).tiny
+    bound = 2 * eps * expected[finite].abs() + tiny
+    assert bool(((out[finite] - expected[finite]).abs() <= bound).all())
+
+
+def test_a_strided_view_is_written_in_place_and_nothing_else():
+    base = torch.linspace(-3, 3, 40, dtype=torch.float64).reshape(5, 8)
+    x = base.clone()
+    view = x[:, ::3]
+    exp_(view)
+    expected = base.clone()
+    expected[:, ::3] = base[:, ::3].exp()
+    assert torch.allclose(x, expected, rtol=4e-16, atol=0)
+
+
+def test_an_expanded_tensor_is_refused_as_torch_refuses_it():
+    x = torch.ones(3, dtype=torch.float64).expand(4, 3)
+    with pytest.raises(RuntimeError, match="single memory location"):
+        log_(x)
+
+
+def test_a_tensor_autograd_tracks_keeps_its_gradient():
+    leaf = torch.linspace(0.5, 2.0, 7, dtype=torch.float64, requires_grad=True)
+    y = leaf * 1.0  # not a leaf: in-place is allowed and recorded
+    log_(y).sum().backward()
+    assert torch.allclose(leaf.grad, 1 / leaf.detach(), rtol=1e-15, atol=0)
+
+
+def test_other_dtypes_take_torchs_kernel():
+    x = torch.linspace(-2, 2, 9, dtype=torch.bfloat16)
+    assert torch.equal(exp_(x.clone()), x.exp())

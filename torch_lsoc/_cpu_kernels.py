@@ -1,0 +1,49 @@
+"""In-place ``exp`` and ``log`` of CPU tensors through numpy's SIMD kernels.
+
+The discrete solver's sweeps make an ``exp`` and a ``log`` pass over the whole iterate. On the
+2-core development machine (AMD EPYC, AVX-512), float64, numpy's kernels ran 2.5–3.5× faster
+than torch's on one thread (31 250 elements: 34 against 86 µs and 33 against 114 µs; 23 M
+elements: 26 against 69 ms and 26 against 86 ms) and faster than torch's on two threads as well
+(23 M: 27 against 54–60 ms), with the same results to within one rounding
+(``tests/test_cpu_kernels.py``). numpy's ufuncs run on the calling thread, so they add no
+thread pool beside torch's. On CPU these go through numpy on a view of the tensor's own memory;
+elsewhere (CUDA, tensors that autograd tracks) they are torch's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+_NUMPY_DTYPES = (torch.float32, torch.float64)
+
+
+def _numpy_view(t: Tensor) -> np.ndarray | None:
+    """A numpy array sharing ``t``'s memory, or ``None`` where numpy cannot take it."""
+    if t.device.type != "cpu" or t.dtype not in _NUMPY_DTYPES or t.requires_grad or t.is_conj() or t.is_neg():
+        return None
+    if any(stride == 0 and size > 1 for stride, size in zip(t.stride(), t.shape)):
+        return None  # an expanded tensor: torch refuses to write it in place, and says so
+    return t.numpy()
+
+
+def exp_(t: Tensor) -> Tensor:
+    """``t.exp_()``: ``0`` where it underflows, ``inf`` where it overflows, as torch's."""
+    a = _numpy_view(t)
+    if a is None:
+        return t.exp_()
+    with np.errstate(all="ignore"):
+        np.exp(a, out=a)
+    return t
+
+
+def log_(t: Tensor) -> Tensor:
+    """``t.log_()``: ``-inf`` at 0, NaN below it, as torch's."""
+    a = _numpy_view(t)
+    if a is None:
+        return t.log_()
+    with np.errstate(all="ignore"):
+        np.log(a, out=a)
+    return t
+
