@@ -30,9 +30,9 @@ import math
 import torch
 from torch import Tensor
 
+from .._cpu_kernels import exp_, log_
 from ._passive import KroneckerPassive, PassiveFactor
 from ._stencil import GridStencil
-from .._cpu_kernels import exp_, log_
 from ._support import any_successor, successor_in
 
 # Elements in one gathered (successors × slice) buffer: bounds the temporary memory of a mode
