@@ -41,25 +41,15 @@ class _PositionCost(TensorHolder):
             raise ValueError(f"position_dims must be two adjacent state indices below {self.nx_member}, got {position_dims}")
         self.position_dims = slice(lo, hi + 1)
 
-    def _columns(self, members: Tensor) -> Tensor:
-        """Flat state columns of the positions of ``members (...)``: ``(..., 2)``."""
-        start = self.position_dims.start
-        return members.unsqueeze(-1) * self.nx_member + start + torch.arange(2, device=members.device)
+    def _positions(self, x: Tensor, members: Tensor) -> Tensor:
+        """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members``, gathered from a
+        strided view of the state.
 
-    def _linear_map(self, plus: Tensor, minus: Tensor | None, like: Tensor) -> Tensor:
-        """``(nx, 2G)``: ``x @ map`` stacks the ``G`` planar vectors ``p_plus − p_minus`` (or ``p_plus``).
-
-        One matmul where an index_select and a subtraction cost two passes each over all rollout
-        states (its entries are 0 and ±1, so every vector is exactly the difference it names). An
-        infinite coordinate anywhere in a state makes its cost NaN (0 · inf), which the estimators
-        name as an error.
+        On the 2-core development machine one ``index_select`` here took 35–68 µs on the rollouts'
+        ``(20, 512, 12)`` states, against 131–254 µs for the same vectors as a matmul with a 0/1
+        map (MKL's path for a 2-column product is a slow one on that CPU); the values are the same.
         """
-        out = like.new_zeros(self.nx, plus.numel() * 2)
-        rows = torch.arange(out.shape[1], device=like.device)
-        out[self._columns(plus).reshape(-1), rows] = 1.0
-        if minus is not None:
-            out[self._columns(minus).reshape(-1), rows] = -1.0
-        return out
+        return x.unflatten(-1, (self.n_members, self.nx_member))[..., self.position_dims].index_select(-2, members)
 
 
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -89,13 +79,10 @@ class GoalDistanceCost(_PositionCost):
             raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
-        self.positions = self._linear_map(self.members, None, self.goals)
-        self.flat_goals = self.goals.reshape(-1)
         self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        offsets = (x @ self.positions - self.flat_goals).unflatten(-1, self.goals.shape)
-        return planar_norm(offsets) @ self.weights - self.constant
+        return planar_norm(self._positions(x, self.members) - self.goals) @ self.weights - self.constant
 
 
 class PairDistanceCost(_PositionCost):
@@ -115,11 +102,11 @@ class PairDistanceCost(_PositionCost):
         self.pairs = self.pairs.to(like.device)
         self.weights = _term_vector("weights", like, self.pairs.shape[0], like)
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
-        self.differences = self._linear_map(self.pairs[:, 0], self.pairs[:, 1], like)
+        self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
         self.constant = (self.weights * self.offsets).sum()
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        return planar_norm((x @ self.differences).unflatten(-1, (-1, 2))) @ self.weights - self.constant
+        return planar_norm(self._positions(x, self.first) - self._positions(x, self.second)) @ self.weights - self.constant
 
 
 class QuadraticCost(TensorHolder):
