@@ -28,22 +28,20 @@ def _numpy_view(t: Tensor) -> np.ndarray | None:
     return t.numpy()
 
 
-def exp_(t: Tensor) -> Tensor:
-    """``t.exp_()``: ``0`` where it underflows, ``inf`` where it overflows, as torch's."""
+def _in_place(t: Tensor, ufunc, fallback) -> Tensor:
     a = _numpy_view(t)
     if a is None:
-        return t.exp_()
-    with np.errstate(all="ignore"):
-        np.exp(a, out=a)
+        return fallback(t)
+    with np.errstate(all="ignore"):  # 0, inf and NaN are results here, as in torch, not warnings
+        ufunc(a, out=a)
     return t
+
+
+def exp_(t: Tensor) -> Tensor:
+    """``t.exp_()``: ``0`` where it underflows, ``inf`` where it overflows, as torch's."""
+    return _in_place(t, np.exp, Tensor.exp_)
 
 
 def log_(t: Tensor) -> Tensor:
     """``t.log_()``: ``-inf`` at 0, NaN below it, as torch's."""
-    a = _numpy_view(t)
-    if a is None:
-        return t.log_()
-    with np.errstate(all="ignore"):
-        np.log(a, out=a)
-    return t
-
+    return _in_place(t, np.log, Tensor.log_)
