@@ -61,9 +61,11 @@ STENCIL_BLOCK = 1 << 20
 # 4 agents × 7×7 (23 M elements), each of the 4 mode products: 50-83 ms as a matmul, 54-93 ms as
 # 5 passes over the whole tensor, 32-48 ms in blocks of 2^19 (2^15: 97-106 ms, the ops' parallel
 # regions dominate; 2^21: 51-85 ms); float32 22-26 ms against 32-43 ms. On the paper's subsystem
-# with F = 64 (10^6 elements) the two were within the machine's noise (0.17-0.19 s and 0.19-0.21 s).
+# (3 × 25 cells, 2 threads, the whole solve, best of 6 interleaved) the stencil products won from
+# F = 16 tasks (2.5·10^5 elements: 59 against 67 ms; F = 32: 83 against 107 ms; F = 64: 154
+# against 206 ms); at F = 8 the two tied (28 ms).
 JOINT_STENCIL_BLOCK = 1 << 19
-JOINT_STENCIL_MIN = 1 << 20
+JOINT_STENCIL_MIN = 1 << 17
 # Full-size tensors a Buffers pool keeps for reuse.
 POOL_SIZE = 4
 # The joint fast path's floor and threshold (module docstring). The floor leaves room for a few
