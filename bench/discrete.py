@@ -16,9 +16,8 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
    cell, every agent's goal cells the 4 corners, F = 4 tasks (all agents to corner f, κ = 100);
    built by broadcasting, solved in a child process whose ``ru_maxrss`` is its peak memory, from
    ``-inf`` (``init=None``) and from ``init="above"`` (what the default ``"auto"`` picks there) in float64, and from ``init="above"`` in float32
-   (its ``log_z`` compared with float64's, relative to 1 + |log_z|), and from ``init="above"`` in float64 with
-   ``compile=True`` (the compile timed apart, on a small solve first; its ``log_z`` compared with the eager one's).
-   ``--star``: also 5 agents on 5×5 (9.77 M joint states), F = 2, the same costs.
+   (its ``log_z`` compared with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
+   states), F = 2, the same costs.
 1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the
    boundary) in one ``solve`` against F = 1 (the first of them): time per task.
 1c. factors: the paper's subsystem solved with its grid stencils (what GridTeam builds) and with
@@ -248,29 +247,22 @@ def rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9  # ru_maxrss is KiB on Linux
 
 
-def scale_child(agents: int, size: int, n_tasks: int, dtype_name: str, init: str, reference: str, compiled: bool = False) -> dict:
+def scale_child(agents: int, size: int, n_tasks: int, dtype_name: str, init: str, reference: str) -> dict:
     """Section 3 body in a fresh process: its peak RSS is this workload's (torch runtime included).
 
     ``reference``: a file to save float64's ``log_z`` to, or to compare float32's with.
-    ``compiled``: ``solve(..., compile=True)``, after a small solve that compiles (its time reported apart).
     """
     dtype = getattr(torch, dtype_name)
     rss_start = rss_gb()
-    compile_s = None
-    if compiled:  # the compile, on a small problem of the same dtype (dynamic shapes: it serves the big one)
-        start = time.perf_counter()
-        solve(*corner_problem(3, 2, q_state=4.0, q_same_cell=10.0, n_tasks=2, dtype=dtype), compile=True)
-        compile_s = time.perf_counter() - start
     start = time.perf_counter()
     passive, q, boundary, h = corner_problem(size, agents, q_state=4.0, q_same_cell=10.0, n_tasks=n_tasks, dtype=dtype)
     build_s = time.perf_counter() - start
     rss_built = rss_gb()
     start = time.perf_counter()
-    sol = solve(passive, q, boundary, h, init=None if init == "minus_inf" else init, compile=compiled)
+    sol = solve(passive, q, boundary, h, init=None if init == "minus_inf" else init)
     solve_s = time.perf_counter() - start
     out = {
-        "agents": agents, "grid": f"{size}x{size}", "dtype": dtype_name, "init": init, "compile": compiled,
-        "compile_warmup_s": compile_s,
+        "agents": agents, "grid": f"{size}x{size}", "dtype": dtype_name, "init": init,
         "joint_states": passive.n_states, "boundary_states": int(boundary.sum()), "F": h.shape[0],
         "solve_s": solve_s, "build_s": build_s, "iterations": sol.iterations, "method": sol.method,
         "converged": sol.converged, "error_estimate": sol.error_estimate, "tol": sol.tol,
@@ -279,9 +271,9 @@ def scale_child(agents: int, size: int, n_tasks: int, dtype_name: str, init: str
         "inputs_gb": (q.nbytes + boundary.nbytes + h.nbytes) / 1e9, "log_z_gb": sol.log_z.nbytes / 1e9,
         "materialised_csr_gb": materialised_bytes(passive) / 1e9,
     }
-    if reference and dtype == F64 and not compiled:
+    if reference and dtype == F64:
         torch.save(sol.log_z, reference)
-    elif reference:  # float32, or the compiled float64 solve: against the eager float64 one
+    elif reference:
         out["max_rel_log_z_diff_vs_float64"] = rel_diff(sol.log_z, torch.load(reference))
     return out
 
@@ -289,10 +281,9 @@ def scale_child(agents: int, size: int, n_tasks: int, dtype_name: str, init: str
 def scale_section(star: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         reference = os.path.join(tmp, "log_z_float64.pt")
-        out = {name: run_child(["scale", "4", "7", "4", dtype, init, reference, *extra], SCALE_LIMIT_S)
-               for name, dtype, init, extra in (("float64", "float64", "minus_inf", []), ("float64_above", "float64", "above", []),
-                                                ("float32_above", "float32", "above", []),
-                                                ("float64_above_compiled", "float64", "above", ["compile"]))}
+        out = {name: run_child(["scale", "4", "7", "4", dtype, init, reference], SCALE_LIMIT_S)
+               for name, dtype, init in (("float64", "float64", "minus_inf"), ("float64_above", "float64", "above"),
+                                         ("float32_above", "float32", "above"))}
         if star:
             out["star_5_agents_5x5_float64"] = run_child(["scale", "5", "5", "2", "float64", "above", ""], SCALE_LIMIT_S)
     return out
@@ -335,9 +326,8 @@ def main():
         if kind == "direct":
             print(json.dumps(direct_child(int(args.child[1]))))
         else:
-            agents, size, n_tasks, dtype, init, *rest = args.child[1:]
-            reference, compiled = (rest[0] if rest else ""), rest[1:] == ["compile"]
-            print(json.dumps(scale_child(int(agents), int(size), int(n_tasks), dtype, init, reference, compiled)))
+            agents, size, n_tasks, dtype, init, *reference = args.child[1:]
+            print(json.dumps(scale_child(int(agents), int(size), int(n_tasks), dtype, init, reference[0] if reference else "")))
         return
     quick = args.quick
     result = {"bench": "discrete", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(),

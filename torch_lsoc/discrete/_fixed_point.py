@@ -8,7 +8,6 @@ Convergence is judged per state in log space.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import torch
@@ -34,32 +33,13 @@ def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | 
     return new
 
 
-def _fused_change(new: Tensor, old: Tensor) -> Tensor:
-    """:func:`relative_change`'s passes as one expression, for ``torch.compile`` to fuse."""
-    return torch.nan_to_num((new - old).abs() / (1 + new.abs()), nan=0.0, posinf=math.inf).flatten(1).amax(1)
-
-
-@functools.cache
-def compiled_change():
-    """:func:`_fused_change` compiled (once per process; its first calls compile, which takes seconds)."""
-    return torch.compile(_fused_change, dynamic=True)
-
-
-def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_inf: bool = True,
-                    compiled: bool = False) -> Tensor:
+def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_inf: bool = True) -> Tensor:
     """Per task ``max |new - old| / (1 + |new|)``: ``inf`` where a state turned finite or ``-inf``,
     ``0`` where it stayed ``-inf``.
 
     ``may_fall=False`` and ``any_neg_inf=False`` promise that no finite state of ``old`` is ``-inf``
     in ``new`` and that no state of either is ``-inf``: each skips passes over the whole tensor.
-    ``compiled``: the passes fused by ``torch.compile`` into one (see :func:`~._solve.solve`).
     """
-    if compiled:
-        out = compiled_change()(new, old)
-        if not may_fall:
-            return out
-        fell = torch.isneginf(new) & (old > -math.inf)
-        return torch.where(fell.flatten(1).any(1), math.inf, out)
     # This runs every sweep on the whole log_z: on CPU in column blocks of CHANGE_BLOCK elements,
     # so that its 5 passes over a block stay in cache; elsewhere in one block.
     new_flat, old_flat = new.reshape(new.shape[0], -1), old.reshape(old.shape[0], -1)
@@ -112,9 +92,8 @@ class FixedPointRun:
     """Iterates ``T`` and keeps the bookkeeping (history, rate estimate, error estimate)."""
 
     def __init__(self, problem: FirstExitProblem, allow_unreachable: bool, init: Tensor | None = None,
-                 init_may_fall: bool | None = None, compiled: bool = False):
+                 init_may_fall: bool | None = None):
         self.problem = problem
-        self.compiled = compiled
         self.allow_unreachable = allow_unreachable
         # A given start has had its unreachable states checked and set to -inf already.
         self.checked = init is not None
@@ -152,7 +131,7 @@ class FixedPointRun:
 
     def change(self, new: Tensor, old: Tensor) -> Tensor:
         """:func:`relative_change` with what this run knows of its iterates (and so of ``T`` of its last one)."""
-        return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf, compiled=self.compiled)
+        return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf)
 
     def step(self) -> float:
         new = bellman_update(self.problem, self.log_z, self.buffers)

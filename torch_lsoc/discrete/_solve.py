@@ -114,7 +114,6 @@ def solve(
     allow_unreachable: bool = False,
     callback: Callable[[int, float], None] | None = None,
     init: Tensor | str | None = "auto",
-    compile: bool = False,  # noqa: A002 (torch.compile's name: what it does)
 ) -> Solution:
     """Solve ``F`` first-exit LMDPs that differ only in their final cost, batched.
 
@@ -142,10 +141,6 @@ def solve(
             so they take the fast joint path instead of the exact per-state repair (4 agents on
             7×7: 28.3 s against 196 s from ``-inf``); from ``-inf`` a Newton phase starts from a
             sub-solution and needs fewer steps (slow mixing on 12×12²: 164 against 357).
-        compile: fuse each fixed-point sweep's change (five passes and a reduction over the whole
-            iterate) into one kernel with ``torch.compile``. The first solve in a process compiles
-            it (seconds: see ``bench/discrete.py``), so it pays only on large problems; it needs
-            what ``torch.compile`` needs (a C++ compiler on CPU).
 
     Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
     once no state turns finite any more cannot exit: that is the unreachable-state check. A
@@ -166,8 +161,6 @@ def solve(
         not it converged within ``max_iter``: check ``Solution.converged``.
     """
     check_options(method, tol, max_iter)
-    if not isinstance(compile, bool):
-        raise TypeError(f"compile must be True or False, got {compile!r}")
     problem = make_problem(P, q, boundary, h, lam)
     tol = tolerance("solve", problem.q.dtype) if tol is None else float(tol)
     notify = callback or (lambda it, change: None)
@@ -175,7 +168,7 @@ def solve(
     if isinstance(init, str) and init == "auto":
         init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES or fast_mixing(problem) else None
     start, may_fall = (None, False) if init is None else warm_start(problem, init, allow_unreachable)
-    run = FixedPointRun(problem, allow_unreachable, start, may_fall, compiled=bool(compile))
+    run = FixedPointRun(problem, allow_unreachable, start, may_fall)
     use_krylov = method == "krylov"
     while True:
         if len(run.history) >= max_iter:
