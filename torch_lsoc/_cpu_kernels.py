@@ -1,11 +1,11 @@
 """In-place ``exp`` and ``log`` of CPU tensors through numpy's SIMD kernels.
 
 The discrete solver's sweeps make an ``exp`` and a ``log`` pass over the whole iterate. On the
-2-core development machine (AMD EPYC, AVX-512), float64, numpy's kernels ran 2.5–3.5× faster
-than torch's on one thread (31 250 elements: 34 against 86 µs and 33 against 114 µs; 23 M
-elements: 26 against 69 ms and 26 against 86 ms) and faster than torch's on two threads as well
-(23 M: 27 against 54–60 ms), with the same results to within one rounding
-(``tests/test_cpu_kernels.py``). numpy's ufuncs run on the calling thread, so they add no
+2-core development machine (AMD EPYC, AVX-512), float64, idle, numpy's kernels ran 2.3–3.5×
+faster than torch's on one thread (31 250 elements: ``exp`` 33 against 89 µs, ``log`` 33 against
+115 µs; 23 M elements: 38 against 87 ms and 35 against 112 ms) and faster than torch's on two
+threads as well (23 M: 26 against 44 ms and 21 against 57 ms), with the same results to within
+one rounding (``tests/test_cpu_kernels.py``). numpy's ufuncs run on the calling thread, so they add no
 thread pool beside torch's. On CPU these go through numpy on a view of the tensor's own memory;
 elsewhere (CUDA, tensors that autograd tracks) they are torch's.
 """
