@@ -1,14 +1,16 @@
 """Bench: learned values against closed forms, and a learned control step against a path-integral update.
 
 One JSON line. Closed forms (docs/math.md §2), each trained from scratch on the path loss with the
-trapezoid quadrature (on 10 substeps where there is drift: docs/math.md §1):
+trapezoid quadrature (paths on substeps of 0.005 where there is drift: docs/math.md §1):
 (a) Brownian motion ``dx = σ dw`` in ``n = 1, 10, 100`` dimensions with ``h = (α/2)‖x‖²``
     (σ = λ = α = 1, T = 1; at n = 100 three hidden layers, elsewhere two), training paths from ``x0 ~ N(0, I)``, half at ``t = 0`` and half at a time
     uniform in ``[0, 0.9 T]`` (the same for (b) and (c)), evaluation paths from ``x0 ~ N(0, I)`` at ``t = 0``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
     solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``,
-    trained 9000 steps (the others 1000–3000: its errors were still falling at 3000);
+    trained 3000 steps at dt = 0.025 (the others at 0.05: with drift, the path loss's noise floor at 0.05
+    is as large as the error left), then 400 steps of the relative-entropy phase on dt = 0.01 from the
+    evaluation's starts;
 (c) the two-task mixture ``log Z = logsumexp_f(log w_f + log Z^f)`` of Brownian heads in 2-D with
     goals ±(1, 0.5): Theorem 2 on the learned heads against the closed-form composite.
 Every problem is trained with the Itô correction of the loss (``TrainingConfig.ito_correction``).
@@ -58,6 +60,8 @@ from torch_lsoc.continuous.learned import (
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
 F32 = torch.float32
+# Riccati: path-loss steps at dt = 0.025, then relative-entropy steps at dt = 0.01 (docs/learned_experiment.md).
+RICCATI_STEPS, RE_STEPS, RE_LR = 3000, 400, 3e-4
 SECTIONS = ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d", "speed")
 
 
@@ -73,6 +77,7 @@ class Brownian:
         self.running_cost = None
         self.substeps = 1  # without drift the Euler chain under a step's constant control is exact
         self.final_blend = None  # the additive form: the network's share vanishes with τ, and so does its error
+        self.relative_entropy = {}  # no second phase
 
     def value(self, x, t):  # (F, *B), float64
         s = self.lam + self.alpha * self.sigma**2 * (self.t_final - t)
@@ -100,10 +105,14 @@ class Riccati:
         self.noise = ControlNoise(torch.tensor([self.sigma], dtype=F32), self.lam)
         self.final_cost = QuadraticFinalCost(torch.zeros(1, 2, dtype=F32), matrix=self.Qf.to(F32))
         self.running_cost = QuadraticCost(self.Q.to(F32))
-        self.substeps = 10  # an Euler chain with drift is biased by O(dt) (docs/math.md §1)
+        self.substeps = 5  # of the training dt = 0.025: an Euler chain with drift is biased by O(dt) (docs/math.md §1)
         # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
         # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel (docs/learned_experiment.md).
         self.final_blend = 0.1 * t_final
+        # A second phase on the closed loop's own cost from the evaluation's starts, on dt = 0.01: the path
+        # loss's noise floor at dt = 0.05 hides what is left of its error (docs/learned_experiment.md).
+        self.relative_entropy = {"relative_entropy_steps": RE_STEPS, "relative_entropy_paths": 256, "relative_entropy_lr": RE_LR,
+                                 "relative_entropy_dt": 0.01}
         R_inv = torch.eye(1, dtype=d) * self.sigma**2 / self.lam
         S, noise = self.B @ R_inv @ self.B.T, self.sigma**2 * self.B @ self.B.T
         f = lambda P: self.A.T @ P + P @ self.A - P @ S @ P + self.Q  # noqa: E731  −Ṗ
@@ -138,7 +147,7 @@ class Riccati:
         return x + (x @ self.A.T + u @ self.B.T) * dt + self.sigma * math.sqrt(dt) * z @ self.B.T
 
 
-def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, depth: int = 2):
+def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, depth: int = 2, quick: bool = False):
     torch.manual_seed(seed)
     network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, depth=depth, dtype=F32,
                            final_blend=problem.final_blend)
@@ -149,9 +158,14 @@ def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0,
                           for latest in (0.9, 0.0)])
     # Fresh paths at every step (reuse 1, TrainingConfig's default): the errors fall with the paths the loss sees.
     # The Itô correction lowered every problem's errors, at up to 2.8× the training time (docs/learned_experiment.md).
+    second = dict(problem.relative_entropy)
+    if quick and second:
+        second.update(relative_entropy_steps=2, relative_entropy_paths=16)
     config = TrainingConfig(steps=steps, paths=paths, dt=dt, substeps=problem.substeps, quadrature="trapezoid", lr=3e-3, lr_final=1e-5, clip=100.0, seed=seed,
-                            ito_correction=True)
-    trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config)
+                            ito_correction=True, **second)
+    # The second phase's paths start where the evaluation's do: x0 ~ N(0, I) at t = 0.
+    evaluation_starts = GaussianStarts(torch.zeros(problem.n), torch.ones(problem.n), latest=0.0, dtype=F32)
+    trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config, closed_loop_starts=evaluation_starts)
     start = time.perf_counter()
     history = trainer.train()
     return network, time.perf_counter() - start, sum(history.loss[-20:]) / 20
@@ -201,16 +215,17 @@ def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, se
             "cost_ratio": (cost.mean() / cost_opt.mean()).item(), "cost_ratio_ci95": [ratios[4], ratios[-5]]}
 
 
-def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2) -> dict:
+def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2, quick: bool = False) -> dict:
     print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
-    network, seconds, loss = train(problem, steps, width, paths, dt, depth=depth)
+    network, seconds, loss = train(problem, steps, width, paths, dt, depth=depth, quick=quick)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
     def control(x, t):
         e = model.estimate(x, t)
         return e.control[0], -problem.lam * e.log_z[0]
 
-    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, "depth": depth, "final_loss": loss}}
+    second = {"relative_entropy_steps": 2 if quick else problem.relative_entropy["relative_entropy_steps"]} if problem.relative_entropy else {}
+    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, **second, "depth": depth, "final_loss": loss}}
 
 
 def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
@@ -274,7 +289,7 @@ def main() -> None:
         # function of time) to 6.4 % in the control even by regression on the closed form (docs/learned_experiment.md).
         "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
                                              depth=3),
-        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else 9000, 32 if q else 128, 32 if q else 256, 0.05),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else RICCATI_STEPS, 32 if q else 128, 32 if q else 256, 0.025, quick=q),
         "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05),
         "speed": lambda: speed(3 if q else 30),
     }

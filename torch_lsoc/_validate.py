@@ -132,6 +132,14 @@ def check_positive_int(name: str, value) -> int:
     return int(value)
 
 
+def grid_steps(t_final: float, dt: float, name: str) -> int:
+    """The number of steps of ``dt`` in ``[0, t_final]``; a clear error where ``t_final`` is not a multiple of it."""
+    n_steps = round(t_final / dt)
+    if n_steps < 1 or abs(n_steps * dt - t_final) > 1e-9 * t_final:
+        raise ValueError(f"t_final = {t_final} must be a positive multiple of {name} = {dt}")
+    return n_steps
+
+
 def check_positive_float(name: str, value) -> float:
     value = float(value)
     if not math.isfinite(value) or value <= 0:

@@ -47,6 +47,7 @@ training:
   relative_entropy_steps: 50
   relative_entropy_paths: 128
   relative_entropy_lr: 1.0e-3
+  relative_entropy_dt: null  # the second phase on the training dt
   checkpoint_every: 100
   seed: 0
 starts:

@@ -9,7 +9,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticCost
-from torch_lsoc.continuous.learned import TrainingConfig, TrainingPaths, sample_training_paths, step_terms
+from torch_lsoc.continuous.learned import TrainingConfig, TrainingPaths, path_loss, sample_training_paths, step_terms
 
 F64 = torch.float64
 
@@ -141,3 +141,28 @@ def test_the_configuration_checks_quadrature_and_substeps():
         TrainingConfig(quadrature="simpson")
     with pytest.raises(ValueError, match="substeps"):
         TrainingConfig(substeps=0)
+
+
+def truth_path_loss(riccati, dt, ito_correction, n_paths=4000):
+    """The path loss of the exact value on optimally controlled paths from ``x0 ~ N(0, I)`` at ``t = 0``,
+    simulated on substeps of 0.005: what is left is the discretisation's noise, the floor under any network's loss."""
+    g = torch.Generator().manual_seed(4)
+    x0 = torch.randn(n_paths, 2, generator=g, dtype=F64)
+    paths = sample_training_paths(riccati, riccati.dynamics, riccati.noise, x0, torch.zeros(n_paths, dtype=torch.long), dt=dt,
+                                  n_steps=round(riccati.t_final / dt), params=None, follows=torch.zeros(n_paths, dtype=torch.long),
+                                  exploration=torch.zeros(1, dtype=F64), correlation=0.0, generator=g, substeps=round(dt / 0.005))
+    value, increments, final = step_terms(riccati, riccati.dynamics, riccati.noise, riccati.running, paths, "trapezoid",
+                                          ito_correction=ito_correction)
+    return path_loss("path", value, increments, final, paths.active, riccati.value_scale)[0].item()
+
+
+def test_with_the_ito_correction_the_noise_floor_falls_as_dt_squared(riccati):
+    """With the correction, the truth's residual is noise of order dt^1.5 a step, so the loss floor falls
+    as dt² (measured 3.6e-3 → 8.9e-4 from dt = 0.05 to 0.025, ×4.1); without it, the Itô remainder
+    (order dt a step) leaves a floor that falls as dt only (measured ×2.0) and is 28× higher at dt = 0.05.
+    Sampling error of each floor: about 3 % (4000 paths)."""
+    coarse, fine = truth_path_loss(riccati, 0.05, True), truth_path_loss(riccati, 0.025, True)
+    plain_coarse, plain_fine = truth_path_loss(riccati, 0.05, False), truth_path_loss(riccati, 0.025, False)
+    assert 3.2 < coarse / fine < 5.0
+    assert 1.6 < plain_coarse / plain_fine < 2.6
+    assert plain_coarse > 15 * coarse

@@ -91,7 +91,33 @@ def test_a_run_killed_in_the_second_phase_resumes_to_the_same_network(tmp_path):
 
 
 @pytest.mark.parametrize("bad", [{"relative_entropy_steps": -1}, {"relative_entropy_steps": 1.5}, {"relative_entropy_paths": 0},
-                                 {"relative_entropy_lr": 0.0}])
+                                 {"relative_entropy_lr": 0.0}, {"relative_entropy_dt": 0.0}, {"relative_entropy_dt": -0.01}])
 def test_bad_second_phase_settings_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         TrainingConfig(**bad)
+
+
+def test_the_second_phase_runs_on_its_own_time_step(monkeypatch):
+    """``relative_entropy_dt``: the closed loop on its grid (steps and start steps), the first phase on ``dt``."""
+    from torch_lsoc.continuous.learned import _training
+
+    seen = []
+
+    def spy(*args, dt, n_steps, **kwargs):
+        seen.append((dt, n_steps, int(args[5].max())))
+        return closed_loop_costs(*args, dt=dt, n_steps=n_steps, **kwargs)
+
+    monkeypatch.setattr(_training, "closed_loop_costs", spy)
+    network, dynamics, noise, starts = brownian()
+    config = TrainingConfig(steps=2, paths=16, dt=0.1, relative_entropy_steps=2, relative_entropy_paths=32, relative_entropy_dt=0.02)
+    history = ValueTrainer(network, dynamics, noise, None, starts, config).train()
+    assert [s[:2] for s in seen] == [(0.02, round(T / 0.02))] * 2
+    assert max(s[2] for s in seen) > round(T / 0.1)  # start steps counted on the finer grid
+    assert len(history.loss) == 4 and all(math.isfinite(v) for v in history.loss)
+
+
+def test_a_second_phase_step_that_does_not_divide_the_window_is_refused():
+    network, dynamics, noise, starts = brownian()
+    config = TrainingConfig(steps=1, dt=0.1, relative_entropy_steps=1, relative_entropy_dt=0.03)
+    with pytest.raises(ValueError, match="multiple of relative_entropy_dt = 0.03"):
+        ValueTrainer(network, dynamics, noise, None, starts, config)

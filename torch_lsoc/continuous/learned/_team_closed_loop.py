@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ..._atomic import write_atomic
 from ..._graph import AgentGraph
-from ..._validate import check_positive_float, check_positive_int
+from ..._validate import check_positive_float, check_positive_int, grid_steps
 from .._dynamics import ControlAffineSDE
 from .._gradient import lsoc_control
 from .._noise import ControlNoise
@@ -147,9 +147,7 @@ class TeamClosedLoopTrainer:
         self.steps, self.paths = check_positive_int("steps", steps), check_positive_int("paths", paths)
         self.dt, self.clip = check_positive_float("dt", dt), check_positive_float("clip", clip)
         self.quadrature = check_quadrature(quadrature)
-        self.n_steps = round(t_final / self.dt)
-        if self.n_steps < 1 or abs(self.n_steps * self.dt - t_final) > 1e-9 * t_final:
-            raise ValueError(f"t_final = {t_final} must be a positive multiple of dt = {dt}")
+        self.n_steps = grid_steps(t_final, self.dt, "dt")
         self.n_tasks = {value.n_tasks for value in self.values.values()}
         if len(self.n_tasks) != 1:
             raise ValueError(f"every subsystem's value must have the same number of tasks, got {sorted(self.n_tasks)}")

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int
+from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int, grid_steps
 from ._checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
@@ -72,6 +72,11 @@ class TrainingConfig:
             near-deterministic examples the residual loss alone leaves controls that miss the
             targets by metres; this phase corrects them where the closed loop goes (the docs give
             the measurements).
+        relative_entropy_dt: the second phase's time step (``None``: ``dt``; ``t_f`` must be a multiple
+            of it). Its closed loop runs on Euler steps of this size without substeps, and its cost is
+            that of the Euler chain: its minimiser is the optimal control to O(dt). On the damped
+            oscillator of ``bench/learned.py``, 400 steps of the phase at ``dt = 0.05`` took the
+            control error from 3.5 % to 5.8 %, at ``dt = 0.01`` to 2.7 % (docs/learned_experiment.md).
         checkpoint_every: steps between checkpoints (a multiple of ``reuse``; 0: only at the end).
         seed: the random stream of the rollouts.
     """
@@ -97,6 +102,7 @@ class TrainingConfig:
     relative_entropy_steps: int = 0
     relative_entropy_paths: int = 128
     relative_entropy_lr: float = 1e-3
+    relative_entropy_dt: float | None = None
     checkpoint_every: int = 0
     seed: int = 0
 
@@ -113,6 +119,8 @@ class TrainingConfig:
             raise ValueError(f"relative_entropy_steps must be a non-negative integer, got {self.relative_entropy_steps!r}")
         for key in ("dt", "lr", "lr_final", "clip", "relative_entropy_lr"):
             check_positive_float(key, getattr(self, key))
+        if self.relative_entropy_dt is not None:
+            object.__setattr__(self, "relative_entropy_dt", check_positive_float("relative_entropy_dt", self.relative_entropy_dt))
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         check_quadrature(self.quadrature)
@@ -213,9 +221,9 @@ class ValueTrainer:
             # Its gradient would come from autograd, detached: the Hessian products would miss h's part.
             raise ValueError(f"ito_correction needs a final cost with a closed-form value_and_grad (the Hessian products "
                              f"differentiate it in forward mode); {type(network.final_cost).__name__} has none")
-        self.n_steps = round(network.t_final / config.dt)
-        if self.n_steps < 1 or abs(self.n_steps * config.dt - network.t_final) > 1e-9 * network.t_final:
-            raise ValueError(f"t_final = {network.t_final} must be a positive multiple of dt = {config.dt}")
+        self.n_steps = grid_steps(network.t_final, config.dt, "dt")
+        self.closed_loop_dt = config.dt if config.relative_entropy_dt is None else config.relative_entropy_dt
+        self.closed_loop_steps = grid_steps(network.t_final, self.closed_loop_dt, "relative_entropy_dt")
         self.network, self.dynamics, self.noise, self.running_cost = network, dynamics, noise, running_cost
         self.starts, self.closed_loop_starts, self.tasks, self.config = starts, closed_loop_starts, tasks, config
         self.exploration = exploration_vector(config.exploration, noise.nu, network)
@@ -245,18 +253,19 @@ class ValueTrainer:
         self.fitted = bool(normalised)
         self.previous: TrainingPaths | None = None
 
-    def draw(self, starts, n: int) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
-        """``n`` start states, start steps, task parameters (or ``None``) and the task each path follows."""
+    def draw(self, starts, n: int, dt: float, n_steps: int) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """``n`` start states, start steps on a grid of ``n_steps`` steps of ``dt``, task parameters (or
+        ``None``) and the task each path follows."""
         x0, t0 = starts.sample(n, self.generator)
         check_compatible(network=self.network, starts=x0)
-        start = torch.round(t0 / self.config.dt).long().clamp(0, self.n_steps - 1)
+        start = torch.round(t0 / dt).long().clamp(0, n_steps - 1)
         params = None if self.tasks is None else self.tasks.sample(n, self.generator)
         return x0, start, params, torch.arange(n, device=x0.device) % self.network.n_tasks
 
     def sample(self, controlled: bool = True) -> TrainingPaths:
         """A batch of training paths under the current network (``controlled``) or exploration alone."""
         cfg, net = self.config, self.network
-        x0, start, params, follows = self.draw(self.starts, cfg.paths)
+        x0, start, params, follows = self.draw(self.starts, cfg.paths, cfg.dt, self.n_steps)
         if controlled and cfg.restarts and self.previous is not None:
             x0, start = self.restart(x0, start)
         return sample_training_paths(
@@ -269,9 +278,10 @@ class ValueTrainer:
         residual loss on the same (detached) paths. Returns ``(loss, residual part, its per-task
         parts)``; the relative-entropy part is appended to the history."""
         cfg, net = self.config, self.network
-        x0, start, params, follows = self.draw(self.closed_loop_starts, cfg.relative_entropy_paths)
-        cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0, start, dt=cfg.dt,
-                                        n_steps=self.n_steps, params=params, follows=follows, generator=self.generator)
+        x0, start, params, follows = self.draw(self.closed_loop_starts, cfg.relative_entropy_paths, self.closed_loop_dt,
+                                               self.closed_loop_steps)
+        cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0, start, dt=self.closed_loop_dt,
+                                        n_steps=self.closed_loop_steps, params=params, follows=follows, generator=self.generator)
         entropy, _ = relative_entropy_loss(cost, follows, net.n_tasks, net.value_scale)
         residual, residual_per_task = self.loss(paths)
         self.history.relative_entropy.append(entropy.item())
