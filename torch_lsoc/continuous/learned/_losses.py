@@ -30,7 +30,10 @@ remainder ``c_n = ½(ξᵀ∇²V_θ ξ − tr(∇²V_θ BσσᵀBᵀ) dt)``, ``�
 Hessian at the step's left end (forward-mode products, no parameter gradient). For the true ``V``
 that remainder is most of ``R_n`` (a variance of order ``dt²`` a step, ``dt`` over the rest of a
 path: noise the loss would otherwise have to average out); ``c_n`` has mean zero given ``x_n`` for any Hessian it uses, so the
-losses keep their minimiser and lose that noise. It costs forward-mode Hessian-vector products:
+losses keep their minimiser and lose that noise. What is left of the true ``V``'s residual is
+noise of order dt^1.5 a step (the parts of the drift and of the trapezoid's far end that are
+linear in the step's noise), so the loss's floor falls as dt², against dt without the correction
+(tests/continuous/learned/test_quadrature.py). It costs forward-mode Hessian-vector products:
 one per noise channel up to :data:`ITO_EXACT_CHANNELS` channels (the remainder exactly), two
 above (along ``ξ`` and along ``Bσr`` for a Rademacher probe ``r``: the trace estimate is exact on
 the diagonal of ``σᵀBᵀ∇²VBσ``, so only its off-diagonal part stays in the loss). The final cost
