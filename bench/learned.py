@@ -168,7 +168,7 @@ def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0,
     trainer = ValueTrainer(network, problem.dynamics, problem.noise, problem.running_cost, starts, config, closed_loop_starts=evaluation_starts)
     start = time.perf_counter()
     history = trainer.train()
-    return network, time.perf_counter() - start, sum(history.loss[-20:]) / 20
+    return network, time.perf_counter() - start, history
 
 
 def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, seed: int = 5, log_weights=None) -> dict:
@@ -215,23 +215,29 @@ def evaluate(problem, policy_control, episodes: int = 2000, dt: float = 0.01, se
             "cost_ratio": (cost.mean() / cost_opt.mean()).item(), "cost_ratio_ci95": [ratios[4], ratios[-5]]}
 
 
+def final_loss(history) -> float:
+    """The residual loss, the mean of the last 20 steps."""
+    return sum(history.loss[-20:]) / 20
+
+
 def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2, quick: bool = False) -> dict:
     print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
-    network, seconds, loss = train(problem, steps, width, paths, dt, depth=depth, quick=quick)
+    network, seconds, history = train(problem, steps, width, paths, dt, depth=depth, quick=quick)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
     def control(x, t):
         e = model.estimate(x, t)
         return e.control[0], -problem.lam * e.log_z[0]
 
-    second = {"relative_entropy_steps": 2 if quick else problem.relative_entropy["relative_entropy_steps"]} if problem.relative_entropy else {}
-    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, **second, "depth": depth, "final_loss": loss}}
+    second = {"relative_entropy_steps": len(history.relative_entropy)} if history.relative_entropy else {}
+    return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, **second, "depth": depth,
+                   "final_loss": final_loss(history)}}
 
 
 def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
     problem = Brownian(2, goals=[[1.0, 0.5], [-1.0, -0.5]])
     print(f"mixture_2d: training {steps} steps", file=sys.stderr, flush=True)
-    network, seconds, loss = train(problem, steps, width, paths, dt)
+    network, seconds, history = train(problem, steps, width, paths, dt)
     log_w = torch.log(torch.tensor([0.5, 0.5]))
     policy = ComposedPolicy(LearnedDesirability(network, problem.dynamics, problem.noise), log_w)
     composite = composite_log_z(network, log_w)
@@ -240,7 +246,7 @@ def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
         return policy.act(x, t).control, -problem.lam * composite(x, t)[0].detach()
 
     return {"mixture_2d": {**evaluate(problem, control, log_weights=log_w.double()), "train_s": seconds, "steps": steps,
-                           "final_loss": loss}}
+                           "final_loss": final_loss(history)}}
 
 
 def speed(repeats: int) -> dict:
