@@ -48,6 +48,7 @@ training:
   relative_entropy_paths: 128
   relative_entropy_lr: 1.0e-3
   relative_entropy_dt: null  # the second phase on the training dt
+  relative_entropy_chunk: null  # all its paths at once (a number bounds its memory: docs/learned_experiment.md)
   checkpoint_every: 100
   seed: 0
 starts:

@@ -141,11 +141,18 @@ def ito_remainders(network, dynamics: ControlAffineSDE, noise: ControlNoise, x: 
     return 0.5 * dt * (forms[:, 0] - forms[:, 1])
 
 
-def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, active: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
+def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, active: Tensor, scale: Tensor,
+              count: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The loss and its per-task parts ``(F,)``, from :func:`step_terms`; ``active (N, B)`` or, to take
-    each task's part on its own paths only, ``(F, N, B)``."""
+    each task's part on its own paths only, ``(F, N, B)``. ``count (F,)``: what each task's sum is divided
+    by (``None``: its active steps here; a chunk of a batch passes the whole batch's, so that the
+    chunks' losses add up to the batch's; not for the log-variance loss, which centres each step
+    over the batch)."""
     weight = active.to(value.dtype).expand(value.shape)
-    count = weight.sum((1, 2)).clamp_min(1)
+    if count is None:
+        count = weight.sum((1, 2)).clamp_min(1)
+    elif kind == "log_variance":
+        raise ValueError("the log-variance loss centres each step over the whole batch: it cannot be summed over chunks")
     if kind == "one_step":
         following = torch.cat((value[:, 1:], final.unsqueeze(1)), dim=1)
         residual = following + increments - value

@@ -25,17 +25,19 @@ from ._paths import TrainingPaths, own_paths
 
 
 def closed_loop_costs(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, x0: Tensor, start: Tensor, *,
-                      dt: float, n_steps: int, params: Tensor | None, follows: Tensor, generator: torch.Generator
-                      ) -> tuple[Tensor, TrainingPaths]:
+                      dt: float, n_steps: int, params: Tensor | None, follows: Tensor, generator: torch.Generator,
+                      z: Tensor | None = None) -> tuple[Tensor, TrainingPaths]:
     """Simulate ``B`` paths from ``x0 (B, nx)`` at start steps ``start (B,)``, path ``b`` under task
-    ``follows_b``'s learned control and the model noise, keeping the graph to the network's parameters.
+    ``follows_b``'s learned control and the model noise (``z (N, B, nu)`` standard normal; ``None``:
+    drawn from ``generator``), keeping the graph to the network's parameters.
 
     Returns each path's cost ``(B,)`` (running and control cost from its start step, final cost at
     ``t_f``; differentiable) and the paths, detached, for the residual losses.
     """
     B, nu = x0.shape[0], noise.nu
     times = torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device) * dt
-    z = torch.randn((n_steps, B, nu), generator=generator, dtype=x0.dtype, device=x0.device)
+    if z is None:
+        z = torch.randn((n_steps, B, nu), generator=generator, dtype=x0.dtype, device=x0.device)
     noise_velocity = z @ (noise.sigma.T / math.sqrt(dt))
     rows = torch.arange(B, device=x0.device)
     x, states, controls = x0, [x0], []
@@ -57,9 +59,11 @@ def closed_loop_costs(network, dynamics: ControlAffineSDE, noise: ControlNoise, 
     return cost, paths
 
 
-def relative_entropy_loss(cost: Tensor, follows: Tensor, n_tasks: int, scale: Tensor) -> tuple[Tensor, Tensor]:
+def relative_entropy_loss(cost: Tensor, follows: Tensor, n_tasks: int, scale: Tensor, count: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The loss and its per-task parts ``(F,)``: each task's mean path cost over the paths that follow
-    it, divided by the network's value scale (so its size means the same at any ``λ``)."""
+    it, divided by the network's value scale (so its size means the same at any ``λ``). ``count (F,)``:
+    the paths each task's sum is divided by (``None``: its paths here; a chunk passes the whole batch's)."""
     own = own_paths(follows, n_tasks).to(cost.dtype)
-    per_task = (own * cost).sum(1) / own.sum(1).clamp_min(1) / scale
+    count = own.sum(1).clamp_min(1) if count is None else count
+    per_task = (own * cost).sum(1) / count / scale
     return per_task.sum(), per_task.detach()

@@ -77,6 +77,15 @@ class TrainingConfig:
             that of the Euler chain: its minimiser is the optimal control to O(dt). On the damped
             oscillator of ``bench/learned.py``, 400 steps of the phase at ``dt = 0.05`` took the
             control error from 3.5 % to 5.8 %, at ``dt = 0.01`` to 2.7 % (docs/learned_experiment.md).
+        relative_entropy_chunk: closed-loop paths simulated and differentiated at a time in the second
+            phase (``None``: the whole batch), their gradients summed into the batch's. The phase keeps
+            every step's graph until its backward pass, so its memory grows with paths × steps: on the
+            damped oscillator of ``bench/learned.py``, 256 paths of 800 steps peaked at 4.8 GB, in
+            chunks of 32 at 1.4 GB and 1.7× the time (docs/learned_experiment.md). The paths and
+            the gradient are the batch's either way, but for the Itô correction's probes (above
+            ``ITO_EXACT_CHANNELS`` noise channels), drawn a chunk at a time. Not with the
+            log-variance loss, which centres each step over the whole batch. A run may resume with
+            another chunk size.
         checkpoint_every: steps between checkpoints (a multiple of ``reuse``; 0: only at the end).
         seed: the random stream of the rollouts.
     """
@@ -103,6 +112,7 @@ class TrainingConfig:
     relative_entropy_paths: int = 128
     relative_entropy_lr: float = 1e-3
     relative_entropy_dt: float | None = None
+    relative_entropy_chunk: int | None = None
     checkpoint_every: int = 0
     seed: int = 0
 
@@ -121,8 +131,13 @@ class TrainingConfig:
             check_positive_float(key, getattr(self, key))
         if self.relative_entropy_dt is not None:
             object.__setattr__(self, "relative_entropy_dt", check_positive_float("relative_entropy_dt", self.relative_entropy_dt))
+        if self.relative_entropy_chunk is not None:
+            check_positive_int("relative_entropy_chunk", self.relative_entropy_chunk)
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.relative_entropy_chunk is not None and self.loss == "log_variance":
+            raise ValueError("relative_entropy_chunk needs the 'path' or 'one_step' loss: the log-variance loss centres each step "
+                             "over the whole batch, so it is not a sum over chunks")
         check_quadrature(self.quadrature)
         if not isinstance(self.ito_correction, bool):
             raise TypeError(f"ito_correction must be True or False, got {self.ito_correction!r}")
@@ -274,18 +289,37 @@ class ValueTrainer:
             control_limit=self.control_limit, substeps=cfg.substeps)
 
     def closed_loop(self) -> tuple[Tensor, Tensor, Tensor]:
-        """The second phase's loss on a new batch of closed-loop paths: relative entropy plus the
-        residual loss on the same (detached) paths. Returns ``(loss, residual part, its per-task
-        parts)``; the relative-entropy part is appended to the history."""
+        """One step of the second phase on a new batch of closed-loop paths: the relative entropy plus
+        the residual loss on the same (detached) paths, its gradient accumulated into the parameters'
+        ``.grad``, ``relative_entropy_chunk`` paths at a time (a non-finite chunk adds none). Returns
+        ``(loss, residual part, its per-task parts)``, detached; the relative-entropy part is appended
+        to the history."""
         cfg, net = self.config, self.network
-        x0, start, params, follows = self.draw(self.closed_loop_starts, cfg.relative_entropy_paths, self.closed_loop_dt,
-                                               self.closed_loop_steps)
-        cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0, start, dt=self.closed_loop_dt,
-                                        n_steps=self.closed_loop_steps, params=params, follows=follows, generator=self.generator)
-        entropy, _ = relative_entropy_loss(cost, follows, net.n_tasks, net.value_scale)
-        residual, residual_per_task = self.loss(paths)
-        self.history.relative_entropy.append(entropy.item())
-        return entropy + residual, residual.detach(), residual_per_task
+        n, n_steps = cfg.relative_entropy_paths, self.closed_loop_steps
+        x0, start, params, follows = self.draw(self.closed_loop_starts, n, self.closed_loop_dt, n_steps)
+        # The batch's noise in one draw: chunked or not, the paths are the same.
+        z = torch.randn((n_steps, n, self.noise.nu), generator=self.generator, dtype=x0.dtype, device=x0.device)
+        chunk = n if cfg.relative_entropy_chunk is None else cfg.relative_entropy_chunk
+        paths_per_task = steps_per_task = None
+        if chunk < n:  # each chunk's sums divided by the whole batch's counts: the chunks' losses add up to the batch's
+            own = own_paths(follows, net.n_tasks).to(x0.dtype)
+            paths_per_task = own.sum(1).clamp_min(1)
+            counted = own if cfg.own_paths and net.n_tasks > 1 else torch.ones_like(own)
+            steps_per_task = (counted * (n_steps - start).to(x0.dtype)).sum(1).clamp_min(1)
+        entropy = residual = per_task = 0.0
+        for first in range(0, n, chunk):
+            part = slice(first, first + chunk)
+            cost, paths = closed_loop_costs(net, self.dynamics, self.noise, self.running_cost, x0[part], start[part], dt=self.closed_loop_dt,
+                                            n_steps=n_steps, params=None if params is None else params[part], follows=follows[part],
+                                            generator=self.generator, z=z[:, part])
+            part_entropy, _ = relative_entropy_loss(cost, follows[part], net.n_tasks, net.value_scale, paths_per_task)
+            part_residual, part_per_task = self.loss(paths, steps_per_task)
+            loss = part_entropy + part_residual
+            if torch.isfinite(loss):
+                loss.backward()
+            entropy, residual, per_task = entropy + part_entropy.detach(), residual + part_residual.detach(), per_task + part_per_task
+        self.history.relative_entropy.append(float(entropy))
+        return entropy + residual, residual, per_task
 
     def start_phase_two(self) -> None:
         """A fresh Adam and cosine schedule for the relative-entropy phase."""
@@ -336,13 +370,14 @@ class ValueTrainer:
         for param in self.network.renormalise(paths.states[active], scale):
             self.optimizer.state.pop(param, None)
 
-    def loss(self, paths: TrainingPaths):
+    def loss(self, paths: TrainingPaths, count: Tensor | None = None):
+        """The residual loss on ``paths`` and its per-task parts (``count``: see :func:`~._losses.path_loss`)."""
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature,
                                               self.config.ito_correction, self.generator)
         active = paths.active
         if self.config.own_paths and self.network.n_tasks > 1:
             active = active.unsqueeze(0) & own_paths(paths.follows, self.network.n_tasks).unsqueeze(1)
-        return path_loss(self.config.loss, value, increments, final, active, self.network.value_scale)
+        return path_loss(self.config.loss, value, increments, final, active, self.network.value_scale, count)
 
     def state(self) -> dict:
         return {
@@ -366,9 +401,13 @@ class ValueTrainer:
         if training is None:
             raise ValueError(f"{self.checkpoint} holds a network without training state: it cannot be resumed")
         # Checkpoints from before a setting existed were trained as its old behaviour.
-        saved = {"substeps": 1, "quadrature": "left", "ito_correction": False} | {k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
-        if saved != asdict(self.config):
-            ours = asdict(self.config)
+        saved = {"substeps": 1, "quadrature": "left", "ito_correction": False, "relative_entropy_dt": None} | {
+            k: (tuple(v) if isinstance(v, list) else v) for k, v in training["config"].items()}
+        # The chunk size sets the second phase's memory, not what it trains.
+        saved.pop("relative_entropy_chunk", None)
+        ours = asdict(self.config)
+        ours.pop("relative_entropy_chunk")
+        if saved != ours:
             changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
             raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
                              "resume with the same one or start a new checkpoint")
@@ -410,8 +449,9 @@ class ValueTrainer:
         while self.step < total:
             if self.phase == 1 and self.step >= cfg.steps:
                 self.start_phase_two()
+            self.optimizer.zero_grad(set_to_none=True)
             if self.phase == 2:
-                loss, residual, per_task = self.closed_loop()
+                loss, residual, per_task = self.closed_loop()  # its gradient accumulated chunk by chunk
             else:
                 if paths is None or self.step % cfg.reuse == 0:
                     paths = self.previous = self.sample()
@@ -419,9 +459,8 @@ class ValueTrainer:
                         self.renormalise(paths)
                 loss, per_task = self.loss(paths)
                 residual = loss.detach()
-            self.optimizer.zero_grad(set_to_none=True)
-            if torch.isfinite(loss):
-                loss.backward()
+                if torch.isfinite(loss):
+                    loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.network.parameters(), cfg.clip)
             if not (torch.isfinite(loss) and torch.isfinite(grad_norm)):
                 bad = [f + 1 for f in (~torch.isfinite(per_task)).nonzero().flatten().tolist()]
