@@ -7,7 +7,7 @@ trapezoid quadrature (paths on substeps of 0.005 where there is drift: docs/math
     uniform in ``[0, 0.9 T]`` (the same for (b) and (c)), evaluation paths from ``x0 ~ N(0, I)`` at ``t = 0``;
 (b) a linear-quadratic problem with drift and noise in the velocity only (a damped oscillator,
     ``A = [[0, 1], [−1, −0.5]]``, ``B = (0, 1)ᵀ``, ``Q = I``, ``Q_f = 5I``, σ = λ = 1, T = 2): the Riccati
-    solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.1 T``,
+    solution (RK4 on a fine grid) is the oracle; the network in the blended form ``final_blend = 0.05 T``,
     trained 3000 steps at dt = 0.025 (the others at 0.05: with drift, the path loss's noise floor at 0.05
     is as large as the error left), then 400 steps of the relative-entropy phase on dt = 0.01 from the
     evaluation's starts;
@@ -107,8 +107,10 @@ class Riccati:
         self.running_cost = QuadraticCost(self.Q.to(F32))
         self.substeps = 5  # of the training dt = 0.025: an Euler chain with drift is biased by O(dt) (docs/math.md §1)
         # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
-        # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel (docs/learned_experiment.md).
-        self.final_blend = 0.1 * t_final
+        # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel. τ_b = 0.05 t_f is about the
+        # time P_vv takes to fall from Q_f's 5 (to 3.1 at τ = 0.1, 2.3 at 0.2): then N's own P_vv, (P − e^{−τ/τ_b} Q_f)/(1 − e^{−τ/τ_b}), rises smoothly
+        # from 1.45 to 2.1 over the last quarter; with 0.1 t_f it falls from 1.2 to −0.6 (docs/learned_experiment.md).
+        self.final_blend = 0.05 * t_final
         # A second phase on the closed loop's own cost from the evaluation's starts, on dt = 0.01: the path
         # loss's noise floor at dt = 0.05 hides what is left of its error (docs/learned_experiment.md).
         self.relative_entropy = {"relative_entropy_steps": RE_STEPS, "relative_entropy_paths": 256, "relative_entropy_lr": RE_LR,

@@ -200,18 +200,6 @@ def test_a_run_resumes_with_another_chunk_size(tmp_path):
         torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-12, msg=name)
 
 
-def test_a_checkpoint_from_before_the_second_phase_settings_resumes(tmp_path):
-    network, dynamics, noise, starts = brownian()
-    path = tmp_path / "value.pt"
-    config = TrainingConfig(steps=2, paths=8, dt=0.25)
-    ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).train()
-    payload = read_checkpoint(path)
-    for key in ("relative_entropy_dt", "relative_entropy_chunk"):  # what a checkpoint written before these settings holds
-        del payload["training"]["config"][key]
-    torch.save(payload, path)
-    assert ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).resume()
-
-
 class LinearFeedback:
     """``u = −K_k x`` on the damped oscillator (gains ``K (N, 1, 2)`` on the grid of ``dt``), in the
     interface the closed loop calls: ``∇V = B R K x`` (``R = λ/σ² = 1``)."""

@@ -99,17 +99,20 @@ def test_a_killed_run_with_the_ito_correction_resumes_to_the_same_network(tmp_pa
     assert len(history.loss) == 8
 
 
-def test_a_checkpoint_from_before_the_ito_correction_resumes_without_it(tmp_path):
+@pytest.mark.parametrize("removed, changed", [(("ito_correction",), {"ito_correction": True}),
+                                              (("relative_entropy_dt", "relative_entropy_chunk"), {"relative_entropy_dt": 0.05})])
+def test_a_checkpoint_from_before_a_setting_resumes_as_its_old_behaviour(tmp_path, removed, changed):
     network, dynamics, noise, starts = brownian()
     path = tmp_path / "value.pt"
     config = TrainingConfig(steps=4, paths=8, dt=0.25)
     ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).train()
     payload = read_checkpoint(path)
-    del payload["training"]["config"]["ito_correction"]  # what a checkpoint written before the setting holds
+    for key in removed:  # what a checkpoint written before the setting holds
+        del payload["training"]["config"][key]
     torch.save(payload, path)
     assert ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).resume()
-    with pytest.raises(ValueError, match=r"another configuration \(ito_correction differ"):
-        ValueTrainer(network, dynamics, noise, None, starts, replace(config, ito_correction=True), checkpoint=path).resume()
+    with pytest.raises(ValueError, match=rf"another configuration \({next(iter(changed))} differ"):
+        ValueTrainer(network, dynamics, noise, None, starts, replace(config, **changed), checkpoint=path).resume()
 
 
 def test_a_checkpoint_is_never_half_written(tmp_path, monkeypatch):
