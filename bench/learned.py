@@ -107,9 +107,10 @@ class Riccati:
         self.running_cost = QuadraticCost(self.Q.to(F32))
         self.substeps = 5  # of the training dt = 0.025: an Euler chain with drift is biased by O(dt) (docs/math.md §1)
         # V = e^{−τ/τ_b} h + (1 − e^{−τ/τ_b}) s N: the final cost's slope in the velocity (5v) is about 5× the
-        # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel. τ_b = 0.05 t_f is about the
-        # time P_vv takes to fall from Q_f's 5 (to 3.1 at τ = 0.1, 2.3 at 0.2): then N's own P_vv, (P − e^{−τ/τ_b} Q_f)/(1 − e^{−τ/τ_b}), rises smoothly
-        # from 1.45 to 2.1 over the last quarter; with 0.1 t_f it falls from 1.2 to −0.6 (docs/learned_experiment.md).
+        # value's away from t_f, which the additive form h + (τ/t_f) s N would have to cancel. τ_b = 0.05 t_f is about
+        # the time P_vv takes to fall from Q_f's 5 (to 3.1 at τ = 0.1, 2.3 at 0.2): then N's own P_vv,
+        # (P − e^{−τ/τ_b} Q_f)/(1 − e^{−τ/τ_b}), rises smoothly from 1.45 to 2.1 over the last quarter; with 0.1 t_f
+        # it falls from 1.2 to −0.6 (docs/learned_experiment.md).
         self.final_blend = 0.05 * t_final
         # A second phase on the closed loop's own cost from the evaluation's starts, on dt = 0.01: the path
         # loss's noise floor at dt = 0.05 hides what is left of its error (docs/learned_experiment.md).

@@ -302,10 +302,10 @@ class ValueTrainer:
         chunk = n if cfg.relative_entropy_chunk is None else cfg.relative_entropy_chunk
         paths_per_task = steps_per_task = None
         if chunk < n:  # each chunk's sums divided by the whole batch's counts: the chunks' losses add up to the batch's
-            own = own_paths(follows, net.n_tasks).to(x0.dtype)
-            paths_per_task = own.sum(1).clamp_min(1)
-            counted = own if cfg.own_paths and net.n_tasks > 1 else torch.ones_like(own)
-            steps_per_task = (counted * (n_steps - start).to(x0.dtype)).sum(1).clamp_min(1)
+            paths_per_task = own_paths(follows, net.n_tasks).sum(1).clamp_min(1).to(x0.dtype)
+            active = torch.arange(n_steps, device=start.device).unsqueeze(1) >= start.unsqueeze(0)  # TrainingPaths.active
+            counted = self.residual_steps(active, follows).to(x0.dtype).expand(net.n_tasks, n_steps, n)
+            steps_per_task = counted.sum((1, 2)).clamp_min(1)
         entropy = residual = per_task = 0.0
         for first in range(0, n, chunk):
             part = slice(first, first + chunk)
@@ -374,10 +374,14 @@ class ValueTrainer:
         """The residual loss on ``paths`` and its per-task parts (``count``: see :func:`~._losses.path_loss`)."""
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature,
                                               self.config.ito_correction, self.generator)
-        active = paths.active
+        return path_loss(self.config.loss, value, increments, final, self.residual_steps(paths.active, paths.follows),
+                         self.network.value_scale, count)
+
+    def residual_steps(self, active: Tensor, follows: Tensor) -> Tensor:
+        """The steps ``(N, B)`` the residual loss is taken on, or ``(F, N, B)``: each task's on its own paths (``own_paths``)."""
         if self.config.own_paths and self.network.n_tasks > 1:
-            active = active.unsqueeze(0) & own_paths(paths.follows, self.network.n_tasks).unsqueeze(1)
-        return path_loss(self.config.loss, value, increments, final, active, self.network.value_scale, count)
+            return active.unsqueeze(0) & own_paths(follows, self.network.n_tasks).unsqueeze(1)
+        return active
 
     def state(self) -> dict:
         return {
