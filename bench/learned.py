@@ -62,14 +62,18 @@ from torch_lsoc.models import Unicycle, UnicycleTeam
 F32 = torch.float32
 # Riccati: path-loss steps at dt = 0.025, then relative-entropy steps at dt = 0.01 (docs/learned_experiment.md).
 RICCATI_STEPS, RE_STEPS, RE_LR = 3000, 400, 3e-4
+# A learned quadratic form beside the MLP on the problems whose targets the MLP alone missed, n = 100 and Riccati
+# (ValueNetwork's quadratic_degree; docs/learned_experiment.md): their values are quadratic in the state.
+QUADRATIC_DEGREE = 4
 SECTIONS = ("brownian_n1", "brownian_n10", "brownian_n100", "lq_riccati", "mixture_2d", "speed")
 
 
 class Brownian:
     """``dx = σ dw``, ``h^f = (α/2)‖x − g_f‖²``: ``V^f = λ[(n/2) log(1 + ασ²τ/λ) + α‖x − g_f‖²/(2(λ + ασ²τ))]``."""
 
-    def __init__(self, n: int, goals=None, sigma=1.0, lam=1.0, alpha=1.0, t_final=1.0):
+    def __init__(self, n: int, goals=None, sigma=1.0, lam=1.0, alpha=1.0, t_final=1.0, quadratic_degree=None):
         self.n, self.sigma, self.lam, self.alpha, self.t_final = n, sigma, lam, alpha, t_final
+        self.quadratic_degree = quadratic_degree
         self.goals = torch.zeros(1, n) if goals is None else torch.as_tensor(goals, dtype=torch.float64)
         self.dynamics = LinearSDE.brownian(n, dtype=F32)
         self.noise = ControlNoise(torch.full((n,), sigma, dtype=F32), lam)
@@ -112,6 +116,7 @@ class Riccati:
         # (P − e^{−τ/τ_b} Q_f)/(1 − e^{−τ/τ_b}), rises smoothly from 1.45 to 2.1 over the last quarter; with 0.1 t_f
         # it falls from 1.2 to −0.6 (docs/learned_experiment.md).
         self.final_blend = 0.05 * t_final
+        self.quadratic_degree = QUADRATIC_DEGREE
         # A second phase on the closed loop's own cost from the evaluation's starts, on dt = 0.01: the path
         # loss's noise floor at dt = 0.05 hides what is left of its error (docs/learned_experiment.md).
         self.relative_entropy = {"relative_entropy_steps": RE_STEPS, "relative_entropy_paths": 256, "relative_entropy_lr": RE_LR,
@@ -153,7 +158,7 @@ class Riccati:
 def train(problem, steps: int, width: int, paths: int, dt: float, seed: int = 0, depth: int = 2, quick: bool = False):
     torch.manual_seed(seed)
     network = ValueNetwork(problem.final_cost, lam=problem.lam, t_final=problem.t_final, width=width, depth=depth, dtype=F32,
-                           final_blend=problem.final_blend)
+                           final_blend=problem.final_blend, quadratic_degree=problem.quadratic_degree)
     # Half the paths start at t = 0, half at a time uniform in [0, 0.9 t_f]. From uniform start times alone,
     # the paths active at time t are a fraction t/(0.9 t_f) of the batch: the early times, where the
     # network's share of V is largest, would see the fewest (docs/learned_experiment.md gives the errors).
@@ -223,9 +228,9 @@ def final_loss(history) -> float:
     return sum(history.loss[-20:]) / 20
 
 
-def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2, quick: bool = False) -> dict:
+def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: float, depth: int = 2, quick: bool = False, seed: int = 0) -> dict:
     print(f"{name}: training {steps} steps", file=sys.stderr, flush=True)  # stdout is the JSON line alone
-    network, seconds, history = train(problem, steps, width, paths, dt, depth=depth, quick=quick)
+    network, seconds, history = train(problem, steps, width, paths, dt, seed=seed, depth=depth, quick=quick)
     model = LearnedDesirability(network, problem.dynamics, problem.noise)
 
     def control(x, t):
@@ -234,13 +239,13 @@ def closed_form(name: str, problem, steps: int, width: int, paths: int, dt: floa
 
     second = {"relative_entropy_steps": len(history.relative_entropy)} if history.relative_entropy else {}
     return {name: {**evaluate(problem, control), "train_s": seconds, "steps": steps, **second, "depth": depth,
-                   "final_loss": final_loss(history)}}
+                   "quadratic_degree": problem.quadratic_degree, "final_loss": final_loss(history)}}
 
 
-def mixture(steps: int, width: int, paths: int, dt: float) -> dict:
+def mixture(steps: int, width: int, paths: int, dt: float, seed: int = 0) -> dict:
     problem = Brownian(2, goals=[[1.0, 0.5], [-1.0, -0.5]])
     print(f"mixture_2d: training {steps} steps", file=sys.stderr, flush=True)
-    network, seconds, history = train(problem, steps, width, paths, dt)
+    network, seconds, history = train(problem, steps, width, paths, dt, seed=seed)
     log_w = torch.log(torch.tensor([0.5, 0.5]))
     policy = ComposedPolicy(LearnedDesirability(network, problem.dynamics, problem.noise), log_w)
     composite = composite_log_z(network, log_w)
@@ -287,19 +292,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a smoke run: tiny schedules, no accuracy claims")
     parser.add_argument("--only", nargs="+", choices=SECTIONS, default=SECTIONS, help="run these sections alone")
+    parser.add_argument("--seed", type=int, default=0, help="the training runs' seed (the evaluation's paths stay the same)")
     args = parser.parse_args()
     keep_freed_memory()  # a training step's temporaries reused, not faulted in again: a sixth of its time (torch_lsoc._allocator)
-    q = args.quick
-    out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q}}
+    q, seed = args.quick, args.seed
+    out = {"machine": {"threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0], "quick": q, "seed": seed}}
     sections = {
-        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05),
-        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05),
+        "brownian_n1": lambda: closed_form("brownian_n1", Brownian(1), 20 if q else 1000, 32 if q else 128, 32 if q else 256, 0.05, seed=seed),
+        "brownian_n10": lambda: closed_form("brownian_n10", Brownian(10), 20 if q else 3000, 32 if q else 128, 32 if q else 256, 0.05, seed=seed),
         # Three hidden layers at n = 100: two of 256 units fit V − h (a quadratic form in 100 inputs times a
         # function of time) to 6.4 % in the control even by regression on the closed form (docs/learned_experiment.md).
-        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100), 10 if q else 3000, 32 if q else 256, 32 if q else 256, 0.05,
-                                             depth=3),
-        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else RICCATI_STEPS, 32 if q else 128, 32 if q else 256, 0.025, quick=q),
-        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05),
+        "brownian_n100": lambda: closed_form("brownian_n100", Brownian(100, quadratic_degree=QUADRATIC_DEGREE), 10 if q else 3000,
+                                             32 if q else 256, 32 if q else 256, 0.05, depth=3, seed=seed),
+        "lq_riccati": lambda: closed_form("lq_riccati", Riccati(), 20 if q else RICCATI_STEPS, 32 if q else 128, 32 if q else 256, 0.025,
+                                          quick=q, seed=seed),
+        "mixture_2d": lambda: mixture(20 if q else 2000, 32 if q else 128, 32 if q else 256, 0.05, seed=seed),
         "speed": lambda: speed(3 if q else 30),
     }
     for name in SECTIONS:

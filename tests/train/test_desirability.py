@@ -150,6 +150,7 @@ def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
     (["learned.team.noise=[1.0]"], "learned.team.noise"),
     (["+learned.starts.from_strat=0.1"], r"learned.starts must have the keys .*: unknown \['from_strat'\], missing \[\]"),
     (["learned.network.depth=0"], "learned.network: width and depth must be >= 1"),
+    (["learned.network.quadratic_degree=-1"], "learned.network: quadratic_degree must be an integer >= 0"),
 ])  # fmt: skip
 def test_bad_learned_settings_are_one_clear_error(tmp_path, overrides, message):
     desirability = load_entry_point("desirability")

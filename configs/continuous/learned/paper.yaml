@@ -1,7 +1,9 @@
 # Learned values V_θ^f(x̄, t) of every subsystem of the paper's examples (train/desirability.py).
 # network: one trunk with F heads per subsystem; the value splits into a part of the positions
 #   (unactuated) and a part of every coordinate scaled by actuated_scale (speed and heading set
-#   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.ValueNetwork).
+#   the control −R⁻¹Bᵀ∇V, which is small next to V: see torch_lsoc.continuous.learned.ValueNetwork);
+#   quadratic_degree: a learned quadratic form in the inputs beside the MLPs, its coefficients
+#   polynomials of this degree in time (null: none; exact for linear-quadratic values).
 # training: torch_lsoc.continuous.learned.TrainingConfig (path loss, Adam, cosine schedule), then
 #   relative_entropy_steps of the closed loop's own cost from the episode's start (perturbed by
 #   starts.start_noise), each on relative_entropy_paths new paths.
@@ -24,6 +26,7 @@ network:
   activation: silu
   actuated_scale: 0.01
   final_blend: null
+  quadratic_degree: null
 training:
   _target_: torch_lsoc.continuous.learned.TrainingConfig
   steps: 200

@@ -66,17 +66,18 @@ def test_the_correction_removes_most_of_the_true_values_path_loss():
     assert corrected < 0.05 * plain
 
 
-def network(seed=0, blend=None):
+def network(seed=0, blend=None, quadratic_degree=None):
     torch.manual_seed(seed)
     final = QuadraticFinalCost(GOALS, ALPHAS)
-    net = ValueNetwork(final, lam=LAM, t_final=T, width=16, dtype=F64, final_blend=blend)
+    net = ValueNetwork(final, lam=LAM, t_final=T, width=16, dtype=F64, final_blend=blend, quadratic_degree=quadratic_degree)
     for p in net.parameters():
         torch.nn.init.normal_(p, std=0.5)  # a value far from quadratic
     return net
 
 
+@pytest.mark.parametrize("quadratic_degree", [None, 2])
 @pytest.mark.parametrize("blend", [None, 0.3])
-def test_network_hessian_products_match_double_backward(blend):
+def test_network_hessian_products_match_double_backward(blend, quadratic_degree):
     """Forward mode through the network's input gradient and the final cost's closed-form one,
     against reverse mode twice through the value; and an untrained network (``V = w(t)·h``)
     against ``∇²h`` of the final cost's own evaluation."""
@@ -84,7 +85,7 @@ def test_network_hessian_products_match_double_backward(blend):
     x, t = torch.randn(5, 3, generator=g, dtype=F64), torch.rand(5, generator=g, dtype=F64)
     d = torch.randn(2, 5, 3, generator=g, dtype=F64)
     untrained = ValueNetwork(QuadraticFinalCost(GOALS, ALPHAS), lam=LAM, t_final=T, width=8, dtype=F64, final_blend=blend)
-    for net in (network(blend=blend), untrained):
+    for net in (network(blend=blend, quadratic_degree=quadratic_degree), untrained):
         got = hessian_vector_products(net, x, t, None, d)  # (F, D, 5, 3)
         for f in range(2):
             for k in range(5):

@@ -101,14 +101,18 @@ def test_an_untrained_network_is_the_final_cost():
     torch.testing.assert_close(net.value(x, 0.3), net.final_cost(x), rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("quadratic_degree", [None, 3])
 @pytest.mark.parametrize("actuated", [None, [False, True, True]])
-def test_renormalisation_keeps_the_function(actuated):
+def test_renormalisation_keeps_the_function(actuated, quadratic_degree):
     torch.manual_seed(2)
     net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, actuated=actuated, actuated_scale=0.1,
-                       dtype=F64)
+                       quadratic_degree=quadratic_degree, dtype=F64)
     torch.nn.init.normal_(net.mlp.head.weight)
     if net.mlp_unactuated is not None:
         torch.nn.init.normal_(net.mlp_unactuated.head.weight)
+    if net.quadratic is not None:
+        for p in net.quadratic.parameters():
+            torch.nn.init.normal_(p)
     x = torch.randn(9, 3, dtype=F64)
     before = net.value_and_grad(x, 0.7)
     net.renormalise(torch.randn(200, 3, dtype=F64) * torch.tensor([3.0, 0.2, 1.0], dtype=F64) + 5, torch.tensor(7.0, dtype=F64))
@@ -188,13 +192,13 @@ def test_a_conditioned_split_values_control_step_is_its_graph():
 
 @pytest.mark.parametrize("activation", ["silu", "tanh", "softplus"])
 @pytest.mark.parametrize("final_blend", [None, 0.5])
-@pytest.mark.parametrize("actuated", [None, [False, True, True]])
-def test_a_control_step_is_the_value_and_its_autograd_gradient(activation, final_blend, actuated):
+@pytest.mark.parametrize(("actuated", "quadratic_degree"), [(None, None), ([False, True, True], None), (None, 3), ([False, True, True], 3)])
+def test_a_control_step_is_the_value_and_its_autograd_gradient(activation, final_blend, actuated, quadratic_degree):
     """A control step folds the normalisation, the time input and the value scale into the layers; it
     must give the training graph's value and the autograd gradient of that value, for every form."""
     torch.manual_seed(5)
     net = ValueNetwork(QuadraticFinalCost(GOALS, 1.5), lam=0.5, t_final=2.0, width=16, activation=activation, final_blend=final_blend,
-                       actuated=actuated, actuated_scale=0.1, dtype=F64)
+                       actuated=actuated, actuated_scale=0.1, quadratic_degree=quadratic_degree, dtype=F64)
     with torch.no_grad():
         for p in net.parameters():
             p.add_(0.3 * torch.randn_like(p))

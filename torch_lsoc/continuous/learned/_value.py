@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from ..._validate import check_positive_float
 from .._gradient import autograd_on, ordinary, task_gradients
 from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_layers
+from ._quadratic import TimeQuadratic
 
 
 def check_times(t, t_final: float, like: Tensor) -> Tensor:
@@ -49,10 +50,16 @@ class _LearnedValue(nn.Module):
     move the control ``−R⁻¹Bᵀ∇V``; the actuated dependence, which sets the control, has its own
     scale ``a·s`` (``actuated_scale = a``). Where the control is small next to the value (at the
     paper's costs ``Bᵀ∇V ~ 1`` while ``V ~ 10³``) this keeps ``∇V`` well conditioned.
+
+    With ``quadratic_degree = k``, ``N`` also holds a learned quadratic form in the normalised state
+    and task inputs whose coefficients are polynomials of degree ``k`` in time
+    (:class:`~._quadratic.TimeQuadratic`): a linear-quadratic value is then in the network's class
+    exactly, and the MLPs learn the rest.
     """
 
     def __init__(self, nx: int, n_params: int, n_out: int, *, lam: float, t_final: float, width: int, depth: int,
-                 activation: str, actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None, dtype, device):
+                 activation: str, actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None,
+                 quadratic_degree: int | None = None, dtype, device):
         super().__init__()
         self.final_blend = None if final_blend is None else check_positive_float("final_blend", final_blend)
         self.lam = check_positive_float("lam", lam)
@@ -78,8 +85,11 @@ class _LearnedValue(nn.Module):
             if net is not None:
                 nn.init.zeros_(net.head.weight)
                 nn.init.zeros_(net.head.bias)
+        self.quadratic = (None if quadratic_degree is None else
+                          TimeQuadratic(nx + n_params, n_out, quadratic_degree, nx, dtype=dtype, device=device))
         self.architecture = {"width": int(width), "depth": int(depth), "activation": activation,
-                             "actuated": mask.tolist(), "actuated_scale": self.actuated_scale, "final_blend": self.final_blend}
+                             "actuated": mask.tolist(), "actuated_scale": self.actuated_scale, "final_blend": self.final_blend,
+                             "quadratic_degree": quadratic_degree}
         self.register_buffer("x_mean", torch.zeros(nx, **kw))
         self.register_buffer("x_scale", torch.ones(nx, **kw))
         self.register_buffer("p_mean", torch.zeros(n_params, **kw))
@@ -143,6 +153,11 @@ class _LearnedValue(nn.Module):
                 mlp.head.weight.mul_(self.value_scale / value_scale)
                 mlp.head.bias.mul_(self.value_scale / value_scale)
                 changed += [mlp.head.weight, mlp.head.bias]
+        if self.quadratic is not None:  # x̂_old = (σ'/σ) x̂_new + (μ' − μ)/σ; the task inputs unchanged
+            fixed = self.x_mean.new_zeros(self.n_params)
+            self.quadratic.change_inputs(torch.cat((scale / self.x_scale, fixed + 1)), torch.cat(((mean - self.x_mean) / self.x_scale, fixed)),
+                                         1.0 if value_scale is None else self.value_scale / value_scale)
+            changed += list(self.quadratic.parameters())
         self.x_mean.copy_(mean)
         self.x_scale.copy_(scale)
         if value_scale is not None:
@@ -178,6 +193,12 @@ class _LearnedValue(nn.Module):
             out = out + out_u
             if grad:
                 dx = dx.index_add(-1, self.unactuated_positions, dx_u)
+        if self.quadratic is not None:
+            q, dq = self.quadratic.forward_and_input_grad(torch.cat([x_hat, *rest[1:]], -1).reshape(-1, self.nx + self.n_params),
+                                                          rest[0].reshape(-1))
+            out = out + q.T.reshape(-1, *batch)
+            if grad:
+                dx = dx + dq.transpose(0, 1).reshape(-1, *batch, self.nx)
         if not grad:
             return factor * out, None
         return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
@@ -190,8 +211,15 @@ class _LearnedValue(nn.Module):
         batch = x.shape[:-1]
         out, dx = mlp_forward_and_input_grad([(w_x, torch.addcmul(b_0, w_t, t)), *layers], self.mlp.activation,
                                              x.reshape(-1, self.nx), self.nx, fused_slope=True)
+        out, dx = out.T, dx.transpose(0, 1)  # (F, P), (F, P, nx)
+        if self.quadratic is not None:  # the form at this time, in raw coordinates: ½ x̂ᵀAx̂ + bᵀx̂ + c, x̂ = (x − μ)/σ_x
+            A, b, c = self.quadratic.at_time(2 * t / self.t_final - 1)
+            x_hat = (x.reshape(-1, self.nx) - self.x_mean) / self.x_scale
+            s_x, b = x_hat @ A, b.unsqueeze(1)  # A is symmetric: x̂ᵀA = (Ax̂)ᵀ, (F, P, nx)
+            out = out + self.value_scale * (((0.5 * s_x + b) * x_hat).sum(-1) + c.unsqueeze(-1))
+            dx = dx + (s_x + b) * (self.value_scale / self.x_scale)
         shape = self._network_share(t)
-        return (out.T * shape).reshape(-1, *batch), (dx.transpose(0, 1) * shape).reshape(-1, *batch, self.nx)
+        return (out * shape).reshape(-1, *batch), (dx * shape).reshape(-1, *batch, self.nx)
 
     def _folded_layers(self) -> list[tuple[Tensor, Tensor]]:
         """The MLP of a control step (:meth:`_summed_layers` where the value is split) as a function
@@ -265,14 +293,17 @@ class ValueNetwork(_LearnedValue):
         width, depth, activation: each MLP; dtype: float32 by default (torch's default), float64 on request.
         actuated, actuated_scale: the split of the value into unactuated and actuated parts (see
             :class:`_LearnedValue`); ``None``: one MLP on every input.
+        final_blend: ``τ_b`` of the blended form (see :class:`_LearnedValue`); ``None``: the additive form.
+        quadratic_degree: a learned quadratic form beside the MLPs, its coefficients polynomials of
+            this degree in time (see :class:`_LearnedValue`); ``None``: none.
     """
 
     def __init__(self, final_cost, *, lam: float, t_final: float, width: int = 128, depth: int = 2,
                  activation: str = "silu", actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None,
-                 dtype=None, device=None):
+                 quadratic_degree: int | None = None, dtype=None, device=None):
         super().__init__(final_cost.nx, 0, final_cost.n_tasks, lam=lam, t_final=t_final, width=width, depth=depth,
                          activation=activation, actuated=actuated, actuated_scale=actuated_scale, final_blend=final_blend,
-                         dtype=dtype, device=device)
+                         quadratic_degree=quadratic_degree, dtype=dtype, device=device)
         self.final_cost = final_cost
         self.n_tasks = int(final_cost.n_tasks)
 
@@ -316,10 +347,10 @@ class ConditionedValueNetwork(_LearnedValue):
 
     def __init__(self, final_cost, *, lam: float, t_final: float, width: int = 128, depth: int = 2,
                  activation: str = "silu", actuated=None, actuated_scale: float = 1.0, final_blend: float | None = None,
-                 dtype=None, device=None):
+                 quadratic_degree: int | None = None, dtype=None, device=None):
         super().__init__(final_cost.nx, final_cost.n_params, 1, lam=lam, t_final=t_final, width=width, depth=depth,
                          activation=activation, actuated=actuated, actuated_scale=actuated_scale, final_blend=final_blend,
-                         dtype=dtype, device=device)
+                         quadratic_degree=quadratic_degree, dtype=dtype, device=device)
         self.final_cost = final_cost
         self.n_tasks = 1
 
