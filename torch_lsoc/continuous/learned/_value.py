@@ -53,8 +53,8 @@ class _LearnedValue(nn.Module):
 
     With ``quadratic_degree = k``, ``N`` also holds a learned quadratic form in the normalised state
     and task inputs whose coefficients are polynomials of degree ``k`` in time
-    (:class:`~._quadratic.TimeQuadratic`): a linear-quadratic value is then in the network's class
-    exactly, and the MLPs learn the rest.
+    (:class:`~._quadratic.TimeQuadratic`): a linear-quadratic value is then in the network's class up
+    to a polynomial fit of its coefficients in time, and the MLPs learn the rest.
     """
 
     def __init__(self, nx: int, n_params: int, n_out: int, *, lam: float, t_final: float, width: int, depth: int,
