@@ -21,6 +21,15 @@ def brownian_control(x, goal, alpha, sigma, lam, tau):
     return -(sigma**2) * alpha * (x - goal) / (lam + alpha * sigma**2 * tau)
 
 
+def own_task(value, grad, heads):
+    """The learned values' ``heads`` convention for a stand-in: ``V (F, *B)``, ``∇V (F, *B, n)`` of
+    each point's own task ``heads`` (broadcastable to ``*B``), ``(1, *B)``; all of them without it."""
+    if heads is None or value.shape[0] == 1:
+        return value, grad
+    own = heads.expand(value.shape[1:]).unsqueeze(0)
+    return value.gather(0, own), grad.gather(0, own.unsqueeze(-1).expand(*own.shape, grad.shape[-1]))
+
+
 def log_z_standard_error(log_sample_weights):
     """Delta-method standard error of ``log Ẑ``: ``sqrt((K/ESS − 1)/K)``, from the normalised weights."""
     K = log_sample_weights.shape[-1]
@@ -56,7 +65,7 @@ class BrownianValue:
         d = x.unsqueeze(0) - self.goals.reshape(self.n_tasks, *(1,) * (x.ndim - 1), self.nx)
         return 0.5 * self.alphas.reshape(-1, *(1,) * (x.ndim - 1)) * d.pow(2).sum(-1)
 
-    def value_and_grad_unchecked(self, x, t, params=None, grad=True):
+    def value_and_grad_unchecked(self, x, t, params=None, grad=True, heads=None):
         t = torch.as_tensor(t, dtype=x.dtype)
         with torch.enable_grad():
             xg = x.detach().requires_grad_(True)
@@ -67,21 +76,21 @@ class BrownianValue:
             if self.shift is not None:
                 values = values + self.shift(xg, t)
             grads = torch.stack([torch.autograd.grad(values[f].sum(), xg, retain_graph=True)[0] for f in range(self.n_tasks)])
-        return values.detach(), grads
+        return own_task(values.detach(), grads, heads)
 
 
 class AnalyticBrownianValue(BrownianValue):
     """:class:`BrownianValue` with ``V`` and ``∇V = λα(x − g)/s`` in closed form, by plain tensor
     operations (so forward-mode differentiation sees them): ``∇²V = (λα/s) I``, ``s = λ + ασ²τ``."""
 
-    def value_and_grad_unchecked(self, x, t, params=None, grad=True):
+    def value_and_grad_unchecked(self, x, t, params=None, grad=True, heads=None):
         t = torch.as_tensor(t, dtype=x.dtype)
         lead = (-1,) + (1,) * (x.ndim - 1)
         alpha = self.alphas.reshape(lead)
         s = self.lam + alpha * self.sigma**2 * (self.t_final - t)  # (F, *B) after broadcasting
         d = x.unsqueeze(0) - self.goals.reshape(self.n_tasks, *(1,) * (x.ndim - 1), self.nx)
         value = self.lam * (0.5 * self.nx * torch.log(s / self.lam) + alpha * d.pow(2).sum(-1) / (2 * s))
-        return value, self.lam * alpha.unsqueeze(-1) * d / s.unsqueeze(-1)
+        return own_task(value, self.lam * alpha.unsqueeze(-1) * d / s.unsqueeze(-1), heads)
 
 
 def brownian_training_paths(goals, alphas, sigma, lam, t_final, dt, n_paths, seed=0):

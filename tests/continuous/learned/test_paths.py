@@ -8,6 +8,8 @@ import torch
 from torch_lsoc.continuous import ControlNoise, LinearSDE
 from torch_lsoc.continuous.learned._paths import TrainingPaths, exploration_noise, own_paths, sample_training_paths
 
+from ..oracles import own_task
+
 F64 = torch.float64
 
 
@@ -19,9 +21,9 @@ class QuadraticValue:
     def __init__(self, scales):
         self.scales = torch.tensor(scales, dtype=F64)
 
-    def value_and_grad_unchecked(self, x, t, params):
+    def value_and_grad_unchecked(self, x, t, params, heads=None):
         c = self.scales.reshape(-1, *(1,) * x.ndim)
-        return 0.5 * c[..., 0] * (x * x).sum(-1), c * x
+        return own_task(0.5 * c[..., 0] * (x * x).sum(-1), c * x, heads)
 
 
 def test_masks_mark_the_steps_after_each_start_and_the_task_each_path_follows():

@@ -46,7 +46,7 @@ class RiccatiValue:
     def final_value(self, x, params=None):
         return 0.5 * ((x @ torch.tensor(self.Qf)) * x).sum(-1).unsqueeze(0)
 
-    def value_and_grad_unchecked(self, x, t, params=None, grad=True):
+    def value_and_grad_unchecked(self, x, t, params=None, grad=True, heads=None):  # one task: heads chooses nothing
         """``x (T, B, 2)`` with ``t (T, 1)``, or ``x (B, 2)`` with a scalar ``t``."""
         P, c = self._pc(t)
         if x.ndim == 2:

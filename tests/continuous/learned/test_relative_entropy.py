@@ -31,7 +31,7 @@ class ExactBrownianValue:
         self.gain = gain
         self.final_cost = QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), ALPHA)
 
-    def value_and_grad_unchecked(self, x, t, params=None):
+    def value_and_grad_unchecked(self, x, t, params=None, heads=None):  # one task: heads chooses nothing
         tau = T - t
         v = -LAM * brownian_log_z(x, torch.zeros(1, dtype=F64), ALPHA, SIGMA, LAM, tau)
         grad = ALPHA * x / (1 + ALPHA * SIGMA**2 * tau / LAM)
@@ -209,7 +209,7 @@ class LinearFeedback:
     def __init__(self, gains, dt, riccati):
         self.gains, self.dt, self.riccati = gains, dt, riccati
 
-    def value_and_grad_unchecked(self, x, t, params=None):
+    def value_and_grad_unchecked(self, x, t, params=None, heads=None):  # one task: heads chooses nothing
         k = round(float(t) / self.dt)
         u = x @ self.gains[k].T  # (B, 1)
         return x.new_zeros(1, x.shape[0]), torch.cat([torch.zeros_like(u), u], -1).unsqueeze(0)

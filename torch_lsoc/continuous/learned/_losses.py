@@ -73,17 +73,23 @@ def check_quadrature(quadrature: str) -> str:
 
 def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running_cost, paths: TrainingPaths,
                quadrature: str = "left", ito_correction: bool = False,
-               generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+               generator: torch.Generator | None = None, own_only: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """``V_θ (F, N, B)`` at every step, the increments ``a (F, N, B)`` (zero before a path's start)
     and the final costs ``h(x_N) (F, B)``; ``quadrature`` one of :data:`QUADRATURES` (the module's
     docstring says what each bounds); ``ito_correction``: the increments less :func:`ito_remainders`
-    (whose probes, above :data:`ITO_EXACT_CHANNELS` channels, come from ``generator``)."""
+    (whose probes, above :data:`ITO_EXACT_CHANNELS` channels, come from ``generator``).
+
+    ``own_only``: for a loss taken on each path's own task only (``paths.follows``), the network is
+    evaluated for that task alone (a third of the work at three tasks) and each of the three is
+    ``(1, N, B)``, path ``b``'s entries those of task ``follows_b``; they broadcast against an
+    ``(F, N, B)`` own-paths mask in :func:`path_loss`."""
     check_quadrature(quadrature)
     N, dt = paths.controls.shape[0], float(paths.times[1] - paths.times[0])
     ends = quadrature == "trapezoid"
     x, times = (paths.states, paths.times) if ends else (paths.states[:-1], paths.times[:-1])
     params = None if paths.params is None else paths.params.unsqueeze(0)
-    value, grad_v = network.value_and_grad_unchecked(x, times.unsqueeze(-1), params)
+    heads = paths.follows if own_only else None
+    value, grad_v = network.value_and_grad_unchecked(x, times.unsqueeze(-1), params, heads=heads)
     bt_grad = dynamics.control_adjoint(x, grad_v)  # Bᵀ∇V (F, N(+1), B, nu)
     scaled = bt_grad @ noise.sigma  # σᵀBᵀ∇V as rows
     q = running_cost(x, 0.0) if getattr(running_cost, "time_invariant", False) else (
@@ -98,10 +104,16 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
         drift = own - (bt_grad * paths.controls).sum(-1)
     increments = drift * dt - (scaled * paths.noise).sum(-1) * math.sqrt(dt)
     if ito_correction:
-        increments = increments - ito_remainders(network, dynamics, noise, paths.states[:-1], paths.times[:-1].unsqueeze(-1),
-                                                 params, paths.noise, dt, generator)
+        remainders = ito_remainders(network, dynamics, noise, paths.states[:-1], paths.times[:-1].unsqueeze(-1), params,
+                                    paths.noise, dt, generator)
+        if heads is not None and remainders.shape[0] > 1:  # each path's own task's
+            remainders = remainders.gather(0, heads.expand(1, N, -1))
+        increments = increments - remainders
     increments = torch.where(paths.active, increments, 0.0)
-    return value, increments, network.final_value(paths.states[-1], paths.params)
+    final = network.final_value(paths.states[-1], paths.params)
+    if heads is not None and final.shape[0] > 1:
+        final = final.gather(0, heads.unsqueeze(0))
+    return value, increments, final
 
 
 def hessian_vector_products(network, x: Tensor, t: Tensor, params: Tensor | None, directions: Tensor) -> Tensor:
@@ -147,8 +159,10 @@ def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, activ
     each task's part on its own paths only, ``(F, N, B)``. ``count (F,)``: what each task's sum is divided
     by (``None``: its active steps here; a chunk of a batch passes the whole batch's, so that the
     chunks' losses add up to the batch's; not for the log-variance loss, which centres each step
-    over the batch)."""
-    weight = active.to(value.dtype).expand(value.shape)
+    over the batch). Terms of ``step_terms(..., own_only=True)`` (``(1, N, B)``) take the ``(F, N, B)`` mask."""
+    shape = torch.broadcast_shapes(value.shape, active.shape if active.ndim == 3 else value.shape)
+    value, increments, final = value.expand(shape), increments.expand(shape), final.expand(shape[0], shape[2])
+    weight = active.to(value.dtype).expand(shape)
     if count is None:
         count = weight.sum((1, 2)).clamp_min(1)
     elif kind == "log_variance":

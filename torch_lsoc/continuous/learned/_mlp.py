@@ -81,11 +81,22 @@ class GradientMLP(nn.Module):
 
 # The layers are applied as functions, not called as modules: at a control step's batch the module
 # call's hook machinery costs about as much as the product.
-def mlp_forward(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor) -> Tensor:
-    """An MLP given as ``(weight, bias)`` per layer (the last one linear): ``(P, d) -> (P, F)``."""
+def mlp_forward(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, heads: Tensor | None = None) -> Tensor:
+    """An MLP given as ``(weight, bias)`` per layer (the last one linear): ``(P, d) -> (P, F)``
+    (with ``heads (P,)``: ``(P, 1)``, output ``heads_p`` at point ``p``, see :func:`mlp_forward_and_input_grad`)."""
     for weight, bias in layers[:-1]:
         z = activation_and_slope(activation, linear(z, weight, bias))[0]
-    return linear(z, *layers[-1])
+    return _head(layers[-1], z, heads)[0]
+
+
+def _head(layer: tuple[Tensor, Tensor], z: Tensor, heads: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The linear head on the last hidden layer ``z (P, width)``: the outputs and ``∂out/∂z`` as
+    ``(1, F, width)`` for every output or, with ``heads``, ``(P, 1, width)`` for each point's own."""
+    weight, bias = layer
+    if heads is None:
+        return linear(z, weight, bias), weight.unsqueeze(0)
+    chosen = weight[heads]  # (P, width)
+    return (z * chosen).sum(-1, keepdim=True) + bias[heads].unsqueeze(-1), chosen.unsqueeze(1)
 
 
 def _silu_and_slope_fused(a: Tensor) -> tuple[Tensor, Tensor]:
@@ -97,20 +108,27 @@ def _silu_and_slope_fused(a: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def mlp_forward_and_input_grad(layers: list[tuple[Tensor, Tensor]], activation: str, z: Tensor, grad_inputs: int,
-                               fused_slope: bool = False) -> tuple[Tensor, Tensor]:
+                               fused_slope: bool = False, heads: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """:func:`mlp_forward` and ``∂out_f/∂z_i`` for the first ``grad_inputs`` inputs: ``(P, F), (P, F, grad_inputs)``
     (``fused_slope``: SiLU's slope in fewer operations, for a control step).
+
+    With ``heads (P,)`` (long), point ``p`` gets output ``heads_p`` only: ``(P, 1), (P, 1, grad_inputs)``.
+    Where each point follows one task (a rollout, or a loss taken on each path's own task) this
+    is the same numbers as picking them from all ``F`` (to rounding), and the back-propagated
+    ``∂out/∂(layer output)`` is ``F`` times smaller: at ``P`` in the thousands that product is
+    most of the pass.
 
     A dual ``z`` (forward-mode AD) outside grad mode, as in a Hessian-vector product, takes
     :class:`_ForwardTangents`: the same values, and tangents from a hand-written rule (measured at
     about two thirds of the time forward mode takes through the operations one by one).
     """
-    if not torch.is_grad_enabled() and fwad.unpack_dual(z).tangent is not None:
+    if heads is None and not torch.is_grad_enabled() and fwad.unpack_dual(z).tangent is not None:
         return _ForwardTangents.apply(z, activation, grad_inputs, *(w for layer in layers for w in layer))
-    return _forward_and_input_grad(layers, activation, z, grad_inputs, fused_slope)[:2]
+    return _forward_and_input_grad(layers, activation, z, grad_inputs, fused_slope, heads=heads)[:2]
 
 
-def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int, fused_slope: bool = False, keep: bool = False):
+def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int, fused_slope: bool = False, keep: bool = False,
+                            heads: Tensor | None = None):
     """:func:`mlp_forward_and_input_grad`'s values and, with ``keep``, per hidden layer its pre-activation,
     activation, slope and the back-propagated ``∂out/∂(layer output)`` (what the tangent rule reuses;
     without ``keep`` nothing outlives its layer that the values do not need)."""
@@ -122,9 +140,8 @@ def _forward_and_input_grad(layers, activation: str, z: Tensor, grad_inputs: int
             pre.append(a)
             acts.append(z)
         slopes.append(slope)
-    out = linear(z, *layers[-1])
-    # Reverse-mode by hand, all F outputs at once: g = ∂out/∂(layer output), (P, F, width).
-    g = layers[-1][0].unsqueeze(0)
+    # Reverse-mode by hand, all F outputs (or each point's own) at once: g = ∂out/∂(layer output), (P, F, width).
+    out, g = _head(layers[-1], z, heads)
     back = [g]
     for i in range(len(slopes) - 1, 0, -1):
         g = (g * slopes[i].unsqueeze(1)) @ layers[i][0]

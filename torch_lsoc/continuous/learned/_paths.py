@@ -94,13 +94,12 @@ def sample_training_paths(network, dynamics: ControlAffineSDE, noise: ControlNoi
     z = fine.sum(1) / math.sqrt(substeps) if substeps > 1 else fine
     states = x0.new_empty(n_steps + 1, B, x0.shape[-1])
     controls = torch.empty_like(push)
-    rows = torch.arange(B, device=x0.device)
     x = states[0] = x0
     for n in range(n_steps):
         if controlled:
             with torch.no_grad():
-                _, grad_v = network.value_and_grad_unchecked(x, times[n], params)
-            u = lsoc_control(-grad_v[follows, rows] / network.lam, x, dynamics, noise)
+                _, grad_v = network.value_and_grad_unchecked(x, times[n], params, heads=follows)
+            u = lsoc_control(-grad_v[0] / network.lam, x, dynamics, noise)
             if control_limit is not None:
                 u = torch.maximum(torch.minimum(u, control_limit), -control_limit)
             controls[n] = u + push[n]

@@ -44,8 +44,8 @@ def closed_loop_costs(network, dynamics: ControlAffineSDE, noise: ControlNoise, 
     cost = x0.new_zeros(B)
     for n in range(n_steps):
         t = float(times[n])
-        _, grad_v = network.value_and_grad_unchecked(x, times[n], params)
-        u = lsoc_control(-grad_v[follows, rows] / network.lam, x, dynamics, noise)
+        _, grad_v = network.value_and_grad_unchecked(x, times[n], params, heads=follows)  # each path's own task's
+        u = lsoc_control(-grad_v[0] / network.lam, x, dynamics, noise)
         step_cost = 0.5 * ((u @ noise.control_weight) * u).sum(-1)
         if running_cost is not None:
             step_cost = step_cost + running_cost(x, t)

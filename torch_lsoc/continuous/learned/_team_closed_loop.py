@@ -80,8 +80,8 @@ def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, 
         parts = []
         for j in members:
             xj = agents_x[:, index[j]].flatten(1)
-            _, grad_v = values[j].value_and_grad_unchecked(xj, times[n], params.get(j))
-            u = lsoc_control(-grad_v[follows, rows] / values[j].lam, xj, *models[j])
+            _, grad_v = values[j].value_and_grad_unchecked(xj, times[n], params.get(j), heads=follows)  # each path's own task's
+            u = lsoc_control(-grad_v[0] / values[j].lam, xj, *models[j])
             parts.append(u.view(B, len(index[j]), nu_a)[:, own[j]])
         u = torch.stack(parts, 1)  # (B, A, nu_a): every agent's own control
         for j in members:
@@ -181,7 +181,7 @@ class TeamClosedLoopTrainer:
         total, cost_part, residual_part = 0.0, {}, {}
         for j, value in self.values.items():
             cost = ((own * costs[j]).sum(1) / own.sum(1).clamp_min(1)).sum() / value.value_scale
-            v, increments, final = step_terms(value, *self.models[j], self.running[j], paths[j], self.quadrature)
+            v, increments, final = step_terms(value, *self.models[j], self.running[j], paths[j], self.quadrature, own_only=True)
             residual, _ = path_loss("path", v, increments, final, own.unsqueeze(1) & paths[j].active, value.value_scale)
             total = total + cost + residual
             cost_part[j], residual_part[j] = cost.item(), residual.item()

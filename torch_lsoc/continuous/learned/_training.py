@@ -373,7 +373,7 @@ class ValueTrainer:
     def loss(self, paths: TrainingPaths, count: Tensor | None = None):
         """The residual loss on ``paths`` and its per-task parts (``count``: see :func:`~._losses.path_loss`)."""
         value, increments, final = step_terms(self.network, self.dynamics, self.noise, self.running_cost, paths, self.config.quadrature,
-                                              self.config.ito_correction, self.generator)
+                                              self.config.ito_correction, self.generator, own_only=self.config.own_paths)
         return path_loss(self.config.loss, value, increments, final, self.residual_steps(paths.active, paths.follows),
                          self.network.value_scale, count)
 

@@ -170,11 +170,15 @@ class _LearnedValue(nn.Module):
         if x.dtype != self.dtype or x.device != self.device:
             raise TypeError(f"x is {x.dtype} on {x.device} but the network is {self.dtype} on {self.device}")
 
-    def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool) -> tuple[Tensor, Tensor | None]:
-        """``s·τ/t_f·N`` and its ``x``-gradient: ``(F, *B)``, ``(F, *B, nx)``; inputs trusted."""
+    def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool,
+                 heads: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """``s·τ/t_f·N`` and its ``x``-gradient: ``(F, *B)``, ``(F, *B, nx)``; inputs trusted. With
+        ``heads`` (long, broadcastable to the batch ``*B``): each point's own output only, ``(1, *B)``."""
         if t.ndim == 0 and params is None and grad and torch.is_inference_mode_enabled():
-            return self._control_step(x, t)
+            return self._control_step(x, t, heads)
         batch = torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1])
+        if heads is not None:
+            heads = heads.expand(batch).reshape(-1)
         x_hat = ((x - self.x_mean) / self.x_scale).expand(*batch, self.nx)
         rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
         if params is not None:
@@ -182,20 +186,22 @@ class _LearnedValue(nn.Module):
         factor = (self.value_scale * self._network_share(t)).expand(batch)
         z = torch.cat([x_hat, *rest], -1)
         if self.mlp_unactuated is None:
-            out, dx = self._run(self.mlp.layers, z, batch, grad)
+            out, dx = self._run(self.mlp.layers, z, batch, grad, heads=heads)
         elif torch.is_inference_mode_enabled():  # a control step: the two MLPs as one (half the operations)
-            out, dx = self._run(self._summed_layers(), z, batch, grad)
+            out, dx = self._run(self._summed_layers(), z, batch, grad, heads=heads)
         else:  # training: each MLP its own graph
-            out, dx = self._run(self.mlp.layers, z, batch, grad)
+            out, dx = self._run(self.mlp.layers, z, batch, grad, heads=heads)
             out, dx = self.actuated_scale * out, None if dx is None else self.actuated_scale * dx
             index = self.unactuated_index
-            out_u, dx_u = self._run(self.mlp_unactuated.layers, torch.cat([x_hat[..., index], *rest], -1), batch, grad, len(index))
+            out_u, dx_u = self._run(self.mlp_unactuated.layers, torch.cat([x_hat[..., index], *rest], -1), batch, grad, len(index), heads)
             out = out + out_u
             if grad:
                 dx = dx.index_add(-1, self.unactuated_positions, dx_u)
         if self.quadratic is not None:
             q, dq = self.quadratic.forward_and_input_grad(torch.cat([x_hat, *rest[1:]], -1).reshape(-1, self.nx + self.n_params),
                                                           rest[0].reshape(-1))
+            if heads is not None:  # (P, 1) and (P, 1, nx): each point's own form
+                q, dq = q.gather(1, heads.unsqueeze(1)), dq.gather(1, heads.view(-1, 1, 1).expand(-1, 1, self.nx))
             out = out + q.T.reshape(-1, *batch)
             if grad:
                 dx = dx + dq.transpose(0, 1).reshape(-1, *batch, self.nx)
@@ -203,21 +209,26 @@ class _LearnedValue(nn.Module):
             return factor * out, None
         return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
 
-    def _control_step(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    def _control_step(self, x: Tensor, t: Tensor, heads: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """:meth:`_network` at one time ``t`` with the input gradient, in inference mode: the MLP of
         :meth:`_folded_layers`, so the normalisation, the time input and the value scale cost no
         operation of their own (at a control step's small batch each costs about as much as a layer)."""
         (w_x, w_t, b_0), *layers = self._folded_layers()
         batch = x.shape[:-1]
+        if heads is not None:
+            heads = heads.expand(batch).reshape(-1)
         out, dx = mlp_forward_and_input_grad([(w_x, torch.addcmul(b_0, w_t, t)), *layers], self.mlp.activation,
-                                             x.reshape(-1, self.nx), self.nx, fused_slope=True)
+                                             x.reshape(-1, self.nx), self.nx, fused_slope=True, heads=heads)
         out, dx = out.T, dx.transpose(0, 1)  # (F, P), (F, P, nx)
         if self.quadratic is not None:  # the form at this time, in raw coordinates: ½ x̂ᵀAx̂ + bᵀx̂ + c, x̂ = (x − μ)/σ_x
             A, b, c = self.quadratic.at_time(2 * t / self.t_final - 1)
             x_hat = (x.reshape(-1, self.nx) - self.x_mean) / self.x_scale
             s_x, b = x_hat @ A, b.unsqueeze(1)  # A is symmetric: x̂ᵀA = (Ax̂)ᵀ, (F, P, nx)
-            out = out + self.value_scale * (((0.5 * s_x + b) * x_hat).sum(-1) + c.unsqueeze(-1))
-            dx = dx + (s_x + b) * (self.value_scale / self.x_scale)
+            form, slope = ((0.5 * s_x + b) * x_hat).sum(-1) + c.unsqueeze(-1), s_x + b
+            if heads is not None:  # each point's own form: (1, P), (1, P, nx)
+                form, slope = form.gather(0, heads.unsqueeze(0)), slope.gather(0, heads.view(1, -1, 1).expand(1, -1, self.nx))
+            out = out + self.value_scale * form
+            dx = dx + slope * (self.value_scale / self.x_scale)
         shape = self._network_share(t)
         return (out * shape).reshape(-1, *batch), (dx * shape).reshape(-1, *batch, self.nx)
 
@@ -256,6 +267,19 @@ class _LearnedValue(nn.Module):
         w = self.final_weight(t)
         return w * h + n, None if dh is None else w.unsqueeze(-1) * dh + dn
 
+    def _assemble_own(self, h: Tensor, dh: Tensor | None, x: Tensor, t: Tensor, params: Tensor | None, grad: bool,
+                      heads: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """:meth:`_assemble` of the final cost ``h, ∇h (F, *B(, nx))`` and the network; with ``heads``
+        (and more than one task) of each point's own task only, ``(1, *B(, nx))``."""
+        if heads is not None and h.shape[0] > 1:
+            own = heads.expand(h.shape[1:]).unsqueeze(0)
+            h = h.gather(0, own)
+            if dh is not None:
+                dh = dh.gather(0, own.unsqueeze(-1).expand(*own.shape, dh.shape[-1]))
+        else:
+            heads = None
+        return self._assemble(h, dh, *self._network(x, t, params, grad, heads), t)
+
     def _summed_layers(self) -> list[tuple[Tensor, Tensor]]:
         """:func:`summed_layers` of the two MLPs, rebuilt only when a parameter has changed (an
         optimiser step or a load bumps its version; a move to another dtype or device, its storage)."""
@@ -267,14 +291,15 @@ class _LearnedValue(nn.Module):
             cached = self._summed_cache = (key, summed_layers(self.mlp, self.mlp_unactuated, columns, self.actuated_scale))
         return cached[1]
 
-    def _run(self, layers: list[tuple[Tensor, Tensor]], z: Tensor, batch, grad: bool, grad_inputs: int | None = None) -> tuple[Tensor, Tensor | None]:
+    def _run(self, layers: list[tuple[Tensor, Tensor]], z: Tensor, batch, grad: bool, grad_inputs: int | None = None,
+             heads: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """The MLP ``layers`` on ``z (*B, d)``: ``(F, *B)`` and, with ``grad``, ``∂/∂ẑ (F, *B, grad_inputs)``
-        (``nx`` by default)."""
+        (``nx`` by default); with ``heads (P,)`` (the batch flattened), ``F`` is 1: each point's own output."""
         flat = z.reshape(-1, z.shape[-1])
         if not grad:
-            return mlp_forward(layers, self.mlp.activation, flat).T.reshape(-1, *batch), None
+            return mlp_forward(layers, self.mlp.activation, flat, heads).T.reshape(-1, *batch), None
         grad_inputs = self.nx if grad_inputs is None else grad_inputs
-        out, dz = mlp_forward_and_input_grad(layers, self.mlp.activation, flat, grad_inputs)
+        out, dz = mlp_forward_and_input_grad(layers, self.mlp.activation, flat, grad_inputs, heads=heads)
         return out.T.reshape(-1, *batch), dz.transpose(0, 1).reshape(-1, *batch, grad_inputs)
 
 
@@ -317,9 +342,12 @@ class ValueNetwork(_LearnedValue):
             return self.final_cost.value_and_grad(x)
         return task_gradients(self.final_cost, x, self.n_tasks)
 
-    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor | None = None, grad: bool = True):
+    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor | None = None, grad: bool = True,
+                                 heads: Tensor | None = None):
+        """:meth:`value_and_grad` on trusted inputs (``grad=False``: no gradient); ``heads`` (long,
+        broadcastable to the batch): each point's own task only, ``(1, *B)``."""
         h, dh = self.final_value_and_grad(x) if grad else (self.final_value(x), None)
-        return self._assemble(h, dh, *self._network(x, t, None, grad), t)
+        return self._assemble_own(h, dh, x, t, None, grad, heads)
 
     def value_and_grad(self, x: Tensor, t) -> tuple[Tensor, Tensor]:
         """``V (F, *B)`` and ``∇_x V (F, *B, nx)`` at states ``x (*B, nx)`` and times ``t`` in ``[0, t_f]``."""
@@ -369,9 +397,11 @@ class ConditionedValueNetwork(_LearnedValue):
             (dh,) = torch.autograd.grad(h.sum(), xg)
         return h.detach().unsqueeze(0), dh.unsqueeze(0)
 
-    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor, grad: bool = True):
+    def value_and_grad_unchecked(self, x: Tensor, t: Tensor, params: Tensor, grad: bool = True, heads: Tensor | None = None):
+        """:meth:`value_and_grad` on trusted inputs (``grad=False``: no gradient); ``heads``: as for
+        :meth:`ValueNetwork.value_and_grad_unchecked` (one task: nothing to choose)."""
         h, dh = self.final_value_and_grad(x, params) if grad else (self.final_value(x, params), None)
-        return self._assemble(h, dh, *self._network(x, t, params, grad), t)
+        return self._assemble_own(h, dh, x, t, params, grad, heads)
 
     def _check_params(self, params: Tensor, x: Tensor) -> None:
         if params.shape[-1:] != (self.n_params,) or params.dtype != x.dtype or params.device != x.device:
