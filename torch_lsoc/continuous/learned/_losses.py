@@ -80,7 +80,7 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
     (whose probes, above :data:`ITO_EXACT_CHANNELS` channels, come from ``generator``).
 
     ``own_only``: for a loss taken on each path's own task only (``paths.follows``), the network is
-    evaluated for that task alone (a third of the work at three tasks) and each of the three is
+    evaluated for that task alone (at three tasks, a third of its input gradient's work) and each of the three is
     ``(1, N, B)``, path ``b``'s entries those of task ``follows_b``; they broadcast against an
     ``(F, N, B)`` own-paths mask in :func:`path_loss`."""
     check_quadrature(quadrature)

@@ -54,7 +54,8 @@ class TrainingConfig:
             (a number for every channel); exploration_time: its correlation time (0: white).
         own_paths: with ``F > 1`` heads, each head's loss is taken on the paths that follow its own
             control only (on-policy; the others' paths may lie where the head's task never goes and,
-            measured on the paper's Example 2, spoil the heads); ``False``: every head on every path.
+            measured on the paper's Example 2, spoil the heads), and the network is evaluated for that head
+            alone on each path (at three heads, a third of its hand-written input gradient); ``False``: every head on every path.
         control_limit: bound per control channel on the learned control in training paths (a number,
             ``nu`` values or a per-member pattern; ``None``: unbounded). Only the training paths
             are bounded, never the controls the trained model gives.
