@@ -8,7 +8,7 @@ from torch_lsoc.continuous.learned import ConditionedValueNetwork, ValueNetwork
 from torch_lsoc.continuous.learned._losses import path_loss, step_terms
 from torch_lsoc.continuous.learned._paths import own_paths
 
-from ..oracles import brownian_training_paths
+from ..oracles import brownian_training_paths, own_task
 
 F64 = torch.float64
 GOALS = torch.tensor([[1.0, -0.5, 0.0], [-1.0, 1.0, 2.0], [0.5, 0.5, -1.0]], dtype=F64)
@@ -26,19 +26,13 @@ def trained_like(actuated, quadratic_degree, final_blend, goals=GOALS):
     return net
 
 
-def picked(value, grad, heads):
-    """All tasks' ``(F, N, B(, nx))`` at each point's own task: ``(1, N, B(, nx))``."""
-    own = heads.expand(value.shape[1:]).unsqueeze(0)
-    return value.gather(0, own), grad.gather(0, own.unsqueeze(-1).expand(*own.shape, grad.shape[-1]))
-
-
 @pytest.mark.parametrize(("actuated", "quadratic_degree", "final_blend"), FORMS)
 def test_own_task_values_and_gradients_are_all_tasks_picked_in_every_mode(actuated, quadratic_degree, final_blend):
     net = trained_like(actuated, quadratic_degree, final_blend)
     x, heads = torch.randn(5, 6, 3, dtype=F64), torch.tensor([2, 0, 1, 1, 0, 2])
     t = torch.linspace(0.0, 2.0, 5, dtype=F64).unsqueeze(-1)
     # The training graph: values, gradients and the parameters' gradient of a loss built on both.
-    all_v, all_g = picked(*net.value_and_grad_unchecked(x, t), heads)
+    all_v, all_g = own_task(*net.value_and_grad_unchecked(x, t), heads)
     own_v, own_g = net.value_and_grad_unchecked(x, t, heads=heads)
     assert own_v.shape == (1, 5, 6) and own_g.shape == (1, 5, 6, 3)
     # The same sums in another order: float64 round-off relative to the sizes involved.
@@ -54,7 +48,7 @@ def test_own_task_values_and_gradients_are_all_tasks_picked_in_every_mode(actuat
         torch.testing.assert_close(net.value_and_grad_unchecked(x, t, grad=False, heads=heads)[0], all_v, rtol=1e-13, atol=1e-13)
     # A control step (inference mode, one time): the folded layers with each point's own head.
     with torch.no_grad():
-        all_step = picked(*net.value_and_grad_unchecked(x[0], torch.tensor(0.7, dtype=F64)), heads)
+        all_step = own_task(*net.value_and_grad_unchecked(x[0], torch.tensor(0.7, dtype=F64)), heads)
     with torch.inference_mode():
         own_step = net.value_and_grad_unchecked(x[0], torch.tensor(0.7, dtype=F64), heads=heads)
     assert own_step[1].shape == (1, 6, 3)
