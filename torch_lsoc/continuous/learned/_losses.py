@@ -58,6 +58,7 @@ from torch import Tensor
 from .._dynamics import ControlAffineSDE
 from .._noise import ControlNoise
 from ._paths import TrainingPaths
+from ._value import own_rows
 
 LOSSES = ("path", "log_variance", "one_step")
 QUADRATURES = ("left", "trapezoid")
@@ -106,13 +107,13 @@ def step_terms(network, dynamics: ControlAffineSDE, noise: ControlNoise, running
     if ito_correction:
         remainders = ito_remainders(network, dynamics, noise, paths.states[:-1], paths.times[:-1].unsqueeze(-1), params,
                                     paths.noise, dt, generator)
-        if heads is not None and remainders.shape[0] > 1:  # each path's own task's
-            remainders = remainders.gather(0, heads.expand(1, N, -1))
+        if heads is not None:  # each path's own task's
+            remainders = own_rows(remainders, None, heads)[0]
         increments = increments - remainders
     increments = torch.where(paths.active, increments, 0.0)
     final = network.final_value(paths.states[-1], paths.params)
-    if heads is not None and final.shape[0] > 1:
-        final = final.gather(0, heads.unsqueeze(0))
+    if heads is not None:
+        final = own_rows(final, None, heads)[0]
     return value, increments, final
 
 
@@ -160,7 +161,7 @@ def path_loss(kind: str, value: Tensor, increments: Tensor, final: Tensor, activ
     by (``None``: its active steps here; a chunk of a batch passes the whole batch's, so that the
     chunks' losses add up to the batch's; not for the log-variance loss, which centres each step
     over the batch). Terms of ``step_terms(..., own_only=True)`` (``(1, N, B)``) take the ``(F, N, B)`` mask."""
-    shape = torch.broadcast_shapes(value.shape, active.shape if active.ndim == 3 else value.shape)
+    shape = torch.broadcast_shapes(value.shape, active.shape)
     value, increments, final = value.expand(shape), increments.expand(shape), final.expand(shape[0], shape[2])
     weight = active.to(value.dtype).expand(shape)
     if count is None:

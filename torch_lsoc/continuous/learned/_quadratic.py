@@ -4,8 +4,8 @@
 (``k = 0 … degree``) of the normalised time ``t̂ ∈ [−1, 1]``. Linear-quadratic problems have a value
 ``½ xᵀP(t)x + c(t)``, and problems near a target are close to one: an MLP represents a quadratic
 form in ``d`` inputs only approximately (the harder the larger ``d``), this term exactly at each time
-(its time dependence up to the polynomial fit), and the MLP beside it learns what is not quadratic. Shapes: ``P`` points, ``d`` inputs, ``F`` outputs, ``K`` basis
-functions.
+(its time dependence up to the polynomial fit), and the MLP beside it learns what is not quadratic.
+Shapes: ``P`` points, ``d`` inputs, ``F`` outputs, ``K`` basis functions.
 """
 
 from __future__ import annotations

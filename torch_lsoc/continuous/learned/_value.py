@@ -35,6 +35,15 @@ def check_times(t, t_final: float, like: Tensor) -> Tensor:
     return t
 
 
+def own_rows(value: Tensor, grad: Tensor | None, heads: Tensor) -> tuple[Tensor, Tensor | None]:
+    """Each point's own task of ``value (F, *B)`` and ``grad (F, *B, n)`` (or ``None``): ``(1, *B)``,
+    ``(1, *B, n)``, task ``heads`` (long, broadcastable to ``*B``); one task is returned as it is."""
+    if value.shape[0] == 1:
+        return value, grad
+    own = heads.expand(value.shape[1:]).unsqueeze(0)
+    return value.gather(0, own), None if grad is None else grad.gather(0, own.unsqueeze(-1).expand(*own.shape, grad.shape[-1]))
+
+
 class _LearnedValue(nn.Module):
     """Normalisation buffers, the MLPs and the ``V = h + τ/t_f · s · N`` assembly shared by both kinds.
 
@@ -177,8 +186,8 @@ class _LearnedValue(nn.Module):
         if t.ndim == 0 and params is None and grad and torch.is_inference_mode_enabled():
             return self._control_step(x, t, heads)
         batch = torch.broadcast_shapes(x.shape[:-1], t.shape, () if params is None else params.shape[:-1])
-        if heads is not None:
-            heads = heads.expand(batch).reshape(-1)
+        own = None if heads is None else heads.expand(batch)
+        heads = None if own is None else own.reshape(-1)
         x_hat = ((x - self.x_mean) / self.x_scale).expand(*batch, self.nx)
         rest = [(2 * t / self.t_final - 1).expand(batch).unsqueeze(-1)]
         if params is not None:
@@ -200,11 +209,12 @@ class _LearnedValue(nn.Module):
         if self.quadratic is not None:
             q, dq = self.quadratic.forward_and_input_grad(torch.cat([x_hat, *rest[1:]], -1).reshape(-1, self.nx + self.n_params),
                                                           rest[0].reshape(-1))
-            if heads is not None:  # (P, 1) and (P, 1, nx): each point's own form
-                q, dq = q.gather(1, heads.unsqueeze(1)), dq.gather(1, heads.view(-1, 1, 1).expand(-1, 1, self.nx))
-            out = out + q.T.reshape(-1, *batch)
+            q, dq = q.T.reshape(-1, *batch), dq.transpose(0, 1).reshape(-1, *batch, self.nx)
+            if own is not None:
+                q, dq = own_rows(q, dq, own)
+            out = out + q
             if grad:
-                dx = dx + dq.transpose(0, 1).reshape(-1, *batch, self.nx)
+                dx = dx + dq
         if not grad:
             return factor * out, None
         return factor * out, factor.unsqueeze(-1) * dx / self.x_scale
@@ -226,7 +236,7 @@ class _LearnedValue(nn.Module):
             s_x, b = x_hat @ A, b.unsqueeze(1)  # A is symmetric: x̂ᵀA = (Ax̂)ᵀ, (F, P, nx)
             form, slope = ((0.5 * s_x + b) * x_hat).sum(-1) + c.unsqueeze(-1), s_x + b
             if heads is not None:  # each point's own form: (1, P), (1, P, nx)
-                form, slope = form.gather(0, heads.unsqueeze(0)), slope.gather(0, heads.view(1, -1, 1).expand(1, -1, self.nx))
+                form, slope = own_rows(form, slope, heads)
             out = out + self.value_scale * form
             dx = dx + slope * (self.value_scale / self.x_scale)
         shape = self._network_share(t)
@@ -272,10 +282,7 @@ class _LearnedValue(nn.Module):
         """:meth:`_assemble` of the final cost ``h, ∇h (F, *B(, nx))`` and the network; with ``heads``
         (and more than one task) of each point's own task only, ``(1, *B(, nx))``."""
         if heads is not None and h.shape[0] > 1:
-            own = heads.expand(h.shape[1:]).unsqueeze(0)
-            h = h.gather(0, own)
-            if dh is not None:
-                dh = dh.gather(0, own.unsqueeze(-1).expand(*own.shape, dh.shape[-1]))
+            h, dh = own_rows(h, dh, heads)
         else:
             heads = None
         return self._assemble(h, dh, *self._network(x, t, params, grad, heads), t)
