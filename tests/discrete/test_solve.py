@@ -150,3 +150,24 @@ def test_residual_history_and_callback():
     sol = solve(*_ok(), callback=lambda it, change: seen.append((it, change)))
     assert [it for it, _ in seen] == list(range(1, len(seen) + 1))
     assert len(sol.history) == len(seen) and sol.residual < 1e-12
+
+
+def _dense_residual(P, q, boundary, h, log_z, lam=1.0):
+    """``max |T(log_z) - log_z| / (1 + |log_z|)`` with ``T`` from the dense matrix, in linear space."""
+    flat = log_z.reshape(log_z.shape[0], -1)
+    new = -q.reshape(-1) / lam + torch.log(torch.exp(flat) @ P.T)
+    new = torch.where(boundary.reshape(-1), -h.reshape(h.shape[0], -1) / lam, new)
+    return float(((new - flat).abs() / (1 + new.abs())).max())
+
+
+@pytest.mark.parametrize("method,max_iter", [("fixed_point", 100_000), ("fixed_point", 7), ("krylov", 100_000)])
+def test_residual_is_one_bellman_step_of_the_returned_log_z(method, max_iter):
+    # Read on first access, not computed by the solve: it must still be the returned log_z's own.
+    factors, q, boundary, h = random_problem((4, 3, 5), seed=3)
+    K = KroneckerPassive(factors)
+    sol = solve(K, q, boundary, h, method=method, max_iter=max_iter)
+    expected = _dense_residual(K.dense(), q, boundary, h, sol.log_z)
+    assert expected > 0 and sol.converged == (max_iter > 7)
+    # Both are one step in float64 from the same log_z (|log_z| < 30): they differ by rounding.
+    assert sol.residual == pytest.approx(expected, rel=1e-6, abs=1e-14)
+    assert sol.residual is sol.residual and f"residual {sol.residual:.3g}" in sol.describe()

@@ -129,8 +129,13 @@ class FixedPointRun:
     def stagnated(self) -> bool:
         return self.since_best >= STAGNATION
 
+    @property
+    def change_options(self) -> tuple[bool, bool]:
+        """:func:`relative_change`'s ``may_fall`` and ``any_neg_inf`` for this run's iterates (and so for ``T`` of its last one)."""
+        return self.may_fall, self.any_neg_inf
+
     def change(self, new: Tensor, old: Tensor) -> Tensor:
-        """:func:`relative_change` with what this run knows of its iterates (and so of ``T`` of its last one)."""
+        """:func:`relative_change` with what this run knows of its iterates."""
         return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf)
 
     def step(self) -> float:

@@ -54,7 +54,9 @@ class Solution:
         log_z: ``(F, S_1..S_k)`` log desirability; ``-inf`` where no finite exit is reachable.
         iterations: fixed-point sweeps plus Krylov operator applications.
         residual: ``max |T(log_z) - log_z| / (1 + |log_z|)`` of the returned ``log_z`` (one
-            Bellman step; where the fixed point mixes slowly this does not bound the error).
+            Bellman step; where the fixed point mixes slowly this does not bound the error),
+            computed when first read: the stopping rule does not need it, and on the paper's
+            subsystem the extra step is 1 of 13 operator applications.
         error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
             rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
             Krylov: the size of the last Newton correction, enlarged by ``1/(1 - r)`` where its
@@ -69,13 +71,23 @@ class Solution:
 
     log_z: Tensor
     iterations: int
-    residual: float
     error_estimate: float
     tol: float
     converged: bool
     method: str
     history: list[float] = field(repr=False)
     problem: FirstExitProblem = field(repr=False)
+    # How the residual's change is taken (relative_change's may_fall and any_neg_inf): what the solver knew of its iterates.
+    change_options: tuple[bool, bool] = field(default=(True, True), repr=False)
+    _residual: float | None = field(default=None, init=False, repr=False)
+
+    @property
+    def residual(self) -> float:
+        if self._residual is None:
+            may_fall, any_neg_inf = self.change_options
+            change = relative_change(bellman_update(self.problem, self.log_z), self.log_z, may_fall=may_fall, any_neg_inf=any_neg_inf)
+            self._residual = float(change.max())
+        return self._residual
 
     @property
     def value(self) -> Tensor:
@@ -172,10 +184,10 @@ def solve(
     use_krylov = method == "krylov"
     while True:
         if len(run.history) >= max_iter:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers, run.change)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.change_options)
         notify(len(run.history) + 1, run.step())
         if run.error_estimate <= tol or run.stagnated:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.buffers, run.change)
+            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.change_options)
         if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
             use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
         if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
@@ -219,18 +231,15 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     return math.log(tol / estimate) / math.log(rho)
 
 
-def _finish(log_z, problem, iterations, error_estimate, tol, method, history, buffers=None, change=relative_change) -> Solution:
-    # The solver's buffers and change where it has them: its pooled tensors, what the joint path
-    # learned, and which passes of the change its iterates need.
-    residual = float(change(bellman_update(problem, log_z, buffers), log_z).max())
+def _finish(log_z, problem, iterations, error_estimate, tol, method, history, change_options=(True, True)) -> Solution:
     return Solution(
         log_z=log_z,
         iterations=iterations,
-        residual=residual,
         error_estimate=error_estimate,
         tol=tol,
         converged=error_estimate <= tol,
         method=method,
         history=history,
         problem=problem,
+        change_options=change_options,
     )
