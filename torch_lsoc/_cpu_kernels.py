@@ -23,7 +23,7 @@ def _numpy_view(t: Tensor) -> np.ndarray | None:
     """A numpy array sharing ``t``'s memory, or ``None`` where numpy cannot take it."""
     if t.device.type != "cpu" or t.dtype not in _NUMPY_DTYPES or t.requires_grad or t.is_conj() or t.is_neg():
         return None
-    if any(stride == 0 and size > 1 for stride, size in zip(t.stride(), t.shape, strict=True)):
+    if not t.is_contiguous() and any(stride == 0 and size > 1 for stride, size in zip(t.stride(), t.shape, strict=True)):
         return None  # an expanded tensor: torch refuses to write it in place, and says so
     return t.numpy()
 

@@ -194,3 +194,39 @@ def test_the_change_without_its_skipped_passes_is_the_same(start):
         full = relative_change(new, run.log_z)
         torch.testing.assert_close(relative_change(new, run.log_z, may_fall=run.may_fall, any_neg_inf=run.any_neg_inf), full, rtol=0, atol=0)
         run.step()
+
+
+def _reachable_by_search(P, boundary, h):
+    """``(F, n)`` states with a path to a finite exit, by a search on the dense joint support."""
+    support = (P > 0).to(torch.float64)
+    interior = ~boundary.reshape(-1)
+    can = boundary.reshape(-1) & torch.isfinite(h.reshape(h.shape[0], -1))
+    while True:
+        grown = can | (interior & ((support @ can.T.to(torch.float64)).T > 0))
+        if torch.equal(grown, can):
+            return can
+        can = grown
+
+
+@pytest.mark.parametrize("case", ["primitive factors, every exit finite", "forbidden exits", "an absorbing factor state"])
+def test_reachable_against_a_search_on_the_joint_matrix(case, monkeypatch):
+    import torch_lsoc.discrete._start as start
+
+    factors, q, boundary, h = random_problem((4, 3, 5), seed=7)
+    if case == "forbidden exits":  # a third of the exits forbidden in each task, different ones per task
+        forbidden = torch.rand(h.shape, generator=torch.Generator().manual_seed(8)) < 0.34
+        h = torch.where(forbidden & boundary & (torch.arange(h.numel()).reshape(h.shape) % 7 != 0), math.inf, h)
+    if case == "an absorbing factor state":  # member 2's state 3 keeps it there forever, and no exit has it there
+        absorbing = factors[2].clone()
+        absorbing[3] = torch.nn.functional.one_hot(torch.tensor(3), 5).to(torch.float64)
+        factors[2] = absorbing
+        boundary = boundary.clone()
+        boundary[..., 3] = False
+    K = KroneckerPassive(factors)
+    expected = _reachable_by_search(K.dense(), boundary, h).reshape(h.shape)
+    if case == "primitive factors, every exit finite":  # every state, and no search
+        monkeypatch.setattr(start, "successor_in", lambda *a: pytest.fail("searched although every state can exit"))
+        assert bool(expected.all())
+    else:
+        assert not bool(expected.all())  # the case has states that cannot exit: the search must find them
+    assert torch.equal(reachable(make_problem(K, q, boundary, h)), expected)

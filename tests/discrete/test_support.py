@@ -58,3 +58,27 @@ def test_a_moved_factor_builds_its_support_again():
     before = support_matrix(factor)
     moved = factor.to(dtype=torch.float32)
     assert "_support" not in moved.__dict__ and torch.equal(support_matrix(moved), before)
+
+
+def test_primitive_factors():
+    """Strongly connected with a self-loop: some power of the support is positive everywhere."""
+    from torch_lsoc.discrete import PassiveFactor
+    from torch_lsoc.discrete._support import primitive
+
+    f64 = torch.float64
+    cycle = torch.roll(torch.eye(3, dtype=f64), 1, dims=1)  # 0 → 1 → 2 → 0
+    cases = {
+        "grid wind with an obstacle": (GridStencil(GridWorld(3, 4, obstacles=[(2, 2)]).wind(f64), 3, 4), True),
+        "random, with a self-loop and a cycle": (PassiveFactor(random_stochastic(6, generator=torch.Generator().manual_seed(0))), True),
+        "a cycle with no self-loop (periodic)": (PassiveFactor(cycle), False),
+        "a cycle with one self-loop": (PassiveFactor(torch.tensor([[0.5, 0.5, 0], [0, 0, 1], [1, 0, 0]], dtype=f64)), True),
+        "an absorbing state": (PassiveFactor(torch.tensor([[1.0, 0], [0.5, 0.5]], dtype=f64)), False),
+        "reached from state 0, not back": (PassiveFactor(torch.tensor([[0.5, 0.5, 0], [0, 0.5, 0.5], [0, 0, 1]], dtype=f64)), False),
+        "two closed blocks": (PassiveFactor(torch.block_diag(*[torch.full((2, 2), 0.5, dtype=f64)] * 2)), False),
+    }
+    for name, (factor, expected) in cases.items():
+        assert primitive(factor) is expected, name
+        assert primitive(factor) is expected  # cached
+    # A successor listed with log-probability -inf (padding, or from_lists) is no edge.
+    listed = PassiveFactor.from_lists(torch.tensor([[0, 1], [0, 1]]), torch.tensor([[0.0, -torch.inf], [-0.7, -0.7]], dtype=f64))
+    assert not primitive(listed)

@@ -45,21 +45,28 @@ def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_
     new_flat, old_flat = new.reshape(new.shape[0], -1), old.reshape(old.shape[0], -1)
     n = new_flat.shape[1]
     width = max(1, CHANGE_BLOCK // new_flat.shape[0]) if new.device.type == "cpu" else n
-    scratch = new_flat.new_empty(2, new_flat.shape[0], min(width, n))
-    out = None
-    for j in range(0, n, width):
-        a, b = new_flat[:, j : j + width], old_flat[:, j : j + width]
-        diff, denominator = scratch[0, :, : a.shape[1]], scratch[1, :, : a.shape[1]]
-        torch.sub(a, b, out=diff).abs_().div_(torch.abs(a, out=denominator).add_(1))
-        if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
-            torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
-        block = diff.amax(1)
-        out = block if out is None else torch.maximum(out, block, out=out)
+    if width >= n:  # one block (small problems, where each op's overhead is what costs): no scratch views
+        out = _block_change(new_flat, old_flat, torch.empty_like(new_flat), torch.empty_like(new_flat), any_neg_inf)
+    else:
+        scratch = new_flat.new_empty(2, new_flat.shape[0], width)
+        out = None
+        for j in range(0, n, width):
+            a, b = new_flat[:, j : j + width], old_flat[:, j : j + width]
+            block = _block_change(a, b, scratch[0, :, : a.shape[1]], scratch[1, :, : a.shape[1]], any_neg_inf)
+            out = block if out is None else torch.maximum(out, block, out=out)
     if not may_fall:
         return out
     # -inf after a finite value (possible only from a warm start) reads NaN above: a change.
     fell = torch.isneginf(new) & (old > -math.inf)  # old is finite or -inf: one comparison
     return torch.where(fell.flatten(1).any(1), math.inf, out)
+
+
+def _block_change(a: Tensor, b: Tensor, diff: Tensor, denominator: Tensor, any_neg_inf: bool) -> Tensor:
+    """``max |a - b| / (1 + |a|)`` per row of ``(F, n)`` blocks, into the scratch ``diff`` and ``denominator``."""
+    torch.sub(a, b, out=diff).abs_().div_(torch.abs(a, out=denominator).add_(1))
+    if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
+        torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
+    return diff.amax(1)
 
 
 def may_fall(problem: FirstExitProblem, start: Tensor) -> bool:

@@ -274,7 +274,9 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     where some sum is too small to trust (the caller then takes the per-mode path)."""
     lead = log_v.ndim - len(passive.factors)
     shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
-    shift = torch.nan_to_num_(shift, neginf=0.0).sub_(JOINT_HEADROOM[log_v.dtype])
+    shift = torch.nan_to_num_(shift, neginf=0.0)
+    if JOINT_HEADROOM[log_v.dtype]:
+        shift.sub_(JOINT_HEADROOM[log_v.dtype])
     e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])

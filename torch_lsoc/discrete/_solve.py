@@ -157,7 +157,9 @@ def solve(
     Starts. From ``-inf`` the iterates rise monotonically, and a state that is still ``-inf``
     once no state turns finite any more cannot exit: that is the unreachable-state check. A
     given ``init`` replaces both. The reachable set is computed first, exactly, from the support
-    of ``P`` (bool masks; a few passes per step of the longest shortest path to an exit);
+    of ``P`` (bool masks; a few passes per step of the longest shortest path to an exit, or none
+    where every exit is finite and every factor's support is strongly connected with a self-loop:
+    then every state can exit);
     unreachable interior states raise (or, with ``allow_unreachable``, start and stay at
     ``-inf``); boundary states start at ``-h/λ``. Monotonicity then holds only if ``init`` is a
     sub-solution (``T(init) >= init``, e.g. an iterate from ``-inf``) or a super-solution

@@ -4,7 +4,8 @@ From ``-inf`` the iteration itself finds the states with no reachable finite exi
 ``-inf``). From a finite start it cannot: on a closed set of states with ``q = 0`` every constant
 is a fixed point. So a warm start first computes the reachable set exactly, on bool masks: a
 state can exit iff it is a boundary state with finite ``h`` or an interior state with a
-successor that can. Nothing but the support of ``p̄`` is read, mode by mode.
+successor that can. Nothing but the support of ``p̄`` is read, mode by mode; and where every
+factor's support is primitive and every exit finite, not even that (every state can exit).
 """
 
 from __future__ import annotations
@@ -17,12 +18,20 @@ from torch import Tensor
 from .._validate import check_like
 from ._fixed_point import raise_if_stuck
 from ._problem import FirstExitProblem, format_state
-from ._support import successor_in
+from ._support import primitive, successor_in
 
 
 def reachable(problem: FirstExitProblem) -> Tensor:
-    """``(F, S_1..S_k)`` bool: the states from which a finite-cost exit is reachable."""
+    """``(F, S_1..S_k)`` bool: the states from which a finite-cost exit is reachable.
+
+    Where every boundary state is a finite exit of every task and every factor is
+    :func:`~._support.primitive`, that is every state, with no search (on the paper's subsystem
+    the search was an eighth of a whole solve: one joint pass per step of the longest shortest path).
+    """
     shape, passive, n_tasks = problem.state_shape, problem.passive, problem.n_tasks
+    every_exit_finite = bool(torch.isfinite(problem.boundary_log_z).all())
+    if every_exit_finite and all(primitive(f) for f in passive.factors):
+        return torch.ones((1,) * (len(shape) + 1), dtype=torch.bool, device=problem.q.device).expand(n_tasks, *shape)
     exits = (problem.boundary & torch.isfinite(problem.log_z_boundary)).reshape(n_tasks, -1)
     if n_tasks == 1 or bool((exits == exits[:1]).all()):  # the usual case: one pattern for every task
         patterns, which = exits[:1], None

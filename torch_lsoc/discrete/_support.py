@@ -84,3 +84,40 @@ def successor_in(mask: Tensor, passive: KroneckerPassive) -> Tensor:
     for a, factor in enumerate(passive.factors):
         mask = any_successor(mask, factor, lead + a)
     return mask
+
+
+def primitive(factor: PassiveFactor) -> bool:
+    """Whether some power of the factor's support is positive everywhere: its graph is strongly
+    connected and has a self-loop (which makes a connected chain aperiodic; a chain that is
+    aperiodic without one reads ``False`` here, which only costs the search it saves). Checked on the
+    successor lists once per factor.
+
+    A product of primitive chains is primitive, so with every factor primitive each joint state
+    reaches every other one, the boundary included.
+    """
+    cached = factor.__dict__.get("_primitive")
+    if cached is None:
+        valid = torch.isfinite(factor.log_p)
+        own = torch.arange(factor.n_states, device=valid.device).unsqueeze(1)
+        cached = bool((valid & (factor.successors == own)).any()) and _strongly_connected(factor.successors, valid)
+        factor._primitive = cached
+    return cached
+
+
+def _strongly_connected(successors: Tensor, valid: Tensor) -> bool:
+    """Every state reaches state 0 and is reached from it, on padded successor lists ``(S, D)``."""
+    n = successors.shape[0]
+    targets = successors[valid]  # the edges x → successors[x], as (sources, targets)
+    sources = torch.arange(n, device=successors.device).unsqueeze(1).expand_as(successors)[valid]
+    for start, end in ((sources, targets), (targets, sources)):  # forward from 0, then backward to it
+        seen = torch.zeros(n, dtype=torch.bool, device=successors.device)
+        seen[0] = True
+        while True:
+            grown = seen.clone()
+            grown[end[seen[start]]] = True
+            if torch.equal(grown, seen):
+                break
+            seen = grown
+        if not bool(seen.all()):
+            return False
+    return True
