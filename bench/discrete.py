@@ -77,11 +77,14 @@ def best_time(fn, repeats: int) -> tuple[float, object]:
 
 def interleaved_best(fns: dict, repeats: int) -> tuple[dict, dict]:
     """Best time and last result of each named call, the calls taking turns in every repeat
-    so that load from other jobs hits every side alike."""
+    so that load from other jobs hits every side alike, and in a rotated order from one repeat
+    to the next, so that each side runs right after each other one (the call after the numpy
+    baseline's long single-threaded run was measured about 1 ms slower, whichever it was)."""
     times, results = dict.fromkeys(fns, math.inf), {}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t, results[name] = timed(fn)
+    names = list(fns)
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            t, results[name] = timed(fns[name])
             times[name] = min(times[name], t)
     return times, results
 
