@@ -83,15 +83,20 @@ class Unicycle(ControlAffineSDE):
             return super().integrate(x0, controls, t0, dt)
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
         x0 = x0.expand(*batch, 4)
+        # Speed and heading planar, (T+1, 2, *batch), so that cos and sin read and write contiguous
+        # rows: with them interleaved in the state (stride 2 and 4), the whole integration took
+        # 1.46× as long (512 × 3 unicycles, 20 steps, float64, 2 threads; the same numbers).
+        drive = x0.new_empty(T + 1, 2, *batch)
+        drive[0] = x0[..., 2:].movedim(-1, 0)
+        drive[1:] = controls.movedim(-1, 1)
+        speed_heading = (prefix @ drive.view(T + 1, -1)).view(T + 1, 2, *batch)
+        turn = x0.new_empty(2, T, *batch)
+        torch.cos(speed_heading[:T, 1], out=turn[0])
+        torch.sin(speed_heading[:T, 1], out=turn[1])
         increments = x0.new_empty(T + 1, *batch, 4)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
         increments[0] = x0
-        speed_heading = prefix @ torch.cat((x0[..., 2:].unsqueeze(0), controls)).view(T + 1, -1)
-        speed_heading = speed_heading.view(T + 1, *batch, 2)[:T]
-        steps = increments[1:]
-        torch.cos(speed_heading[..., 1], out=steps[..., 0])
-        torch.sin(speed_heading[..., 1], out=steps[..., 1])
-        steps[..., :2] *= speed_heading[..., :1]
-        steps[..., 2:] = controls
+        torch.mul(turn.movedim(0, -1), speed_heading[:T, 0].unsqueeze(-1), out=increments[1:, ..., :2])
+        increments[1:, ..., 2:] = controls
         return (prefix @ increments.view(T + 1, -1)).view(T + 1, *batch, 4)
 
     def __repr__(self) -> str:
