@@ -46,7 +46,7 @@ def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_
     n = new_flat.shape[1]
     width = max(1, CHANGE_BLOCK // new_flat.shape[0]) if new.device.type == "cpu" else n
     if width >= n:  # one block (small problems, where each op's overhead is what costs): no scratch views
-        out = _block_change(new_flat, old_flat, torch.empty_like(new_flat), torch.empty_like(new_flat), any_neg_inf)
+        out = _block_change(new_flat, old_flat, None, None, any_neg_inf)
     else:
         scratch = new_flat.new_empty(2, new_flat.shape[0], width)
         out = None
@@ -61,9 +61,11 @@ def relative_change(new: Tensor, old: Tensor, *, may_fall: bool = True, any_neg_
     return torch.where(fell.flatten(1).any(1), math.inf, out)
 
 
-def _block_change(a: Tensor, b: Tensor, diff: Tensor, denominator: Tensor, any_neg_inf: bool) -> Tensor:
-    """``max |a - b| / (1 + |a|)`` per row of ``(F, n)`` blocks, into the scratch ``diff`` and ``denominator``."""
-    torch.sub(a, b, out=diff).abs_().div_(torch.abs(a, out=denominator).add_(1))
+def _block_change(a: Tensor, b: Tensor, diff: Tensor | None, denominator: Tensor | None, any_neg_inf: bool) -> Tensor:
+    """``max |a - b| / (1 + |a|)`` per row of ``(F, n)`` blocks, into the scratch ``diff`` and
+    ``denominator`` (``None``: new tensors)."""
+    diff = torch.sub(a, b, out=diff).abs_()
+    diff.div_(torch.abs(a, out=denominator).add_(1))
     if any_neg_inf:  # -inf - -inf is NaN: no change; -inf next to a finite value: an infinite one
         torch.nan_to_num_(diff, nan=0.0, posinf=math.inf)
     return diff.amax(1)

@@ -273,8 +273,7 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     """The fast path with one shift per leading index for the whole joint product; ``None``
     where some sum is too small to trust (the caller then takes the per-mode path)."""
     lead = log_v.ndim - len(passive.factors)
-    shift = log_v.flatten(lead).amax(-1).reshape(log_v.shape[:lead] + (1,) * len(passive.factors))
-    shift = torch.nan_to_num_(shift, neginf=0.0)
+    shift = torch.nan_to_num_(log_v.amax(tuple(range(lead, log_v.ndim)), keepdim=True), neginf=0.0)
     if JOINT_HEADROOM[log_v.dtype]:
         shift.sub_(JOINT_HEADROOM[log_v.dtype])
     e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
