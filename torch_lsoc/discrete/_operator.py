@@ -127,11 +127,13 @@ def _linear_product(factor: PassiveFactor, values: Tensor, dense: Tensor | None,
     faults on every call: on 23 M doubles the matmul took 0.24 s into a fresh one, 0.06 s into a reused one."""
     pre, n, post = values.shape
     if dense is not None:
+        # mm and bmm directly: matmul's broadcasting costs about 5 µs a call, a tenth of a product
+        # on the paper's subsystem (2 × 25³ elements).
         if post == 1:  # last mode: one GEMM, not `pre` tiny matrix-vector products
-            return torch.matmul(values.view(pre, n), dense.T, out=None if out is None else out.view(pre, n)).view(pre, n, 1)
+            return torch.mm(values.view(pre, n), dense.T, out=None if out is None else out.view(pre, n)).view(pre, n, 1)
         if pre == 1:
-            return torch.matmul(dense, values.view(n, post), out=None if out is None else out.view(n, post)).view(1, n, post)
-        return torch.matmul(dense, values, out=out)
+            return torch.mm(dense, values.view(n, post), out=None if out is None else out.view(n, post)).view(1, n, post)
+        return torch.bmm(dense.expand(pre, n, n), values, out=out)
     d = factor.max_successors
     index = factor.successors.reshape(-1)
     p = factor.log_p.exp().reshape(1, n, d, 1)
