@@ -29,6 +29,8 @@ def test_the_boundary_carries_minus_h_over_lambda_and_the_interior_minus_q_over_
         (dict(P=P * 0.9), ValueError, "P must be row-stochastic: row 0 sums to 0.9"),
         (dict(q=torch.tensor([1.0, math.nan, 0.0], dtype=F64)), ValueError, "q must be finite: q1 = nan"),
         (dict(q=torch.tensor([-1.0, 0.0, 0.0], dtype=F64)), ValueError, "q must be >= 0: q0 = -1"),
+        (dict(q=torch.tensor([0.0, 1.0, math.inf], dtype=F64)), ValueError, "q must be finite: q2 = inf"),
+        (dict(q=torch.tensor([-1.0, math.nan, 0.0], dtype=F64)), ValueError, "q must be finite: q1 = nan"),  # before the sign
         (dict(boundary=torch.zeros(3, dtype=torch.bool)), ValueError, "the boundary is empty: a first-exit problem needs at least one absorbing state"),
         (dict(h=torch.zeros(0, 3, dtype=F64)), ValueError, "h has F = 0 tasks: give at least one final cost"),
         (dict(h=torch.zeros(1, 3, dtype=torch.float32)), TypeError, "h is torch.float32 on cpu, but P is torch.float64"),

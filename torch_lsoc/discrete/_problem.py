@@ -94,10 +94,11 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     lam = check_lam(lam)
     q = check_state_tensor(q, "q", shape)
     check_like(q, "q", dtype, device)
-    if not bool(torch.isfinite(q).all()):
-        bad = (~torch.isfinite(q)).reshape(-1).nonzero()[0].item()
-        raise ValueError(f"q must be finite: q{format_state(bad, shape)} = {q.reshape(-1)[bad].item()}")
-    if bool((q < 0).any()):
+    least, most = torch.aminmax(q)  # one pass for the usual case; NaN propagates into both
+    if not (bool(least >= 0) and bool(most < math.inf)):
+        if not bool(torch.isfinite(q).all()):
+            bad = (~torch.isfinite(q)).reshape(-1).nonzero()[0].item()
+            raise ValueError(f"q must be finite: q{format_state(bad, shape)} = {q.reshape(-1)[bad].item()}")
         bad = (q < 0).reshape(-1).nonzero()[0].item()
         raise ValueError(f"q must be >= 0: q{format_state(bad, shape)} = {q.reshape(-1)[bad].item():.6g}")
     boundary = check_state_tensor(boundary, "boundary", shape)
@@ -117,7 +118,8 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
         raise ValueError(f"h must be (F, *{shape}) or {shape}, got {tuple(h.shape)}")
     if h.shape[0] == 0:
         raise ValueError("h has F = 0 tasks: give at least one final cost")
-    h_b = h[:, boundary]
+    boundary_index = boundary.reshape(-1).nonzero().squeeze(1)
+    h_b = h.reshape(h.shape[0], -1).index_select(1, boundary_index)
     if bool(torch.isnan(h_b).any()):
         raise ValueError("h is NaN on a boundary state")
     if bool((h_b == -math.inf).any()):
@@ -125,5 +127,8 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     all_forbidden = torch.isinf(h_b).all(1).nonzero()
     if len(all_forbidden):
         raise ValueError(f"task {all_forbidden[0].item()} forbids every exit (h = +inf on the whole boundary)")
-    log_z_b = torch.where(boundary, -h / lam, torch.full((), -math.inf, dtype=dtype, device=device))
-    return FirstExitProblem(passive, q, boundary, log_z_b, lam)
+    # h / -λ is -h/λ to the bit, and +inf off the boundary becomes -inf: one pass fewer.
+    log_z_b = torch.where(boundary, h, math.inf).div_(-lam)
+    problem = FirstExitProblem(passive, q, boundary, log_z_b, lam)
+    problem.__dict__["boundary_index"] = boundary_index  # the cached property, already computed
+    return problem
