@@ -252,11 +252,12 @@ def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tens
 def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buffers) -> Tensor:
     """``Σ_ȳ p̄(ȳ|x̄) e(ȳ)`` mode by mode in linear space; ``e`` (owned) goes back to ``buffers``."""
     shape = e.shape
-    for a, factor in enumerate(passive.factors):
-        dim, n = lead + a, factor.n_states
-        pre, post = math.prod(shape[:dim]), math.prod(shape[dim + 1 :])
+    large_on_cpu = e.device.type == "cpu" and e.numel() >= JOINT_STENCIL_MIN
+    pre, post = math.prod(shape[:lead]), e.numel() // math.prod(shape[:lead])
+    for factor in passive.factors:
+        n = factor.n_states
+        post //= n
         target = buffers.take(e).view(pre, n, post)
-        large_on_cpu = e.device.type == "cpu" and e.numel() >= JOINT_STENCIL_MIN
         if isinstance(factor, GridStencil) and (n > DENSE_MAX_STATES or large_on_cpu):
             source = e.view(pre, n, post)
             for i, j in _blocks(source, JOINT_STENCIL_BLOCK)[1]:
@@ -268,6 +269,7 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
             out = _linear_product(factor, e.view(pre, n, post), None, target)
         buffers.give(e)
         e = out.view(shape)
+        pre *= n
     return e
 
 
