@@ -33,15 +33,19 @@ def test_paper_running_cost_terms():
     assert torch.allclose(SumCost(goal, pair)(X), goal(X) + pair(X))
 
 
-def test_position_costs_on_a_batch_are_the_terms_written_out():
+@pytest.mark.parametrize(("members", "pairs"), [([2, 0, 2], [[0, 1], [2, 1]]), ([0, 1, 2], [[0, 1], [1, 2]])],
+                         ids=["gathered members", "consecutive members (read as slices)"])
+def test_position_costs_on_a_batch_are_the_terms_written_out(members, pairs):
     """Goal and pair terms of several members on a (4, 5) batch, against the definitions per term."""
     x = torch.randn(4, 5, 12, generator=torch.Generator().manual_seed(3), dtype=F64) * 10
     goals = torch.tensor([[35.0, 20.0], [10.0, 20.0], [3.0, -4.0]], dtype=F64)
-    members, weights, offsets = [2, 0, 2], torch.tensor([0.9, 2.0, 1.0], dtype=F64), torch.tensor([1.0, 0.0, 2.0], dtype=F64)
+    weights, offsets = torch.tensor([0.9, 2.0, 1.0], dtype=F64), torch.tensor([1.0, 0.0, 2.0], dtype=F64)
     position = lambda m: x[..., 4 * m : 4 * m + 2]  # noqa: E731
     expected = sum(w * ((position(m) - g).norm(dim=-1) - o) for m, g, w, o in zip(members, goals, weights, offsets, strict=True))
-    torch.testing.assert_close(GoalDistanceCost(3, members, goals, weights, offsets, dtype=F64)(x), expected, rtol=1e-14, atol=0)
-    pairs, pair_weights = [[0, 1], [2, 1]], torch.tensor([1.5, 0.5], dtype=F64)
+    goal = GoalDistanceCost(3, members, goals, weights, offsets, dtype=F64)
+    assert isinstance(goal._members, slice) == (members == [0, 1, 2])
+    torch.testing.assert_close(goal(x), expected, rtol=1e-14, atol=0)
+    pair_weights = torch.tensor([1.5, 0.5], dtype=F64)
     expected = sum(w * ((position(i) - position(j)).norm(dim=-1) - 20.0) for (i, j), w in zip(pairs, pair_weights, strict=True))
     torch.testing.assert_close(PairDistanceCost(3, pairs, pair_weights, 20.0, dtype=F64)(x), expected, rtol=1e-14, atol=0)
 

@@ -41,15 +41,25 @@ class _PositionCost(TensorHolder):
             raise ValueError(f"position_dims must be two adjacent state indices below {self.nx_member}, got {position_dims}")
         self.position_dims = slice(lo, hi + 1)
 
-    def _positions(self, x: Tensor, members: Tensor) -> Tensor:
-        """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members``, gathered from a
-        strided view of the state.
+    def _positions(self, x: Tensor, members: Tensor | slice) -> Tensor:
+        """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members`` (a tensor of
+        member indices, or a :func:`member_slice` of them), read from a strided view of the state.
 
-        On the 2-core development machine one ``index_select`` here took 35–68 µs on the rollouts'
-        ``(20, 512, 12)`` states, against 131–254 µs for the same vectors as a matmul with a 0/1
-        map (MKL's path for a 2-column product is a slow one on that CPU); the values are the same.
+        A slice is a view: no copy (the paper's running cost, a goal term and a pair term on the
+        rollouts' ``(20, 512, 12)`` states: 334 against 414 µs with ``index_select``, the same
+        values). Other members are gathered with one ``index_select``: on the 2-core development
+        machine 35–68 µs there, against 131–254 µs for the same vectors as a matmul with a 0/1 map
+        (MKL's path for a 2-column product is a slow one on that CPU).
         """
-        return x.unflatten(-1, (self.n_members, self.nx_member))[..., self.position_dims].index_select(-2, members)
+        positions = x.unflatten(-1, (self.n_members, self.nx_member))[..., self.position_dims]
+        return positions[..., members, :] if isinstance(members, slice) else positions.index_select(-2, members)
+
+
+def member_slice(members: Tensor) -> Tensor | slice:
+    """``members`` as a slice where they are consecutive increasing indices (one member, say), else the tensor itself."""
+    first, n = int(members[0]), members.numel()
+    consecutive = bool((members == torch.arange(first, first + n, device=members.device)).all())
+    return slice(first, first + n) if consecutive else members
 
 
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -80,9 +90,10 @@ class GoalDistanceCost(_PositionCost):
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
         self.constant = (self.weights * self.offsets).sum()
+        self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        return planar_norm(self._positions(x, self.members) - self.goals) @ self.weights - self.constant
+        return planar_norm(self._positions(x, self._members) - self.goals) @ self.weights - self.constant
 
 
 class PairDistanceCost(_PositionCost):
@@ -104,9 +115,10 @@ class PairDistanceCost(_PositionCost):
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
         self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
         self.constant = (self.weights * self.offsets).sum()
+        self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        return planar_norm(self._positions(x, self.first) - self._positions(x, self.second)) @ self.weights - self.constant
+        return planar_norm(self._positions(x, self._first) - self._positions(x, self._second)) @ self.weights - self.constant
 
 
 class QuadraticCost(TensorHolder):
