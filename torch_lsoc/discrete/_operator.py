@@ -188,7 +188,7 @@ def log_apply_factor(log_v: Tensor, factor: PassiveFactor, dim: int, dense: Tens
     if buffers is not None:
         buffers.give(e.view(shape))
     safe_sum = math.exp(SAFE_LOG_SUM[log_v.dtype])
-    small = bool(linear_sum.amin() < safe_sum)  # one reduction instead of a mask, usually
+    small = linear_sum.amin().item() < safe_sum  # one reduction instead of a mask, usually
     unsafe = linear_sum < safe_sum if small else None
     out = log_(linear_sum).add_(shift)
     if small and int(unsafe.sum()) <= REPAIR_ALL_FRACTION * unsafe.numel():
@@ -236,7 +236,7 @@ def stencil_apply_factor(log_v: Tensor, factor: GridStencil, dim: int, out: Tens
         shift = torch.nan_to_num_(vb.amax(1, keepdim=True), neginf=0.0)
         exp_(torch.sub(vb, shift, out=e).clamp_min_(floor))
         factor.linear_product(e, s)
-        small = bool(s.amin() < safe_sum)
+        small = s.amin().item() < safe_sum
         unsafe = s < safe_sum if small else None
         torch.add(log_(s), shift, out=ob)
         if small:
@@ -283,7 +283,7 @@ def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> 
     e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
-    if not bool(linear_sum.amin() < safe_sum):
+    if not linear_sum.amin().item() < safe_sum:
         return log_(linear_sum).add_(shift)
     # A small sum is exact where no joint successor is finite (-inf, e.g. not yet reached from
     # a start at -inf): only the others need the per-mode path.

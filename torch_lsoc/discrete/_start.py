@@ -29,8 +29,7 @@ def reachable(problem: FirstExitProblem) -> Tensor:
     the search was an eighth of a whole solve: one joint pass per step of the longest shortest path).
     """
     shape, passive, n_tasks = problem.state_shape, problem.passive, problem.n_tasks
-    every_exit_finite = bool(torch.isfinite(problem.boundary_log_z).all())
-    if every_exit_finite and all(primitive(f) for f in passive.factors):
+    if every_state_can_exit(problem):
         return torch.ones((1,) * (len(shape) + 1), dtype=torch.bool, device=problem.q.device).expand(n_tasks, *shape)
     exits = (problem.boundary & torch.isfinite(problem.log_z_boundary)).reshape(n_tasks, -1)
     if n_tasks == 1 or bool((exits == exits[:1]).all()):  # the usual case: one pattern for every task
@@ -44,6 +43,11 @@ def reachable(problem: FirstExitProblem) -> Tensor:
         if torch.equal(grown, mask):
             return mask.expand(n_tasks, *shape) if which is None else mask[which]
         mask = grown
+
+
+def every_state_can_exit(problem: FirstExitProblem) -> bool:
+    """Every exit of every task is finite and every factor is :func:`~._support.primitive`: then every state can exit."""
+    return bool(torch.isfinite(problem.boundary_log_z).all()) and all(primitive(f) for f in problem.passive.factors)
 
 
 def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable: bool) -> tuple[Tensor, bool]:
@@ -65,6 +69,10 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     else:
         check_init(problem, init)
         finite_init = False
+    if every_state_can_exit(problem):  # nothing to check, and no state to set to -inf
+        start = torch.where(problem.boundary, problem.log_z_boundary, init)
+        gaps = not finite_init and bool((problem.interior & torch.isneginf(init)).any())
+        return start.contiguous(), gaps
     can_exit = reachable(problem)
     if not allow_unreachable:
         raise_if_stuck(problem, problem.interior & ~can_exit)
