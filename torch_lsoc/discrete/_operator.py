@@ -253,7 +253,7 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
     """``Σ_ȳ p̄(ȳ|x̄) e(ȳ)`` mode by mode in linear space; ``e`` (owned) goes back to ``buffers``."""
     shape = e.shape
     large_on_cpu = e.device.type == "cpu" and e.numel() >= JOINT_STENCIL_MIN
-    pre, post = math.prod(shape[:lead]), e.numel() // math.prod(shape[:lead])
+    pre, post = math.prod(shape[:lead]), math.prod(shape[lead:])
     for factor in passive.factors:
         n = factor.n_states
         post //= n

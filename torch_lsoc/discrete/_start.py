@@ -69,15 +69,14 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     else:
         check_init(problem, init)
         finite_init = False
-    if every_state_can_exit(problem):  # nothing to check, and no state to set to -inf
-        start = torch.where(problem.boundary, problem.log_z_boundary, init)
-        gaps = not finite_init and bool((problem.interior & torch.isneginf(init)).any())
-        return start.contiguous(), gaps
-    can_exit = reachable(problem)
-    if not allow_unreachable:
+    # None where every state can exit: nothing to check, and no state to set to -inf.
+    can_exit = None if every_state_can_exit(problem) else reachable(problem)
+    if can_exit is not None and not allow_unreachable:
         raise_if_stuck(problem, problem.interior & ~can_exit)
-    start = torch.where(problem.boundary, problem.log_z_boundary, torch.where(can_exit, init, -math.inf))
-    gaps = not finite_init and bool((can_exit & problem.interior & torch.isneginf(init)).any())
+    interior_start = init if can_exit is None else torch.where(can_exit, init, -math.inf)
+    start = torch.where(problem.boundary, problem.log_z_boundary, interior_start)
+    exiting = problem.interior if can_exit is None else can_exit & problem.interior
+    gaps = not finite_init and bool((exiting & torch.isneginf(init)).any())
     return start.contiguous(), gaps
 
 
