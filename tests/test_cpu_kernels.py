@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torch_lsoc._cpu_kernels import exp_, log_
+from torch_lsoc._cpu_kernels import exp_, log_, log_into
 
 
 def wide_samples(dtype):
@@ -63,3 +63,27 @@ def test_a_tensor_autograd_tracks_keeps_its_gradient():
 def test_other_dtypes_take_torchs_kernel():
     x = torch.linspace(-2, 2, 9, dtype=torch.bfloat16)
     assert torch.equal(exp_(x.clone()), x.exp())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_log_into_writes_torchs_log_into_out_and_leaves_its_input(dtype):
+    x = wide_samples(dtype)
+    before, out = x.clone(), torch.empty_like(x)
+    assert log_into(x, out) is out
+    torch.testing.assert_close(x, before, rtol=0, atol=0, equal_nan=True)  # unchanged, to the bit
+    expected = torch.log(x)
+    assert torch.equal(torch.isnan(out), torch.isnan(expected))
+    finite = torch.isfinite(expected)
+    assert torch.equal(out[~finite & ~torch.isnan(expected)], expected[~finite & ~torch.isnan(expected)])
+    eps = torch.finfo(dtype).eps
+    assert bool(((out[finite] - expected[finite]).abs() <= 2 * eps * expected[finite].abs() + torch.finfo(dtype).tiny).all())
+
+
+def test_log_into_a_strided_out_writes_only_its_view_and_other_dtypes_take_torchs_kernel():
+    x = torch.linspace(0.5, 4.0, 12, dtype=torch.float64)
+    base = torch.zeros(12, 2, dtype=torch.float64)
+    assert log_into(x, base[:, 0]) is not None
+    torch.testing.assert_close(base[:, 0], torch.log(x), rtol=4e-16, atol=0)
+    assert torch.equal(base[:, 1], torch.zeros(12, dtype=torch.float64))
+    half = x.to(torch.bfloat16)
+    assert torch.equal(log_into(half, torch.empty_like(half)), torch.log(half))

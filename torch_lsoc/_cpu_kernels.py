@@ -6,7 +6,7 @@ faster than torch's on one thread (31 250 elements: ``exp`` 33 against 89 µs, `
 115 µs; 23 M elements: 38 against 87 ms and 35 against 112 ms) and faster than torch's on two
 threads as well (23 M: 26 against 44 ms and 21 against 57 ms), with the same results to within
 one rounding (``tests/test_cpu_kernels.py``). numpy's ufuncs run on the calling thread, so they add no
-thread pool beside torch's. On CPU these go through numpy on a view of the tensor's own memory;
+thread pool beside torch's. On CPU these go through numpy on views of the tensors' own memory;
 elsewhere (CUDA, tensors that autograd tracks) they are torch's.
 """
 
@@ -37,6 +37,15 @@ def _in_place(t: Tensor, ufunc, fallback) -> Tensor:
     return t
 
 
+def _into(t: Tensor, out: Tensor, ufunc, fallback) -> Tensor:
+    a, b = _numpy_view(t), _numpy_view(out)
+    if a is None or b is None or t.dtype != out.dtype or t.shape != out.shape:
+        return fallback(t, out=out)
+    with np.errstate(all="ignore"):
+        ufunc(a, out=b)
+    return out
+
+
 def exp_(t: Tensor) -> Tensor:
     """``t.exp_()``: ``0`` where it underflows, ``inf`` where it overflows, as torch's."""
     return _in_place(t, np.exp, Tensor.exp_)
@@ -45,3 +54,8 @@ def exp_(t: Tensor) -> Tensor:
 def log_(t: Tensor) -> Tensor:
     """``t.log_()``: ``-inf`` at 0, NaN below it, as torch's."""
     return _in_place(t, np.log, Tensor.log_)
+
+
+def log_into(t: Tensor, out: Tensor) -> Tensor:
+    """``torch.log(t, out=out)`` for an ``out`` of ``t``'s shape and dtype, ``t`` unchanged."""
+    return _into(t, out, np.log, torch.log)

@@ -13,6 +13,7 @@ import math
 import torch
 from torch import Tensor
 
+from ._linear_sweeps import LinearSweeps
 from ._operator import JOINT_STENCIL_BLOCK, Buffers, log_passive_apply
 from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
@@ -112,6 +113,8 @@ class FixedPointRun:
         self.may_fall = init is not None and (may_fall(problem, init) if init_may_fall is None else init_may_fall)
         self.any_neg_inf = init is None or self.may_fall or bool(torch.isneginf(init).any())
         self.buffers = Buffers()
+        # Sweeps in linear space where no state is -inf (see _linear_sweeps), until they cannot be trusted.
+        self.linear = None if self.any_neg_inf else LinearSweeps(problem, self.log_z, self.buffers)
         self.history: list[float] = []
         self.ratios: list[float] = []
         self.settled = False  # the set of finite states has stopped growing
@@ -148,7 +151,10 @@ class FixedPointRun:
         return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf)
 
     def step(self) -> float:
-        new = bellman_update(self.problem, self.log_z, self.buffers)
+        new = None if self.linear is None else self.linear.step(self.log_z)
+        if new is None:
+            self.linear = None
+            new = bellman_update(self.problem, self.log_z, self.buffers)
         delta = float(self.change(new, self.log_z).max())
         self.buffers.give(self.log_z)
         self.log_z = new

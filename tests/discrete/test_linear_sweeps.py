@@ -1,0 +1,107 @@
+"""Sweeps carried in linear space: the same iterates as log-space sweeps, and back to log space
+once the values spread past the trusted range."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.discrete import KroneckerPassive, solve
+from torch_lsoc.discrete._fixed_point import FixedPointRun
+from torch_lsoc.discrete._problem import make_problem
+from torch_lsoc.discrete._start import warm_start
+
+from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team, random_problem
+
+
+def paper_problem(dtype):
+    team = paper_team(dtype)
+    sub = team.subsystems[2]
+    h = torch.stack([team.final_cost(2, c, 100.0) for c in PAPER_COMPONENTS])
+    return sub.passive, sub.q, sub.boundary, h
+
+
+def runs_from_above(P, q, boundary, h):
+    """Two runs of the same problem from ``"above"``: one sweeping in linear space, one in log space."""
+    problem = make_problem(P, q, boundary, h)
+    start, may_fall = warm_start(problem, "above", allow_unreachable=False)
+    linear, log_space = (FixedPointRun(problem, False, start.clone(), may_fall) for _ in range(2))
+    assert linear.linear is not None
+    log_space.linear = None
+    return linear, log_space
+
+
+def relative(a, b):
+    return float(((a - b).abs() / (1 + b.abs())).max())
+
+
+@pytest.mark.parametrize("case", ["paper", "random"])
+def test_each_iterate_is_the_log_space_sweeps_to_within_rounding(case):
+    if case == "paper":  # grid stencils, values 600 nats apart on the boundary, q up to 1.25e5
+        P, q, boundary, h = paper_problem(torch.float64)
+    else:
+        factors, q, boundary, h = random_problem((4, 3, 5), n_tasks=3, seed=4)
+        P = KroneckerPassive(factors)
+    linear, log_space = runs_from_above(P, q, boundary, h)
+    for sweep in range(12):
+        linear.step(), log_space.step()
+        assert linear.linear is not None, sweep  # still in linear space: nothing here spreads that far
+        # Each sweep rounds differently (a product of e^{-q/λ} S against exp(log S - q/λ)): a few
+        # roundings of the log per sweep, relative to 1 + |log_z|, accumulated over 12 sweeps.
+        assert relative(linear.log_z, log_space.log_z) < 1e-14, sweep
+    # The boundary is set as the log-space sweep sets it, to the bit.
+    flat = linear.log_z.reshape(linear.log_z.shape[0], -1)
+    assert torch.equal(flat[:, linear.problem.boundary_index], linear.problem.boundary_log_z)
+
+
+def test_float32_iterates_stay_with_float64s():
+    P, q, boundary, h = paper_problem(torch.float32)
+    P64, q64, b64, h64 = paper_problem(torch.float64)
+    linear, _ = runs_from_above(P, q, boundary, h)
+    wide, _ = runs_from_above(P64, q64, b64, h64)
+    for _ in range(4):  # the first sweeps, before the values spread past float32's trusted 138 nats
+        linear.step(), wide.step()
+        assert linear.linear is not None
+        # float32 rounds to 6e-8 relative: a few roundings per sweep of values up to |log_z| ≈ 600.
+        assert relative(linear.log_z.double(), wide.log_z) < 1e-5
+
+
+def test_a_spread_past_the_trusted_range_goes_back_to_log_space_and_converges():
+    # A walk on a chain of 27 states, exit at the left end, q = 25 per step: from "above" (0) the
+    # far states fall by about 25 a sweep, and after about 22 sweeps lie more than 550 below the
+    # exit, where the linear sums are no longer trusted. The solution ends near -674.
+    n = 27
+    ones = torch.full((n - 1,), 0.4, dtype=torch.float64)
+    P = 0.2 * torch.eye(n, dtype=torch.float64) + torch.diag(ones, 1) + torch.diag(ones, -1)
+    P[0, 0] += 0.4
+    P[-1, -1] += 0.4  # reflecting ends
+    q = torch.full((n,), 25.0, dtype=torch.float64)
+    boundary = torch.zeros(n, dtype=torch.bool)
+    boundary[0] = True
+    h = torch.zeros(1, n, dtype=torch.float64)
+    problem = make_problem(P, q, boundary, h)
+    start, may_fall = warm_start(problem, "above", allow_unreachable=False)
+    run = FixedPointRun(problem, False, start, may_fall)
+    linear_sweeps = 0
+    for _ in range(40):
+        run.step()
+        linear_sweeps += run.linear is not None
+    assert 15 < linear_sweeps < 30  # used, then dropped
+    assert float(run.log_z.amin()) < -550
+    exact = direct_log_z(P, q, boundary, h)
+    assert float(exact.amin()) < -600
+    sol = solve(P, q, boundary, h, init="above")
+    assert sol.converged
+    # tol 1e-12 relative to 1 + |log_z|, |log_z| <= 674: 1e-9 absolute bounds it.
+    torch.testing.assert_close(sol.log_z, exact, rtol=0, atol=1e-9)
+
+
+def test_a_start_with_minus_inf_states_sweeps_in_log_space():
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=6)
+    problem = make_problem(KroneckerPassive(factors), q, boundary, h)
+    run = FixedPointRun(problem, False)  # from -inf: zeros in linear space would hide the unreached states
+    assert run.linear is None
+    start = torch.zeros_like(problem.log_z_boundary)
+    start.flatten(1)[:, int(problem.interior.reshape(-1).nonzero()[0])] = -math.inf  # one interior state
+    start, may_fall = warm_start(problem, start, allow_unreachable=False)
+    assert FixedPointRun(problem, False, start, may_fall).linear is None

@@ -1,0 +1,59 @@
+"""Fixed-point sweeps that carry the iterate in linear space too: one ``log`` per state and sweep, no ``exp``.
+
+A log-space sweep (the joint fast path of :mod:`._operator`) shifts ``log_z`` by each task's max
+``s``, exponentiates (floored at ``e^-650``; float32 ``e^-78``), applies the passive operator in
+linear space, and checks the sums ``S`` against the trusted ``e^-550`` (float32 ``e^-58``) before
+``log_z ← log S + s - q/λ``. Its ``exp`` recomputes what the sweep before already had in linear
+space: ``e^{-q/λ} S``. So where no state of the iterate is ``-inf`` (a start finite wherever a state
+can exit, such as ``init="above"`` where every state can), the run keeps that product, floored
+as the exp is, as the next sweep's linear input, and a sweep is
+
+    S = P̄ z;   log_z = log S + s - q/λ (interior), -h/λ (boundary);   z = max(e^{-q/λ} S, floor), e^{-h/λ - s} (boundary)
+
+with ``s`` fixed at the start's max (float32: 80 below it, as the joint path's). That max never
+changes: ``T`` never exceeds the max of its argument (``P̄`` is stochastic, ``q >= 0``), and the
+boundary, where the start is largest from ``"above"``, is fixed; from another start the max can
+only fall, and the sums stay at most ``e^{headroom}``. The check and its bound are the joint
+path's, so the result is as exact; the first sweep whose sums fail it is redone in log space
+from the run's last iterate, and the run stays in log space from then on.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .._cpu_kernels import exp_, log_into
+from ._operator import JOINT_EXP_FLOOR, JOINT_HEADROOM, JOINT_SAFE_LOG_SUM, Buffers, _joint_linear
+from ._problem import FirstExitProblem
+
+
+class LinearSweeps:
+    """The linear iterate of a fixed-point run: ``step(log_z)`` gives ``T(log_z)``, or ``None`` where
+    its sums cannot be trusted (then the run sweeps in log space, and this object is spent)."""
+
+    def __init__(self, problem: FirstExitProblem, log_z: Tensor, buffers: Buffers):
+        self.problem, self.buffers = problem, buffers
+        dtype = log_z.dtype
+        self.shift = log_z.amax(tuple(range(1, log_z.ndim)), keepdim=True)
+        if JOINT_HEADROOM[dtype]:
+            self.shift.sub_(JOINT_HEADROOM[dtype])
+        self.floor, self.safe = math.exp(JOINT_EXP_FLOOR[dtype]), math.exp(JOINT_SAFE_LOG_SUM[dtype])
+        self.z = exp_(torch.sub(log_z, self.shift, out=buffers.take(log_z)).clamp_min_(JOINT_EXP_FLOOR[dtype]))
+        self.weight = problem.neg_q_over_lam.exp()
+        self.boundary_z = (problem.boundary_log_z - self.shift.view(problem.n_tasks, 1)).exp().clamp_min_(self.floor)
+
+    def step(self, log_z: Tensor) -> Tensor | None:
+        problem, buffers = self.problem, self.buffers
+        sums = _joint_linear(self.z, problem.passive, 1, buffers)
+        self.z = None  # handed to the product
+        if sums.amin().item() < self.safe:
+            buffers.give(sums)
+            return None
+        new = log_into(sums, buffers.take(sums)).add_(self.shift).add_(problem.neg_q_over_lam)
+        new.view(problem.n_tasks, -1).index_copy_(1, problem.boundary_index, problem.boundary_log_z)
+        self.z = sums.mul_(self.weight).clamp_min_(self.floor)
+        self.z.view(problem.n_tasks, -1).index_copy_(1, problem.boundary_index, self.boundary_z)
+        return new
