@@ -6,12 +6,12 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.discrete import KroneckerPassive, solve
+from torch_lsoc.discrete import KroneckerPassive, PassiveFactor, solve
 from torch_lsoc.discrete._fixed_point import FixedPointRun
 from torch_lsoc.discrete._problem import make_problem
 from torch_lsoc.discrete._start import warm_start
 
-from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team, random_problem
+from .oracles import PAPER_COMPONENTS, direct_log_z, paper_team, random_problem, random_stochastic
 
 
 def paper_problem(dtype):
@@ -35,12 +35,17 @@ def relative(a, b):
     return float(((a - b).abs() / (1 + b.abs())).max())
 
 
-@pytest.mark.parametrize("case", ["paper", "random"])
+@pytest.mark.parametrize("case", ["paper", "random", "gathered"])
 def test_each_iterate_is_the_log_space_sweeps_to_within_rounding(case):
     if case == "paper":  # grid stencils, values 600 nats apart on the boundary, q up to 1.25e5
         P, q, boundary, h = paper_problem(torch.float64)
-    else:
+    elif case == "random":  # dense factors
         factors, q, boundary, h = random_problem((4, 3, 5), n_tasks=3, seed=4)
+        P = KroneckerPassive(factors)
+    else:  # a factor of more than 128 states: its products are gathered sums
+        g = torch.Generator().manual_seed(1)
+        factors = [PassiveFactor(random_stochastic(150, density=0.05, generator=g)), PassiveFactor(random_stochastic(3, generator=g))]
+        _, q, boundary, h = random_problem((150, 3), n_tasks=2, seed=5)
         P = KroneckerPassive(factors)
     linear, log_space = runs_from_above(P, q, boundary, h)
     for sweep in range(12):
