@@ -151,7 +151,7 @@ class FixedPointRun:
         return relative_change(new, old, may_fall=self.may_fall, any_neg_inf=self.any_neg_inf)
 
     def step(self) -> float:
-        new = None if self.linear is None else self.linear.step(self.log_z)
+        new = None if self.linear is None else self.linear.step()
         if new is None:
             self.linear = None
             new = bellman_update(self.problem, self.log_z, self.buffers)

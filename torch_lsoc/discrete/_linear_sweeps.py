@@ -31,8 +31,9 @@ from ._problem import FirstExitProblem
 
 
 class LinearSweeps:
-    """The linear iterate of a fixed-point run: ``step(log_z)`` gives ``T(log_z)``, or ``None`` where
-    its sums cannot be trusted (then the run sweeps in log space, and this object is spent)."""
+    """The linear iterate of a fixed-point run, started from its ``log_z``: each ``step()`` gives the
+    run's next iterate, or ``None`` where its sums cannot be trusted (then the run sweeps in log
+    space from its last iterate, and this object is spent)."""
 
     def __init__(self, problem: FirstExitProblem, log_z: Tensor, buffers: Buffers):
         self.problem, self.buffers = problem, buffers
@@ -45,11 +46,11 @@ class LinearSweeps:
         self.weight = problem.neg_q_over_lam.exp()
         self.boundary_z = (problem.boundary_log_z - self.shift.view(problem.n_tasks, 1)).exp().clamp_min_(self.floor)
 
-    def step(self, log_z: Tensor) -> Tensor | None:
+    def step(self) -> Tensor | None:
         problem, buffers = self.problem, self.buffers
         sums = _joint_linear(self.z, problem.passive, 1, buffers)
         self.z = None  # handed to the product
-        if sums.amin().item() < self.safe:
+        if not sums.amin().item() >= self.safe:  # NaN fails too
             buffers.give(sums)
             return None
         new = log_into(sums, buffers.take(sums)).add_(self.shift).add_(problem.neg_q_over_lam)
