@@ -19,7 +19,8 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
    (its ``log_z`` compared with float64's, relative to 1 + |log_z|). ``--star``: also 5 agents on 5×5 (9.77 M joint
    states), F = 2, the same costs.
 1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the
-   boundary) in one ``solve`` against F = 1 (the first of them): time per task.
+   boundary) in one ``solve`` against F = 1 (the first of them): time per task, best of 7 interleaved
+   (a 64-task solve measured 49–52 ms in quiet stretches and 75 ms as the best of 3 in a busy one).
 1c. factors: the paper's subsystem solved with its grid stencils (what GridTeam builds) and with
    the same matrices as general factors (PassiveFactor: dense matmul mode products).
 4. slow: 2 agents on 12×12, q = 0.05 per joint state, goals the corners, F = 4 corner tasks:
@@ -337,7 +338,7 @@ def main():
               "torch": torch.__version__}
     result["load_avg_1_5_15_min_start"] = os.getloadavg()
     result["paper_3_agents"] = paper_section(repeats=2 if quick else 7)
-    result["batch"] = batch_section(16 if quick else 64, repeats=2 if quick else 3)
+    result["batch"] = batch_section(16 if quick else 64, repeats=2 if quick else 7)
     if not quick:
         result["direct"] = direct_section()
         result["scale_4_agents_7x7"] = scale_section(args.star)
