@@ -67,8 +67,8 @@ def test_float32_iterates_stay_with_float64s():
     for _ in range(4):  # the first sweeps, before the values spread past float32's trusted 138 nats
         linear.step(), wide.step()
         assert linear.linear is not None
-        # float32 rounds to 6e-8 relative: a few roundings per sweep of values up to |log_z| ≈ 600.
-        assert relative(linear.log_z.double(), wide.log_z) < 1e-5
+        # One float32 rounding is 6e-8 relative; 1e-6 bounds about 16 of them (2.2e-7 measured).
+        assert relative(linear.log_z.double(), wide.log_z) < 1e-6
 
 
 def test_a_spread_past_the_trusted_range_goes_back_to_log_space_and_converges():
