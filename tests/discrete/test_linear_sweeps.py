@@ -59,16 +59,41 @@ def test_each_iterate_is_the_log_space_sweeps_to_within_rounding(case):
     assert torch.equal(flat[:, linear.problem.boundary_index], linear.problem.boundary_log_z)
 
 
-def test_float32_iterates_stay_with_float64s():
-    P, q, boundary, h = paper_problem(torch.float32)
-    P64, q64, b64, h64 = paper_problem(torch.float64)
-    linear, _ = runs_from_above(P, q, boundary, h)
-    wide, _ = runs_from_above(P64, q64, b64, h64)
-    for _ in range(4):  # the first sweeps, before the values spread past float32's trusted 138 nats
-        linear.step(), wide.step()
-        assert linear.linear is not None
-        # One float32 rounding is 6e-8 relative; 1e-6 bounds about 16 of them (2.2e-7 measured).
-        assert relative(linear.log_z.double(), wide.log_z) < 1e-6
+def skipping_problem(dtype, q_skip: float):
+    """5 states, exit at 0: 1 → 0 at cost ``q_skip``, 2 → 1 or 3 (half each), 3 → 4 → 0 at cost 60 each.
+    State 2's value comes through state 1, so state 1's linear iterate ``e^{-q/λ} S`` must keep it."""
+    P = torch.zeros(5, 5, dtype=dtype)
+    P[0, 0] = P[1, 0] = P[3, 4] = P[4, 0] = 1.0
+    P[2, 1] = P[2, 3] = 0.5
+    q = torch.tensor([0.0, q_skip, 1.0, 60.0, 60.0], dtype=dtype)
+    return P, q, torch.arange(5) == 0, torch.zeros(1, 5, dtype=dtype)
+
+
+def test_float32_sweeps_in_log_space_where_its_weights_would_underflow():
+    # float32's shift sits 80 below the max, so S reaches e^80 while e^{-110} is 0 in float32: a
+    # linear iterate would put state 1 at the floor and state 2 10 nats too low.
+    problem = make_problem(*skipping_problem(torch.float32, 110.0))
+    start, may_fall = warm_start(problem, "above", allow_unreachable=False)
+    assert FixedPointRun(problem, False, start, may_fall).linear is None
+    sol = solve(*skipping_problem(torch.float32, 110.0))  # init="auto": "above" here (every q >= 1)
+    exact = direct_log_z(*skipping_problem(torch.float64, 110.0))
+    assert sol.converged
+    # float32's tolerance is 1e-5 relative to 1 + |log_z|, |log_z| <= 121 here.
+    torch.testing.assert_close(sol.log_z.double(), exact, rtol=0, atol=2e-3)
+
+
+@pytest.mark.parametrize("q_skip", [110.0, 720.0, 800.0])
+def test_float64_weights_that_underflow_lose_nothing(q_skip):
+    # e^{-720} is subnormal and e^{-800} is 0 in float64; with S <= 1 the true product is then below
+    # the floor, which only raises it (by at most e^-650, as the joint path's floor).
+    P, q, boundary, h = skipping_problem(torch.float64, q_skip)
+    linear, log_space = runs_from_above(P, q, boundary, h)
+    for _ in range(6):
+        linear.step(), log_space.step()
+    assert linear.linear is not None
+    assert relative(linear.log_z, log_space.log_z) < 1e-14
+    if q_skip < 700:  # the dense direct solve's Z is still a normal number
+        torch.testing.assert_close(linear.log_z, direct_log_z(P, q, boundary, h), rtol=0, atol=1e-12)
 
 
 def test_a_spread_past_the_trusted_range_goes_back_to_log_space_and_converges():

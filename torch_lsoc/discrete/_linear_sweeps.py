@@ -1,21 +1,28 @@
 """Fixed-point sweeps that carry the iterate in linear space too: one ``log`` per state and sweep, no ``exp``.
 
 A log-space sweep (the joint fast path of :mod:`._operator`) shifts ``log_z`` by each task's max
-``s``, exponentiates (floored at ``e^-650``; float32 ``e^-78``), applies the passive operator in
-linear space, and checks the sums ``S`` against the trusted ``e^-550`` (float32 ``e^-58``) before
-``log_z ← log S + s - q/λ``. Its ``exp`` recomputes what the sweep before already had in linear
-space: ``e^{-q/λ} S``. So where no state of the iterate is ``-inf`` (a start finite wherever a state
-can exit, such as ``init="above"`` where every state can), the run keeps that product, floored
-as the exp is, as the next sweep's linear input, and a sweep is
+``s``, exponentiates (floored at ``e^-650``), applies the passive operator in linear space, and
+checks the sums ``S`` against the trusted ``e^-550`` before ``log_z ← log S + s - q/λ``. Its
+``exp`` recomputes what the sweep before already had in linear space: ``e^{-q/λ} S``. So where
+no state of the iterate is ``-inf`` (a start finite wherever a state can exit, such as
+``init="above"`` where every state can and no exit is forbidden), a float64 run keeps that
+product, floored as the exp is, as the next sweep's linear input, and a sweep is
 
     S = P̄ z;   log_z = log S + s - q/λ (interior), -h/λ (boundary);   z = max(e^{-q/λ} S, floor), e^{-h/λ - s} (boundary)
 
-with ``s`` fixed at the start's max (float32: 80 below it, as the joint path's). That max never
-changes: ``T`` never exceeds the max of its argument (``P̄`` is stochastic, ``q >= 0``), and the
-boundary, where the start is largest from ``"above"``, is fixed; from another start the max can
-only fall, and the sums stay at most ``e^{headroom}``. The check and its bound are the joint
-path's, so the result is as exact; the first sweep whose sums fail it is redone in log space
-from the run's last iterate, and the run stays in log space from then on.
+with ``s`` fixed at the start's max. The iterate's max never rises (``T`` never exceeds the max of
+its argument: ``P̄`` is stochastic to its row-sum tolerance, ``q >= 0``, the boundary is fixed), so
+``S <= 1`` to within that tolerance and rounding. Then the product is as exact as the joint path's
+``exp``: where ``e^{-q/λ}`` is subnormal or zero (``q/λ > 708``) the true ``z`` is below
+``e^-708``, under the floor, so the floor can only raise a term, by at most ``e^-650``, as the joint
+path's floor does; elsewhere it is a product of two normal numbers. The sums' check and its bound
+are the joint path's. The first sweep whose sums fail it is redone in log space from the run's last
+iterate, and the run stays in log space from then on.
+
+float32 always sweeps in log space: its shift sits 80 below the max (sums up to ``e^80``), so
+``e^{-q/λ}`` underflows (``q/λ > 87``) where the product it should give is still far above the
+floor, and the floor would then lower a term instead of raising it (a wrong fixed point, with no
+check to see it). Its ``exp`` is cheap anyway: on 4 agents × 7×7 the linear sweeps took as long.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import torch
 from torch import Tensor
 
 from .._cpu_kernels import exp_, log_into
-from ._operator import JOINT_EXP_FLOOR, JOINT_HEADROOM, JOINT_SAFE_LOG_SUM, Buffers, _joint_linear
+from ._operator import JOINT_EXP_FLOOR, JOINT_SAFE_LOG_SUM, Buffers, _joint_linear
 from ._problem import FirstExitProblem
 
 
@@ -36,11 +43,11 @@ class LinearSweeps:
     space from its last iterate, and this object is spent)."""
 
     def __init__(self, problem: FirstExitProblem, log_z: Tensor, buffers: Buffers):
+        if log_z.dtype != torch.float64:
+            raise TypeError(f"linear sweeps are float64 only (see the module docstring), got {log_z.dtype}")
         self.problem, self.buffers = problem, buffers
         dtype = log_z.dtype
         self.shift = log_z.amax(tuple(range(1, log_z.ndim)), keepdim=True)
-        if JOINT_HEADROOM[dtype]:
-            self.shift.sub_(JOINT_HEADROOM[dtype])
         self.floor, self.safe = math.exp(JOINT_EXP_FLOOR[dtype]), math.exp(JOINT_SAFE_LOG_SUM[dtype])
         self.z = exp_(torch.sub(log_z, self.shift, out=buffers.take(log_z)).clamp_min_(JOINT_EXP_FLOOR[dtype]))
         self.weight = problem.neg_q_over_lam.exp()

@@ -4,7 +4,7 @@ Joint fast path first: shift ``log_v`` once per task (its max; in float32 80 bel
 largest term is ``e^80``), ``exp`` (floored at ``e^-650``; f32 ``e^-78``), apply every member's
 factor in linear space (a dense matmul, a gathered sum, or for a :class:`GridStencil` on large
 tensors 5 shifted multiply-adds), ``log``, unshift: one exp and one log per state and product (a
-fixed-point run whose iterate has no ``-inf`` keeps the linear product and skips the exp:
+float64 fixed-point run whose iterate has no ``-inf`` keeps the linear product and skips the exp:
 :mod:`._linear_sweeps`). A
 floored term adds at most ``e^-650`` to a sum, so wherever the sum is above ``e^-550`` (f32:
 ``e^-58``) the result is exact to ``e^-100`` (f32: ``e^-20``) relative; a smaller sum is exact only
