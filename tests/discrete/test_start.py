@@ -6,9 +6,9 @@ import torch
 from torch_lsoc.discrete import KroneckerPassive, solve
 from torch_lsoc.discrete._fixed_point import relative_change
 from torch_lsoc.discrete._problem import make_problem
-from torch_lsoc.discrete._start import reachable
+from torch_lsoc.discrete._start import reachable, warm_start
 
-from .oracles import direct_log_z, random_problem
+from .oracles import direct_log_z, random_problem, random_stochastic
 
 
 def _problem():
@@ -230,3 +230,53 @@ def test_reachable_against_a_search_on_the_joint_matrix(case, monkeypatch):
     else:
         assert not bool(expected.all())  # the case has states that cannot exit: the search must find them
     assert torch.equal(reachable(make_problem(K, q, boundary, h)), expected)
+
+
+def _far_apart_tasks(seed):
+    """20 states, q = 0 on about 80 % of them, 4 tasks whose exits lie near +115, -25, +135 and -155
+    (their solutions below -110, above +25, ...), and a standard normal start: above the bound of
+    the two tasks whose largest -h/λ is about -110 and -130."""
+    g = torch.Generator().manual_seed(seed)
+    P = random_stochastic(20, density=0.3, generator=g)
+    q = torch.rand(20, generator=g, dtype=torch.float64) * 3 * (torch.rand(20, generator=g) < 0.2)
+    boundary = torch.rand(20, generator=g) < 0.1
+    boundary[0] = True
+    offsets = torch.tensor([110.0, -30.0, 130.0, -160.0], dtype=torch.float64)[:, None]
+    h = torch.rand(4, 20, generator=g, dtype=torch.float64) * 10 + offsets
+    return P, q, boundary, h, torch.randn(4, 20, generator=g, dtype=torch.float64)
+
+
+def test_a_start_above_the_largest_exit_value_is_lowered_to_it():
+    P, q, boundary, h, init = _far_apart_tasks(0)
+    problem = make_problem(P, q, boundary, h)
+    bound = problem.boundary_log_z.amax(1, keepdim=True)
+    start, _ = warm_start(problem, init, allow_unreachable=False)
+    interior = problem.interior.expand_as(start)
+    assert torch.equal(start[interior], torch.minimum(init, bound)[interior])
+    assert bool((init > bound).any()) and bool((init < bound).any())  # both kinds of state are here
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("method", ["krylov", "auto", "fixed_point"])
+def test_newton_from_a_start_above_the_bound_converges_to_the_direct_solve(seed, method):
+    # Newton from a start above every exit value diverged here (log_z ~ 1e15 reported converged).
+    P, q, boundary, h, init = _far_apart_tasks(seed)
+    sol = solve(P, q, boundary, h, init=init, method=method)
+    assert sol.converged
+    # tol 1e-12 relative to 1 + |log_z|, |log_z| < 200: 1e-9 absolute bounds it.
+    torch.testing.assert_close(sol.log_z, direct_log_z(P, q, boundary, h), rtol=0, atol=1e-9)
+
+
+def test_one_huge_start_entry_neither_hides_its_error_nor_stops_the_run():
+    # From 1e12 at one state every sweep's change relative to 1 + |log_z| was ~1e-15: "converged"
+    # after 5 sweeps, 1e12 off.
+    g = torch.Generator().manual_seed(0)
+    P = random_stochastic(10, density=0.5, generator=g)
+    q = torch.rand(10, generator=g, dtype=torch.float64)
+    boundary = torch.arange(10) == 0
+    h = torch.zeros(1, 10, dtype=torch.float64)
+    init = torch.zeros(10, dtype=torch.float64)
+    init[5] = 1e12
+    sol = solve(P, q, boundary, h, 100.0, init=init, method="fixed_point")
+    assert sol.converged
+    torch.testing.assert_close(sol.log_z, direct_log_z(P, q, boundary, h, 100.0), rtol=0, atol=1e-10)

@@ -145,7 +145,8 @@ def solve(
             instead of raising.
         callback: called as ``callback(iteration, change)`` after every iteration.
         init: ``(F, S_1..S_k)`` or ``(S_1..S_k)`` start ``log_z0`` (finite or ``-inf`` per state,
-            e.g. an earlier solution of a nearby problem); ``"above"``: every task's largest
+            e.g. an earlier solution of a nearby problem; lowered to ``"above"``'s bound wherever it
+            lies above it, as the solution never does); ``"above"``: every task's largest
             boundary ``-h/λ`` everywhere; ``None``: ``-inf`` everywhere; ``"auto"`` (the default):
             ``"above"`` where ``F`` times the joint states reach :data:`AUTO_ABOVE_ENTRIES` or where
             every interior ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (fast mixing), else

@@ -58,17 +58,24 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     that can.
 
     ``init="above"``: every task's largest ``-h/λ`` on its boundary, a super-solution
-    (``T(c) = c - q/λ <= c`` on the interior), so the iterates fall monotonically.
+    (``T(c) = c - q/λ <= c`` on the interior), so the iterates fall monotonically. A tensor
+    ``init`` is lowered to that bound wherever it lies above it (the solution does not: ``q >= 0``).
     """
     shape = problem.state_shape
+    # Every task's largest -h/λ bounds its solution from above (q >= 0): "above" starts there.
+    # Finite: make_problem refuses a task that forbids every exit.
+    above = problem.boundary_log_z.amax(1).reshape((-1,) + (1,) * len(shape))
     if isinstance(init, str):
         if init != "above":
             raise ValueError(f"init must be a tensor, 'above', 'auto' or None, got {init!r}")
-        # Finite: make_problem refuses a task that forbids every exit.
-        init, finite_init = problem.boundary_log_z.amax(1).reshape((-1,) + (1,) * len(shape)), True
+        init, finite_init = above, True
     else:
         check_init(problem, init)
-        finite_init = False
+        # Lowered to that bound where above it: the iterates would fall there anyway, but a start far
+        # above hides its error in the change relative to 1 + |log_z| (measured: one entry at 1e12
+        # "converged" in 5 sweeps, 1e12 off), and Newton from above it can diverge (a random start
+        # above the bound of 2 of 4 tasks: 3e15 off, "converged").
+        init, finite_init = torch.minimum(init, above), False
     # None where every state can exit: nothing to check, and no state to set to -inf.
     can_exit = None if every_state_can_exit(problem) else reachable(problem)
     if can_exit is not None and not allow_unreachable:
