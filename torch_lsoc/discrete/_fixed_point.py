@@ -22,6 +22,8 @@ from ._support import successor_in
 RATE_WINDOW = 3
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
+# Changes above this many roundings of the dtype measure contraction, not round-off.
+ROUND_OFF_CHANGES = 16
 # Elements of one block of the change's passes on CPU: cache-sized, as the joint stencil products'.
 CHANGE_BLOCK = JOINT_STENCIL_BLOCK
 
@@ -128,15 +130,30 @@ class FixedPointRun:
 
     @property
     def error_estimate(self) -> float:
-        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂."""
+        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂.
+
+        Where the change is exactly 0 the iterate is a fixed point of the rounded sweep, which can
+        lie a rounding ``ε`` of the dtype per sweep, accumulated at the contraction measured above
+        round-off, from the true one: ``ε ρ̃/(1 - ρ̃)`` (float32 with ρ̃ ≈ 1 - 1e-4: 1.3e-4 off with
+        the change 0). With no such contraction measured (e.g. from the solution itself) it is 0.
+        """
         if not self.settled or not self.history:
             return math.inf
         delta, rho = self.history[-1], self.rate
         if delta == 0:
-            return 0.0
+            return self._rounding_error()
         if math.isnan(rho) or rho >= 1:
             return math.inf
         return delta * rho / (1 - rho)
+
+    def _rounding_error(self) -> float:
+        eps = torch.finfo(self.log_z.dtype).eps
+        above = ROUND_OFF_CHANGES * eps
+        ratios = [b / a for a, b in zip(self.history, self.history[1:], strict=False) if above < a <= 1 and b > above]
+        if len(ratios) < 2:
+            return 0.0
+        rho = max(ratios[-RATE_WINDOW:])
+        return math.inf if rho >= 1 else eps * rho / (1 - rho)
 
     @property
     def stagnated(self) -> bool:
@@ -163,11 +180,14 @@ class FixedPointRun:
             self.settled = True
             if not (self.allow_unreachable or self.checked):
                 raise_if_unreachable(self.problem, new)
-        if self.settled and self.history and math.isfinite(self.history[-1]) and self.history[-1] > 0:
+        # A ratio measures contraction only once the change is below 1 (every state within 1 + |log_z|
+        # of its last value): the first ratio after a start far below, e.g. 0.93 / 3415, made a rate
+        # of 3e-4 that stopped a float32 run 6e-4 off after 3 sweeps.
+        if self.settled and self.history and 0 < self.history[-1] <= 1:
             self.ratios.append(delta / self.history[-1])
         self.history.append(delta)
         if delta < self.best:
             self.best, self.since_best = delta, 0
-        else:
+        elif math.isfinite(delta):  # not while states still turn finite: that takes as many sweeps as the longest path to an exit
             self.since_best += 1
         return delta
