@@ -115,9 +115,8 @@ class FixedPointRun:
         self.may_fall = init is not None and (may_fall(problem, init) if init_may_fall is None else init_may_fall)
         self.any_neg_inf = init is None or self.may_fall or bool(torch.isneginf(init).any())
         self.buffers = Buffers()
-        # Sweeps in linear space in float64 where no state is -inf (see _linear_sweeps), until they cannot be trusted.
-        self.linear = (LinearSweeps(problem, self.log_z, self.buffers)
-                       if not self.any_neg_inf and self.log_z.dtype == torch.float64 else None)
+        # Sweeps in linear space where they are exact (see _linear_sweeps), until they cannot be trusted.
+        self.linear = LinearSweeps.start(problem, self.log_z, self.buffers, self.any_neg_inf)
         self.history: list[float] = []
         self.ratios: list[float] = []
         self.settled = False  # the set of finite states has stopped growing

@@ -42,14 +42,18 @@ class LinearSweeps:
     run's next iterate, or ``None`` where its sums cannot be trusted (then the run sweeps in log
     space from its last iterate, and this object is spent)."""
 
+    @classmethod
+    def start(cls, problem: FirstExitProblem, log_z: Tensor, buffers: Buffers, any_neg_inf: bool) -> LinearSweeps | None:
+        """The linear iterate of a run from ``log_z``, or ``None`` where the run must sweep in log
+        space from the start: some state is ``-inf``, or the dtype is not float64."""
+        return None if any_neg_inf or log_z.dtype != torch.float64 else cls(problem, log_z, buffers)
+
     def __init__(self, problem: FirstExitProblem, log_z: Tensor, buffers: Buffers):
-        if log_z.dtype != torch.float64:
-            raise TypeError(f"linear sweeps are float64 only (see the module docstring), got {log_z.dtype}")
         self.problem, self.buffers = problem, buffers
-        dtype = log_z.dtype
+        floor = JOINT_EXP_FLOOR[torch.float64]
+        self.floor, self.safe = math.exp(floor), math.exp(JOINT_SAFE_LOG_SUM[torch.float64])
         self.shift = log_z.amax(tuple(range(1, log_z.ndim)), keepdim=True)
-        self.floor, self.safe = math.exp(JOINT_EXP_FLOOR[dtype]), math.exp(JOINT_SAFE_LOG_SUM[dtype])
-        self.z = exp_(torch.sub(log_z, self.shift, out=buffers.take(log_z)).clamp_min_(JOINT_EXP_FLOOR[dtype]))
+        self.z = exp_(torch.sub(log_z, self.shift, out=buffers.take(log_z)).clamp_min_(floor))
         self.weight = problem.neg_q_over_lam.exp()
         self.boundary_z = (problem.boundary_log_z - self.shift.view(problem.n_tasks, 1)).exp().clamp_min_(self.floor)
 
