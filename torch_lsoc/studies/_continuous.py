@@ -70,6 +70,12 @@ class ContinuousProblem:
     n_steps: int
     duration: float  # t_f = n_steps · dt, as configured (not recomputed, so every controller sees the same t_f)
 
+    def __post_init__(self):
+        # The path-integral controllers take one σ per channel (build_controllers passes its diagonal).
+        if not self.noise.diagonal:
+            raise ValueError(f"the study's model noise must be per channel (a diagonal σ, as its path-integral controllers take it), "
+                             f"got σ = {self.noise.sigma.tolist()}")
+
     @property
     def n_tasks(self) -> int:
         return self.team.n_tasks

@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from torch_lsoc import AgentGraph
-from torch_lsoc.continuous import LinearSDE
+from torch_lsoc.continuous import ControlNoise, LinearSDE
 from torch_lsoc.continuous._estimate import DesirabilityEstimate
-from torch_lsoc.continuous.learned import component_team_runs, team_starts
+from torch_lsoc.continuous.learned import component_team_runs, subsystem_models, team_starts
+from torch_lsoc.models import Unicycle
 
 from ..oracles import F64
 
@@ -74,3 +75,26 @@ def test_bad_arguments_are_refused():
     short = component_team_runs(GRAPH, agent, values, x0, dt=DT, n_steps=STEPS - 1, disturbance=kw["disturbance"])
     with pytest.raises(ValueError, match="one time grid"):
         team_starts(runs()[:1] + short, 1)
+
+
+def test_subsystem_noise_keeps_each_members_full_sigma():
+    """A non-diagonal agent σ: each subsystem's σσᵀ and R are the block diagonals of the agent's, written out."""
+    sigma = torch.tensor([[0.5, 0.0], [0.3, 0.4]], dtype=F64)
+    agent = ControlNoise(sigma, lam=0.5)
+    cov = sigma @ sigma.T  # [[0.25, 0.15], [0.15, 0.25]]
+    for j, (dynamics, noise) in subsystem_models(GRAPH, Unicycle(), agent).items():
+        M = len(GRAPH.subsystems()[j])
+        expected_cov = torch.zeros(2 * M, 2 * M, dtype=F64)
+        for a in range(M):
+            expected_cov[2 * a: 2 * a + 2, 2 * a: 2 * a + 2] = cov
+        assert dynamics.nu == noise.nu == 2 * M
+        # Products and one 2×2 inverse per block in float64: round-off.
+        torch.testing.assert_close(noise.covariance, expected_cov, rtol=0, atol=1e-15)
+        torch.testing.assert_close(noise.control_weight, 0.5 * torch.linalg.inv(expected_cov), rtol=1e-13, atol=1e-13)
+        g = torch.arange(1.0, 2 * M + 1, dtype=F64)  # a Bᵀ∇log Z: the control σσᵀ g mixes each member's two channels
+        torch.testing.assert_close(noise.covariance @ g, expected_cov @ g, rtol=0, atol=1e-14)
+
+
+def test_subsystem_models_refuse_a_joint_noise():
+    with pytest.raises(ValueError, match="one agent's model noise"):
+        subsystem_models(GRAPH, Unicycle(), ControlNoise(torch.ones(4, dtype=F64), 1.0))

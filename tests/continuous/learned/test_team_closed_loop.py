@@ -51,6 +51,23 @@ def test_a_pair_that_follows_one_value_is_that_subsystems_own_closed_loop():
     assert costs[1].requires_grad
 
 
+def test_a_pair_with_a_non_diagonal_sigma_is_that_subsystems_own_closed_loop():
+    """The pair check with correlated channels: the team's controls and costs use the σ its paths are driven with."""
+    graph, team, _, value, running = pair_problem()
+    sigma = torch.tensor([[0.3, 0.0], [0.15, 0.2]], dtype=F64)
+    x0 = torch.tensor([[0.0, 0.5, 0.5, 0.1], [0.0, -0.5, 0.4, -0.1]], dtype=F64).expand(4, 2, 4).clone()
+    follows = torch.arange(4) % 2
+    costs, paths = team_closed_loop_costs(graph, Unicycle(), ControlNoise(sigma, 0.5), {1: value, 2: value}, {1: running, 2: running},
+                                          x0, dt=0.1, n_steps=10, follows=follows, generator=torch.Generator().manual_seed(3))
+    own, own_paths = closed_loop_costs(value, team, ControlNoise(torch.block_diag(sigma, sigma), 0.5), running, x0.flatten(1),
+                                       torch.zeros(4, dtype=torch.long), dt=0.1, n_steps=10, params=None, follows=follows,
+                                       generator=torch.Generator().manual_seed(3))
+    # As above: float64 round-off.
+    for j in (1, 2):
+        torch.testing.assert_close(costs[j], own, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(paths[j].controls, own_paths.controls, rtol=1e-12, atol=1e-12)
+
+
 def test_a_chain_agent_applies_only_its_own_subsystems_control():
     """Three agents in a chain, agent 2 on one value and agents 1, 3 on another: each agent's control in
     the paths is its own subsystem's value's control for that agent."""

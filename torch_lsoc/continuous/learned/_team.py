@@ -28,9 +28,15 @@ from ._sampling import TrajectoryStarts
 
 
 def subsystem_models(graph: AgentGraph, dynamics: ControlAffineSDE, noise: ControlNoise) -> dict[int, tuple[TeamDynamics, ControlNoise]]:
-    """``{central j: (joint dynamics, joint model noise)}``: one agent's model stacked over subsystem ``j``."""
-    sigma = torch.diagonal(noise.sigma)
-    return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(sigma.repeat(len(m)), noise.lam))
+    """``{central j: (joint dynamics, joint model noise)}``: one agent's model stacked over subsystem ``j``.
+
+    ``noise`` is one agent's ``(nu_a, nu_a)`` σ (every member's is the same, the members' noises are
+    independent): subsystem ``j``'s σ is the block diagonal of its members' σ, ``R`` that of theirs.
+    """
+    if noise.nu != dynamics.nu:
+        raise ValueError(f"noise must be one agent's model noise (nu = {dynamics.nu}, the agent dynamics' nu), got nu = {noise.nu}: "
+                         "a team's joint noise is the block diagonal of its agents' σ, built here")
+    return {j: (TeamDynamics.replicate(dynamics, len(m)), ControlNoise(torch.block_diag(*[noise.sigma] * len(m)), noise.lam))
             for j, m in graph.subsystems().items()}  # fmt: skip
 
 
