@@ -56,3 +56,28 @@ def test_a_linear_sdes_control_of_a_gradient_is_b_transposed_times_it():
     torch.testing.assert_close(sde.control_adjoint(x, g), expected, rtol=1e-14, atol=1e-14)
     # The base class's general form, through B(x), gives the same.
     torch.testing.assert_close(super(LinearSDE, sde).control_adjoint(x, g), expected, rtol=1e-14, atol=1e-14)
+
+
+def test_the_closed_form_follows_in_place_changes_and_reassignments_of_a_and_b():
+    A, x0 = torch.zeros(2, 2, dtype=F64), torch.tensor([1.0, -1.0], dtype=F64)
+    sde = LinearSDE(A, torch.eye(2, dtype=F64))
+    controls = torch.ones(10, 2, dtype=F64)
+    sde.integrate(x0, controls, 0.0, 0.1)  # fills the cache for this T and dt
+    A[0, 1], A[1, 0] = 2.0, -3.0  # the caller's tensor is the model's A
+    # Mⁿ against n steps: a few ulps per step of |x| < 10.
+    torch.testing.assert_close(sde.integrate(x0, controls, 0.0, 0.1), step_loop(sde, x0, controls, 0.0, 0.1), rtol=1e-13, atol=1e-13)
+    sde.B = 3 * torch.eye(2, dtype=F64)
+    torch.testing.assert_close(sde.integrate(x0, controls, 0.0, 0.1), step_loop(sde, x0, controls, 0.0, 0.1), rtol=1e-13, atol=1e-13)
+
+
+def test_a_trainable_a_gets_fresh_gradients_after_every_optimizer_step():
+    A = torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))
+    sde = LinearSDE(A, torch.eye(2, dtype=F64))
+    x0, controls = torch.tensor([1.0, -1.0], dtype=F64), torch.ones(5, 2, dtype=F64)
+    optimizer = torch.optim.SGD([A], lr=0.1)
+    for _ in range(2):  # a cached transfer matrix would be stale here, and its graph freed by the first backward
+        optimizer.zero_grad()
+        sde.integrate(x0, controls, 0.0, 0.1)[-1].square().sum().backward()
+        expected = torch.autograd.grad(step_loop(sde, x0, controls, 0.0, 0.1)[-1].square().sum(), A)[0]
+        torch.testing.assert_close(A.grad, expected, rtol=1e-12, atol=1e-12)  # the same sums, rounded differently
+        optimizer.step()

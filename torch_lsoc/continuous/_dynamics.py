@@ -118,10 +118,18 @@ class LinearSDE(ControlAffineSDE):
         return (inputs @ transfer.T).unflatten(-1, (T + 1, self.nx)).movedim(-2, 0)
 
     def _transfer(self, T: int, dt: float) -> Tensor:
-        key = (T, dt, self.A.dtype, self.A.device)  # a copy made by .to() shares the cache, not its dtype
+        # Keyed on the very A and B tensors and their version counters, not only T and dt: a copy
+        # made by .to(), a reassigned sde.A or an in-place change of A or B (the caller's tensor
+        # itself, or an optimizer step) must not get the old dynamics' states. A transfer matrix
+        # built from A or B under autograd is not kept (a second backward would go through its graph),
+        # nor one from inference tensors (they have no version counter to key on).
+        A, B = self.A, self.B
+        cacheable = not (A.is_inference() or B.is_inference()
+                         or (torch.is_grad_enabled() and (A.requires_grad or B.requires_grad)))
+        key = (T, dt, A._version, B._version) if cacheable else None
         cached = getattr(self, "_transfer_cache", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
+        if key is not None and cached is not None and cached[0] is A and cached[1] is B and cached[2] == key:
+            return cached[3]
         nx, nu = self.nx, self.nu
         M = torch.eye(nx, dtype=self.A.dtype, device=self.A.device) + self.A * dt
         powers = [torch.eye(nx, dtype=self.A.dtype, device=self.A.device)]
@@ -134,7 +142,8 @@ class LinearSDE(ControlAffineSDE):
             transfer[rows, :nx] = powers[n]
             for s in range(n):
                 transfer[rows, nx + s * nu: nx + (s + 1) * nu] = drive[n - 1 - s]
-        self._transfer_cache = (key, transfer)
+        if key is not None:
+            self._transfer_cache = (A, B, key, transfer)
         return transfer
 
     def __repr__(self) -> str:
