@@ -6,7 +6,18 @@ import pytest
 import torch
 
 from torch_lsoc._compose import mixing_weights
-from torch_lsoc.continuous import ComposedPolicy, RecordedDesirability, TeamRecording, run_team
+from torch_lsoc._graph import AgentGraph
+from torch_lsoc.continuous import (
+    ComposedPolicy,
+    ControlNoise,
+    LinearSDE,
+    PathIntegralEstimator,
+    QuadraticFinalCost,
+    RecedingHorizonController,
+    RecordedDesirability,
+    TeamRecording,
+    run_team,
+)
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
@@ -227,3 +238,22 @@ def test_truncated_recording_is_one_clear_error(tmp_path):
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(ValueError, match=f"{path} cannot be read as a team recording"):
         TeamRecording.load(path)
+
+
+@pytest.mark.parametrize("interpolation", ["previous", "linear"])
+def test_a_float32_replay_applies_every_steps_recorded_control(interpolation):
+    # dt = 0.1 rounded to float32 and then multiplied lands an ulp off float32(n * 0.1) at many steps:
+    # the recorded times and the times of the replay's control steps must be the same numbers.
+    f32 = torch.float32
+    sde = LinearSDE.brownian(1, dtype=f32)
+    final = QuadraticFinalCost(torch.tensor([[3.0]], dtype=f32), weight=1.0)
+    estimator = PathIntegralEstimator(sde, ControlNoise(torch.ones(1, dtype=f32)), final, horizon=5, dt=0.1, n_rollouts=64,
+                                      generator=torch.Generator().manual_seed(0))
+    graph, x0, disturbance = AgentGraph(1, []), torch.zeros(1, 1, dtype=f32), torch.tensor([0.1], dtype=f32)
+    run = run_team(graph, sde, {1: RecedingHorizonController(estimator)}, x0, dt=0.1, n_steps=30, disturbance=disturbance,
+                   generator=torch.Generator().manual_seed(3))
+    assert torch.equal(run.times, torch.tensor([n * 0.1 for n in range(31)], dtype=torch.float64).to(f32))
+    replay_policy = ComposedPolicy(RecordedDesirability([run.recording()], 1, interpolation=interpolation), torch.zeros(1, dtype=f32))
+    replay = run_team(graph, sde, {1: replay_policy}, x0, dt=0.1, n_steps=30, disturbance=disturbance, plant_noise=run.plant_noise)
+    assert torch.equal(replay.controls, run.controls)  # at a recorded time linear interpolation's weight is exactly 0
+    assert torch.equal(replay.states, run.states)

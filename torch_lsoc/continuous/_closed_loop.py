@@ -106,7 +106,7 @@ def run_team(
         ``dt ≤ 0``, ``n_steps ≤ 0``, a negative disturbance, mixed dtypes/devices; RuntimeError
         when the state stops being finite (naming the step and agents).
     """
-    dt = check_positive_float("dt", dt)
+    dt, t0 = check_positive_float("dt", dt), float(t0)
     n_steps = check_positive_int("n_steps", n_steps)
     check_dtype("x0", x0)
     N, nx_a, nu_a = graph.n_agents, agent_dynamics.nx, agent_dynamics.nu
@@ -147,7 +147,10 @@ def run_team(
             raise ValueError(f"plant_noise must have shape (n_steps, *E, N, nu_a) = {shape}, got {tuple(plant_noise.shape)}")
         check_finite("plant_noise", plant_noise)
     disturbance_velocity = plant_noise @ sigma_p.T / math.sqrt(dt)
-    times = t0 + dt * torch.arange(n_steps + 1, dtype=x0.dtype, device=x0.device)
+    # In float64, as each step's time t0 + n*dt handed to the policies below, then rounded once:
+    # float32 times made from a rounded dt land an ulp off those (a replay looking a step's time up
+    # in its recording then found the step before).
+    times = (t0 + dt * torch.arange(n_steps + 1, dtype=torch.float64)).to(x0)
     x = x0
     states[0] = x
     for n in range(n_steps):
