@@ -1,5 +1,6 @@
 """Path-integral estimator against closed forms (docs/math.md §2), importance sampling, ESS, batching."""
 
+import math
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from torch_lsoc.continuous import (
     Rollouts,
     effective_sample_size,
     path_integral_estimate,
+    sample_rollouts,
 )
 
 from .oracles import F64, brownian_control, brownian_log_z, control_standard_error, log_z_standard_error
@@ -233,3 +235,28 @@ def test_a_state_where_every_rollout_has_infinite_cost_is_named(generator):
     torch.testing.assert_close(e.control[0, 1], rollouts.controls[0, 1].mean(0), rtol=1e-14, atol=1e-14)
     assert e.ess[0, 1] == 0 and torch.isfinite(e.control).all() and torch.isfinite(e.log_sample_weights).all()
     assert torch.isneginf(lenient.estimate(x).log_z[0, 1])
+
+
+class MinusInfinityFinalCost:
+    """One task: ``½‖x‖²``, but ``-inf`` beyond ``x_0 = 5`` (a faulty cost)."""
+
+    n_tasks, nx = 1, 2
+
+    def __call__(self, x):
+        return torch.where(x[..., 0] > 5, -torch.inf, 0.5 * (x * x).sum(-1)).unsqueeze(0)
+
+
+def test_a_cost_of_minus_infinity_is_named_not_returned_as_log_z_plus_infinity(generator):
+    dynamics, noise = LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.full((2,), 0.1, dtype=F64), LAM)
+    estimator = PathIntegralEstimator(dynamics, noise, MinusInfinityFinalCost(), horizon=2, dt=0.1, n_rollouts=16,
+                                      generator=generator, allow_unreachable=True)
+    with pytest.raises(ValueError, match=r"log Ẑ is \+inf for task 0 at batch index \(1,\): a running or final cost returned -inf"):
+        estimator.estimate(torch.tensor([[0.0, 0.0], [10.0, 0.0]], dtype=F64))
+
+
+@pytest.mark.parametrize("lam", [0.0, -1.0, math.nan, math.inf])
+def test_path_integral_estimate_refuses_a_temperature_that_is_not_positive(generator, lam):
+    dynamics, noise = LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64))
+    rollouts = sample_rollouts(dynamics, noise, torch.ones(1, dtype=F64), dt=0.1, horizon=3, n_rollouts=8, generator=generator)
+    with pytest.raises(ValueError, match="lam must be finite and positive"):
+        path_integral_estimate(rollouts, QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), weight=1.0), lam)

@@ -32,13 +32,14 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
     Args:
         rollouts: ``K`` rollouts from ``*B`` start states.
         final_cost: ``h: (*B, K, nx) -> (F, *B, K)``.
-        lam: temperature ``λ``.
+        lam: temperature ``λ > 0``.
     Returns:
         ``log_z (F, *B)``, ``control (F, *B, nu)``, ``ess (F, *B)``,
         ``control_sequence (F, T, *B, nu)``, ``log_sample_weights (F, *B, K)``. Where every
         rollout has infinite cost (``log_z = -inf``: no sample says which way is better) the
         weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
     """
+    lam = check_positive_float("lam", lam)
     log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
     K = log_w.shape[-1]
     log_norm = torch.logsumexp(log_w, dim=-1)
@@ -175,7 +176,8 @@ class PathIntegralEstimator:
         """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts.
 
         Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost returned
-        NaN), or ``-inf`` (every rollout has infinite cost) unless ``allow_unreachable``.
+        NaN), ``+inf`` (a cost returned ``-inf``), or ``-inf`` (every rollout has infinite cost)
+        unless ``allow_unreachable``.
         """
         return self._estimate(x, t, proposal, horizon, check_proposal=True)
 
@@ -188,12 +190,17 @@ class PathIntegralEstimator:
         return estimate
 
     def _check_log_z(self, log_z: Tensor) -> None:
-        """``log_z (F, *B)``: NaN is an error; ``-inf`` one unless ``allow_unreachable``."""
+        """``log_z (F, *B)``: NaN and ``+inf`` are errors; ``-inf`` one unless ``allow_unreachable``."""
         if bool(torch.isfinite(log_z).all()):  # one pass and one sync in the usual case
             return
-        nan, unreachable = torch.isnan(log_z), torch.isneginf(log_z)
+        nan, unbounded, unreachable = torch.isnan(log_z), torch.isposinf(log_z), torch.isneginf(log_z)
         if bool(nan.any()):
             raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost returned NaN on a rollout")
+        if bool(unbounded.any()):
+            raise ValueError(
+                f"log Ẑ is +inf for {_where(unbounded)}: a running or final cost returned -inf on a rollout "
+                "(costs may be +inf, never -inf or NaN)"
+            )
         if not self.allow_unreachable and bool(unreachable.any()):
             raise ValueError(
                 f"every one of the K = {self.n_rollouts} rollouts has infinite cost for {_where(unreachable)} (log Ẑ = -inf: "
