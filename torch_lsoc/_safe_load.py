@@ -1,9 +1,13 @@
 """What ``torch.load(weights_only=True)`` reads back: checked before anything is written, so an
-expensive result is never saved in a form its own loader refuses."""
+expensive result is never saved in a form its own loader refuses; and files read back checked
+for corruption first."""
 
 from __future__ import annotations
 
 import io
+import os
+import zipfile
+from pathlib import Path
 
 import torch
 
@@ -63,3 +67,23 @@ def one_line(err: BaseException) -> str:
     """The first sentence of an exception's message (loaders' messages run to paragraphs)."""
     lines = str(err).strip().splitlines()
     return lines[0].split(". ")[0].rstrip(".") if lines else type(err).__name__
+
+
+def load_checked(path, what: str):
+    """``torch.load(path, map_location="cpu", weights_only=True)`` of a file ``torch.save`` wrote, its
+    archive's CRCs verified first; one-line ``ValueError``s naming ``path`` (``what``: the kind of
+    file, e.g. "checkpoint") for a file that is corrupted, truncated or not a torch file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    # torch.load does not check the CRC-32 of the members it reads: a flipped bit in a weight would
+    # load as another network. Reading the archive once more costs a small fraction of the load.
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+        payload = None if bad else torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated, empty or not a torch file: one line, not a traceback
+        raise ValueError(f"{path} is not a readable {what} ({type(err).__name__}: {one_line(err)})") from None
+    if bad:
+        raise ValueError(f"{path} is corrupted: its member {bad} fails its CRC-32 check (restore it or delete it to start afresh)")
+    return payload

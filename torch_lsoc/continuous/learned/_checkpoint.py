@@ -6,23 +6,27 @@ fingerprint of the problem it was trained for: ``λ``, ``σ``, ``t_f``, the task
 dynamics, running cost and final costs evaluated at fixed probe states drawn from the network's
 own normalisation. Loading against a configured problem re-evaluates the fingerprint and names
 the first part that differs, so a network is never used for a problem it was not trained on.
+The archive's CRCs are verified before anything is unpickled, so a corrupted weight is refused.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from ..._atomic import write_atomic
-from ..._validate import tolerance
+from ..._safe_load import load_checked
+from ..._validate import check_compatible, tolerance
 from ._value import ConditionedValueNetwork, ValueNetwork
 
 FORMAT = "torch_lsoc.learned_value/1"
 N_PROBES = 8
 # Probe values are recomputed on load by the configured problem, possibly in another dtype.
+# Architecture settings added after the first checkpoints: those were built as these (every
+# coordinate actuated in one MLP, the additive form, no quadratic form).
+_ARCHITECTURE_BEFORE = {"actuated": None, "actuated_scale": 1.0, "final_blend": None, "quadratic_degree": None}
 
 
 def probe_inputs(network) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -100,31 +104,49 @@ def save_checkpoint(path, network, *, dynamics, noise, running_cost, training: d
 
 
 def read_checkpoint(path) -> dict:
-    """The raw payload (safe ``weights_only`` unpickling), with a clear error for other files."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated, empty or not a torch file: one line, not a traceback
-        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+    """The raw payload (CRCs verified, safe ``weights_only`` unpickling), with a clear error for other files."""
+    payload = load_checked(path, "checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a torch_lsoc learned-value checkpoint")
     return payload
 
 
-def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None):
+def saved_architecture(payload: dict) -> dict:
+    """The checkpoint's architecture (the network's keyword arguments and ``dtype``), the settings it predates as they were then."""
+    return {**_ARCHITECTURE_BEFORE, **payload["architecture"]}
+
+
+def architecture_mismatch(payload: dict, network) -> str | None:
+    """What of ``network``'s kind, architecture and dtype differs from the checkpoint's, described, or ``None``."""
+    if payload["kind"] != type(network).__name__:
+        return f"kind: {payload['kind']} when trained, {type(network).__name__} now"
+    saved = saved_architecture(payload)
+    if saved["actuated"] is None:
+        saved["actuated"] = [True] * network.nx
+    ours = {**network.architecture, "dtype": str(network.dtype).removeprefix("torch.")}
+    changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
+    if not changed:
+        return None
+    return ", ".join(f"{k}: {saved.get(k)!r} when trained, {ours.get(k)!r} now" for k in changed)
+
+
+def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None, dtype=None):
     """The network saved at ``path``, checked against the configured problem.
 
     Args:
         final_cost: the configured ``F``-task final cost (or conditioned family) the network was
-            trained on; dynamics, noise, running_cost: the configured problem.
+            trained on; dynamics, noise, running_cost: the configured problem, in the network's dtype.
+        dtype: the dtype to build the network in (``None``: the one it was saved in); another one
+            casts the saved weights (float64 to float32 rounds them) and checks the fingerprint to
+            that dtype's tolerance.
     Raises:
         ValueError: when the checkpoint belongs to another problem (naming what differs).
+        TypeError: when the configured problem is in another dtype or on another device than the network.
     """
     payload = read_checkpoint(path)
-    arch = dict(payload["architecture"])
-    dtype = getattr(torch, arch.pop("dtype"))
+    arch = saved_architecture(payload)
+    saved_dtype = getattr(torch, arch.pop("dtype"))
+    dtype = saved_dtype if dtype is None else dtype
     fp = payload["fingerprint"]
     kind = {"ValueNetwork": ValueNetwork, "ConditionedValueNetwork": ConditionedValueNetwork}[payload["kind"]]
     n_tasks = 1 if kind is ConditionedValueNetwork else getattr(final_cost, "n_tasks", None)
@@ -133,6 +155,12 @@ def load_value_network(path, final_cost, *, dynamics, noise, running_cost, devic
         if value != fp[key]:
             raise ValueError(f"{path} was trained for another problem: its {key} is {fp[key]}, the configured final cost has {value}")
     network = kind(final_cost, lam=fp["lam"], t_final=fp["t_final"], dtype=dtype, device=device, **arch)
+    try:
+        check_compatible(network=network, final_cost=final_cost, dynamics=dynamics, noise=noise, running_cost=running_cost)
+    except TypeError as err:
+        built = "" if dtype == saved_dtype else f", loaded as {dtype}"
+        raise TypeError(f"{path} holds a {saved_dtype} network{built}, which does not match the configured problem: {err} "
+                        "(configure the problem in the network's dtype and device, or pass dtype= and device= to load it in the problem's)") from None
     network.load_state_dict(payload["state_dict"])
     differs = fingerprint_mismatch(fp, problem_fingerprint(network, dynamics, noise, running_cost), dtype)
     if differs is not None:
