@@ -115,6 +115,47 @@ def test_a_checkpoint_from_before_a_setting_resumes_as_its_old_behaviour(tmp_pat
         ValueTrainer(network, dynamics, noise, None, starts, replace(config, **changed), checkpoint=path).resume()
 
 
+def network_of(architecture: dict, seed=0):
+    torch.manual_seed(seed)
+    return ValueNetwork(QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), ALPHA), lam=LAM, t_final=T, dtype=F64, **{"width": 8, **architecture})
+
+
+@pytest.mark.parametrize("changed", [{"activation": "tanh"}, {"final_blend": 0.3}, {"actuated_scale": 5.0}, {"width": 16}])
+def test_a_checkpoint_of_another_architecture_is_refused_naming_it(tmp_path, changed):
+    _, dynamics, noise, starts = brownian()
+    path, config = tmp_path / "value.pt", TrainingConfig(steps=2, paths=8, dt=0.25)
+    ValueTrainer(network_of({}), dynamics, noise, None, starts, config, checkpoint=path).train()
+    other = network_of(changed, seed=1)
+    before = {k: v.clone() for k, v in other.state_dict().items()}
+    with pytest.raises(ValueError, match=rf"holds another network \({next(iter(changed))}: "):
+        ValueTrainer(other, dynamics, noise, None, starts, config, checkpoint=path).resume()
+    assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())
+
+
+def test_a_checkpoint_of_another_problem_leaves_the_network_as_it_was(tmp_path):
+    network, dynamics, noise, starts = brownian()
+    path, config = tmp_path / "value.pt", TrainingConfig(steps=2, paths=8, dt=0.25)
+    ValueTrainer(network, dynamics, noise, None, starts, config, checkpoint=path).train()
+    other, *_ = brownian(seed=1)
+    before = {k: v.clone() for k, v in other.state_dict().items()}
+    with pytest.raises(ValueError, match="trained for another problem: its model noise σ"):
+        ValueTrainer(other, dynamics, ControlNoise(torch.full((1,), 2.0, dtype=F64), LAM), None, starts, config, checkpoint=path).resume()
+    assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())
+
+
+def test_a_checkpoint_from_before_an_architecture_setting_resumes_as_its_default(tmp_path):
+    _, dynamics, noise, starts = brownian()
+    path, config = tmp_path / "value.pt", TrainingConfig(steps=2, paths=8, dt=0.25)
+    ValueTrainer(network_of({}), dynamics, noise, None, starts, config, checkpoint=path).train()
+    payload = read_checkpoint(path)
+    for key in ("actuated", "actuated_scale", "final_blend", "quadratic_degree"):  # what the first checkpoints held: none of them
+        del payload["architecture"][key]
+    torch.save(payload, path)
+    assert ValueTrainer(network_of({}), dynamics, noise, None, starts, config, checkpoint=path).resume()
+    with pytest.raises(ValueError, match="final_blend: None when trained, 0.3 now"):
+        ValueTrainer(network_of({"final_blend": 0.3}), dynamics, noise, None, starts, config, checkpoint=path).resume()
+
+
 def test_a_checkpoint_is_never_half_written(tmp_path, monkeypatch):
     network, dynamics, noise, starts = brownian()
     path = tmp_path / "value.pt"

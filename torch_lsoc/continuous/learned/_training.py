@@ -14,6 +14,7 @@ reproduces the uninterrupted one exactly (the random stream is part of the state
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -26,7 +27,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int, grid_steps
-from ._checkpoint import fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
+from ._checkpoint import architecture_mismatch, fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
@@ -398,7 +399,13 @@ class ValueTrainer:
                             running_cost=self.running_cost, training=self.state())
 
     def resume(self) -> bool:
-        """Load the training state from the checkpoint if there is one; ``False`` when starting fresh."""
+        """Load the training state from the checkpoint if there is one; ``False`` when starting fresh.
+
+        Everything is checked before the network is touched: the configuration, the network's kind,
+        architecture and dtype (a checkpoint from before an architecture setting existed was built
+        as its default: see :func:`~._checkpoint.saved_architecture`) and the problem's fingerprint.
+        A refused checkpoint leaves the network as it was.
+        """
         if self.checkpoint is None or not self.checkpoint.exists():
             return False
         payload = read_checkpoint(self.checkpoint)
@@ -416,11 +423,20 @@ class ValueTrainer:
             changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
             raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
                              "resume with the same one or start a new checkpoint")
-        self.network.load_state_dict(payload["state_dict"])
-        differs = fingerprint_mismatch(payload["fingerprint"], problem_fingerprint(
-            self.network, self.dynamics, self.noise, self.running_cost), self.network.dtype)
+        differs = architecture_mismatch(payload, self.network)
+        if differs is not None:
+            raise ValueError(f"{self.checkpoint} holds another network ({differs}): resume with the same one or start a new checkpoint")
+        fp = payload["fingerprint"]
+        for key in ("nx", "n_tasks", "n_params"):  # what the weights' shapes follow: checked before they are loaded
+            if fp[key] != getattr(self.network, key):
+                raise ValueError(f"{self.checkpoint} was trained for another problem: its {key} is {fp[key]}, the network's {getattr(self.network, key)}")
+        # The fingerprint's probes come from the saved normalisation: taken on a copy, so a refusal leaves the network as it was.
+        candidate = copy.deepcopy(self.network)
+        candidate.load_state_dict(payload["state_dict"])
+        differs = fingerprint_mismatch(fp, problem_fingerprint(candidate, self.dynamics, self.noise, self.running_cost), self.network.dtype)
         if differs is not None:
             raise ValueError(f"{self.checkpoint} was trained for another problem: its {differs}")
+        self.network.load_state_dict(payload["state_dict"])
         if int(training.get("phase", 1)) == 2:
             self.start_phase_two()
         self.optimizer.load_state_dict(training["optimizer"])
