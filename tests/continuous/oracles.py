@@ -106,3 +106,14 @@ def brownian_training_paths(goals, alphas, sigma, lam, t_final, dt, n_paths, see
     return sample_training_paths(BrownianValue(goals, alphas, sigma, lam, t_final), dynamics, noise, x0, start, dt=dt,
                                  n_steps=steps, params=None, follows=torch.arange(n_paths) % goals.shape[0],
                                  exploration=torch.full((n,), 0.3, dtype=goals.dtype), correlation=0.5, generator=g)
+
+
+class WalledFinalCost:
+    """Two tasks on ``R^1`` that forbid ``x_T > 0`` (``h = +inf`` there) and differ by 1 elsewhere: from
+    far beyond 0 every rollout of both tasks has infinite cost."""
+
+    n_tasks, nx, dtype, device = 2, 1, F64, torch.device("cpu")
+
+    def __call__(self, x):
+        h = torch.where(x[..., 0] > 0.0, torch.inf, 0.0 * x[..., 0])
+        return torch.stack((h, h + 1.0))

@@ -20,7 +20,7 @@ from torch_lsoc.continuous import (
 )
 from torch_lsoc.models import Unicycle
 
-from .oracles import F64, brownian_control, brownian_log_z, control_standard_error, log_z_standard_error
+from .oracles import F64, WalledFinalCost, brownian_control, brownian_log_z, control_standard_error, log_z_standard_error
 
 SIGMA, LAM, TAU = 0.8, 1.0, 1.0
 GOALS = torch.tensor([[1.5, 0.0], [-1.5, 0.5]], dtype=F64)
@@ -98,3 +98,33 @@ def test_compose_estimate_rejects_wrong_number_of_weights(generator):
     est = PathIntegralEstimator(dynamics, noise, QuadraticFinalCost(GOALS, ALPHAS), horizon=3, dt=0.1, n_rollouts=10, generator=generator)
     with pytest.raises(ValueError, match=r"log_weights must have shape \(2,\)"):
         compose_estimate(est.estimate(torch.zeros(2, dtype=F64)), torch.zeros(3, dtype=F64))
+
+
+@pytest.mark.parametrize("weights", [[0.5, 0.5], [1.0, 0.0]], ids=["mixed", "one_hot"])
+def test_where_every_weighted_component_is_unreachable_the_composite_is_the_rollouts_mean(generator, weights):
+    # As one component there (path_integral_estimate): uniform weights, the rollouts' mean control, ESS 0; and
+    # still, to round-off, the path-integral estimate of the composed final cost (+inf there too).
+    est = PathIntegralEstimator(LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64)), WalledFinalCost(),
+                                horizon=5, dt=0.01, n_rollouts=100, generator=generator, allow_unreachable=True)
+    log_weights = torch.tensor(weights, dtype=F64).log()
+    rollouts = est.sample(torch.tensor([[5.0], [-5.0]], dtype=F64))  # state 0: unreachable in both tasks
+    composite = compose_estimate(path_integral_estimate(rollouts, est.final_cost, 1.0), log_weights)
+    assert torch.isneginf(composite.log_z[0, 0]) and composite.ess[0, 0] == 0
+    torch.testing.assert_close(composite.control_sequence[0, :, 0], rollouts.controls[:, 0].mean(1), rtol=1e-14, atol=1e-14)
+    assert_same(composite, path_integral_estimate(rollouts, ComposedFinalCost(est.final_cost, log_weights, 1.0), 1.0))
+
+
+@pytest.mark.parametrize(("weights", "message"), [
+    ([0.0, torch.nan], "log_weights must be finite or -inf .*, got nan for task 1"),
+    ([torch.inf, 0.0], "log_weights must be finite or -inf .*, got inf for task 0"),
+    ([-torch.inf, -torch.inf], "log_weights are -inf for all 2 tasks"),
+])
+def test_log_weights_of_nan_plus_infinity_or_no_task_are_refused(generator, weights, message):
+    est = PathIntegralEstimator(LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.full((2,), SIGMA, dtype=F64), LAM),
+                                QuadraticFinalCost(GOALS, ALPHAS), horizon=3, dt=0.1, n_rollouts=10, generator=generator)
+    e, log_weights = est.estimate(torch.zeros(2, dtype=F64)), torch.tensor(weights, dtype=F64)
+    with pytest.raises(ValueError, match=message):
+        compose_estimate(e, log_weights)
+    with pytest.raises(ValueError, match=message):
+        ComposedFinalCost(est.final_cost, log_weights, LAM)
+    assert_same(compose_estimate(e, torch.tensor([-torch.inf, 0.0], dtype=F64)), e.task(1), tol=1e-13)  # -inf leaves a task out

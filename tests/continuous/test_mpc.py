@@ -1,11 +1,20 @@
 """Receding-horizon controllers: warm start, online composite, composed (model-driven) policy."""
 
+import pytest
 import torch
 
 from torch_lsoc._compose import kernel_log_weights
-from torch_lsoc.continuous import ComposedPolicy, DesirabilityEstimate, compose_estimate
+from torch_lsoc.continuous import (
+    ComposedPolicy,
+    ControlNoise,
+    DesirabilityEstimate,
+    LinearSDE,
+    PathIntegralEstimator,
+    RecedingHorizonController,
+    compose_estimate,
+)
 
-from .oracles import F64
+from .oracles import F64, WalledFinalCost
 from .team_fixtures import GOAL, STARTS, TARGETS, controllers
 
 X2 = STARTS.flatten()  # subsystem of agent 2 = {1, 2, 3}
@@ -82,3 +91,22 @@ def test_final_time_shrinks_the_window_to_end_there():
         assert step.components.control_sequence.shape == (1, min(8, 10 - n), 6)
     # The warm start keeps the executed plan's tail: the shrinking window drops the zero padding.
     assert controller.plan.shape == (5, 6)
+
+
+def test_log_weights_of_nan_or_plus_infinity_are_refused_when_the_policy_is_built():
+    bad = torch.tensor([0.0, torch.inf], dtype=F64)
+    with pytest.raises(ValueError, match="log_weights must be finite or -inf .*, got inf for task 1"):
+        controllers(TARGETS, seed=0, log_weights={1: bad, 2: bad, 3: bad})
+    with pytest.raises(ValueError, match="log_weights must be finite or -inf .*, got nan for task 0"):
+        ComposedPolicy(ConstantModel(), torch.tensor([torch.nan, 0.0], dtype=F64))
+
+
+def test_an_unreachable_online_composite_gives_a_finite_plan_and_keeps_running():
+    est = PathIntegralEstimator(LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64)), WalledFinalCost(),
+                                horizon=5, dt=0.01, n_rollouts=100, generator=torch.Generator().manual_seed(0), allow_unreachable=True)
+    controller = RecedingHorizonController(est, log_weights=torch.tensor([0.5, 0.5], dtype=F64).log())
+    x = torch.tensor([[5.0], [-5.0]], dtype=F64)  # state 0: every rollout of both tasks has infinite cost
+    first = controller.act(x, 0.0)
+    assert first.ess[0] == 0 and torch.isfinite(first.control).all() and torch.isfinite(controller.plan).all()
+    second = controller.act(x, 0.01)  # the warm start from there is a plan like any other
+    assert torch.isneginf(second.log_z[0]) and torch.isfinite(second.log_z[1])

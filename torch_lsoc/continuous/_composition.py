@@ -16,31 +16,62 @@ from .._validate import as_float, check_shape
 from ._estimate import DesirabilityEstimate, effective_sample_size
 
 
+def check_log_weights(log_weights, n_tasks: int, dtype=None, device=None) -> Tensor:
+    """``log_weights`` as ``(F,)`` log task weights, each finite or ``-inf`` (a task left out, as
+    one-hot weights do) and not all ``-inf``; numbers and lists take ``dtype`` and ``device``."""
+    out = as_float("log_weights", log_weights, dtype, device)
+    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
+    allowed = torch.isfinite(out) | torch.isneginf(out)
+    if not bool(allowed.all() & ~torch.isneginf(out).all()):  # one sync
+        if not bool(allowed.all()):
+            task = int((~allowed).nonzero()[0, 0])
+            raise ValueError(f"log_weights must be finite or -inf (a task left out), got {out[task].item()} for task {task}")
+        raise ValueError(f"log_weights are -inf for all {n_tasks} tasks: the composite needs a task of positive weight")
+    return out
+
+
 def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> DesirabilityEstimate:
     """The composite task of ``F`` components as a one-task estimate.
 
     Args:
         estimate: ``F`` components at the same ``*B`` states and time.
-        log_weights: ``(F,)`` log task weights ``log w̃`` (e.g. ``kernel_log_weights``).
+        log_weights: ``(F,)`` log task weights ``log w̃`` (e.g. ``kernel_log_weights``), each finite
+            or ``-inf``, not all ``-inf``.
     Returns:
         ``log_z (1, *B)``, ``control (1, *B, nu)``; plan, sample weights and ESS when the components have them.
+        Where the composite's ``log Z`` is ``-inf`` (every weighted component unreachable) it
+        follows the components' convention (see
+        :func:`~torch_lsoc.continuous._path_integral.path_integral_estimate`): the components are
+        mixed by ``w̃`` alone, so sampled components' uniform weights give the rollouts' mean
+        control, and the ESS is 0.
     """
+    log_z = estimate.log_z
+    return compose_estimate_trusted(estimate, check_log_weights(log_weights, estimate.n_tasks, log_z.dtype, log_z.device))
+
+
+def compose_estimate_trusted(estimate: DesirabilityEstimate, log_weights: Tensor) -> DesirabilityEstimate:
+    """:func:`compose_estimate` with ``log_weights`` already checked by :func:`check_log_weights`
+    (a controller checks them once, not at every step)."""
     log_z = estimate.log_z
     log_weights = as_float("log_weights", log_weights, log_z.dtype, log_z.device)
     check_shape("log_weights", log_weights, (estimate.n_tasks,), " (one per component task)")
-    control = compose_controls(estimate.control, log_z, log_weights).unsqueeze(0)
+    composite_log_z = compose_log_z(log_z, log_weights)
+    unreachable = torch.isneginf(composite_log_z)
+    # There every log w̃_f + log Ẑ^f is -inf and their softmax NaN: mix by w̃ alone instead.
+    log_values = torch.where(unreachable, 0.0, log_z)
+    control = compose_controls(estimate.control, log_values, log_weights).unsqueeze(0)
     sequence = ess = log_sample_weights = None
     if estimate.control_sequence is not None:
         steps = estimate.control_sequence.shape[1]
         sequence = compose_controls(
-            estimate.control_sequence, log_z.unsqueeze(1).expand(log_z.shape[0], steps, *log_z.shape[1:]), log_weights
+            estimate.control_sequence, log_values.unsqueeze(1).expand(log_z.shape[0], steps, *log_z.shape[1:]), log_weights
         ).unsqueeze(0)
     if estimate.log_sample_weights is not None:
-        log_mix = log_mixing_weights(log_z, log_weights).unsqueeze(-1)
+        log_mix = log_mixing_weights(log_values, log_weights).unsqueeze(-1)
         log_sample_weights = torch.logsumexp(log_mix + estimate.log_sample_weights, dim=0, keepdim=True)
-        ess = effective_sample_size(log_sample_weights)
+        ess = torch.where(unreachable, 0.0, effective_sample_size(log_sample_weights))
     return DesirabilityEstimate(
-        log_z=compose_log_z(log_z, log_weights).unsqueeze(0),
+        log_z=composite_log_z.unsqueeze(0),
         control=control,
         ess=ess,
         control_sequence=sequence,

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from .._compose import compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
+from ._composition import check_log_weights
 from ._costs import member_positions, planar_norm
 
 
@@ -148,7 +149,8 @@ class ComposedFinalCost(TensorHolder):
 
     Args:
         components: an ``F``-task final cost.
-        log_weights: ``(F,)`` log task weights (e.g. :func:`torch_lsoc._compose.kernel_log_weights`).
+        log_weights: ``(F,)`` log task weights (e.g. :func:`torch_lsoc._compose.kernel_log_weights`),
+            each finite or ``-inf``, not all ``-inf``.
         lam: the temperature ``λ`` of the controller that uses it.
     """
 
@@ -157,8 +159,7 @@ class ComposedFinalCost(TensorHolder):
         self.n_tasks = 1
         self.nx = components.nx
         self.lam = check_positive_float("lam", lam)
-        self.log_weights = as_float("log_weights", log_weights, components.dtype, components.device)
-        check_shape("log_weights", self.log_weights, (components.n_tasks,), " (one per component task)")
+        self.log_weights = check_log_weights(log_weights, components.n_tasks, components.dtype, components.device)
 
     def __call__(self, x: Tensor) -> Tensor:
         return compose_final_cost(self.components(x), self.log_weights, self.lam).unsqueeze(0)

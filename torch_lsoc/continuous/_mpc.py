@@ -11,8 +11,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from .._validate import check_shape
-from ._composition import compose_estimate
+from ._composition import check_log_weights, compose_estimate_trusted
 from ._estimate import DesirabilityEstimate, DesirabilityModel
 from ._noise import ControlNoise
 from ._path_integral import PathIntegralEstimator
@@ -46,14 +45,6 @@ class Policy(Protocol):
         ...
 
 
-def _check_log_weights(log_weights, n_tasks: int, like) -> Tensor | None:
-    if log_weights is None:
-        return None
-    out = torch.as_tensor(log_weights, dtype=like.dtype, device=like.device)
-    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
-    return out
-
-
 class RecedingHorizonController:
     """MPPI-style receding-horizon path-integral control of one subsystem.
 
@@ -80,7 +71,8 @@ class RecedingHorizonController:
                  final_time: float | None = None, warm_start: bool = True):
         self.estimator = estimator
         self.nx, self.nu, self.horizon = estimator.nx, estimator.nu, estimator.horizon
-        self.log_weights = _check_log_weights(log_weights, estimator.n_tasks, estimator.noise.sigma)
+        sigma = estimator.noise.sigma
+        self.log_weights = None if log_weights is None else check_log_weights(log_weights, estimator.n_tasks, sigma.dtype, sigma.device)
         if self.log_weights is None and not 0 <= task < estimator.n_tasks:
             raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
         self.task = task
@@ -106,7 +98,7 @@ class RecedingHorizonController:
         self.plan = self.plan[:steps]
         # The plan is this controller's own (zeros, or its last estimate shifted): no need to check it.
         components = self.estimator._estimate(x, t, self.plan, steps, check_proposal=False)
-        executed = components.task(self.task) if self.log_weights is None else compose_estimate(components, self.log_weights)
+        executed = components.task(self.task) if self.log_weights is None else compose_estimate_trusted(components, self.log_weights)
         plan = executed.control_sequence[0]
         self.plan = torch.cat((plan[1:], torch.zeros_like(plan[:1])))
         return PolicyStep(plan[0], executed.log_z[0], executed.ess[0], components)
@@ -128,14 +120,14 @@ class ComposedPolicy:
         self.nu = model.nu
         self.nx = getattr(model, "nx", None)
         log_weights = torch.as_tensor(log_weights)
-        self.log_weights = _check_log_weights(log_weights, model.n_tasks, log_weights if log_weights.is_floating_point() else torch.zeros(()).double())
+        self.log_weights = check_log_weights(log_weights, model.n_tasks, log_weights.dtype if log_weights.is_floating_point() else torch.float64)
 
     def reset(self) -> None:
         """Stateless; present for the :class:`Policy` protocol."""
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
         components = self.model.estimate(x, t)
-        executed = compose_estimate(components, self.log_weights)
+        executed = compose_estimate_trusted(components, self.log_weights)
         return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)
 
 
@@ -156,7 +148,7 @@ class BlendedPolicy(ComposedPolicy):
         components = self.model.estimate(x, t)
         weights = torch.softmax(self.log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
         control = (weights * components.control).sum(0)
-        log_z = compose_estimate(components, self.log_weights).log_z[0]
+        log_z = compose_estimate_trusted(components, self.log_weights).log_z[0]
         return PolicyStep(control, log_z, None, components)
 
 
