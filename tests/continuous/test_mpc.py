@@ -4,14 +4,18 @@ import pytest
 import torch
 
 from torch_lsoc._compose import kernel_log_weights
+from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import (
+    BlendedPolicy,
     ComposedPolicy,
     ControlNoise,
     DesirabilityEstimate,
     LinearSDE,
     PathIntegralEstimator,
+    QuadraticFinalCost,
     RecedingHorizonController,
     compose_estimate,
+    subsystem_controllers,
 )
 
 from .oracles import F64, WalledFinalCost
@@ -110,3 +114,19 @@ def test_an_unreachable_online_composite_gives_a_finite_plan_and_keeps_running()
     assert first.ess[0] == 0 and torch.isfinite(first.control).all() and torch.isfinite(controller.plan).all()
     second = controller.act(x, 0.01)  # the warm start from there is a plan like any other
     assert torch.isneginf(second.log_z[0]) and torch.isfinite(second.log_z[1])
+
+
+@pytest.mark.parametrize("policy", [ComposedPolicy, BlendedPolicy])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_log_weights_given_as_numbers_take_the_dtype_of_the_models_estimates(policy, dtype):
+    x = torch.zeros(4, 5, dtype=dtype)
+    step = policy(ConstantModel(), [-0.5, -1.0]).act(x, 0.0)
+    reference = policy(ConstantModel(), torch.tensor([-0.5, -1.0], dtype=dtype)).act(x, 0.0)
+    assert step.control.dtype == dtype and torch.equal(step.control, reference.control) and torch.equal(step.log_z, reference.log_z)
+
+
+def test_a_noise_sigma_given_as_numbers_takes_the_dtype_of_the_agent_model():
+    graph, final = AgentGraph(2, [(1, 2)]), QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), weight=1.0)
+    built = subsystem_controllers(graph, LinearSDE.brownian(1, dtype=F64), {}, {1: final, 2: final}, [1.0], horizon=3, dt=0.1,
+                                  n_rollouts=8)
+    assert all(c.estimator.noise.sigma.dtype == F64 for c in built.values())

@@ -11,6 +11,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from .._validate import as_float
 from ._composition import check_log_weights, compose_estimate_trusted
 from ._estimate import DesirabilityEstimate, DesirabilityModel
 from ._noise import ControlNoise
@@ -112,21 +113,33 @@ class ComposedPolicy:
 
     Args:
         model: gives ``log_z (F, *B)`` and ``control (F, *B, nu)`` at ``(x, t)``.
-        log_weights: ``(F,)`` log task weights.
+        log_weights: ``(F,)`` log task weights; numbers take the dtype and device of the model's estimates.
     """
 
     def __init__(self, model: DesirabilityModel, log_weights: Tensor):
         self.model = model
         self.nu = model.nu
         self.nx = getattr(model, "nx", None)
-        log_weights = torch.as_tensor(log_weights)
-        self.log_weights = check_log_weights(log_weights, model.n_tasks, log_weights.dtype if log_weights.is_floating_point() else torch.float64)
+        # Numbers are kept in float64 and cast to the estimates' dtype and device at the first step
+        # (a model need not say its dtype before it estimates).
+        self._numbers = not (isinstance(log_weights, Tensor) and log_weights.is_floating_point())
+        self._given = check_log_weights(torch.as_tensor(log_weights, dtype=torch.float64) if self._numbers else log_weights,
+                                        model.n_tasks)
+        self.log_weights = self._given
 
     def reset(self) -> None:
         """Stateless; present for the :class:`Policy` protocol."""
 
-    def act(self, x: Tensor, t: float) -> PolicyStep:
+    def _estimate(self, x: Tensor, t: float) -> DesirabilityEstimate:
+        """The model's estimate at ``(x, t)``, with :attr:`log_weights` in its dtype and device where they came as numbers."""
         components = self.model.estimate(x, t)
+        log_z = components.log_z
+        if self._numbers and (self.log_weights.dtype, self.log_weights.device) != (log_z.dtype, log_z.device):
+            self.log_weights = self._given.to(log_z)
+        return components
+
+    def act(self, x: Tensor, t: float) -> PolicyStep:
+        components = self._estimate(x, t)
         executed = compose_estimate_trusted(components, self.log_weights)
         return PolicyStep(executed.control[0], executed.log_z[0], None if executed.ess is None else executed.ess[0], components)
 
@@ -145,7 +158,7 @@ class BlendedPolicy(ComposedPolicy):
     """
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
-        components = self.model.estimate(x, t)
+        components = self._estimate(x, t)
         weights = torch.softmax(self.log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
         control = (weights * components.control).sum(0)
         log_z = compose_estimate_trusted(components, self.log_weights).log_z[0]
@@ -162,14 +175,16 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         graph: the :class:`~torch_lsoc._graph.AgentGraph`.
         agent_dynamics: one agent's model; subsystem ``j`` stacks it over ``graph.subsystem(j)``.
         running_costs, final_costs: ``{agent j: q_j}`` and ``{agent j: h_j}`` on the joint state.
-        noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member.
+        noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member; numbers take the
+            dtype and device of ``agent_dynamics`` (of the final costs where the model holds no tensors).
         log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
         final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
         warm_start: see :class:`RecedingHorizonController`.
     """
+    like = agent_dynamics if getattr(agent_dynamics, "dtype", None) is not None else next(iter(final_costs.values()), None)
+    sigma = as_float("noise_sigma", noise_sigma, getattr(like, "dtype", None), getattr(like, "device", None))
     controllers = {}
     for agent, members in graph.subsystems().items():
-        sigma = torch.as_tensor(noise_sigma)
         noise = ControlNoise(sigma.repeat(len(members)), lam)
         estimator = PathIntegralEstimator(
             TeamDynamics.replicate(agent_dynamics, len(members)), noise, final_costs[agent], horizon=horizon, dt=dt,
