@@ -130,3 +130,17 @@ def test_a_noise_sigma_given_as_numbers_takes_the_dtype_of_the_agent_model():
     built = subsystem_controllers(graph, LinearSDE.brownian(1, dtype=F64), {}, {1: final, 2: final}, [1.0], horizon=3, dt=0.1,
                                   n_rollouts=8)
     assert all(c.estimator.noise.sigma.dtype == F64 for c in built.values())
+
+
+def test_a_warm_start_shorter_than_the_window_is_padded_with_zeros():
+    generator = torch.Generator().manual_seed(0)
+    est = PathIntegralEstimator(LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64)),
+                                QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), weight=1.0), horizon=5, dt=0.1, n_rollouts=64,
+                                generator=generator)
+    controller, x = RecedingHorizonController(est, final_time=1.0), torch.ones(3, 1, dtype=F64)
+    controller.act(x, 0.8)  # two steps to the final time: the kept plan has two steps
+    short, state = controller.plan.clone(), generator.get_state()
+    step = controller.act(x, 0.0)  # e.g. a new episode without reset(): a window of five
+    generator.set_state(state)
+    expected = est.estimate(x, 0.0, proposal=torch.cat((short, torch.zeros(3, 3, 1, dtype=F64))), horizon=5)
+    assert torch.equal(step.control, expected.control[0]) and torch.equal(step.log_z, expected.log_z[0])

@@ -141,3 +141,12 @@ def test_standard_normal_pairs_are_independent_and_float32_is_torch_randn():
         assert abs(torch.corrcoef(torch.stack((a, b)))[0, 1].item()) < 5 / math.sqrt(n)
     f32 = standard_normal((3, 5000), torch.Generator().manual_seed(7), torch.float32, torch.device("cpu"))
     assert torch.equal(f32, torch.randn((3, 5000), generator=torch.Generator().manual_seed(7), dtype=torch.float32))
+
+
+@pytest.mark.parametrize("steps", [1, 4])
+def test_an_open_loop_proposal_of_another_number_of_steps_is_refused(steps):
+    # One step would broadcast over the horizon while its Girsanov term ½ûᵀRû dt counted once.
+    dyn, noise = brownian()
+    with pytest.raises(ValueError, match=rf"an open-loop proposal must have horizon = 5 steps, got shape \({steps}, 3, 2\)"):
+        sample_rollouts(dyn, noise, torch.zeros(3, 2, dtype=F64), dt=0.1, horizon=5, n_rollouts=4,
+                        proposal=torch.full((steps, 3, 2), 2.0, dtype=F64))

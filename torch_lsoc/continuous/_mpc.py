@@ -51,7 +51,9 @@ class RecedingHorizonController:
 
     At every call it samples ``K`` rollouts around its plan (one shared proposal for all ``F``
     tasks), estimates every task, applies the first step of the executed task's plan and keeps the
-    rest, shifted by one step and padded with zero, as the next proposal (warm start).
+    rest, shifted by one step and padded with zero, as the next proposal (warm start). A plan
+    shorter than the next call's window (one shortened near ``final_time``, then a call at an
+    earlier time without :meth:`reset`) is padded with zeros to it.
 
     Without ``final_time`` the window is receding: the final cost is charged ``T`` steps ahead.
     With ``final_time`` (the paper's finite-horizon problem, final cost at ``t_f``) the window is
@@ -96,6 +98,8 @@ class RecedingHorizonController:
         batch, steps = x.shape[:-1], self.window(t)
         if self.plan is None or self.plan.shape[1:-1] != batch or not self.warm_start:
             self.plan = x.new_zeros(self.horizon, *batch, self.nu)
+        elif self.plan.shape[0] < steps:  # a call earlier than the last one, as a new episode without reset()
+            self.plan = torch.cat((self.plan, self.plan.new_zeros(steps - self.plan.shape[0], *self.plan.shape[1:])))
         self.plan = self.plan[:steps]
         # The plan is this controller's own (zeros, or its last estimate shifted): no need to check it.
         components = self.estimator._estimate(x, t, self.plan, steps, check_proposal=False)

@@ -74,7 +74,7 @@ def sample_rollouts(
     """Simulate ``dx = f dt + B(û dt + σ dw)`` ``K`` times from each start state.
 
     Inputs are trusted (see :class:`~torch_lsoc.continuous._path_integral.PathIntegralEstimator`
-    for the checked entry point).
+    for the checked entry point), except an open-loop proposal's number of steps.
 
     Args:
         x0: ``(*B, nx)`` start states.
@@ -99,6 +99,8 @@ def sample_rollouts(
         if proposal is None:
             controls, girsanov = _noise_velocity(noise, z, dt), x.new_zeros(*batch, K)
         else:
+            if proposal.shape[0] != T:  # one step would broadcast over all T, its ½ûᵀRû dt counted once
+                raise ValueError(f"an open-loop proposal must have horizon = {T} steps, got shape {tuple(proposal.shape)}")
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
             controls = _noise_velocity(noise, z, dt, plus=u_hat)
             girsanov = (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
