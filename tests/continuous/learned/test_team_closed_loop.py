@@ -1,5 +1,7 @@
 """The team's closed loop: against the subsystem's own closed loop where they must agree, and its training."""
 
+import copy
+
 import pytest
 import torch
 
@@ -11,6 +13,7 @@ from torch_lsoc.continuous.learned import (
     ValueNetwork,
     actuated_coordinates,
     closed_loop_costs,
+    save_checkpoint,
     team_closed_loop_costs,
 )
 from torch_lsoc.models import Unicycle
@@ -105,7 +108,6 @@ def test_training_lowers_the_team_cost_and_resumes_where_it_stopped(tmp_path):
                                      lr_final=3e-4, clip=10.0, dt=0.1, seed=4, checkpoint=checkpoint, checkpoint_every=3,
                                      callback=callback)  # fmt: skip
 
-    import copy
     whole = {1: copy.deepcopy(value), 2: copy.deepcopy(other)}
     history = trainer(whole).train()
     first, last = sum(history.cost[1][:3]) + sum(history.cost[2][:3]), sum(history.cost[1][-3:]) + sum(history.cost[2][-3:])
@@ -125,3 +127,48 @@ def test_training_lowers_the_team_cost_and_resumes_where_it_stopped(tmp_path):
     for j in (1, 2):
         for a, b in zip(again[j].parameters(), whole[j].parameters(), strict=True):
             assert torch.equal(a, b)
+
+
+def pair_trainer(values, checkpoint, running, sigma=SIGMA, **changed):
+    settings = {"steps": 4, "paths": 8, "lr": 3e-3, "lr_final": 3e-4, "clip": 10.0, "dt": 0.25, "seed": 4} | changed
+    start = torch.tensor([0.0, 0.5, 0.5, 0.1, 0.0, -0.5, 0.4, -0.1], dtype=F64)
+    return TeamClosedLoopTrainer(AgentGraph(2, [(1, 2)]), Unicycle(), ControlNoise(sigma, 0.5), values, {1: running, 2: running},
+                                 GaussianStarts(start, torch.full((8,), 0.05, dtype=F64)), checkpoint=checkpoint, **settings)  # fmt: skip
+
+
+@pytest.mark.parametrize("changed", [{"seed": 123}, {"lr": 0.1}, {"paths": 16}, {"steps": 1}, {"dt": 0.5}])
+def test_a_state_of_another_configuration_is_refused_naming_it(tmp_path, changed):
+    _, _, _, value, running = pair_problem()
+    path = tmp_path / "state.pt"
+    pair_trainer({1: copy.deepcopy(value), 2: copy.deepcopy(value)}, path, running).train()
+    values = {1: copy.deepcopy(value), 2: copy.deepcopy(value)}
+    with pytest.raises(ValueError, match=rf"another configuration \({next(iter(changed))} differ\)"):
+        pair_trainer(values, path, running, **changed).resume()
+    assert all(torch.equal(a, b) for a, b in zip(values[1].parameters(), value.parameters(), strict=True))
+
+
+def test_a_state_of_another_network_or_problem_is_refused_before_any_value_changes(tmp_path):
+    _, _, _, value, running = pair_problem()
+    path = tmp_path / "state.pt"
+    pair_trainer({1: copy.deepcopy(value), 2: copy.deepcopy(value)}, path, running).train()
+    other = pair_problem(seed=1)[3]
+    blended = ValueNetwork(value.final_cost, lam=0.5, t_final=2.0, width=16, dtype=F64, actuated=value.actuated.tolist(), actuated_scale=0.1,
+                           final_blend=0.3)  # fmt: skip
+    values = {1: copy.deepcopy(other), 2: blended}
+    with pytest.raises(ValueError, match=r"subsystem 2's value: holds another network \(final_blend: None when trained, 0.3 now\)"):
+        pair_trainer(values, path, running).resume()
+    assert all(torch.equal(a, b) for a, b in zip(values[1].parameters(), other.parameters(), strict=True))
+    with pytest.raises(ValueError, match="subsystem 1's value: was trained for another problem: its model noise σ"):
+        pair_trainer({1: copy.deepcopy(other), 2: copy.deepcopy(other)}, path, running, 2 * SIGMA).resume()
+
+
+def test_a_truncated_or_foreign_state_file_is_refused_naming_it(tmp_path):
+    _, team, noise, value, running = pair_problem()
+    path = tmp_path / "state.pt"
+    pair_trainer({1: copy.deepcopy(value), 2: copy.deepcopy(value)}, path, running).train()
+    (tmp_path / "half.pt").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="half.pt is not a readable team closed-loop training state"):
+        pair_trainer({1: copy.deepcopy(value), 2: copy.deepcopy(value)}, tmp_path / "half.pt", running).resume()
+    save_checkpoint(tmp_path / "value.pt", value, dynamics=team, noise=noise, running_cost=running)
+    with pytest.raises(ValueError, match="value.pt is not a torch_lsoc team closed-loop training state"):
+        pair_trainer({1: copy.deepcopy(value), 2: copy.deepcopy(value)}, tmp_path / "value.pt", running).resume()

@@ -11,6 +11,7 @@ The archive's CRCs are verified before anything is unpickled, so a corrupted wei
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import torch
@@ -91,16 +92,19 @@ def save_checkpoint(path, network, *, dynamics, noise, running_cost, training: d
     """Write ``network`` (and the optional ``training`` state) to ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "format": FORMAT,
+    payload = {"format": FORMAT, **network_record(network, dynamics, noise, running_cost), "training": training}
+    write_atomic(path, lambda f: torch.save(payload, f))
+    return path
+
+
+def network_record(network, dynamics, noise, running_cost) -> dict:
+    """What a checkpoint holds of ``network``: its kind, architecture (with dtype), ``state_dict`` and problem fingerprint."""
+    return {
         "kind": type(network).__name__,
         "architecture": {**network.architecture, "dtype": str(network.dtype).removeprefix("torch.")},
         "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
         "fingerprint": problem_fingerprint(network, dynamics, noise, running_cost),
-        "training": training,
     }
-    write_atomic(path, lambda f: torch.save(payload, f))
-    return path
 
 
 def read_checkpoint(path) -> dict:
@@ -128,6 +132,23 @@ def architecture_mismatch(payload: dict, network) -> str | None:
     if not changed:
         return None
     return ", ".join(f"{k}: {saved.get(k)!r} when trained, {ours.get(k)!r} now" for k in changed)
+
+
+def resume_mismatch(record: dict, network, dynamics, noise, running_cost) -> str | None:
+    """Why ``network`` may not take the saved :func:`network_record` ``record`` (its kind, architecture,
+    dtype or problem differ), described after the file's name, or ``None``; ``network`` is left as it was."""
+    differs = architecture_mismatch(record, network)
+    if differs is not None:
+        return f"holds another network ({differs}): resume with the same one or start a new checkpoint"
+    fp = record["fingerprint"]
+    for key in ("nx", "n_tasks", "n_params"):  # what the weights' shapes follow: checked before they are loaded
+        if fp[key] != getattr(network, key):
+            return f"was trained for another problem: its {key} is {fp[key]}, the network's {getattr(network, key)}"
+    # The fingerprint's probes come from the saved normalisation: taken on a copy, so the network is not touched.
+    candidate = copy.deepcopy(network)
+    candidate.load_state_dict(record["state_dict"])
+    differs = fingerprint_mismatch(fp, problem_fingerprint(candidate, dynamics, noise, running_cost), network.dtype)
+    return None if differs is None else f"was trained for another problem: its {differs}"
 
 
 def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None, dtype=None):

@@ -28,16 +28,20 @@ from tqdm import tqdm
 
 from ..._atomic import write_atomic
 from ..._graph import AgentGraph
+from ..._safe_load import load_checked
 from ..._validate import check_positive_float, check_positive_int, grid_steps
 from .._dynamics import ControlAffineSDE
 from .._gradient import lsoc_control
 from .._noise import ControlNoise
 from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
+from ._checkpoint import network_record, resume_mismatch
 from ._losses import check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
 from ._training import TrainingDiverged, step_done
+
+STATE_FORMAT = "torch_lsoc.team_closed_loop_state/1"
 
 
 def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, noise: ControlNoise, values: Mapping[int, object],
@@ -128,7 +132,7 @@ class TeamClosedLoopTrainer:
         tasks: for conditioned values, a sampler of one agent's task parameters ``(B, p_a)`` (each
             subsystem's are its members' repeated), or ``None`` (paths follow tasks ``b mod F``).
         checkpoint: a file for the training state (written atomically every ``checkpoint_every``
-            steps and at the end); training resumes from it where it exists.
+            steps and at the end); training resumes from it where it exists (see :meth:`resume`).
         callback: ``callback(step, record)`` after every step.
     """
 
@@ -152,14 +156,15 @@ class TeamClosedLoopTrainer:
         if len(self.n_tasks) != 1:
             raise ValueError(f"every subsystem's value must have the same number of tasks, got {sorted(self.n_tasks)}")
         (self.n_tasks,) = self.n_tasks
-        self.starts, self.tasks = starts, tasks
+        self.starts, self.tasks, self.seed = starts, tasks, int(seed)
+        self.lr, self.lr_final = check_positive_float("lr", lr), check_positive_float("lr_final", lr_final)
         self.members = graph.subsystems()
         self.models = subsystem_models(graph, agent_dynamics, noise)
         self.parameters = [p for value in self.values.values() for p in value.parameters()]
-        self.optimizer = torch.optim.Adam(self.parameters, lr=check_positive_float("lr", lr))
-        self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.steps, eta_min=lr_final)
+        self.optimizer = torch.optim.Adam(self.parameters, lr=self.lr)
+        self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.steps, eta_min=self.lr_final)
         device = next(iter(self.values.values())).device
-        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.generator = torch.Generator(device=device).manual_seed(self.seed)
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.checkpoint_every, self.callback = int(checkpoint_every), callback
         self.step = 0
@@ -187,8 +192,15 @@ class TeamClosedLoopTrainer:
             cost_part[j], residual_part[j] = cost.item(), residual.item()
         return total, cost_part, residual_part
 
+    def config(self) -> dict:
+        """What the training state depends on, beside the values and the problem (checked on resume)."""
+        return {"steps": self.steps, "paths": self.paths, "lr": self.lr, "lr_final": self.lr_final, "clip": self.clip, "dt": self.dt,
+                "quadrature": self.quadrature, "seed": self.seed, "conditioned": self.tasks is not None}  # fmt: skip
+
     def state(self) -> dict:
-        return {"step": self.step, "values": {str(j): v.state_dict() for j, v in self.values.items()},
+        # Each value as a checkpoint holds it (kind, architecture, weights, problem fingerprint): checked on resume.
+        values = {str(j): network_record(v, *self.models[j], self.running[j]) for j, v in self.values.items()}
+        return {"format": STATE_FORMAT, "config": self.config(), "step": self.step, "values": values,
                 "optimizer": self.optimizer.state_dict(), "schedule": self.schedule.state_dict(),
                 "generator": self.generator.get_state(), "history": vars(self.history)}  # fmt: skip
 
@@ -198,14 +210,30 @@ class TeamClosedLoopTrainer:
             write_atomic(self.checkpoint, lambda f: torch.save(self.state(), f))
 
     def resume(self) -> bool:
-        """Load the checkpoint's state where there is one; ``True`` if it did."""
+        """Load the checkpoint's state where there is one; ``True`` if it did.
+
+        As :meth:`~._training.ValueTrainer.resume`, everything is checked before any value is
+        touched: the configuration, and each value's kind, architecture, dtype and problem.
+        """
         if self.checkpoint is None or not self.checkpoint.is_file():
             return False
-        state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
+        state = load_checked(self.checkpoint, "team closed-loop training state")
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{self.checkpoint} is not a torch_lsoc team closed-loop training state ({STATE_FORMAT}): "
+                             "delete it to start the stage afresh")
+        saved, ours = state["config"], self.config()
+        if saved != ours:
+            changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
+            raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
+                             "resume with the same one or start a new checkpoint")
         if set(state["values"]) != {str(j) for j in self.values}:
             raise ValueError(f"{self.checkpoint} holds the values of subsystems {sorted(state['values'])}, not {sorted(self.values)}")
         for j, value in self.values.items():
-            value.load_state_dict(state["values"][str(j)])
+            differs = resume_mismatch(state["values"][str(j)], value, *self.models[j], self.running[j])
+            if differs is not None:
+                raise ValueError(f"{self.checkpoint}: subsystem {j}'s value: {differs}")
+        for j, value in self.values.items():
+            value.load_state_dict(state["values"][str(j)]["state_dict"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.schedule.load_state_dict(state["schedule"])
         self.generator.set_state(state["generator"])

@@ -14,7 +14,6 @@ reproduces the uninterrupted one exactly (the random stream is part of the state
 
 from __future__ import annotations
 
-import copy
 import math
 import sys
 import time
@@ -27,7 +26,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int, grid_steps
-from ._checkpoint import architecture_mismatch, fingerprint_mismatch, problem_fingerprint, read_checkpoint, save_checkpoint
+from ._checkpoint import read_checkpoint, resume_mismatch, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
@@ -423,19 +422,9 @@ class ValueTrainer:
             changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
             raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
                              "resume with the same one or start a new checkpoint")
-        differs = architecture_mismatch(payload, self.network)
+        differs = resume_mismatch(payload, self.network, self.dynamics, self.noise, self.running_cost)
         if differs is not None:
-            raise ValueError(f"{self.checkpoint} holds another network ({differs}): resume with the same one or start a new checkpoint")
-        fp = payload["fingerprint"]
-        for key in ("nx", "n_tasks", "n_params"):  # what the weights' shapes follow: checked before they are loaded
-            if fp[key] != getattr(self.network, key):
-                raise ValueError(f"{self.checkpoint} was trained for another problem: its {key} is {fp[key]}, the network's {getattr(self.network, key)}")
-        # The fingerprint's probes come from the saved normalisation: taken on a copy, so a refusal leaves the network as it was.
-        candidate = copy.deepcopy(self.network)
-        candidate.load_state_dict(payload["state_dict"])
-        differs = fingerprint_mismatch(fp, problem_fingerprint(candidate, self.dynamics, self.noise, self.running_cost), self.network.dtype)
-        if differs is not None:
-            raise ValueError(f"{self.checkpoint} was trained for another problem: its {differs}")
+            raise ValueError(f"{self.checkpoint} {differs}")
         self.network.load_state_dict(payload["state_dict"])
         if int(training.get("phase", 1)) == 2:
             self.start_phase_two()
