@@ -2,9 +2,10 @@
 
 import math
 
+import pytest
 import torch
 
-from torch_lsoc.continuous import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost
+from torch_lsoc.continuous import ComposedFinalCost, DistanceFinalCost, QuadraticFinalCost, TargetDistanceFinalCost
 
 from .oracles import F64
 
@@ -42,3 +43,11 @@ def test_the_quadratic_cost_gradient_is_autograds_for_a_non_symmetric_matrix():
     for f in range(2):
         (auto,) = torch.autograd.grad(h(x)[f].sum(), x)
         torch.testing.assert_close(grad[f], auto, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("position_dims", [(3, 4), (1, 1), (0, 2), (-1, 0)])
+def test_distance_final_costs_refuse_position_dims_that_are_not_two_adjacent_member_indices(position_dims):
+    with pytest.raises(ValueError, match=r"position_dims must be two adjacent state indices below 4"):
+        DistanceFinalCost(torch.zeros(1, 1, 2, dtype=F64), scale=2.0, position_dims=position_dims)
+    with pytest.raises(ValueError, match=r"position_dims must be two adjacent state indices below 4"):
+        TargetDistanceFinalCost(1, scale=2.0, position_dims=position_dims)

@@ -30,16 +30,21 @@ def planar_norm(d: Tensor) -> Tensor:
     return ((d * d) @ d.new_ones(2)).sqrt_()
 
 
+def position_slice(position_dims: tuple[int, int], nx_member: int) -> slice:
+    """The slice of a member's planar position: ``position_dims`` must be two adjacent indices below ``nx_member``."""
+    lo, hi = position_dims
+    if hi != lo + 1 or not 0 <= lo < hi < nx_member:
+        raise ValueError(f"position_dims must be two adjacent state indices below {nx_member}, got {position_dims}")
+    return slice(lo, hi + 1)
+
+
 class _PositionCost(TensorHolder):
     time_invariant = True  # q(x, t) = q(x): rollouts may evaluate all steps in one call
 
     def __init__(self, n_members: int, nx_member: int, position_dims: tuple[int, int]):
         self.n_members, self.nx_member = int(n_members), int(nx_member)
         self.nx = self.n_members * self.nx_member
-        lo, hi = position_dims
-        if hi != lo + 1 or not 0 <= lo < hi < self.nx_member:
-            raise ValueError(f"position_dims must be two adjacent state indices below {self.nx_member}, got {position_dims}")
-        self.position_dims = slice(lo, hi + 1)
+        self.position_dims = position_slice(position_dims, self.nx_member)
 
     def _positions(self, x: Tensor, members: Tensor | slice) -> Tensor:
         """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members`` (a tensor of

@@ -14,7 +14,7 @@ from torch import Tensor
 from .._compose import compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
 from ._composition import check_log_weights
-from ._costs import member_positions, planar_norm
+from ._costs import member_positions, planar_norm, position_slice
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -112,7 +112,7 @@ class DistanceFinalCost(TensorHolder):
     Args:
         targets: ``(F, M, 2)`` target position of every member in every task.
         scale, offset, bonus: ``d``, ``c``, ``α`` as scalars or ``(F,)``.
-        nx_member, position_dims: the member state size and its position indices.
+        nx_member, position_dims: the member state size and its position indices (two adjacent, below ``nx_member``).
     """
 
     def __init__(self, targets, scale, offset=0.0, bonus=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
@@ -122,8 +122,7 @@ class DistanceFinalCost(TensorHolder):
         self.n_tasks, self.n_members = self.targets.shape[:2]
         self.nx_member = int(nx_member)
         self.nx = self.n_members * self.nx_member
-        lo, hi = position_dims
-        self.position_dims = slice(lo, hi + 1)
+        self.position_dims = position_slice(position_dims, self.nx_member)
         self.scale = _per_task("scale", scale, self.n_tasks, self.targets)
         self.offset = _per_task("offset", offset, self.n_tasks, self.targets)
         self.bonus = _per_task("bonus", bonus, self.n_tasks, self.targets)
@@ -174,14 +173,13 @@ class TargetDistanceFinalCost(TensorHolder):
 
     Args:
         n_members: ``M``; scale, offset, bonus: ``d``, ``c₀``, ``α`` (scalars, shared by every task).
-        nx_member, position_dims: the member state size and its position indices.
+        nx_member, position_dims: the member state size and its position indices (two adjacent, below ``nx_member``).
     """
 
     def __init__(self, n_members: int, scale, offset=0.0, bonus=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
         self.n_members, self.nx_member = int(n_members), int(nx_member)
         self.nx, self.n_params = self.n_members * self.nx_member, 2 * self.n_members
-        lo, hi = position_dims
-        self.position_dims = slice(lo, hi + 1)
+        self.position_dims = position_slice(position_dims, self.nx_member)
         self.scale = as_float("scale", scale, dtype, device)
         self.offset = as_float("offset", offset, self.scale.dtype, self.scale.device)
         self.bonus = as_float("bonus", bonus, self.scale.dtype, self.scale.device)
