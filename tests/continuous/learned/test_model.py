@@ -67,3 +67,19 @@ def test_kernel_blend_mixes_the_feedback_controls_with_constant_weights():
     controls = model.estimate(x, 2.0).control
     torch.testing.assert_close(step.control, 0.3 * controls[0] + 0.7 * controls[1], rtol=1e-14, atol=1e-14)
     assert not torch.allclose(step.control, ComposedPolicy(model, log_w).act(x, 2.0).control)
+
+
+@pytest.mark.parametrize(("log_w", "message"), [([float("nan"), 0.0], r"finite or -inf .* got nan for task 0"),
+                                                ([0.0, float("inf")], r"finite or -inf .* got inf for task 1"),
+                                                ([-float("inf"), -float("inf")], "-inf for all 2 tasks")])
+def test_composite_log_weights_that_are_no_weights_are_refused(log_w, message):
+    net, _, _ = team_value()
+    with pytest.raises(ValueError, match=message):
+        composite_log_z(net, torch.tensor(log_w, dtype=F64))
+
+
+def test_a_composite_with_one_task_left_out_is_that_task():
+    net, _, _ = team_value()
+    x = torch.randn(6, 8, dtype=F64) + 1
+    torch.testing.assert_close(composite_log_z(net, torch.tensor([-float("inf"), 0.0], dtype=F64))(x, 2.0)[0], net.log_z(x, 2.0)[1],
+                               rtol=0, atol=0)

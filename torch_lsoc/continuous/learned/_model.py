@@ -14,7 +14,8 @@ import torch
 from torch import Tensor
 
 from ..._compose import compose_log_z
-from ..._validate import as_float, check_compatible, check_shape
+from ..._validate import check_compatible
+from .._composition import check_log_weights
 from .._dynamics import ControlAffineSDE
 from .._estimate import DesirabilityEstimate
 from .._gradient import lsoc_control
@@ -52,7 +53,7 @@ def composite_log_z(value, log_weights: Tensor) -> Callable[[Tensor, float], Ten
     """Theorem 2 on learned heads as a function: ``log Z_new(x, t) = logsumexp_f(log w̃_f + log Z_θ^f)``, ``(1, *B)``.
 
     Wrapped in :class:`~.._gradient.GradientDesirability` its autograd control equals ``Σ_f W_f u^f``.
+    ``log_weights (F,)``: each finite or ``-inf`` (a task left out), not all ``-inf``.
     """
-    log_weights = as_float("log_weights", log_weights, value.dtype, value.device)
-    check_shape("log_weights", log_weights, (value.n_tasks,), " (one per learned task)")
+    log_weights = check_log_weights(log_weights, value.n_tasks, value.dtype, value.device)
     return lambda x, t: compose_log_z(value.log_z(x, t), log_weights).unsqueeze(0)
