@@ -20,3 +20,13 @@ def test_a_full_sigma_and_a_matching_weight_are_accepted_and_a_wrong_one_refused
     torch.testing.assert_close(ControlNoise(sigma, 0.7, R).control_weight, R, rtol=1e-14, atol=0)
     with pytest.raises(ValueError, match=r"LSOC condition λR⁻¹ = σσᵀ violated: R σσᵀ / λ differs from the identity by 1 "):
         ControlNoise(sigma, 0.7, 2 * R)
+
+
+def test_later_in_place_changes_of_the_callers_sigma_and_weight_leave_the_noise_as_built():
+    sigma = torch.tensor([[1.0, 0.0], [0.3, 1.0]], dtype=F64)
+    R = 0.7 * torch.linalg.inv(sigma @ sigma.T)
+    noise, expected = ControlNoise(sigma, 0.7, R), sigma.clone()
+    sigma.mul_(2.0), R.mul_(3.0)
+    assert torch.equal(noise.sigma, expected)
+    # The LSOC condition still holds, to rounding, between the σ the rollouts use and the R of the Girsanov term.
+    torch.testing.assert_close(noise.control_weight @ noise.sigma @ noise.sigma.T / noise.lam, torch.eye(2, dtype=F64), rtol=0, atol=1e-14)

@@ -32,7 +32,9 @@ class ControlNoise(TensorHolder):
         if raw.ndim not in (1, 2):
             raise ValueError(f"sigma must be (nu,) per channel or (nu, nu), got shape {tuple(raw.shape)}")
         nu = raw.shape[0]
-        self.sigma = noise_matrix("sigma", raw, nu)
+        # Private copies of σ and R: σσᵀ, R and Rσ are derived from them once, here, so a later
+        # in-place change of the caller's tensors must not reach the rollouts' σ alone.
+        self.sigma = noise_matrix("sigma", raw, nu).clone()
         self.nu = nu
         self.covariance = self.sigma @ self.sigma.T
         if control_weight is None:
@@ -47,7 +49,7 @@ class ControlNoise(TensorHolder):
                     f"LSOC condition λR⁻¹ = σσᵀ violated: R σσᵀ / λ differs from the identity by {error:.3g} "
                     f"(tolerance {rtol:g}); R = {weight.tolist()}, σσᵀ = {self.covariance.tolist()}, λ = {self.lam}"
                 )
-            self.control_weight = weight
+            self.control_weight = weight.clone()
         # R σ, used by the Girsanov term ûᵀRσ dw of every rollout step.
         self.weight_sigma = self.control_weight @ self.sigma
         # A diagonal σ (the usual per-channel case) lets rollouts scale noise elementwise, without a matmul.
