@@ -84,6 +84,9 @@ def test_conditioned_network_at_fixed_tasks_is_an_f_task_value():
     torch.testing.assert_close(fixed.log_z(x, 20.0), -family.tasks(targets)(x) / 0.0125, rtol=1e-14, atol=0)
     with pytest.raises(ValueError, match=r"params must be \(\*B, p\) with p = 4"):
         net.tasks(targets[:, :2])
+    # As value_and_grad does: float32 targets would be rounded before a float64 network used them.
+    with pytest.raises(ValueError, match=r"params must be .* torch.float64 on cpu; got \(2, 4\) torch.float32"):
+        net.tasks(targets.float())
 
 
 def test_target_family_matches_the_fixed_task_final_cost():

@@ -425,7 +425,7 @@ class ConditionedValueNetwork(_LearnedValue):
         """The network at ``F`` fixed tasks ``params (F, p)``: an ``F``-task value like :class:`ValueNetwork`."""
         if params.ndim != 2:
             raise ValueError(f"params must be (F, p), got shape {tuple(params.shape)}")
-        self._check_params(params, params.new_empty(self.nx))
+        self._check_params(params, self.x_mean)  # the network's dtype and device
         return TaskValues(self, params)
 
 
