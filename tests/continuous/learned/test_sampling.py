@@ -1,5 +1,7 @@
 """Start and task distributions: draws inside their boxes, on their trajectories, mixed in proportion."""
 
+import math
+
 import pytest
 import torch
 
@@ -36,3 +38,16 @@ def test_mixed_starts_draw_each_part_in_proportion():
     assert share == pytest.approx(0.75, abs=4 * (0.75 * 0.25 / 4000) ** 0.5)  # 4 s.e. of a binomial share
     with pytest.raises(ValueError, match="weights must be 2 non-negative numbers with a positive sum"):
         MixedStarts([left, right], weights=[0.0, 0.0])
+
+
+def test_start_settings_that_are_not_numbers_are_refused():
+    states, times = torch.zeros(3, 2, 2, dtype=F64), torch.tensor([0.0, 0.5, 1.0], dtype=F64)
+    with pytest.raises(ValueError, match="std must be finite, got nan"):
+        TrajectoryStarts(states, times, math.nan)
+    with pytest.raises(ValueError, match=r"times must be finite, got nan at index \(1,\)"):
+        TrajectoryStarts(states, torch.tensor([0.0, math.nan, 1.0], dtype=F64))
+    for latest in (math.nan, math.inf, -1.0):
+        with pytest.raises(ValueError, match="latest must be finite and >= 0"):
+            BoxStarts([0.0], [1.0], latest=latest, dtype=F64)
+        with pytest.raises(ValueError, match="latest must be finite and >= 0"):
+            GaussianStarts([0.0], [1.0], latest=latest, dtype=F64)

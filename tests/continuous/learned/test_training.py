@@ -208,6 +208,18 @@ def test_bad_configurations_are_refused_before_work():
         ValueTrainer(network, dynamics, ControlNoise(torch.ones(1, dtype=F64), 2.0), None, starts, TrainingConfig())
     with pytest.raises(ValueError, match="per-channel values"):
         ValueTrainer(network, dynamics, noise, None, starts, TrainingConfig(exploration=(0.1, 0.2)))
+    # Each of these trained into "non-finite loss ... lower lr or clip", or drew NaN restarts.
+    for key, value in (("exploration", math.nan), ("exploration", math.inf), ("exploration", (0.1, -0.1)),
+                       ("restart_noise", math.nan), ("restart_noise", -0.1)):
+        with pytest.raises(ValueError, match=f"{key} must be finite and >= 0 on every channel"):
+            TrainingConfig(**{key: value})
+
+
+def test_start_times_beyond_the_final_time_are_refused_not_clamped():
+    network, dynamics, noise, _ = brownian()
+    late = GaussianStarts(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), latest=5.0)
+    with pytest.raises(ValueError, match=r"start times in \[.*\], outside \[0, t_f\] = \[0, 1\]"):
+        ValueTrainer(network, dynamics, noise, None, late, TrainingConfig(steps=2, paths=8, dt=0.25)).train()
 
 
 def test_a_trained_network_trained_further_keeps_its_normalisation():

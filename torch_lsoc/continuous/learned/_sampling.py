@@ -5,6 +5,7 @@ Shapes: ``n`` paths, ``nx`` state dim, ``p`` task parameters.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import torch
@@ -43,6 +44,12 @@ def _box(name: str, low, high, dtype, device) -> tuple[Tensor, Tensor]:
     return low, high
 
 
+def _latest(latest) -> float:
+    if not (latest >= 0 and math.isfinite(latest)):
+        raise ValueError(f"latest must be finite and >= 0, got {latest}")
+    return float(latest)
+
+
 class BoxStarts(TensorHolder):
     """States uniform in the box ``[low, high]`` and times uniform in ``[0, latest]``.
 
@@ -54,9 +61,7 @@ class BoxStarts(TensorHolder):
     def __init__(self, low, high, latest: float = 0.0, *, dtype=None, device=None):
         self.low, self.high = _box("BoxStarts", low, high, dtype, device)
         self.nx = self.low.shape[0]
-        if not latest >= 0:
-            raise ValueError(f"latest must be >= 0, got {latest}")
-        self.latest = float(latest)
+        self.latest = _latest(latest)
 
     def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         u = torch.rand((n, self.nx), generator=generator, dtype=self.low.dtype, device=self.low.device)
@@ -82,9 +87,7 @@ class GaussianStarts(TensorHolder):
         if bool((self.std < 0).any()):
             raise ValueError(f"std must be >= 0, got {self.std.tolist()}")
         self.nx = self.mean.shape[0]
-        if not latest >= 0:
-            raise ValueError(f"latest must be >= 0, got {latest}")
-        self.latest = float(latest)
+        self.latest = _latest(latest)
 
     def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         z = torch.randn((n, self.nx), generator=generator, dtype=self.mean.dtype, device=self.mean.device)
@@ -155,10 +158,12 @@ class TrajectoryStarts(TensorHolder):
         check_finite("states", self.states)
         self.times = as_float("times", times, self.states.dtype, self.states.device)
         check_shape("times", self.times, (self.states.shape[0],), " (T+1,)")
+        check_finite("times", self.times)
         if self.states.shape[0] < 2:
             raise ValueError("states must hold at least two steps (T+1 >= 2)")
         self.nx = self.states.shape[-1]
         self.std = as_float("std", std, self.states.dtype, self.states.device).expand(self.nx).clone()
+        check_finite("std", self.std)
         if bool((self.std < 0).any()):
             raise ValueError(f"std must be >= 0, got {self.std.tolist()}")
 

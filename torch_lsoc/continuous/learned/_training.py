@@ -124,6 +124,10 @@ class TrainingConfig:
             value = getattr(self, key)
             if value is not None and not isinstance(value, (int, float)):
                 object.__setattr__(self, key, tuple(float(v) for v in value))
+        for key in ("exploration", "restart_noise"):  # s.d.s: NaN or inf would surface only as a diverged loss
+            value = getattr(self, key)
+            if not all(math.isfinite(v) and v >= 0 for v in (value if isinstance(value, tuple) else (value,))):
+                raise ValueError(f"{key} must be finite and >= 0 on every channel, got {value!r}")
         for key in ("steps", "paths", "reuse", "relative_entropy_paths", "substeps"):
             check_positive_int(key, getattr(self, key))
         if isinstance(self.relative_entropy_steps, bool) or not isinstance(self.relative_entropy_steps, int) or self.relative_entropy_steps < 0:
@@ -199,7 +203,7 @@ class ValueTrainer:
     Args:
         network: the learned value (its final cost defines the tasks).
         dynamics, noise, running_cost: the problem the tasks share (``noise.lam`` must be the network's λ).
-        starts: where training paths start (:mod:`._sampling`).
+        starts: where training paths start (:mod:`._sampling`), at times in ``[0, t_f]``.
         config: :class:`TrainingConfig`.
         tasks: for a conditioned network, the distribution of task parameters.
         normalise_from: states ``(*, nx)`` spanning the region the value is wanted on; the inputs
@@ -243,8 +247,6 @@ class ValueTrainer:
         self.network, self.dynamics, self.noise, self.running_cost = network, dynamics, noise, running_cost
         self.starts, self.closed_loop_starts, self.tasks, self.config = starts, closed_loop_starts, tasks, config
         self.exploration = exploration_vector(config.exploration, noise.nu, network)
-        if bool((self.exploration < 0).any()):
-            raise ValueError(f"exploration must be >= 0, got {self.exploration.tolist()}")
         self.control_limit = None if config.control_limit is None else exploration_vector(config.control_limit, noise.nu, network)
         if self.control_limit is not None and not bool((self.control_limit > 0).all()):
             raise ValueError(f"control_limit must be positive, got {self.control_limit.tolist()}")
@@ -274,6 +276,11 @@ class ValueTrainer:
         ``None``) and the task each path follows."""
         x0, t0 = starts.sample(n, self.generator)
         check_compatible(network=self.network, starts=x0)
+        # A start outside [0, t_f] would be clamped to the grid's first or last step: refused instead.
+        t_final, slack = self.network.t_final, 1e-9 * max(1.0, self.network.t_final)
+        low, high = torch.stack(t0.aminmax()).tolist()  # one sync per batch
+        if not (low >= -slack and high <= t_final + slack):
+            raise ValueError(f"the start distribution gave start times in [{low:g}, {high:g}], outside [0, t_f] = [0, {t_final:g}]")
         start = torch.round(t0 / dt).long().clamp(0, n_steps - 1)
         params = None if self.tasks is None else self.tasks.sample(n, self.generator)
         return x0, start, params, torch.arange(n, device=x0.device) % self.network.n_tasks
