@@ -25,6 +25,13 @@ from ._gmres import gmres
 from ._operator import Buffers
 from ._problem import FirstExitProblem
 
+# Roundings of the dtype in one residual ``T(L) - L`` relative to ``1 + |L|`` (its log, sums,
+# ``-q/λ`` and shift): slow float32 chains (exit times 40–11 000 steps) came out up to
+# 3.3 ``ε max t`` from the solution, the floor below is at least 2.4× that.
+ROUND_OFF_RESIDUAL = 8
+# The exit times are needed to within this relative GMRES residual: the floor is an order of magnitude.
+EXIT_TIME_RTOL = 0.1
+
 
 class KrylovRun:
     """Newton steps from a settled fixed-point iterate.
@@ -33,6 +40,12 @@ class KrylovRun:
     GMRES solved the step exactly. A step GMRES solved only to relative residual ``r`` (its budget
     ran out, or it stagnated) is off the exact Newton step by about ``r |δ|``, so the estimate is
     ``|δ| / (1 - r)``: an inexact step never passes for convergence.
+
+    Nor can a step below the dtype's round-off: the residual ``T(L) - L`` it solves for is
+    computed to a few roundings ``ε`` (relative to ``1 + |L|``), and ``(I - Π)^{-1}`` carries that
+    to the solution amplified by up to the longest expected time to exit under the policy, ``t``
+    with ``(I - Π) t = 1``. :meth:`round_off` is that floor, ``ROUND_OFF_RESIDUAL ε max t``; the
+    solver makes it part of the estimate it reports.
     """
 
     def __init__(self, problem: FirstExitProblem, log_z: Tensor, restart: int):
@@ -47,11 +60,10 @@ class KrylovRun:
     def step(self, rtol: float, max_matvecs: int) -> float:
         """One Newton step; returns its relative size (the error of the previous iterate)."""
         problem, log_z = self.problem, self.log_z
-        n_tasks = log_z.shape[0]
-        active = (problem.interior & torch.isfinite(log_z)).reshape(n_tasks, -1)
-        residual = torch.where(active, (bellman_update(problem, log_z, self.buffers) - log_z).reshape(n_tasks, -1), 0)
+        active = self._active()
+        residual = torch.where(active, (bellman_update(problem, log_z, self.buffers) - log_z).reshape(active.shape), 0)
         delta, used, linear_residual = gmres(
-            evaluation_operator(signed_policy_expectation(log_z, problem.passive, self.buffers)[0], log_z.shape, active),
+            self._evaluation(active),
             residual,
             rtol=rtol,
             restart=self.restart,
@@ -66,3 +78,47 @@ class KrylovRun:
         r = float(linear_residual.max())
         self.error_estimate = size / (1 - r) if r < 1 else math.inf
         return size
+
+    def round_off(self, tol: float, max_matvecs: int) -> float:
+        """The error floor of the present iterate in its dtype, ``ROUND_OFF_RESIDUAL ε max t`` (see the
+        class). ``t`` is bounded by the costs alone where that bound keeps the floor within ``tol``
+        (no operator application), else solved for by GMRES in at most ``max_matvecs`` applications
+        (counted in ``matvecs``); ``inf`` where it did not get there within them."""
+        eps = torch.finfo(self.log_z.dtype).eps
+        bounded = ROUND_OFF_RESIDUAL * eps * self._exit_time_bound()
+        if bounded <= tol:
+            return bounded
+        active = self._active()
+        exit_time, used, r = gmres(self._evaluation(active), active.to(self.log_z.dtype), rtol=EXIT_TIME_RTOL,
+                                   restart=self.restart, max_matvecs=max_matvecs)
+        self.matvecs += used
+        r = float(r.max()) if r.numel() else 0.0
+        if r > EXIT_TIME_RTOL:
+            return bounded
+        # A GMRES residual r leaves t short by about r ‖t‖ at most: 1/(1 - r) covers it.
+        worst = float(exit_time.abs().max()) if exit_time.numel() else 0.0
+        return min(bounded, ROUND_OFF_RESIDUAL * eps * worst / (1 - r))
+
+    def _exit_time_bound(self) -> float:
+        """An upper bound of the expected steps to exit under the policy of the solution, from
+        its cost: ``V = -λ L ≥ q_min E[steps] + min h`` (the KL terms are ``≥ 0``), so
+        ``E[steps] ≤ λ (max_b L_b - L) / q_min`` per task; ``inf`` where some interior ``q`` is 0."""
+        problem, log_z = self.problem, self.log_z
+        finite = problem.interior & torch.isfinite(log_z)
+        q_min = float(problem.q.masked_fill(problem.boundary, math.inf).amin())
+        if not bool(finite.any()):
+            return 0.0
+        if not q_min > 0:
+            return math.inf
+        lowest = log_z.masked_fill(~finite, math.inf).flatten(1).amin(1)
+        top = problem.boundary_log_z.amax(1)
+        return float((problem.lam * (top - lowest) / q_min).max())
+
+    def _active(self) -> Tensor:
+        """The flat ``(F, n)`` states the Newton step solves for: interior and finite."""
+        return (self.problem.interior & torch.isfinite(self.log_z)).reshape(self.log_z.shape[0], -1)
+
+    def _evaluation(self, active: Tensor):
+        """``v ↦ (I - Π) v`` on ``active`` for the present iterate's policy ``Π``."""
+        expect = signed_policy_expectation(self.log_z, self.problem.passive, self.buffers)[0]
+        return evaluation_operator(expect, self.log_z.shape, active)

@@ -30,10 +30,6 @@ KRYLOV_WARMUP = 30
 # auto decides from the contraction measured over this many sweeps after the reachable set has
 # settled: the first ratios after a start from -inf overstate it (new paths still arriving).
 RATE_SAMPLES = 5
-# Newton's corrections shrink from any start except the first: that step lands on a
-# sub-solution, far below from a start above (measured: 0.98, then 21 on 8×8² from "above"), and
-# the next ones rise from there. Only small corrections that stop shrinking are round-off.
-ROUND_OFF_STEP = 1e-8
 # init="auto" starts from "above" at this many (task, joint state) entries and more: there the
 # exact repair of -inf states dominates the early sweeps; below it, and where mixing is slow, the
 # start from -inf is as fast or faster (measured, see solve).
@@ -60,7 +56,9 @@ class Solution:
         error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
             rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
             Krylov: the size of the last Newton correction, enlarged by ``1/(1 - r)`` where its
-            GMRES solve stopped at relative residual ``r``).
+            GMRES solve stopped at relative residual ``r``, and never below the dtype's round-off
+            on the problem, ``8 ε`` times the longest expected time to exit: a bound of it from
+            the costs, or GMRES's solve for it where that bound would fail ``tol``).
         tol: the tolerance it was judged against.
         converged: ``error_estimate <= tol``. An unconverged solution is returned, not raised:
             check this flag before using ``log_z`` (``describe()`` says how far it got).
@@ -208,11 +206,16 @@ def solve(
         size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
         history.append(size)
         notify(len(history), size)
-        if len(krylov.history) > 1 and size >= krylov.history[-2] and size < ROUND_OFF_STEP:
+        if len(krylov.history) > 1 and size >= krylov.history[-2] and size < round_off_step(problem.q.dtype):
             break  # small corrections stopped shrinking: round-off level
-    return _finish(
-        krylov.log_z, problem, len(run.history) + krylov.matvecs, krylov.error_estimate, tol, "krylov", history
-    )
+    # Never an estimate below what the dtype resolves on this problem (a float32 chain stopped
+    # "converged" 6.8e-5 off at tol 1e-5 with its last correction 3.5e-6); where the budget left
+    # cannot bound that floor, a run it would have passed is not converged.
+    estimate = krylov.error_estimate
+    floor = krylov.round_off(tol, max(0, max_iter - len(run.history) - krylov.matvecs))
+    if math.isfinite(floor) or estimate <= tol:
+        estimate = max(estimate, floor)
+    return _finish(krylov.log_z, problem, len(run.history) + krylov.matvecs, estimate, tol, "krylov", history)
 
 
 def fast_mixing(problem: FirstExitProblem) -> bool:
@@ -232,6 +235,18 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     if estimate <= tol:
         return 0.0
     return math.log(tol / estimate) / math.log(rho)
+
+
+def round_off_step(dtype: torch.dtype) -> float:
+    """The Newton correction below which one that stops shrinking is round-off, in ``dtype``.
+
+    Newton's corrections shrink from any start except the first: that step lands on a
+    sub-solution, far below from a start above (measured: 0.98, then 21 on 8×8² from "above"), and
+    the next ones rise from there. So only small ones that stop shrinking are round-off: below the
+    square root of ε (1.5e-8 in float64; 3.5e-4 in float32, where slow chains kept correcting by
+    1.4e-5 for 100 000 operator applications under a fixed 1e-8).
+    """
+    return math.sqrt(torch.finfo(dtype).eps)
 
 
 def _finish(log_z, problem, iterations, error_estimate, tol, method, history, change_options=(True, True)) -> Solution:
