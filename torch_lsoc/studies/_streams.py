@@ -3,9 +3,19 @@
 A study never does seed arithmetic of its own: it asks this object for the stream of a named
 purpose and index, so the same seed gives the same draws on the same device (another device's
 generator draws other numbers than the CPU's). The seeds are the ones the paper's runs were made
-with, so their numbers reproduce; two purposes can meet on one seed (run seed 0: the plant and
-component 1's controller both start from seed 0; the open-loop reference always shares the
-plant's), which :meth:`NoiseStreams.seed_of` shows.
+with, so their numbers reproduce; two purposes can meet on one seed, which
+:meth:`NoiseStreams.seed_of` shows:
+
+- the open-loop reference always shares the plant's seed;
+- at run seed 0 (the default), the plant, component 1's controller and the region all start
+  from seed 0;
+- at run seed 0, fresh episode ``e``'s plant disturbance has the seed of component ``e + 2``'s
+  controller, and episode 998's that of the online composite. These meet in the offline
+  composites and the replays under the fresh disturbance: episode 0's disturbance (and, with
+  three tasks, episode 1's) comes from the uniforms that component 2's (3's) controller drew its
+  first step's rollout noise from: in float32 on CPU the first numbers are equal; in float64 on
+  CPU the rollouts' Box–Muller normals (:func:`~torch_lsoc.continuous._rollout.standard_normal`)
+  share their radii with them.
 """
 
 from __future__ import annotations
@@ -50,7 +60,8 @@ class NoiseStreams:
 
     def fresh_plant_noise(self, n_steps: int, episodes: int, n_agents: int, nu: int, dtype: torch.dtype) -> Tensor:
         """``(n_steps, E, N, nu)`` standard normal plant noise of episodes no recording or training
-        saw: episode ``e`` from its own stream, as a one-episode team run would draw it."""
+        saw (but for the seed-0 meetings the module lists): episode ``e`` from its own stream, as a
+        one-episode team run would draw it."""
         return torch.stack([
             torch.randn((n_steps, n_agents, nu), generator=self.generator("fresh_episode", e), dtype=dtype, device=self.device)
             for e in range(episodes)
