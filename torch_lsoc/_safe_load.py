@@ -4,6 +4,7 @@ for corruption first."""
 
 from __future__ import annotations
 
+import collections
 import io
 import os
 import zipfile
@@ -11,11 +12,14 @@ from pathlib import Path
 
 import torch
 
-# Leaf types the safe unpickler rebuilds as they were (exact types: a numpy float64 is a float
-# subclass, but it pickles as a numpy object the safe loader refuses).
-_KEYS = (str, int, float, bool, type(None))
-_LEAVES = (*_KEYS, torch.Tensor, torch.nn.Parameter, torch.dtype, torch.device, torch.Size)
-_CONTAINERS = (dict, list, tuple)
+# What the safe unpickler rebuilds as it was, by exact type: the builtins pickle writes as opcodes
+# and the globals torch allows by default (collections.OrderedDict and Counter, set, complex,
+# bytes, bytearray, tensors, dtypes, devices, sizes, layouts, qschemes). Exact types: a numpy
+# float64 is a float subclass, but it pickles as a numpy object the safe loader refuses.
+_LEAVES = (str, int, float, bool, type(None), complex, bytes, bytearray, torch.Tensor, torch.nn.Parameter, torch.dtype, torch.device,
+           torch.Size, torch.layout, torch.qscheme)
+_MAPPINGS = (dict, collections.OrderedDict, collections.Counter)
+_COLLECTIONS = (list, tuple, set)
 _FIX = "store str, int, float, bool, None, tensors, or lists, tuples and dicts of them (e.g. str(path), float(x), x.tolist())"
 
 
@@ -29,18 +33,16 @@ def _first_unsafe(value, where: str) -> tuple[str, str] | None:
     kind = type(value)
     if kind in _LEAVES:
         return None
-    if kind not in _CONTAINERS:
-        return where, _type_name(value)
-    if kind is dict:
+    if kind in _MAPPINGS:
         for key, item in value.items():
-            if type(key) not in _KEYS:
-                return f"{where} key {key!r}", _type_name(key)
-            found = _first_unsafe(item, f"{where}[{key!r}]")
+            found = _first_unsafe(key, f"{where} key {key!r}") or _first_unsafe(item, f"{where}[{key!r}]")
             if found:
                 return found
         return None
+    if kind not in _COLLECTIONS:
+        return where, _type_name(value)
     for i, item in enumerate(value):
-        found = _first_unsafe(item, f"{where}[{i}]")
+        found = _first_unsafe(item, f"{where} element {item!r}" if kind is set else f"{where}[{i}]")
         if found:
             return found
     return None
