@@ -73,13 +73,12 @@ def one_line(err: BaseException) -> str:
 
 def load_checked(path, what: str):
     """``torch.load(path, map_location="cpu", weights_only=True)`` of a file ``torch.save`` wrote, its
-    archive's CRCs verified first; one-line ``ValueError``s naming ``path`` (``what``: the kind of
-    file, e.g. "checkpoint") for a file that is corrupted, truncated or not a torch file."""
+    archive's CRCs verified first (as :func:`check_archive` does); one-line ``ValueError``s naming
+    ``path`` (``what``: the kind of file, e.g. "checkpoint") for a file that is corrupted, truncated
+    or not a torch file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no {what} at {path}")
-    # torch.load does not check the CRC-32 of the members it reads: a flipped bit in a weight would
-    # load as another network. Reading the archive once more costs a small fraction of the load.
     try:
         with zipfile.ZipFile(path) as archive:
             bad = archive.testzip()
@@ -87,5 +86,24 @@ def load_checked(path, what: str):
     except Exception as err:  # truncated, empty or not a torch file: one line, not a traceback
         raise ValueError(f"{path} is not a readable {what} ({type(err).__name__}: {one_line(err)})") from None
     if bad:
-        raise ValueError(f"{path} is corrupted: its member {bad} fails its CRC-32 check (restore it or delete it to start afresh)")
+        raise _corrupted(path, bad)
     return payload
+
+
+def check_archive(path) -> None:
+    """Raise ``ValueError`` naming ``path`` and the member where a member of the zip archive
+    ``torch.save`` wrote fails its CRC-32. A file that is no readable archive passes: ``torch.load``
+    names what is wrong with it."""
+    # torch.load does not check the CRC-32 of the members it reads: a flipped bit in a weight would
+    # load as another network. Reading the archive once more costs a small fraction of the load.
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError):
+        return
+    if bad:
+        raise _corrupted(path, bad)
+
+
+def _corrupted(path, member: str) -> ValueError:
+    return ValueError(f"{path} is corrupted: its member {member} fails its CRC-32 check (restore it or delete it to start afresh)")

@@ -20,6 +20,7 @@ from torch_lsoc.continuous import (
 )
 from torch_lsoc.models import Unicycle
 
+from ..archives import flip_a_bit
 from .oracles import F64
 from .team_fixtures import GRAPH, STARTS, TARGETS, controllers
 
@@ -257,3 +258,12 @@ def test_a_float32_replay_applies_every_steps_recorded_control(interpolation):
     replay = run_team(graph, sde, {1: replay_policy}, x0, dt=0.1, n_steps=30, disturbance=disturbance, plant_noise=run.plant_noise)
     assert torch.equal(replay.controls, run.controls)  # at a recorded time linear interpolation's weight is exactly 0
     assert torch.equal(replay.states, run.states)
+
+
+def test_a_flipped_bit_in_a_recording_is_refused_naming_the_member(tmp_path):
+    # torch.load reads a stored member without checking its CRC-32: the file loaded as other numbers.
+    path = tmp_path / "r.pt"
+    synthetic().save(path)
+    member = flip_a_bit(path)
+    with pytest.raises(ValueError, match=f"r.pt is corrupted: its member {member} fails its CRC-32 check"):
+        TeamRecording.load(path)

@@ -3,6 +3,7 @@ import torch
 
 from torch_lsoc.discrete import KroneckerPassive, SolvedComponents, joint_control, solve
 
+from ..archives import flip_a_bit
 from .oracles import random_problem
 
 
@@ -116,3 +117,11 @@ def test_mismatch_names_the_first_part_that_is_not_the_saved_problem():
     for part, change in cases.items():
         args = {"passive": passive, "q": q, "boundary": boundary, "lam": 0.9, "h": h, "members": (1, 2), **change}
         assert saved.mismatch(**args) == part, part
+
+
+def test_a_flipped_bit_is_refused_naming_the_member(tmp_path):
+    # torch.load reads a stored member without checking its CRC-32: the file loaded as other numbers.
+    path = SolvedComponents.from_solution(_solved()).save(tmp_path / "c.pt")
+    member = flip_a_bit(path)
+    with pytest.raises(ValueError, match=f"c.pt is corrupted: its member {member} fails its CRC-32 check"):
+        SolvedComponents.load(path)

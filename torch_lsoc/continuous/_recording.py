@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from .._atomic import write_atomic
-from .._safe_load import check_loadable, one_line
+from .._safe_load import check_archive, check_loadable, one_line
 from .._validate import check_like
 from ._estimate import DesirabilityEstimate
 
@@ -138,6 +138,7 @@ class TeamRecording:
     def load(cls, path: str | os.PathLike, map_location=None) -> TeamRecording:
         """Load what :meth:`save` wrote (safe ``weights_only`` unpickling); ``ValueError`` naming the
         file when it is empty, truncated or not a recording."""
+        check_archive(path)
         try:
             payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
         except (FileNotFoundError, PermissionError, IsADirectoryError):

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .._atomic import write_atomic
-from .._safe_load import check_loadable, one_line
+from .._safe_load import check_archive, check_loadable, one_line
 from .._validate import tolerance
 from ._passive import KroneckerPassive, PassiveFactor
 from ._problem import FirstExitProblem, format_state
@@ -75,6 +75,7 @@ class SolvedComponents:
         torch file), is not a components file, its ``log_z`` does not fit its problem (shape,
         dtype, NaN or ``+inf``), or its solve did not converge (unless ``allow_unconverged``).
         """
+        check_archive(path)
         try:
             payload = torch.load(path, map_location=map_location, weights_only=True)
         except (FileNotFoundError, PermissionError, IsADirectoryError):
