@@ -75,3 +75,54 @@ def test_matrix_policy_must_be_absolutely_continuous():
     U = torch.tensor([[0.0, 0.5, 0.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     with pytest.raises(ValueError, match="KL cost is infinite"):
         evaluate_matrix_policy(U, P, torch.zeros(3, dtype=torch.float64), torch.tensor([False, True, True]), torch.zeros(3, dtype=torch.float64))
+
+
+def _forbidden_exit_chain():
+    """States 0, 1 interior; exit 2 forbidden (h = +inf), exit 3 at cost 1."""
+    P = torch.tensor([[.4, .3, .2, .1], [.3, .4, .1, .2], [0, 0, 1, 0], [0, 0, 0, 1.]], dtype=torch.float64)
+    q = torch.tensor([1., 1., 0., 0.], dtype=torch.float64)
+    return P, q, torch.tensor([False, False, True, True]), torch.tensor([0., 0., math.inf, 1.], dtype=torch.float64)
+
+
+def test_a_matrix_policy_that_avoids_a_forbidden_exit_is_finite_and_one_that_enters_it_infinite():
+    # The exit term 0 · inf of a policy that never enters the forbidden exit read NaN, spread
+    # through the solve to every interior state and was reported converged.
+    P, q, boundary, h = _forbidden_exit_chain()
+    U = P.clone()
+    U[:2, 2] = 0
+    U[:2] /= U[:2].sum(1, keepdim=True)
+    cost = q + (U * torch.where(U > 0, (U / torch.where(P > 0, P, 1)).log(), 0)).sum(1)
+    dense = torch.linalg.solve(torch.eye(2, dtype=torch.float64) - U[:2, :2], cost[:2] + U[:2, 3] * h[3])
+    pv = evaluate_matrix_policy(U, P, q, boundary, h)
+    assert pv.converged
+    torch.testing.assert_close(pv.value[0, :2], dense, rtol=1e-14, atol=0)  # one 2×2 solve's rounding
+    assert pv.value[0, 2] == math.inf and pv.value[0, 3] == 1.0
+    # The same policy through its desirability (-inf at the forbidden exit), and the passive one that enters it.
+    phi = torch.tensor([0., 0., -math.inf, 0.], dtype=torch.float64)
+    torch.testing.assert_close(evaluate_policy(phi, P, q, boundary, h).value, pv.value, rtol=1e-13, atol=0)
+    entering = evaluate_matrix_policy(P, P, q, boundary, h)
+    assert entering.value[0, :3].isinf().all() and entering.value[0, 3] == 1.0
+
+
+def test_a_matrix_policy_with_nan_entries_is_refused():
+    P, q, boundary, h = _forbidden_exit_chain()
+    U = P.clone()
+    U[0, 0] = math.nan
+    with pytest.raises(ValueError, match="U has NaN or infinite entries"):
+        evaluate_matrix_policy(U, P, q, boundary, h.nan_to_num(posinf=5.0))
+
+
+def test_a_float32_task_is_evaluated_as_alone_whatever_it_is_batched_with():
+    # Task 0 is ill-conditioned (cond(I - U) ≈ 1e14); batched GMRES kept iterating task 1 after it
+    # had converged, its float32 residual norm underflowed to 0, and 14 of its 20 values came out NaN.
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=2, seed=11)
+    passive = KroneckerPassive(factors).to(dtype=torch.float32)
+    g = torch.Generator().manual_seed(3)
+    torch.randn((2, 4, 5), generator=g, dtype=torch.float64)
+    phi = (torch.randn((2, 4, 5), generator=g, dtype=torch.float64) * 30).float()
+    q = (q * 30).float()
+    both = evaluate_policy(phi, passive, q, boundary, h.float())
+    alone = evaluate_policy(phi[1], passive, q, boundary, h[1].float())
+    assert alone.converged and not both.value[1].isnan().any()
+    # Both solve task 1 to float32's evaluate tolerance 1e-6 relative; 1e-4 bounds the values' difference.
+    torch.testing.assert_close(both.value[1], alone.value[0], rtol=1e-4, atol=1e-4)

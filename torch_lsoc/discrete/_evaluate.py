@@ -112,6 +112,8 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     if U.shape != (n, n):
         raise ValueError(f"U must be ({n}, {n}), got {tuple(U.shape)}")
     check_like(U, "U", q.dtype, q.device)
+    if not bool(torch.isfinite(U).all()):
+        raise ValueError("U has NaN or infinite entries: it must be row-stochastic and non-negative")
     problem = make_problem(passive, q, boundary, h, lam)
     dense_p = passive.dense()
     b = boundary.reshape(-1)
@@ -121,18 +123,36 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
         raise ValueError("U must be row-stochastic and non-negative on interior states")
     log_ratio = torch.where(U > 0, (U / torch.where(dense_p > 0, dense_p, 1)).log(), 0)
     cost = q.reshape(-1) + lam * (U * log_ratio).sum(1)
-    h_flat = -lam * problem.log_z_boundary.reshape(problem.n_tasks, -1)
+    h_flat = -lam * problem.log_z_boundary.reshape(problem.n_tasks, -1)  # +inf at a forbidden exit
     interior = ~b
-    A = torch.eye(int(interior.sum()), dtype=q.dtype, device=q.device) - U[interior][:, interior]
-    rhs = cost[interior][:, None] + U[interior][:, b] @ h_flat[:, b].T
-    v_int = torch.linalg.solve(A, rhs)
-    rows = torch.isfinite(v_int).all(1) & torch.isfinite(rhs).all(1)  # a forbidden exit's states are +inf: exact, no residual
-    gap = (A[rows][:, rows] @ v_int[rows] - rhs[rows]).norm(dim=0) / rhs[rows].norm(dim=0).clamp_min(torch.finfo(q.dtype).tiny)
-    linear = float(gap.max()) if bool(rows.any()) else 0.0
     value = torch.where(b, h_flat, 0)
-    value[:, interior] = v_int.T
+    gaps = []
+    for f in range(problem.n_tasks):
+        # Solved only where the policy cannot reach a forbidden exit: elsewhere V = +inf exactly
+        # (an exit term 0 · inf of a policy that never enters it read NaN, and spread through the solve).
+        infinite = _reaching(U > 0, interior, b & torch.isinf(h_flat[f]))
+        solved, exits = interior & ~infinite, b & ~infinite
+        A = torch.eye(int(solved.sum()), dtype=q.dtype, device=q.device) - U[solved][:, solved]
+        rhs = cost[solved] + U[solved][:, exits] @ h_flat[f, exits]
+        v = torch.linalg.solve(A, rhs)
+        gaps.append(float((A @ v - rhs).norm() / rhs.norm().clamp_min(torch.finfo(q.dtype).tiny)) if v.numel() else 0.0)
+        value[f, solved] = v
+        value[f, interior & infinite] = math.inf
+    linear = max(gaps, default=0.0)
     inner = value[:, interior]
-    bellman = (inner - cost[interior] - value @ U[interior].T).abs() / (1 + inner.abs())
+    # Solved states put no probability on infinite ones: their V enters the expectation as 0.
+    expected = torch.where(torch.isinf(value), 0, value) @ U[interior].T
+    bellman = (inner - cost[interior] - expected).abs() / (1 + inner.abs())
     bellman = torch.where(torch.isfinite(inner), bellman, 0)  # over finite states, as evaluate_policy's
     rtol = tolerance("evaluate", q.dtype) if rtol is None else rtol
     return PolicyValue(value.reshape(problem.n_tasks, *shape), 0, float(bellman.max()), linear, linear <= rtol)
+
+
+def _reaching(moves: Tensor, interior: Tensor, targets: Tensor) -> Tensor:
+    """``targets`` and the interior states from which ``moves (n, n)`` (bool, ``x → x'``) lead to them."""
+    reached = targets
+    while True:
+        new = reached | (interior & (moves & reached).any(1))
+        if bool((new == reached).all()):
+            return reached
+        reached = new

@@ -46,9 +46,14 @@ def gmres(
         r = b - apply_a(x) if matvecs or x0 is not None else b.clone()
         beta = r.norm(dim=1)
         previous, rel = rel, beta / b_norm
-        worst = rel.masked_fill(rel <= rtol, 0).max()
-        if bool((rel <= rtol).all()) or matvecs >= max_matvecs or worst > STAGNATION * previous.max():
+        done = rel <= rtol
+        worst = rel.masked_fill(done, 0).max()
+        if bool(done.all()) or matvecs >= max_matvecs or worst > STAGNATION * previous.max():
             return x, matvecs, rel
+        # Rows that have converged sit the cycle out (a zero start vector: their x stays as it is).
+        # Iterated on, a float32 residual of 1e-24 per entry had its norm underflow to 0, and
+        # r / tiny overflowed the Hessenberg to NaN in that row's x.
+        r, beta = torch.where(done[:, None], 0, r), torch.where(done, 0, beta)
         m = min(restart, max_matvecs - matvecs)
         # (F, m + 1, n): each task's vectors are rows of one matrix, so projections are plain bmm
         # (a (m + 1, F, n) basis made einsum copy it whole for every projection: most of a solve's time).
