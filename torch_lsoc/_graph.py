@@ -2,7 +2,29 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Iterable
+
+from torch import Tensor
+
+
+def is_integer(value) -> bool:
+    """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
+    if isinstance(value, Tensor) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, numbers.Integral):
+        return True
+    return isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer()
+
+
+def agent_id(value, what: str = "got agent") -> int:
+    """``value`` as an int agent id; ``1.5``, ``"1"`` or ``True`` is a ``ValueError``, not agent 1."""
+    if not is_integer(value):
+        raise ValueError(f"{what} {value!r}, but agent ids are integers")
+    return int(value)
 
 
 class AgentGraph:
@@ -13,19 +35,21 @@ class AgentGraph:
         edges: pairs ``(i, j)`` of agent ids; order inside a pair does not matter.
 
     Raises:
-        ValueError: on ids outside ``1..N``, self-loops, repeated edges or a disconnected graph.
+        ValueError: on ids that are not integers (``1.5`` is not agent 1), ids outside ``1..N``,
+            self-loops, repeated edges or a disconnected graph.
     """
 
     def __init__(self, n_agents: int, edges: Iterable[Iterable[int]]):
-        if int(n_agents) != n_agents or n_agents < 1:
+        if not is_integer(n_agents) or n_agents < 1:
             raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
         self.n_agents = int(n_agents)
         self._neighbours: dict[int, set[int]] = {a: set() for a in self.agents}
         seen: set[tuple[int, int]] = set()
         for edge in edges:
-            pair = tuple(int(a) for a in edge)
+            ids = tuple(edge)
+            pair = tuple(agent_id(a, f"edge {ids!r} names agent") for a in ids)
             if len(pair) != 2:
-                raise ValueError(f"an edge must join two agents, got {tuple(edge)!r}")
+                raise ValueError(f"an edge must join two agents, got {ids!r}")
             i, j = pair
             for a in pair:
                 if not 1 <= a <= self.n_agents:

@@ -50,6 +50,8 @@ def test_target_kernel_is_the_gaussian_of_the_stacked_targets():
         ({1: [(1, 1)], 2: [(1, 1)]}, COSTS, r"goal cells must be given for agents \[1, 2, 3\]: missing \[3\]"),
         (GOALS, {**COSTS, 4: []}, r"running costs must be given for agents \[1, 2, 3\]: missing \[\], unknown \[4\]"),
         ({**GOALS, 3: [(4, 1)]}, COSTS, "goal cell of agent 3"),
+        ({1.5: [(1, 1)], 2: [(1, 1)], 3: [(1, 3)]}, COSTS, "goal cells name agent 1.5, but agent ids are integers"),
+        (GOALS, {1: [], 2: [], "3": []}, "running costs name agent .3., but agent ids are integers"),
     ],
 )
 def test_bad_teams_are_refused(goals, costs, message):
@@ -61,6 +63,10 @@ def test_targets_off_the_goal_cells_are_refused():
     team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
     with pytest.raises(ValueError, match=r"targets: \[1, 2\] is not a goal cell of agent 1"):
         team.final_cost(1, {1: (1, 2), 2: (1, 1), 3: (1, 3)}, kappa=1.0)
+    with pytest.raises(ValueError, match=r"targets name agent '3', but agent ids are integers"):
+        team.final_cost(1, {1: (1, 1), 2: (1, 1), "3": (1, 3)}, kappa=1.0)
+    with pytest.raises(ValueError, match="GridPairDistanceCost names agent 2.5"):
+        GridPairDistanceCost(1.0, (1, 2.5))
 
 
 def test_without_a_dtype_the_team_is_in_torchs_default():

@@ -2,25 +2,13 @@
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Iterable
 
 import torch
 from torch import Tensor
 
+from .._graph import is_integer
 from ..discrete import GridStencil
-
-
-def _is_integer(value) -> bool:
-    """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
-    if isinstance(value, Tensor) and value.ndim == 0:
-        value = value.item()
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, numbers.Integral):
-        return True
-    return isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer()
 
 
 class GridWorld:
@@ -32,7 +20,7 @@ class GridWorld:
     """
 
     def __init__(self, rows: int, cols: int, obstacles: Iterable[Iterable[int]] = ()):
-        if not (_is_integer(rows) and _is_integer(cols)) or rows < 1 or cols < 1:
+        if not (is_integer(rows) and is_integer(cols)) or rows < 1 or cols < 1:
             raise ValueError(f"a grid needs integer rows, cols >= 1, got {rows!r}×{cols!r}")
         self.rows, self.cols = int(rows), int(cols)
         self.obstacles = tuple(self.check_cell(c, "obstacle") for c in obstacles)
@@ -45,7 +33,7 @@ class GridWorld:
         """``(r, c)`` as ints; a cell outside the grid, or not of two integers (``[3.9, 2]`` is not
         cell ``(3, 2)``), is a ``ValueError``."""
         values = list(cell)
-        if not all(map(_is_integer, values)):
+        if not all(map(is_integer, values)):
             raise ValueError(f"{what} {values} must be two integers (row, col)")
         rc = tuple(int(v) for v in values)
         if len(rc) != 2 or not (1 <= rc[0] <= self.rows and 1 <= rc[1] <= self.cols):

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .._compose import kernel_log_weights
-from .._graph import AgentGraph
+from .._graph import AgentGraph, agent_id
 from ..discrete import KroneckerPassive
 from ._grid import GridWorld
 
@@ -34,7 +34,7 @@ class GridPairDistanceCost:
     def __init__(self, weight: float, agents: Sequence[int]):
         if len(agents) != 2:
             raise ValueError(f"GridPairDistanceCost couples two agents, got {list(agents)}")
-        self.weight, self.agents = float(weight), tuple(int(a) for a in agents)
+        self.weight, self.agents = float(weight), tuple(agent_id(a, "GridPairDistanceCost names agent") for a in agents)
 
     def __call__(self, grid: GridWorld, members: tuple[int, ...], dtype, device) -> Tensor:
         missing = [a for a in self.agents if a not in members]
@@ -55,7 +55,7 @@ class GridObstacleCost:
 
     def __init__(self, weight: float = 1.0, obstacle: float = 50.0, free: float = 2.5, agents: Sequence[int] | None = None):
         self.weight, self.obstacle, self.free = float(weight), float(obstacle), float(free)
-        self.agents = None if agents is None else tuple(int(a) for a in agents)
+        self.agents = None if agents is None else tuple(agent_id(a, "GridObstacleCost names agent") for a in agents)
 
     def __call__(self, grid: GridWorld, members: tuple[int, ...], dtype, device) -> Tensor:
         agents = members if self.agents is None else self.agents
@@ -121,8 +121,9 @@ class GridTeam:
     ):
         dtype = dtype or torch.get_default_dtype()
         self.grid, self.graph, self.dtype, self.device = grid, graph, dtype, device
-        goals = {int(a): [grid.check_cell(c, f"goal cell of agent {a}") for c in cells] for a, cells in goals.items()}
-        for agents, what in ((goals, "goal cells"), ({int(a): v for a, v in costs.items()}, "running costs")):
+        goals = {agent_id(a, "goal cells name agent"): [grid.check_cell(c, f"goal cell of agent {a}") for c in cells] for a, cells in goals.items()}
+        costs = {agent_id(a, "running costs name agent"): terms for a, terms in costs.items()}
+        for agents, what in ((goals, "goal cells"), (costs, "running costs")):
             missing = sorted(set(graph.agents) - set(agents))
             extra = sorted(set(agents) - set(graph.agents))
             if missing or extra:
@@ -149,7 +150,7 @@ class GridTeam:
 
     def check_targets(self, targets: Mapping[int, Iterable[int]], what: str = "targets") -> dict[int, tuple[int, int]]:
         """Validate ``{agent: cell}`` (every agent, each on one of its goal cells)."""
-        targets = {int(a): self.grid.check_cell(c, f"target of agent {a}") for a, c in targets.items()}
+        targets = {agent_id(a, f"{what} name agent"): self.grid.check_cell(c, f"target of agent {a}") for a, c in targets.items()}
         if set(targets) != set(self.graph.agents):
             raise ValueError(f"{what} must name agents {list(self.graph.agents)}, got {sorted(targets)}")
         for a, cell in targets.items():
