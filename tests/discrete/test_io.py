@@ -125,3 +125,24 @@ def test_a_flipped_bit_is_refused_naming_the_member(tmp_path):
     member = flip_a_bit(path)
     with pytest.raises(ValueError, match=f"c.pt is corrupted: its member {member} fails its CRC-32 check"):
         SolvedComponents.load(path)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda p: {"factors": [{**f, "log_p": f["log_p"] + 1} for f in p["factors"]]}, "P must be row-stochastic: row 0 sums to 2.71828"),
+        (lambda p: {"factors": [{**f, "successors": f["successors"] + 100} for f in p["factors"]]}, "successors must be int64 state indices"),
+        (lambda p: {"factors": [{**f, "log_p": f["log_p"].float()} for f in p["factors"]]}, "q is torch.float64 on cpu, but P is torch.float32"),
+        (lambda p: {"q": -p["q"]}, "q must be >= 0"),
+        (lambda p: {"lam": -1.0}, "lam must be finite and positive"),
+        (lambda p: {"boundary": p["boundary"].float()}, "its boundary must be a bool mask"),
+        (lambda p: {"log_z_boundary": torch.zeros_like(p["log_z_boundary"])}, "must be -inf off the boundary"),
+    ],
+)
+def test_a_saved_problem_the_solver_would_refuse_is_refused_on_load(tmp_path, change, message):
+    # Loaded straight from the file's tensors, a non-stochastic factor gave a log gain 2.0 off, with no error.
+    path = SolvedComponents.from_solution(_solved()).save(tmp_path / "c.pt")
+    payload = torch.load(path, weights_only=True)
+    torch.save({**payload, **change(payload)}, path)
+    with pytest.raises(ValueError, match=f"c.pt holds an invalid problem \\(.*{message}"):
+        SolvedComponents.load(path)

@@ -15,7 +15,7 @@ from .._atomic import write_atomic
 from .._safe_load import check_archive, check_loadable, one_line
 from .._validate import tolerance
 from ._passive import KroneckerPassive, PassiveFactor
-from ._problem import FirstExitProblem, format_state
+from ._problem import FirstExitProblem, check_lam, format_state, make_problem
 
 FORMAT = "torch_lsoc.components/1"
 _KEYS = ("factors", "q", "boundary", "log_z_boundary", "lam", "log_z", "metadata")
@@ -91,10 +91,7 @@ class SolvedComponents:
         missing = [k for k in _KEYS if k not in payload]
         if missing:
             raise ValueError(f"{path} is an incomplete components file: it has no {', '.join(missing)}")
-        factors = [PassiveFactor.from_lists(f["successors"], f["log_p"]) for f in payload["factors"]]
-        problem = FirstExitProblem(
-            KroneckerPassive(factors), payload["q"], payload["boundary"], payload["log_z_boundary"], payload["lam"]
-        )
+        problem = _checked_problem(path, payload)
         _check_log_z(path, problem, payload["log_z"])
         # Files written before convergence was recorded carry no flag: their solves were judged then.
         converged = bool(payload.get("converged", True))
@@ -136,6 +133,36 @@ def _close(saved: Tensor, given: Tensor) -> bool:
     # The coarser dtype's tolerance: a float64 save may be used in float32.
     rtol = max(tolerance("saved_problem", saved.dtype), tolerance("saved_problem", given.dtype))
     return saved.shape == given.shape and torch.allclose(saved.double(), given.double(), rtol=rtol)
+
+
+def _checked_problem(path, payload: dict) -> FirstExitProblem:
+    """The saved problem, checked as :func:`solve` checks its inputs (row-stochastic factors, ``q``
+    finite and ``>= 0``, a bool boundary, ``λ > 0``, one dtype and device, final costs ``-inf`` off the
+    boundary): a damaged or hand-edited file would otherwise compose on another problem than it says."""
+    try:
+        factors = [_checked_factor(f) for f in payload["factors"]]
+        log_z_b, boundary, lam = payload["log_z_boundary"], payload["boundary"], float(payload["lam"])
+        if not isinstance(log_z_b, Tensor) or not isinstance(boundary, Tensor) or boundary.dtype != torch.bool:
+            raise TypeError("its boundary must be a bool mask and its final costs a tensor")
+        if log_z_b.shape[1:] != boundary.shape or bool((~boundary & (log_z_b > -math.inf)).any()):
+            raise ValueError("its final costs (log_z_boundary) must be -inf off the boundary")
+        # Validated as the solver's inputs, h = -λ log_z_b on the boundary; the saved values are kept as they are.
+        make_problem(KroneckerPassive(factors), payload["q"], boundary, torch.where(boundary, log_z_b * -check_lam(lam), 0), lam)
+    except (TypeError, ValueError, KeyError, IndexError, RuntimeError) as err:
+        raise ValueError(f"{path} holds an invalid problem ({one_line(err)}): the file is damaged, re-run the run that solved it") from None
+    return FirstExitProblem(KroneckerPassive(factors), payload["q"], boundary, log_z_b, lam)
+
+
+def _checked_factor(saved: dict) -> PassiveFactor:
+    """A factor from its saved padded lists, its matrix checked as :class:`PassiveFactor` checks one."""
+    successors, log_p = saved["successors"], saved["log_p"]
+    if not (isinstance(successors, Tensor) and isinstance(log_p, Tensor)) or successors.shape != log_p.shape or log_p.ndim != 2:
+        raise ValueError("a factor's successors and log_p must be tensors of one (S, D) shape")
+    if successors.dtype != torch.int64 or bool(((successors < 0) | (successors >= log_p.shape[0])).any()):
+        raise ValueError(f"a factor's successors must be int64 state indices in [0, {log_p.shape[0]})")
+    factor = PassiveFactor.from_lists(successors, log_p)
+    PassiveFactor(factor.dense())  # raises on NaN, negative or non-stochastic rows
+    return factor
 
 
 def _check_log_z(path, problem: FirstExitProblem, log_z) -> None:
