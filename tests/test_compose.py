@@ -79,3 +79,25 @@ def test_log_mixing_weights_keep_tiny_weights():
     log_w = torch.zeros(2, dtype=torch.float64)
     log_mix = log_mixing_weights(log_z, log_w)
     assert mixing_weights(log_z, log_w)[1] == 0 and log_mix[1].item() == pytest.approx(-800.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("compose", [compose_log_z, compose_final_cost, mixing_weights, log_mixing_weights])
+@pytest.mark.parametrize(
+    ("log_w", "message"),
+    [
+        ([math.nan, 0.0], "log_weights must be finite or -inf .*, got nan for task 0"),
+        ([0.0, math.inf], "log_weights must be finite or -inf .*, got inf for task 1"),
+        ([-math.inf, -math.inf], "log_weights are -inf for all 2 tasks"),
+    ],
+)
+def test_log_weights_that_would_give_nan_are_refused_naming_the_task(compose, log_w, message):
+    values = torch.randn(2, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match=message):
+        compose(values, torch.tensor(log_w, dtype=torch.float64))
+
+
+def test_a_task_left_out_with_minus_inf_is_the_other_task_alone():
+    values = torch.randn(2, 3, dtype=torch.float64)
+    log_w = torch.tensor([-math.inf, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(compose_log_z(values, log_w), values[1], rtol=0, atol=0)
+    torch.testing.assert_close(mixing_weights(values, log_w), torch.tensor([[0.0] * 3, [1.0] * 3], dtype=torch.float64), rtol=0, atol=0)

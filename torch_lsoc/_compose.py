@@ -1,14 +1,18 @@
 """Composition of solved tasks, in log space; shared by the discrete and continuous settings.
 
 Shapes: ``F`` component tasks, ``d`` stacked target coordinates, ``B`` any batch of states.
+Log task weights ``(F,)`` are each finite or ``-inf`` (a task left out), not all ``-inf``: a NaN
+or ``+inf`` weight, which would make every composite value NaN, is a ``ValueError``.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-from ._validate import as_float
+from ._validate import as_float, check_shape
 
 
 def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision) -> Tensor:
@@ -47,12 +51,25 @@ def kernel_weights(component_targets: Tensor, new_target: Tensor, precision) -> 
     return kernel_log_weights(component_targets, new_target, precision).exp()
 
 
-def _check_log_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
-    if log_weights.ndim != 1 or log_weights.shape[0] != log_values.shape[0]:
-        raise ValueError(
-            f"log_weights must be (F,) = ({log_values.shape[0]},) to match the components, got {tuple(log_weights.shape)}"
-        )
-    log_weights = as_float("log_weights", log_weights, log_values.dtype, log_values.device)
+def check_log_weights(log_weights, n_tasks: int, dtype=None, device=None) -> Tensor:
+    """``log_weights`` as ``(F,)`` log task weights, each finite or ``-inf`` (a task left out, as
+    one-hot weights do) and not all ``-inf``; numbers and lists take ``dtype`` and ``device``."""
+    out = as_float("log_weights", log_weights, dtype, device)
+    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
+    # The largest weight is finite exactly when none is NaN or +inf and not all are -inf: one
+    # reduction and one sync, as these run at every call.
+    if out.numel() == 0 or not math.isfinite(out.max().item()):
+        allowed = torch.isfinite(out) | torch.isneginf(out)
+        if not bool(allowed.all()):
+            task = int((~allowed).nonzero()[0, 0])
+            raise ValueError(f"log_weights must be finite or -inf (a task left out), got {out[task].item()} for task {task}")
+        raise ValueError(f"log_weights are -inf for all {n_tasks} tasks: the composite needs a task of positive weight")
+    return out
+
+
+def _check_log_weights(log_values: Tensor, log_weights) -> Tensor:
+    """:func:`check_log_weights` against ``log_values (F, ...)``, shaped to broadcast over it."""
+    log_weights = check_log_weights(log_weights, log_values.shape[0], log_values.dtype, log_values.device)
     return log_weights.reshape((-1,) + (1,) * (log_values.ndim - 1))
 
 
