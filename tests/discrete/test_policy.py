@@ -79,3 +79,31 @@ def test_state_errors(solved):
         joint_control(log_z, K, torch.tensor([[4, 0, 0]]))
     with pytest.raises(ValueError, match="log_z must be"):
         joint_control(log_z[..., :2], K, torch.tensor([[0, 0, 0]]))
+
+
+def test_log_z_of_another_dtype_is_refused_naming_both(solved):
+    K, _, _, _, log_z = solved
+    states = torch.tensor([[0, 0, 0]])
+    message = r"log_z is torch.float32 on cpu, but P is torch.float64 on cpu"
+    with pytest.raises(TypeError, match=message):
+        joint_control(log_z.float(), K, states)
+    with pytest.raises(TypeError, match=message):
+        local_control(log_z.float(), K, states, 0)
+    with pytest.raises(TypeError, match=message):
+        composite_joint_control(log_z.float(), torch.zeros(2), K, states)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nan_or_plus_inf_log_z_where_the_control_reads_it_is_refused(solved, bad):
+    K, _, _, _, log_z = solved
+    broken = log_z.clone()
+    broken[1, 2, 1, 3] = bad
+    states = torch.tensor([[0, 0, 0], [2, 1, 3]])
+    with pytest.raises(ValueError, match=rf"log_z\[1\] is {bad} at joint state \[2, 1, 3\], a successor of states\[1\] = \[2, 1, 3\]"):
+        joint_control(broken, K, states)
+    with pytest.raises(ValueError, match=rf"log_z\[0\] is {bad}"):
+        joint_control(broken[1], K, states)
+    # -inf (an unreachable state) is a move of probability 0, not an error.
+    broken[1, 2, 1, 3] = -float("inf")
+    control = joint_control(broken, K, states)
+    assert bool(torch.isfinite(control.log_gain).all()) and not bool(control.log_prob.isnan().any())

@@ -7,12 +7,14 @@ list, :class:`PassiveFactor`); ``successors[a] (B, D_a)`` maps member ``a``'s sl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from .._compose import compose_log_z, mixing_weights
+from .._validate import check_like
 from ._passive import KroneckerPassive, as_passive
 
 
@@ -49,11 +51,26 @@ def _check_states(states: Tensor, passive: KroneckerPassive) -> Tensor:
     return states.long()
 
 
+def _check_successor_log_z(successor_log_z: Tensor, states: Tensor, succ: list[Tensor]) -> None:
+    """NaN or ``+inf`` in ``log_z`` where the control reads it would make it NaN: name the first."""
+    # Only the entries read are checked: the cost stays that of the control, one reduction, one sync.
+    if successor_log_z.numel() == 0 or successor_log_z.max().item() < math.inf:
+        return
+    bad = torch.isnan(successor_log_z) | torch.isposinf(successor_log_z)
+    f, b, *slots = bad.nonzero()[0].tolist()
+    state = [int(s[b, d]) for s, d in zip(succ, slots, strict=True)]
+    raise ValueError(
+        f"log_z[{f}] is {successor_log_z[(f, b, *slots)].item()} at joint state {state}, a successor of states[{b}] = "
+        f"{states[b].tolist()}: log_z must be finite or -inf (unreachable)"
+    )
+
+
 def joint_control(log_z: Tensor, P, states: Tensor) -> JointControl:
     """Optimal joint control ``ū*(x̄'|x̄) = p̄(x̄'|x̄) Z(x̄') / G[Z](x̄)`` at ``states (B, k)``.
 
     Args:
-        log_z: ``(F, S_1..S_k)`` or ``(S_1..S_k)``.
+        log_z: ``(F, S_1..S_k)`` or ``(S_1..S_k)``, in P's dtype and on its device; finite or
+            ``-inf`` (unreachable) at the states' successors, where NaN or ``+inf`` is a ``ValueError``.
         P: the joint passive operator (or one ``(S, S)`` matrix).
         states: ``(B, k)`` member state indices.
     """
@@ -61,6 +78,7 @@ def joint_control(log_z: Tensor, P, states: Tensor) -> JointControl:
     k = len(passive.factors)
     if tuple(log_z.shape[-k:]) != passive.state_shape or log_z.ndim not in (k, k + 1):
         raise ValueError(f"log_z must be (F, *{passive.state_shape}), got {tuple(log_z.shape)}")
+    check_like(log_z, "log_z", passive.dtype, passive.device)
     log_z = log_z if log_z.ndim == k + 1 else log_z.unsqueeze(0)
     states = _check_states(states, passive)
     succ, log_p = [], []
@@ -73,7 +91,9 @@ def joint_control(log_z: Tensor, P, states: Tensor) -> JointControl:
         view[1 + a] = succ[a].shape[1]
         index.append(succ[a].reshape(view))
         log_joint_p = log_joint_p + log_p[a].reshape(view)
-    logits = log_z[(slice(None), *index)] + log_joint_p
+    successor_log_z = log_z[(slice(None), *index)]
+    _check_successor_log_z(successor_log_z, states, succ)
+    logits = successor_log_z + log_joint_p
     dims = tuple(range(2, 2 + k))
     log_gain = torch.logsumexp(logits, dim=dims)
     log_prob = logits - log_gain.reshape(log_gain.shape + (1,) * k)
