@@ -93,3 +93,29 @@ def test_the_largest_solve_is_the_biggest_subsystems_lower_bound():
     # The documented lower bound: 4 joint tensors per basis task and 5 per component task.
     assert size.bytes == 25**3 * 8 * (4 * 2 + 5 * 2)
     assert GridTeam.largest_solve(grid, graph, {}, 2, torch.float32).bytes == 25**3 * 4 * (4 * 1 + 5 * 2)
+
+
+def test_target_kernel_refuses_targets_final_cost_refuses():
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
+    components = [{1: (1, 1), 2: (1, 1), 3: (1, 3)}, {1: (3, 3), 2: (3, 3), 3: (1, 3)}]
+    kernel = TargetKernel(1.0)
+    with pytest.raises(ValueError, match=r"target of agent 1 \[9, 9\] is outside the 3×3 grid"):
+        kernel.log_weights(team, 1, components, {1: (9, 9), 2: (3, 3), 3: (1, 3)})
+    with pytest.raises(ValueError, match=r"components\[1\]: \[2, 2\] is not a goal cell of agent 2"):
+        kernel.log_weights(team, 1, [components[0], {**components[1], 2: (2, 2)}], components[0])
+    with pytest.raises(ValueError, match=r"new must name agents \[1, 2, 3\], got \[1, 2\]"):
+        kernel.log_weights(team, 1, components, {1: (1, 1), 2: (3, 3)})
+    with pytest.raises(ValueError, match="give at least one component task"):
+        kernel.log_weights(team, 1, [], components[0])
+
+
+def test_an_obstacle_on_a_goal_cell_is_refused():
+    with pytest.raises(ValueError, match=r"goal cell \[2, 2\] of agent 2 is an obstacle"):
+        GridTeam(GRID, GRAPH, {**GOALS, 2: [(1, 1), (2, 2)]}, COSTS, dtype=F64)
+
+
+@pytest.mark.parametrize("kappa", [math.nan, math.inf, -1.0, 0.0])
+def test_kappa_that_is_not_finite_and_positive_is_refused(kappa):
+    team = GridTeam(GRID, GRAPH, GOALS, COSTS, dtype=F64)
+    with pytest.raises(ValueError, match="kappa must be finite and positive"):
+        team.final_cost(1, {1: (3, 3), 2: (1, 1), 3: (1, 3)}, kappa)

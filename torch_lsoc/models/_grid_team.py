@@ -17,6 +17,7 @@ from torch import Tensor
 
 from .._compose import kernel_log_weights
 from .._graph import AgentGraph, agent_id
+from .._validate import check_positive_float
 from ..discrete import KroneckerPassive
 from ._grid import GridWorld
 
@@ -105,7 +106,7 @@ class GridTeam:
     Args:
         grid: the world.
         graph: the agent graph.
-        goals: ``{agent: [cells]}`` goal cells (1-based) of every agent.
+        goals: ``{agent: [cells]}`` goal cells (1-based) of every agent, none of them an obstacle.
         costs: ``{central agent: [cost terms]}`` running-cost terms of each subsystem.
         dtype, device: of every tensor built (torch's default dtype without one).
     """
@@ -128,6 +129,12 @@ class GridTeam:
             extra = sorted(set(agents) - set(graph.agents))
             if missing or extra:
                 raise ValueError(f"{what} must be given for agents {list(graph.agents)}: missing {missing}, unknown {extra}")
+        for a, cells in goals.items():
+            for cell in cells:
+                if cell in grid.obstacles:
+                    # The subsystem stops where every member is on a goal cell, so an obstacle there
+                    # would be charged only while another member is off its goals.
+                    raise ValueError(f"goal cell {list(cell)} of agent {a} is an obstacle: move the obstacle or the goal")
         self.goals = goals
         factor = grid.wind_factor(dtype, device)
         self.subsystems: dict[int, Subsystem] = {}
@@ -159,8 +166,9 @@ class GridTeam:
         return targets
 
     def final_cost(self, central: int, targets: Mapping[int, Iterable[int]], kappa: float) -> Tensor:
-        """``(S,)*k`` final cost ``κ Σ_members ‖x_a - x_a^d‖₁`` of subsystem ``central``."""
+        """``(S,)*k`` final cost ``κ Σ_members ‖x_a - x_a^d‖₁`` of subsystem ``central``; ``κ`` finite and positive."""
         targets = self.check_targets(targets)
+        kappa = check_positive_float("kappa", kappa)
         members = self.subsystems[central].members
         coords = self.grid.coordinates(self.dtype, self.device)
         k = len(members)
@@ -225,7 +233,14 @@ class TargetKernel:
     def log_weights(
         self, team: GridTeam, central: int, components: Sequence[Mapping[int, Iterable[int]]], new: Mapping[int, Iterable[int]]
     ) -> Tensor:
-        """``(F,)`` normalised log-weights of the ``F`` component targets for the ``new`` targets."""
+        """``(F,)`` normalised log-weights of the ``F`` component targets for the ``new`` targets.
+
+        Each is ``{agent: cell}`` for every agent, on one of its goal cells (as :meth:`GridTeam.final_cost` takes).
+        """
+        if not components:
+            raise ValueError("components: give at least one component task")
+        components = [team.check_targets(c, f"components[{i}]") for i, c in enumerate(components)]
+        new = team.check_targets(new, "new")
         targets = torch.stack([team.stacked_target(central, c) for c in components])
         k = len(team.subsystems[central].members)
         precision = self.precision.to(targets)
