@@ -139,3 +139,30 @@ def test_starts_that_are_not_state_indices_are_refused(team_and_solutions):
         run_team(pols, starts, torch.tensor([0, 0, 25]))
     with pytest.raises(ValueError, match=r"x0\[1, 0\] = -1 is not a state of agent 1"):
         run_team(pols, torch.stack([starts, torch.tensor([-1, 0, 0])]), targets)
+
+
+@pytest.mark.parametrize("lam", [-1.0, 0.0, math.nan, math.inf])
+def test_lam_that_is_not_finite_and_positive_is_refused(team_and_solutions, lam):
+    team, sols = team_and_solutions
+    with pytest.raises(ValueError, match="lam must be finite and positive"):
+        run_team(_policies(team, sols, 0), _cells(team, STARTS), _cells(team, STARTS), lam=lam)
+
+
+def test_a_log_z_of_several_tasks_is_refused_not_read_as_task_0(team_and_solutions):
+    team, sols = team_and_solutions
+    pols = _policies(team, sols, 0)
+    sub = team.subsystems[2]
+    several = {**pols, 2: SubsystemPolicy(2, sub.members, sub.passive, sub.q, sub.boundary, sols[2][0], sols[2][1][0])}
+    with pytest.raises(ValueError, match=r"policies\[2\].log_z must have its subsystem's state shape \(25, 25, 25\) \(one task\), got \(2, 25, 25, 25\)"):
+        run_team(several, _cells(team, STARTS), _cells(team, STARTS))
+    narrow = {**pols, 2: SubsystemPolicy(2, sub.members, sub.passive, sub.q, sub.boundary, sols[2][0][0], sols[2][1][0].float())}
+    with pytest.raises(TypeError, match=r"policies\[2\].final_cost is torch.float32 on cpu, but policies\[2\].q is torch.float64"):
+        run_team(narrow, _cells(team, STARTS), _cells(team, STARTS))
+
+
+def test_the_same_seed_gives_the_same_moves_whatever_the_order_of_the_policies(team_and_solutions):
+    team, sols = team_and_solutions
+    pols, starts, targets = _policies(team, sols, 0), _cells(team, STARTS), _cells(team, [(2, 2), (2, 2), (4, 5)])
+    ordered = run_team(pols, starts, targets, episodes=40, generator=torch.Generator().manual_seed(6))
+    shuffled = run_team({3: pols[3], 1: pols[1], 2: pols[2]}, starts, targets, episodes=40, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(ordered.states, shuffled.states) and torch.equal(ordered.costs, shuffled.costs)

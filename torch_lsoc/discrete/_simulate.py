@@ -15,8 +15,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._validate import check_like
 from ._passive import KroneckerPassive
 from ._policy import joint_control
+from ._problem import check_lam
 
 
 @dataclass(frozen=True)
@@ -26,7 +28,8 @@ class SubsystemPolicy:
     Attributes:
         members: agent ids in joint-axis order (``central`` among them).
         passive, q, boundary: the subsystem's joint problem, state shape ``(S_1..S_k)``.
-        log_z: ``(S_1..S_k)`` the desirability whose policy is followed (solved or composite).
+        log_z: ``(S_1..S_k)`` the desirability whose policy is followed (solved or composite): one
+            task, ``log_z[f]`` of a batched solve.
         final_cost: ``(S_1..S_k)`` the final cost charged when the central agent freezes.
     """
 
@@ -86,8 +89,10 @@ def run_team(
             it is ``E``).
         max_steps: episodes are first-exit: an agent stops when it freezes, and the run ends when
             every agent has frozen or after ``max_steps`` steps.
-        lam: ``λ`` of the KL term in the episode cost.
-        generator: the source of the sampled moves.
+        lam: ``λ`` of the KL term in the episode cost (finite and positive): the ``λ`` the
+            policies were solved with.
+        generator: the source of the sampled moves, drawn by agent in id order whatever the
+            order of ``policies``.
     """
     if x0.ndim not in (1, 2):
         raise ValueError(f"x0 must have shape (N,) or (E, N), got {tuple(x0.shape)}")
@@ -102,6 +107,16 @@ def run_team(
         raise ValueError(f"targets must have shape (N,) = ({n_agents},), got {tuple(targets.shape)}")
     if episodes < 1 or max_steps < 0:
         raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
+    lam = check_lam(lam)
+    for j, pol in policies.items():
+        shape = tuple(pol.q.shape)
+        for name in ("log_z", "final_cost"):
+            value = getattr(pol, name)
+            if tuple(value.shape) != shape:
+                raise ValueError(f"policies[{j}].{name} must have its subsystem's state shape {shape} (one task), got {tuple(value.shape)}")
+            check_like(value, f"policies[{j}].{name}", pol.q.dtype, pol.q.device, f"policies[{j}].q")
+    # Agents draw in id order: the same generator gives the same moves however the mapping was built.
+    policies = {j: policies[j] for j in sorted(policies)}
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
     n_states = {a: pol.q.shape[pol.members.index(a)] for pol in policies.values() for a in pol.members}
