@@ -67,23 +67,25 @@ def check_log_weights(log_weights, n_tasks: int, dtype=None, device=None) -> Ten
     return out
 
 
-def _check_log_weights(log_values: Tensor, log_weights) -> Tensor:
-    """:func:`check_log_weights` against ``log_values (F, ...)``, shaped to broadcast over it."""
-    log_weights = check_log_weights(log_weights, log_values.shape[0], log_values.dtype, log_values.device)
+def _check_log_weights(log_values: Tensor, log_weights, checked: bool) -> Tensor:
+    """:func:`check_log_weights` against ``log_values (F, ...)`` (skipped where ``checked``: weights
+    a caller checked once, e.g. a controller's, not at every step), shaped to broadcast over it."""
+    if not checked:
+        log_weights = check_log_weights(log_weights, log_values.shape[0], log_values.dtype, log_values.device)
     return log_weights.reshape((-1,) + (1,) * (log_values.ndim - 1))
 
 
-def compose_log_z(log_z: Tensor, log_weights: Tensor) -> Tensor:
+def compose_log_z(log_z: Tensor, log_weights: Tensor, *, checked: bool = False) -> Tensor:
     """Composite ``log Z = logsumexp_f(log w_f + log Z^f)``: ``(F, *S) -> (*S)``.
 
     Exact for the composite final cost (the Bellman equation is linear in ``Z``).
     """
-    return torch.logsumexp(_check_log_weights(log_z, log_weights) + log_z, dim=0)
+    return torch.logsumexp(_check_log_weights(log_z, log_weights, checked) + log_z, dim=0)
 
 
-def compose_final_cost(final_costs: Tensor, log_weights: Tensor, lam: float = 1.0) -> Tensor:
+def compose_final_cost(final_costs: Tensor, log_weights: Tensor, lam: float = 1.0, *, checked: bool = False) -> Tensor:
     """Composite final cost ``h = -λ log Σ_f w_f exp(-h^f/λ)``: ``(F, *S) -> (*S)``."""
-    return -lam * torch.logsumexp(_check_log_weights(final_costs, log_weights) - final_costs / lam, dim=0)
+    return -lam * torch.logsumexp(_check_log_weights(final_costs, log_weights, checked) - final_costs / lam, dim=0)
 
 
 def one_hot_log_weights(n_tasks: int, task: int, like: Tensor) -> Tensor:
@@ -94,22 +96,22 @@ def one_hot_log_weights(n_tasks: int, task: int, like: Tensor) -> Tensor:
     return out
 
 
-def mixing_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
+def mixing_weights(log_values: Tensor, log_weights: Tensor, *, checked: bool = False) -> Tensor:
     """Per-state mixing weights ``W_f = softmax_f(log w_f + log_values^f)``: ``(F, *B) -> (F, *B)``.
 
     ``log_values`` is ``log G[Z^f]`` in discrete time (Theorem 1) and ``log Z^f(x, t)`` in
     continuous time (Theorem 2).
     """
-    return torch.softmax(_check_log_weights(log_values, log_weights) + log_values, dim=0)
+    return torch.softmax(_check_log_weights(log_values, log_weights, checked) + log_values, dim=0)
 
 
-def log_mixing_weights(log_values: Tensor, log_weights: Tensor) -> Tensor:
+def log_mixing_weights(log_values: Tensor, log_weights: Tensor, *, checked: bool = False) -> Tensor:
     """``log W_f = log_softmax_f(log w_f + log_values^f)``: ``(F, *B) -> (F, *B)``; keeps weights
     that :func:`mixing_weights` would underflow to 0."""
-    return torch.log_softmax(_check_log_weights(log_values, log_weights) + log_values, dim=0)
+    return torch.log_softmax(_check_log_weights(log_values, log_weights, checked) + log_values, dim=0)
 
 
-def compose_controls(controls: Tensor, log_values: Tensor, log_weights: Tensor) -> Tensor:
+def compose_controls(controls: Tensor, log_values: Tensor, log_weights: Tensor, *, checked: bool = False) -> Tensor:
     """Composite continuous control ``u = Σ_f W_f u^f``.
 
     Args:
@@ -123,5 +125,5 @@ def compose_controls(controls: Tensor, log_values: Tensor, log_weights: Tensor) 
         raise ValueError(
             f"controls (F, *B, nu) must match log_values (F, *B): got {tuple(controls.shape)} and {tuple(log_values.shape)}"
         )
-    weights = mixing_weights(log_values, log_weights)
+    weights = mixing_weights(log_values, log_weights, checked=checked)
     return (weights.unsqueeze(-1) * controls).sum(0)

@@ -11,23 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._compose import compose_controls, compose_log_z, log_mixing_weights
+from .._compose import check_log_weights, compose_controls, compose_log_z, log_mixing_weights
 from .._validate import as_float, check_shape
 from ._estimate import DesirabilityEstimate, effective_sample_size
-
-
-def check_log_weights(log_weights, n_tasks: int, dtype=None, device=None) -> Tensor:
-    """``log_weights`` as ``(F,)`` log task weights, each finite or ``-inf`` (a task left out, as
-    one-hot weights do) and not all ``-inf``; numbers and lists take ``dtype`` and ``device``."""
-    out = as_float("log_weights", log_weights, dtype, device)
-    check_shape("log_weights", out, (n_tasks,), " (one per component task)")
-    allowed = torch.isfinite(out) | torch.isneginf(out)
-    if not bool(allowed.all() & ~torch.isneginf(out).all()):  # one sync
-        if not bool(allowed.all()):
-            task = int((~allowed).nonzero()[0, 0])
-            raise ValueError(f"log_weights must be finite or -inf (a task left out), got {out[task].item()} for task {task}")
-        raise ValueError(f"log_weights are -inf for all {n_tasks} tasks: the composite needs a task of positive weight")
-    return out
 
 
 def compose_estimate(estimate: DesirabilityEstimate, log_weights: Tensor) -> DesirabilityEstimate:
@@ -55,19 +41,20 @@ def compose_estimate_trusted(estimate: DesirabilityEstimate, log_weights: Tensor
     log_z = estimate.log_z
     log_weights = as_float("log_weights", log_weights, log_z.dtype, log_z.device)
     check_shape("log_weights", log_weights, (estimate.n_tasks,), " (one per component task)")
-    composite_log_z = compose_log_z(log_z, log_weights)
+    composite_log_z = compose_log_z(log_z, log_weights, checked=True)
     unreachable = torch.isneginf(composite_log_z)
     # There every log w̃_f + log Ẑ^f is -inf and their softmax NaN: mix by w̃ alone instead.
     log_values = torch.where(unreachable, 0.0, log_z)
-    control = compose_controls(estimate.control, log_values, log_weights).unsqueeze(0)
+    control = compose_controls(estimate.control, log_values, log_weights, checked=True).unsqueeze(0)
     sequence = ess = log_sample_weights = None
     if estimate.control_sequence is not None:
         steps = estimate.control_sequence.shape[1]
         sequence = compose_controls(
-            estimate.control_sequence, log_values.unsqueeze(1).expand(log_z.shape[0], steps, *log_z.shape[1:]), log_weights
+            estimate.control_sequence, log_values.unsqueeze(1).expand(log_z.shape[0], steps, *log_z.shape[1:]), log_weights,
+            checked=True,
         ).unsqueeze(0)
     if estimate.log_sample_weights is not None:
-        log_mix = log_mixing_weights(log_values, log_weights).unsqueeze(-1)
+        log_mix = log_mixing_weights(log_values, log_weights, checked=True).unsqueeze(-1)
         log_sample_weights = torch.logsumexp(log_mix + estimate.log_sample_weights, dim=0, keepdim=True)
         ess = torch.where(unreachable, 0.0, effective_sample_size(log_sample_weights))
     return DesirabilityEstimate(

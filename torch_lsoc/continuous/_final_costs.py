@@ -11,9 +11,8 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
-from .._compose import compose_final_cost
+from .._compose import check_log_weights, compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
-from ._composition import check_log_weights
 from ._costs import member_positions, planar_norm, position_slice
 
 
@@ -161,7 +160,7 @@ class ComposedFinalCost(TensorHolder):
         self.log_weights = check_log_weights(log_weights, components.n_tasks, components.dtype, components.device)
 
     def __call__(self, x: Tensor) -> Tensor:
-        return compose_final_cost(self.components(x), self.log_weights, self.lam).unsqueeze(0)
+        return compose_final_cost(self.components(x), self.log_weights, self.lam, checked=True).unsqueeze(0)
 
 
 class TargetDistanceFinalCost(TensorHolder):

@@ -11,8 +11,9 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from .._compose import check_log_weights
 from .._validate import as_float
-from ._composition import check_log_weights, compose_estimate_trusted
+from ._composition import compose_estimate_trusted
 from ._estimate import DesirabilityEstimate, DesirabilityModel
 from ._noise import ControlNoise
 from ._path_integral import PathIntegralEstimator

@@ -13,9 +13,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from ..._compose import compose_log_z
+from ..._compose import check_log_weights, compose_log_z
 from ..._validate import check_compatible
-from .._composition import check_log_weights
 from .._dynamics import ControlAffineSDE
 from .._estimate import DesirabilityEstimate
 from .._gradient import lsoc_control
@@ -56,4 +55,4 @@ def composite_log_z(value, log_weights: Tensor) -> Callable[[Tensor, float], Ten
     ``log_weights (F,)``: each finite or ``-inf`` (a task left out), not all ``-inf``.
     """
     log_weights = check_log_weights(log_weights, value.n_tasks, value.dtype, value.device)
-    return lambda x, t: compose_log_z(value.log_z(x, t), log_weights).unsqueeze(0)
+    return lambda x, t: compose_log_z(value.log_z(x, t), log_weights, checked=True).unsqueeze(0)
