@@ -16,6 +16,16 @@ def random_stochastic(n, density=0.5, generator=None, dtype=torch.float64):
     return m / m.sum(1, keepdim=True)
 
 
+def reflecting_walk(n):
+    """``(n, n)``: stay 1/2, left or right 1/4, reflecting at both ends (slow mixing for long ``n``)."""
+    P = torch.zeros(n, n, dtype=torch.float64)
+    for i in range(n):
+        P[i, i] += 0.5
+        P[i, max(i - 1, 0)] += 0.25
+        P[i, min(i + 1, n - 1)] += 0.25
+    return P
+
+
 def direct_log_z(P, q, boundary, h, lam=1.0):
     """Dense scaled direct solve (I - D P_II) z_I = D P_IB z_B, one task per row of h (F, n)."""
     q, b = q.reshape(-1), boundary.reshape(-1)

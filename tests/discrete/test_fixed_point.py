@@ -7,7 +7,7 @@ import torch
 
 from torch_lsoc.discrete import KroneckerPassive, solve
 
-from .oracles import direct_log_z, random_problem, random_stochastic
+from .oracles import direct_log_z, random_problem, random_stochastic, reflecting_walk
 
 
 def test_each_sweep_from_minus_inf_raises_log_z_towards_the_direct_solve():
@@ -29,12 +29,7 @@ def test_each_sweep_from_minus_inf_raises_log_z_towards_the_direct_solve():
 
 def _chain(n):
     """A walk on n states (stay 1/2, left or right 1/4, reflecting), exit at state 0, q = 1."""
-    P = torch.zeros(n, n, dtype=torch.float64)
-    for i in range(n):
-        P[i, i] += 0.5
-        P[i, max(i - 1, 0)] += 0.25
-        P[i, min(i + 1, n - 1)] += 0.25
-    return P, torch.ones(n, dtype=torch.float64), torch.arange(n) == 0, torch.zeros(1, n, dtype=torch.float64)
+    return reflecting_walk(n), torch.ones(n, dtype=torch.float64), torch.arange(n) == 0, torch.zeros(1, n, dtype=torch.float64)
 
 
 @pytest.mark.parametrize("method", ["fixed_point", "auto"])

@@ -9,7 +9,7 @@ from torch_lsoc.discrete import KroneckerPassive, solve
 from torch_lsoc.discrete._krylov import ROUND_OFF_RESIDUAL, KrylovRun
 from torch_lsoc.discrete._problem import make_problem
 
-from .oracles import direct_log_z, random_problem
+from .oracles import direct_log_z, random_problem, reflecting_walk
 
 
 def test_krylov_step_that_gmres_did_not_solve_is_not_convergence(monkeypatch):
@@ -23,22 +23,12 @@ def test_krylov_step_that_gmres_did_not_solve_is_not_convergence(monkeypatch):
     assert sol.method == "krylov" and not sol.converged and sol.error_estimate == math.inf
 
 
-def _walk(n):
-    """A walk on n states (stay 1/2, left or right 1/4, reflecting), exit at state 0."""
-    P = torch.zeros(n, n, dtype=torch.float64)
-    for i in range(n):
-        P[i, i] += 0.5
-        P[i, max(i - 1, 0)] += 0.25
-        P[i, min(i + 1, n - 1)] += 0.25
-    return P
-
-
 @pytest.mark.parametrize("n,q,lam,h", [(5, 0.01, 100.0, 50.0), (20, 0.0, 1.0, 50.0), (40, 0.0, 1.0, 50.0), (40, 0.001, 1.0, 500.0)])
 def test_float32_newton_reports_no_convergence_below_its_round_off(n, q, lam, h):
     # Expected exit times of 40 to 3 100 steps amplify float32's rounding of the residual past its
     # tolerance: these runs stopped "converged" 1.5e-5 to 6.8e-5 off (tol 1e-5) with a last
     # correction of 3.5e-6 to 9e-6, one of them after 100 000 operator applications.
-    P, boundary = _walk(n).float(), torch.arange(n) == 0
+    P, boundary = reflecting_walk(n).float(), torch.arange(n) == 0
     qs = torch.full((n,), q, dtype=torch.float32)
     hs = torch.tensor([[h], [2 * h]], dtype=torch.float32).expand(2, n)
     sol = solve(P, qs, boundary, hs, lam, method="krylov")
