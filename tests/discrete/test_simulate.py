@@ -166,3 +166,16 @@ def test_the_same_seed_gives_the_same_moves_whatever_the_order_of_the_policies(t
     ordered = run_team(pols, starts, targets, episodes=40, generator=torch.Generator().manual_seed(6))
     shuffled = run_team({3: pols[3], 1: pols[1], 2: pols[2]}, starts, targets, episodes=40, generator=torch.Generator().manual_seed(6))
     assert torch.equal(ordered.states, shuffled.states) and torch.equal(ordered.costs, shuffled.costs)
+
+
+def test_subsystems_that_disagree_on_an_agents_states_are_refused(team_and_solutions):
+    # The last subsystem's count was kept, so starts were range-checked against it alone.
+    team, sols = team_and_solutions
+    pols = _policies(team, sols, 0)
+    sub = team.subsystems[3]
+    shape = (sub.q.shape[0], sub.q.shape[1] - 1)  # agent 3 with one cell fewer here
+    zeros = torch.zeros(shape, dtype=sub.q.dtype)
+    odd = {**pols, 3: SubsystemPolicy(3, sub.members, sub.passive, zeros, sub.boundary[:, :-1], zeros, zeros)}
+    a, b = sub.members
+    with pytest.raises(ValueError, match=rf"agent {b} has {sub.q.shape[1]} states in subsystem 2 but {shape[1]} in subsystem 3"):
+        run_team(odd, _cells(team, STARTS), _cells(team, STARTS))

@@ -119,7 +119,12 @@ def run_team(
     policies = {j: policies[j] for j in sorted(policies)}
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
-    n_states = {a: pol.q.shape[pol.members.index(a)] for pol in policies.values() for a in pol.members}
+    n_states = {}
+    for j, pol in policies.items():
+        for a, count in zip(pol.members, pol.q.shape, strict=True):
+            if n_states.setdefault(a, (count, j))[0] != count:
+                raise ValueError(f"agent {a} has {n_states[a][0]} states in subsystem {n_states[a][1]} but {count} in subsystem {j}")
+    n_states = {a: count for a, (count, _) in n_states.items()}
     limit = torch.tensor([n_states[a] for a in range(1, n_agents + 1)], device=x0.device)
     for name, cells in (("x0", x0), ("targets", targets)):
         if cells.device != device:
