@@ -114,3 +114,8 @@ def test_team_run_and_offline_replay_follow_the_device(device):
     replay = run_team(graph, agent, {a: ComposedPolicy(RecordedDesirability([rec], a), torch.zeros(1, dtype=F64, device=device))
                                      for a in graph.agents}, x0, generator=torch.Generator(device=device).manual_seed(1), **kw)
     assert torch.allclose(replay.states, run.states, rtol=1e-12, atol=1e-12)
+
+
+def test_path_cost_refuses_states_that_are_not_one_more_than_the_controls():
+    with pytest.raises(ValueError, match=r"states must be \(n\+1, \*E, nx\) for controls \(n, \*E, nu\): got \(11, 2, 1\) and \(5, 2, 1\)"):
+        path_cost(torch.zeros(11, 2, 1, dtype=F64), torch.zeros(5, 2, 1, dtype=F64), 0.1)

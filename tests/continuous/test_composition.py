@@ -128,3 +128,12 @@ def test_log_weights_of_nan_plus_infinity_or_no_task_are_refused(generator, weig
     with pytest.raises(ValueError, match=message):
         ComposedFinalCost(est.final_cost, log_weights, LAM)
     assert_same(compose_estimate(e, torch.tensor([-torch.inf, 0.0], dtype=F64)), e.task(1), tol=1e-13)  # -inf leaves a task out
+
+
+def test_a_final_cost_composed_at_another_lam_is_refused(generator):
+    # Its path integral is another task's: the composite identity fails silently.
+    final = QuadraticFinalCost(GOALS, ALPHAS)
+    noise = ControlNoise(torch.full((2,), SIGMA, dtype=F64), LAM)
+    with pytest.raises(ValueError, match=f"final_cost is composed at lam = {2 * LAM}, but the noise's lam is {LAM}"):
+        PathIntegralEstimator(LinearSDE.brownian(2, dtype=F64), noise, ComposedFinalCost(final, torch.zeros(2, dtype=F64), 2 * LAM),
+                              horizon=3, dt=0.1, n_rollouts=10, generator=generator)

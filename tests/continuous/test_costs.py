@@ -120,3 +120,8 @@ def test_quadratic_final_cost_forms_cannot_be_confused_when_f_equals_nx():
         QuadraticFinalCost(targets, 1.0, matrix=Q)
     with pytest.raises(ValueError, match=r"matrix must have shape \(2, 2, 2\)"):
         QuadraticFinalCost(targets, matrix=torch.eye(3, dtype=F64).expand(3, 3, 3))
+
+
+def test_a_quadratic_cost_target_that_is_not_finite_is_refused():
+    with pytest.raises(ValueError, match="target must be finite, got nan"):
+        QuadraticCost(torch.eye(2, dtype=F64), torch.tensor([0.0, math.nan], dtype=F64))

@@ -1,5 +1,6 @@
 """Recordings: atomic save/load, time interpolation, exact replay, offline composition."""
 
+import math
 import os
 
 import pytest
@@ -267,3 +268,9 @@ def test_a_flipped_bit_in_a_recording_is_refused_naming_the_member(tmp_path):
     member = flip_a_bit(path)
     with pytest.raises(ValueError, match=f"r.pt is corrupted: its member {member} fails its CRC-32 check"):
         TeamRecording.load(path)
+
+
+def test_a_time_that_is_not_finite_is_refused():
+    for interpolation in ("linear", "previous"):
+        with pytest.raises(ValueError, match="t must be a finite time, got nan"):
+            RecordedDesirability([synthetic()], agent=1, interpolation=interpolation).estimate(torch.zeros(5, dtype=F64), math.nan)

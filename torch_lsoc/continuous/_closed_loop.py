@@ -180,6 +180,8 @@ def path_cost(states: Tensor, controls: Tensor, dt: float, running_cost=None, co
     Returns:
         ``(F, *E)`` with a final cost, else ``(1, *E)``.
     """
+    if states.shape[0] != controls.shape[0] + 1:
+        raise ValueError(f"states must be (n+1, *E, nx) for controls (n, *E, nu): got {tuple(states.shape)} and {tuple(controls.shape)}")
     total = states.new_zeros(states.shape[1:-1])
     for n in range(controls.shape[0]):
         if running_cost is not None:

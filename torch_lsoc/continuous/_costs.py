@@ -144,6 +144,7 @@ class QuadraticCost(TensorHolder):
         self.nx = self.Q.shape[0]
         self.target = torch.zeros_like(self.Q[0]) if target is None else as_float("target", target, self.Q.dtype, self.Q.device)
         check_shape("target", self.target, (self.nx,))
+        check_finite("target", self.target)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
         d = x - self.target

@@ -22,6 +22,7 @@ from .._validate import (
 )
 from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
+from ._final_costs import ComposedFinalCost
 from ._noise import ControlNoise
 from ._rollout import Proposal, Rollouts, sample_rollouts
 
@@ -105,6 +106,9 @@ class PathIntegralEstimator:
             if getattr(cost, "nx", dynamics.nx) != dynamics.nx:
                 raise ValueError(f"{name} acts on nx = {cost.nx} states but dynamics has nx = {dynamics.nx}")
         check_compatible(noise=noise, dynamics=dynamics, final_cost=final_cost, running_cost=running_cost)
+        # Composed at another temperature, its path integral is some other task's, not the composite's.
+        if isinstance(final_cost, ComposedFinalCost) and final_cost.lam != noise.lam:
+            raise ValueError(f"final_cost is composed at lam = {final_cost.lam}, but the noise's lam is {noise.lam}: compose it at the controller's lam")
         self.dynamics, self.noise, self.final_cost, self.running_cost = dynamics, noise, final_cost, running_cost
         self.generator = generator
         self.allow_unreachable = bool(allow_unreachable)

@@ -9,6 +9,7 @@ episodes (:meth:`TeamRecording.stack`), ``B`` any batch of states.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -213,6 +214,8 @@ class RecordedDesirability:
         n = self.times.shape[0]
         if n == 1:
             return self.log_z[:, 0], self.controls[:, 0]
+        if not math.isfinite(float(t)):
+            raise ValueError(f"t must be a finite time, got {t}")
         t = torch.as_tensor(float(t), dtype=self.times.dtype, device=self.times.device)
         i = (torch.searchsorted(self.times, t.reshape(1), right=True) - 1).clamp(0, n - 2)[0]
         if not self.linear:
