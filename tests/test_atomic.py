@@ -28,3 +28,19 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
     with pytest.raises(OSError, match="disk full"):
         write_atomic(path, half)
     assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+
+
+def test_the_rename_is_synced_in_its_directory(tmp_path, monkeypatch):
+    # Without a directory fsync a power loss after the rename can bring back the old file.
+    synced = []
+    real_fsync = os.fsync
+
+    def spy(fd):
+        synced.append(os.path.realpath(f"/proc/self/fd/{fd}") if os.path.exists("/proc/self/fd") else fd)
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    write_atomic(tmp_path / "out.bin", lambda f: f.write(b"new"))
+    assert len(synced) == 2  # the file, then its directory
+    if isinstance(synced[1], str):
+        assert synced[1] == os.path.realpath(tmp_path)

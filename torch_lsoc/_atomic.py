@@ -21,9 +21,24 @@ def write_atomic(path: str | os.PathLike, write) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
+        _fsync_directory(path.parent)
     except BaseException as err:
         if os.path.exists(tmp):
             os.remove(tmp)
         if isinstance(err, OSError) and err.errno is not None and err.filename is None:
             err.filename = str(path)  # a failed write() names no file: say which one it was
         raise
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make the rename itself durable: without it a power loss can bring back the old file."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # a platform or file system that cannot open a directory (Windows): nothing to sync
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a directory; the data itself is synced already
+    finally:
+        os.close(fd)
