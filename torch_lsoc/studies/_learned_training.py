@@ -82,6 +82,14 @@ def _named(key: str, build: Callable[[], Any]) -> None:
         raise type(err)(f"{key}: {err}") from None
 
 
+def _forked_generators(device: torch.device):
+    """The global generators that building a network on ``device`` draws from, restored on exit:
+    ``manual_seed`` reseeds CUDA's too, so a CUDA run forks that device's as well."""
+    device = torch.device(device)
+    cuda = device.type == "cuda"
+    return torch.random.fork_rng(devices=[device.index if device.index is not None else torch.cuda.current_device()] if cuda else [])
+
+
 @dataclass(frozen=True)
 class TrainingStarts:
     """Where training paths start: the episode's start (perturbed by ``start_noise``) with
@@ -284,7 +292,7 @@ class _Study:
         dynamics, _ = self.models[j]
         kind, final = (ConditionedValueNetwork, target_family(p.final[j])) if conditioned else (ValueNetwork, p.final[j])
         # Its initial weights from its own seed, without touching the caller's global generator.
-        with torch.random.fork_rng(devices=[]):
+        with _forked_generators(p.starts.device):
             torch.manual_seed(self.spec.training.seed + 100 * j + (50 if conditioned else 0))
             return kind(final, lam=p.noise.lam, t_final=p.duration, dtype=p.starts.dtype, device=p.starts.device,
                         actuated=actuated_coordinates(dynamics, p.starts.new_ones(1, dynamics.nx)), **self.spec.network)  # fmt: skip
