@@ -69,9 +69,11 @@ class DType(Enum):
 
 @dataclass
 class TasksConfig:
-    starts: list[list[float]] = MISSING  # [[x, y, v, φ], ...] one per agent
+    # list[Any], not list[list[float]]: OmegaConf refuses whole numbers inside nested float lists
+    # ([[30, 20], ...]); build() makes them tensors of the run's dtype and checks their shapes.
+    starts: list[Any] = MISSING  # [[x, y, v, φ], ...] one per agent
     goal: list[float] = MISSING  # the running cost's goal g, shared by every task
-    components: list[list[float]] = MISSING  # [[x, y], ...] component f's target (every agent)
+    components: list[Any] = MISSING  # [[x, y], ...] component f's target (every agent)
     new: list[float] = MISSING  # the new task's target (every agent)
     final_cost: Any = MISSING  # partial DistanceFinalCost(scale, offset, bonus): targets filled in
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -179,6 +180,13 @@ def test_configuration_errors_are_raised_before_anything_runs(continuous, tmp_pa
     with pytest.raises(continuous.ConfigError, match=message):
         continuous.run(compose_continuous(*overrides), tmp_path)
     assert not list(tmp_path.iterdir())
+
+
+def test_whole_numbers_in_nested_coordinate_lists_are_read_as_floats(continuous):
+    """tasks.components and tasks.starts take [[30,20],...] as tasks.new takes [35,20]."""
+    exp = continuous.build(compose_continuous("tasks.components=[[30,20],[40,20]]", "tasks.starts=[[0,0,1,0],[1,0,1,0],[2,0,1,0]]"))
+    assert exp.component_targets.dtype == exp.starts.dtype == torch.float64
+    assert exp.component_targets.tolist() == [[30.0, 20.0], [40.0, 20.0]] and exp.starts[:, 0].tolist() == [0.0, 1.0, 2.0]
 
 
 def test_quick_refuses_to_replace_explicit_keys_on_the_command_line(tmp_path, capsys):
