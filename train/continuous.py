@@ -20,13 +20,23 @@ and a tensorboard run into the run directory.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective, usable_device
+from common.config import (
+    ConfigError,
+    check_seed,
+    config_errors,
+    explicit_keys,
+    instantiate,
+    run_hydra,
+    task_objective,
+    usable_device,
+)
 from common.learned import learned_run_config, load_learned
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
@@ -41,7 +51,7 @@ from torch_lsoc.continuous import (
     ControlNoise,
 )
 from torch_lsoc.models import UnicycleTeam
-from torch_lsoc.studies import ContinuousProblem, NoiseStreams, continuous_study
+from torch_lsoc.studies import COMPOSITE, ContinuousProblem, NoiseStreams, continuous_study
 
 ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -129,8 +139,8 @@ def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfi
 
 def _positive(cfg: DictConfig, key: str) -> float:
     value = OmegaConf.select(cfg, key)
-    if not value > 0:
-        raise ConfigError(f"{key} must be positive, got {value}")
+    if not 0 < value < math.inf:
+        raise ConfigError(f"{key} must be positive and finite, got {value}")
     return value
 
 
@@ -146,6 +156,9 @@ def build(cfg: DictConfig) -> ContinuousProblem:
             points[key] = torch.tensor(tasks[key], dtype=dtype, device=device)
     for key in ("duration", "seeds", "radius", "controller.dt"):
         _positive(cfg, key)
+    streams = NoiseStreams(cfg.seed)
+    check_seed(cfg.seed, {f"{purpose} stream (index {index})": streams.seed_of(purpose, index)
+                          for purpose, index in (("controller", COMPOSITE), ("fresh_episode", cfg.seeds - 1))})  # fmt: skip
     final_cost = instantiate(cfg.tasks.final_cost, "tasks.final_cost")
     controllers = instantiate(cfg.controller, "controller")
     for key in ("horizon", "n_rollouts"):

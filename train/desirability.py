@@ -25,7 +25,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from common.config import ConfigError, config_errors, explicit_keys, instantiate, run_hydra, task_objective
+from common.config import ConfigError, check_seed, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import LEARNED_DIR
 from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, success_by_round, team_closed_loop_costs, value_along_path
@@ -78,6 +78,8 @@ def training_spec(exp: ContinuousProblem, cfg: DictConfig) -> LearnedTraining:
     learned = OmegaConf.to_container(cfg.learned, resolve=True)
     with config_errors("learned.training"):
         training = instantiate(cfg.learned.training, "learned.training")
+    # The networks' seeds are it plus small offsets, which torch's 64-bit seeds leave room for.
+    check_seed(training.seed, key="learned.training.seed")
     team, conditioned, closed_loop = learned.get("team"), learned["conditioned"], learned.get("team_closed_loop")
     _known_keys(learned["region"], {"low", "high"}, "learned.region")
     _known_keys(conditioned, {"enabled", "low", "high"}, "learned.conditioned")

@@ -22,7 +22,16 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from common.config import ConfigError, ConfigWarning, config_errors, instantiate, run_hydra, task_objective, usable_device
+from common.config import (
+    ConfigError,
+    ConfigWarning,
+    check_seed,
+    config_errors,
+    instantiate,
+    run_hydra,
+    task_objective,
+    usable_device,
+)
 from common.convergence import Convergence
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.memory import check_fits
@@ -145,6 +154,7 @@ def build(cfg: DictConfig) -> DiscreteProblem:
     warn_if_kappa_too_small(team, float(cfg.tasks.kappa))
     with config_errors("lam"):
         lam = check_lam(cfg.lam)
+    check_seed(cfg.seed)
     for key in ("episodes", "max_steps"):
         if cfg[key] < 1:
             raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")

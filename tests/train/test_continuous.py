@@ -174,6 +174,12 @@ def test_bad_config_is_one_line_on_the_command_line(tmp_path, args, message):
         (["tasks.new=[35.0,20.0,1.0]"], r"tasks.new must be one point \(x, y\): shape \(2,\), got \(3,\)"),
         (["tasks.starts=[[0.0,0.0,1.0],[1.0,1.0,1.0,0.0],[2.0,2.0,1.0,0.0]]"], r"tasks.starts: expected sequence of length 3"),
         (["cost.pairs=[[1,4]]"], r"cost.pairs must be \[j, k\] of two agents of the graph"),
+        (["quick=false", "duration=inf"], "duration must be positive and finite, got inf"),
+        (["radius=inf"], "radius must be positive and finite, got inf"),
+        (["controller.dt=inf"], "controller.dt must be positive and finite, got inf"),
+        (["seed=-1"], r"seed must be an integer in \[0, 2\*\*63\), got -1"),
+        # Below 2**63 itself, but episode 1's fresh-disturbance stream (seed 1 + 100003 seed + 1) is not.
+        (["seed=1000000000000000"], r"seed: seed=1000000000000000 gives the fresh_episode stream \(index 1\) the seed 100003000000000000002"),
     ],
 )
 def test_configuration_errors_are_raised_before_anything_runs(continuous, tmp_path, overrides, message):

@@ -151,6 +151,7 @@ def test_learned_values_of_another_problem_are_refused(learned_run, tmp_path):
     (["+learned.starts.from_strat=0.1"], r"learned.starts must have the keys .*: unknown \['from_strat'\], missing \[\]"),
     (["learned.network.depth=0"], "learned.network: width and depth must be >= 1"),
     (["learned.network.quadratic_degree=-1"], "learned.network: quadratic_degree must be an integer >= 0"),
+    (["learned.training.seed=18446744073709551616"], r"learned.training.seed must be an integer in \[0, 2\*\*63\), got 18446744073709551616"),
 ])  # fmt: skip
 def test_bad_learned_settings_are_one_clear_error(tmp_path, overrides, message):
     desirability = load_entry_point("desirability")

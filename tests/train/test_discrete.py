@@ -205,6 +205,8 @@ def test_documented_overrides_compose(discrete, compose_discrete):
         ("+solver.tolerance=1e-3", "solver: got an unexpected keyword argument 'tolerance'"),
         ("graph.edges=[[1,3]]", "graph: the agent graph is disconnected"),
         ("episodes=0", "episodes must be >= 1"),
+        ("seed=-1", r"seed must be an integer in \[0, 2\*\*63\), got -1"),
+        ("seed=18446744073709551616", r"seed must be an integer in \[0, 2\*\*63\), got 18446744073709551616"),
         ("compose_from=/nonexistent", "compose_from: /nonexistent has no components/ folder"),
         ("solver.tol=0", r"solver.tol must be a positive finite number \(or None for the dtype's default\), got 0"),
         ("solver.max_iter=0", "solver.max_iter must be an integer >= 1, got 0"),

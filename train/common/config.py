@@ -20,7 +20,7 @@ import sys
 import threading
 import traceback
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -298,6 +298,21 @@ def task_objective(results: dict, key: str) -> float | None:
                       ConfigWarning, stacklevel=2)
         return None
     return value
+
+
+# Torch generators take seeds in [-2**63, 2**64); below 2**63 a seed is the same int64 everywhere.
+SEED_LIMIT = 2**63
+
+
+def check_seed(seed: int, derived: Mapping[str, int] | None = None, key: str = "seed") -> None:
+    """Refuse a ``seed`` that is negative or not below :data:`SEED_LIMIT`, and one that gives a stream
+    derived from it (``{what: its seed}``, e.g. from :meth:`torch_lsoc.studies.NoiseStreams.seed_of`)
+    a seed not below it: a :class:`ConfigError` naming ``key``, before the run makes its first generator."""
+    if not 0 <= seed < SEED_LIMIT:
+        raise ConfigError(f"{key} must be an integer in [0, 2**63), got {seed}")
+    for what, value in (derived or {}).items():
+        if not 0 <= value < SEED_LIMIT:
+            raise ConfigError(f"{key}: {key}={seed} gives the {what} the seed {value}, and every seed must be below 2**63: use a smaller {key}")
 
 
 def usable_device(name: str):
