@@ -67,6 +67,16 @@ def test_learned_modes_run_from_the_checkpoints_alone(learned_run, tmp_path):
     assert (tmp_path / "figures" / "learned_conditioned_grid.png").is_file()
 
 
+def test_learned_modes_of_a_float64_run_run_in_float32(learned_run, tmp_path):
+    """learned_from= loads the networks cast to the configured dtype."""
+    run_dir, _ = learned_run
+    continuous = load_entry_point("continuous")
+    cfg = compose_entry("continuous", f"learned_from={run_dir}", "sampled=false", "dtype=float32")
+    results = continuous.run(cfg, tmp_path)
+    assert list(results["modes"]) == LEARNED_MODES and results["config"]["dtype"] == "float32"
+    assert all(0 <= mode["success_rate"] <= 1 for mode in results["modes"].values())
+
+
 def test_a_sweep_of_the_learned_modes_reads_the_checkpoints_only(learned_run, tmp_path):
     """``-m`` through main(): Hydra's flags first on the command line, then the overrides."""
     run_dir, _ = learned_run

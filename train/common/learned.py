@@ -6,7 +6,7 @@ head); with ``learned.team.rounds = R`` the networks after each round on the tea
 loop go to ``learned/team_round_<r>/`` and train/continuous.py reads round ``R``'s, or, with
 ``learned.team_closed_loop.steps > 0``, the networks after that last stage in ``learned/team_closed_loop/``. Loading checks
 each checkpoint against the configured problem (the library's fingerprint), so ``learned_from=``
-another problem's run is one clear line.
+another problem's run is one clear line; a run in another dtype is loaded cast to the configured one.
 """
 
 from __future__ import annotations
@@ -61,8 +61,9 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
                 return None
             raise ConfigError(f"learned_from: {path} not found (train/desirability.py writes it)")
         final = target_family(exp.final[j]) if conditioned else exp.final[j]
-        try:
-            out[j] = load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=exp.running[j], device=exp.starts.device)
-        except (ValueError, FileNotFoundError) as err:
+        try:  # in the configured dtype: a float64 run's networks serve a float32 problem, cast
+            out[j] = load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=exp.running[j],
+                                        device=exp.starts.device, dtype=exp.starts.dtype)  # fmt: skip
+        except (ValueError, TypeError, FileNotFoundError) as err:
             raise ConfigError(f"learned_from: {err}") from None
     return out
