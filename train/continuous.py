@@ -89,13 +89,20 @@ class TasksConfig:
 
 
 @dataclass
+class CostConfig:
+    goal: Any = MISSING  # partial GoalDistanceCost(weights): members, goal and offsets filled in
+    pair: Any = MISSING  # partial PairDistanceCost(weights)
+    pairs: Any = MISSING  # [[j, k], ...] the agent pairs with a distance cost
+
+
+@dataclass
 class ContinuousConfig:
     """Schema of configs/continuous.yaml; graph, dynamics, cost terms, controller and kernels are `_target_` nodes."""
 
     name: str = MISSING
     graph: Any = MISSING
     dynamics: Any = MISSING
-    cost: Any = MISSING  # {goal: partial GoalDistanceCost, pair: partial PairDistanceCost, pairs: [[j, k]]}
+    cost: CostConfig = field(default_factory=CostConfig)
     controller: Any = MISSING  # partial subsystem_controllers(n_rollouts, horizon, dt, lam, noise_sigma)
     kernels: Any = MISSING  # {name: partial kernel_log_weights(precision)}
     tasks: TasksConfig = field(default_factory=TasksConfig)

@@ -21,7 +21,7 @@ started again with the same configuration and ``hydra.run.dir`` resumes from its
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -61,10 +61,23 @@ QUICK = {"seeds": 2, "duration": 1.0, "controller.n_rollouts": 8, "controller.ho
 
 
 @dataclass
+class LearnedConfig:
+    """configs/continuous/learned/: the training's settings (their keys checked by :func:`training_spec`)."""
+
+    network: Any = MISSING  # ValueNetwork's keywords
+    training: Any = MISSING  # a TrainingConfig node
+    starts: Any = MISSING  # TrainingStarts
+    region: Any = MISSING  # {low, high}
+    conditioned: Any = MISSING  # {enabled, low, high}
+    team: Any = None  # TeamRounds less radius; None: no team rounds
+    team_closed_loop: Any = None  # TeamClosedLoop; None: no last stage
+
+
+@dataclass
 class DesirabilityConfig(ContinuousConfig):
     """Schema of configs/desirability.yaml: the continuous experiment's problem plus ``learned``."""
 
-    learned: Any = MISSING  # {network, training (TrainingConfig node), starts, region, team, conditioned}
+    learned: LearnedConfig = field(default_factory=LearnedConfig)
     objective: str = "subsystems.*.final_loss"  # what the task returns: the final training losses, summed
 
 

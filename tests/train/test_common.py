@@ -1,4 +1,4 @@
-"""train/common: brace-expanded overrides refused, one-line errors, atomic writes, flattening."""
+"""train/common: brace-expanded overrides and keys no run reads refused, one-line errors, atomic writes, flattening."""
 
 from __future__ import annotations
 
@@ -7,9 +7,12 @@ import subprocess
 
 import pytest
 from common.config import ConfigError, config_errors, one_line
-from common.overrides import check_brace_expanded
+from common.overrides import check_brace_expanded, check_known_keys
 from common.results import flatten, write_atomic
+from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException
+
+from .conftest import CONFIGS, load_entry_point, main_in_process
 
 OVERRIDES = [
     "tasks.new={1:[2,2],2:[2,3],3:[4,5]}",
@@ -72,3 +75,30 @@ def test_a_dict_without_lists_brace_expanded_is_refused_as_a_key_given_twice():
     assert words == ["cost.weights=a:1", "cost.weights=b:2"]
     with pytest.raises(ConfigError, match=r"^cost.weights is given more than once; .* quote it"):
         check_brace_expanded(words)
+
+
+@pytest.mark.parametrize(
+    ("entry", "args", "message"),
+    [
+        ("discrete", ["+episdoes=3"], r"episdoes: no such key \(did you mean episodes\?\)"),
+        ("discrete", ["+tasks.kapa=3"], r"tasks.kapa: no such key \(did you mean tasks.kappa\?\)"),
+        ("discrete", ["-m", "+episdoes=3"], r"episdoes: no such key \(did you mean episodes\?\)"),  # a sweep: before any job
+        ("continuous", ["+seedz=5"], r"seedz: no such key \(did you mean seed\?\)"),
+        ("continuous", ["+cost.foo=1"], r"cost.foo: no such key \(cost has goal, pair, pairs\)"),
+        ("desirability", ["+learned.foo=1"], r"learned.foo: no such key \(learned has conditioned, network, region, starts, team, "),
+    ],
+)
+def test_a_key_added_with_plus_that_no_run_reads_is_refused_before_anything_is_written(entry, args, message, tmp_path, capsys):
+    folder = tmp_path / "run"
+    assert main_in_process(entry, *args, f"hydra.run.dir={folder}", f"hydra.sweep.dir={folder}") == 2
+    assert re.fullmatch(rf"error: {message}[^\n]*\n", stderr := capsys.readouterr().err), stderr
+    assert not folder.exists()
+
+
+def test_a_key_added_to_a_dict_of_the_users_own_keys_is_read(tmp_path):
+    """``kernels`` is the user's {name: kernel}: +kernels.NAME=... adds a kernel, which the run uses."""
+    continuous = load_entry_point("continuous")
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose("continuous", overrides=["quick=true", "+kernels.sharp={_target_:torch_lsoc.kernel_log_weights,_partial_:true,precision:0.01}"])
+    check_known_keys(cfg)
+    assert sorted(continuous.build(continuous.shrink(cfg)).log_weights) == ["balanced", "identity", "sharp"]

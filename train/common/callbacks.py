@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .config import AbortRun, ConfigError, SweepReport
+from .overrides import check_known_keys
 from .rundir import RunDirectoryError, check_run_dir, identity
 from .sweep import SWEEP_CONFIG
 
@@ -24,6 +25,13 @@ REQUIRED = {"hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLaunch
 def task_config(config: DictConfig) -> DictConfig:
     """The job's configuration without the ``hydra`` node (what the task function receives)."""
     return OmegaConf.masked_copy(config, [k for k in config if k != "hydra"])
+
+
+def _refuse_unknown_keys(config: DictConfig) -> None:
+    try:
+        check_known_keys(config)
+    except ConfigError as err:
+        raise AbortRun(err) from None
 
 
 class RunDirectories(Callback):
@@ -37,6 +45,7 @@ class RunDirectories(Callback):
         self.entry = entry
 
     def on_run_start(self, config: DictConfig, **kwargs) -> None:
+        _refuse_unknown_keys(config)  # before Hydra writes .hydra/ (the task checks again, in sweeps too)
         try:
             ours = identity(self.entry, task_config(config))
         except OmegaConfBaseException:
@@ -47,6 +56,7 @@ class RunDirectories(Callback):
             raise AbortRun(err) from None
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        _refuse_unknown_keys(config)  # a key every job would have, before any job starts
         unset = [key for key in REQUIRED.get(str(config.hydra.launcher.get("_target_")), ()) if config.hydra.launcher.get(key) is None]
         if unset:  # before any job is submitted
             raise AbortRun(ConfigError(

@@ -210,7 +210,13 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     Args:
         config_path: absolute (the task is wrapped here, so Hydra cannot place a relative one).
     """
-    from .overrides import check_brace_expanded, check_integer_keys, check_overrides, integer_key_hint  # they import this module
+    from .overrides import (  # they import this module
+        check_brace_expanded,
+        check_integer_keys,
+        check_known_keys,
+        check_overrides,
+        integer_key_hint,
+    )
 
     user_wants_traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
 
@@ -225,6 +231,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
         multirun = HydraConfig.get().mode == RunMode.MULTIRUN
         try:
             check_integer_keys(cfg)
+            check_known_keys(cfg)
             return task_function(cfg)
         except Exception as err:
             described = _describe(err)

@@ -2,15 +2,19 @@
 
 ``key={}`` merges an empty dict into the configured value (which stays as it was); a dotted key
 through an integer dict key (``cost.1.0.weight=1``) cannot be addressed (OmegaConf's path keys are
-strings), and ``+cost.1...=`` adds a string key '1' beside the integer one, which the run ignores.
+strings), and ``+cost.1...=`` adds a string key '1' beside the integer one, which the run ignores;
+``+key=`` adds any key at all, even one the run never reads.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import OverrideType
 from hydra.errors import HydraException
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError, one_line
 
@@ -75,6 +79,27 @@ def check_integer_keys(cfg, path: str = "") -> None:
                 f"whole {path or 'value'} instead, e.g. {path}={{{key}:...}}"
             )
         check_integer_keys(value, where)
+
+
+def check_known_keys(cfg, path: str = "") -> None:
+    """Refuse a key that a structured config node (typed by a dataclass: the entry point's schema)
+    has no field for: ``+episdoes=3`` adds one, as Hydra's own hint for a misspelt key says to, and
+    the run would ignore it. Dicts of the user's own keys (``kernels``, ``starts``) take any key;
+    ``_target_`` nodes refuse theirs when instantiated. The root's ``hydra`` node is Hydra's."""
+    if not isinstance(cfg, DictConfig):
+        return
+    schema = OmegaConf.get_type(cfg)
+    known = {f.name for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else None
+    for key in cfg:
+        if not path and key == "hydra":
+            continue
+        where = f"{path}.{key}" if path else str(key)
+        if known is not None and key not in known:
+            close = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f"did you mean {path + '.' if path else ''}{close[0]}?" if close else f"{path or 'the config'} has {', '.join(sorted(known))}"
+            raise ConfigError(f"{where}: no such key ({hint}); +{where}=... adds a key the run would ignore (see every key with --cfg job)")
+        if not OmegaConf.is_missing(cfg, key) and not OmegaConf.is_interpolation(cfg, key):
+            check_known_keys(cfg[key], where)
 
 
 def integer_key_hint(err: BaseException, args: list[str]) -> str | None:
