@@ -9,7 +9,7 @@ Each experiment is its own Hydra run (its own run directory, results.json, figur
 tensorboard logs); this script only runs them in turn and stops at the first failure. Per
 continuous example, train/desirability.py first trains the learned values on the default schedule
 (MAIN_JOB_SCHEDULE: configs/continuous/learned/paper.yaml's, with fewer validation episodes) into
-outputs/paper/<stamp>/desirability_<example>, and train/continuous.py then runs every mode,
+outputs/paper/<stamp>/desirability_<example> of the current directory, and train/continuous.py then runs every mode,
 the learned ones included, with ``learned_from=`` that run.
 """
 
@@ -30,13 +30,25 @@ EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in (
 MAIN_JOB_SCHEDULE = ["learned.starts.reference_episodes=1"]
 
 
+# Keys this script sets for each experiment itself: the user's would give every experiment the same.
+OWN_KEYS = ("experiment", "hydra.run.dir")
+
+
+def override_key(word: str) -> str:
+    return word.split("=", 1)[0].lstrip("+~")
+
+
 def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:
     """Each experiment's command line, ``overrides`` last; the learned run of an example lands where
-    its closed loop reads it."""
+    its closed loop reads it, under the current directory's ``outputs/`` (where Hydra puts the others).
+    A key of MAIN_JOB_SCHEDULE in ``overrides`` replaces the schedule's; with ``quick=true`` (which sets
+    those keys itself) the schedule is left out."""
+    given = {override_key(word): word.split("=", 1)[1] for word in overrides}
+    schedule = [] if given.get("quick", "").lower() == "true" else [w for w in MAIN_JOB_SCHEDULE if override_key(w) not in given]
     out = {"discrete": [str(HERE / "discrete.py")]}
     for name in EXAMPLES:
-        learned_dir = HERE.parent / "outputs" / "paper" / stamp / f"desirability_{name}"
-        out[f"desirability_{name}"] = [str(HERE / "desirability.py"), f"experiment={name}", f"hydra.run.dir={learned_dir}", *MAIN_JOB_SCHEDULE]
+        learned_dir = Path.cwd() / "outputs" / "paper" / stamp / f"desirability_{name}"
+        out[f"desirability_{name}"] = [str(HERE / "desirability.py"), f"experiment={name}", f"hydra.run.dir={learned_dir}", *schedule]
         out[f"continuous_{name}"] = [str(HERE / "continuous.py"), f"experiment={name}", *([f"learned_from={learned_dir}"] if learned else [])]
     return {name: [*line, *overrides] for name, line in out.items()}
 
@@ -50,6 +62,10 @@ def main() -> int:
     bad = [word for word in args.overrides if "=" not in word or word.startswith("-")]
     if bad:
         parser.error(f"overrides must be KEY=VALUE, got {' '.join(bad)}")
+    own = [word for word in args.overrides if override_key(word) in OWN_KEYS]
+    if own:
+        parser.error(f"{' '.join(own)}: this script sets {' and '.join(OWN_KEYS)} for each experiment itself; "
+                     "run train/discrete.py, continuous.py or desirability.py directly for another")
     stamp = f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{os.getpid()}"
     chosen = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
     if not args.no_learned:

@@ -77,6 +77,11 @@ def test_a_dict_without_lists_brace_expanded_is_refused_as_a_key_given_twice():
         check_brace_expanded(words)
 
 
+def test_a_plain_key_given_twice_is_not_called_brace_expanded():
+    with pytest.raises(ConfigError, match=r"^learned.starts.reference_episodes is given more than once \(learned.starts.reference_episodes=1 and learned.starts.reference_episodes=4\): give it once$"):
+        check_brace_expanded(["learned.starts.reference_episodes=1", "learned.starts.reference_episodes=4"])
+
+
 @pytest.mark.parametrize(
     ("entry", "args", "message"),
     [

@@ -185,6 +185,36 @@ def test_main_job_passes_overrides_to_every_experiment():
     assert all(line[-2:] == ["device=cuda", "dtype=float32"] for line in steps.values())
 
 
+def test_main_job_schedule_gives_way_to_the_users_overrides():
+    from common.overrides import check_brace_expanded
+
+    paper = load_entry_point("paper")
+    line = paper.commands("stamp", learned=True, overrides=["learned.starts.reference_episodes=4"])["desirability_new_target"]
+    assert [w for w in line if w.startswith("learned.starts.reference_episodes=")] == ["learned.starts.reference_episodes=4"]
+    check_brace_expanded(line[1:])
+    # quick=true sets reference_episodes itself: the schedule is left out, so quick does not refuse it as the user's.
+    line = paper.commands("stamp", learned=True, overrides=["quick=true"])["desirability_final_cost"]
+    assert not set(paper.MAIN_JOB_SCHEDULE) & set(line) and line[-1] == "quick=true"
+
+
+def test_main_job_puts_the_learned_runs_under_the_current_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    steps = load_entry_point("paper").commands("stamp", learned=True)
+    learned_dir = tmp_path / "outputs" / "paper" / "stamp" / "desirability_new_target"
+    assert f"hydra.run.dir={learned_dir}" in steps["desirability_new_target"]
+    assert f"learned_from={learned_dir}" in steps["continuous_new_target"]
+
+
+@pytest.mark.parametrize("override", ["experiment=final_cost", "hydra.run.dir=somewhere"])
+def test_main_job_refuses_the_keys_it_sets_for_each_experiment(override, monkeypatch, capsys):
+    monkeypatch.setattr("sys.argv", ["paper.py", "--only", "discrete", override])
+    monkeypatch.setattr("subprocess.run", lambda *args, **kwargs: pytest.fail("an experiment was started"))
+    with pytest.raises(SystemExit) as exit_info:
+        load_entry_point("paper").main()
+    assert exit_info.value.code == 2
+    assert f"error: {override}: this script sets experiment and hydra.run.dir for each experiment itself" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("example", ["new_target", "final_cost"])
 def test_main_job_schedule_is_a_valid_training_config(example):
     """The main job's schedule (the default with fewer validation episodes) composes and passes TrainingConfig's checks."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import re
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import OverrideType
@@ -39,11 +40,15 @@ def check_overrides(args: list[str]) -> None:
             )
 
 
+# A word's value that is one entry of a brace-expanded dict: "a:1", "2:[2,3]".
+_DICT_ENTRY = re.compile(r"[^\[\]{}:,]+:")
+
+
 def check_brace_expanded(args: list[str]) -> None:
     """Refuse the words a shell makes of an unquoted dict override: bash and zsh brace-expand
     ``k={1:[2,2],2:[2,3]}`` into ``k=1:[2 k=2] k=2:[2 k=3]`` (values whose brackets do not balance)
     and ``k={a:1,b:2}`` into ``k=a:1 k=b:2`` (one key given twice)."""
-    seen = set()
+    seen = {}
     for word in args:
         key, sep, value = word.partition("=")
         if not sep:
@@ -54,12 +59,14 @@ def check_brace_expanded(args: list[str]) -> None:
                 f"{name}: {value!r} is a piece of a dict override the shell brace-expanded into several words: "
                 f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}'"
             )
-        if name in seen:
+        if name in seen and all(_DICT_ENTRY.match(v) for v in (seen[name], value)):
             raise ConfigError(
                 f"{name} is given more than once; a dict override the shell brace-expanded gives one word per entry: "
-                f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}' (give any other key once)"
+                f"quote it, e.g. '{key}={{1:[2,2],2:[2,3],3:[4,5]}}'"
             )
-        seen.add(name)
+        if name in seen:
+            raise ConfigError(f"{name} is given more than once ({name}={seen[name]} and {name}={value}): give it once")
+        seen[name] = value
 
 
 def check_integer_keys(cfg, path: str = "") -> None:
