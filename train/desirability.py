@@ -124,7 +124,9 @@ def run(cfg: DictConfig, run_dir: Path, explicit=()) -> dict:
     cfg = shrink(cfg, explicit, QUICK)
     exp = build(cfg)
     spec = training_spec(exp, cfg)
-    with claimed(Path(run_dir), ours):
+    # Resumable: a run started again continues its checkpoints, and its tensorboard run, whose
+    # steps after the last checkpoint this attempt logs again (tensorboard keeps a step's latest value).
+    with claimed(Path(run_dir), ours, resumable=True):
         return train_all(exp, spec, cfg, Path(run_dir))
 
 

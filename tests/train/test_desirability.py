@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from .conftest import CONFIGS, load_entry_point, main_in_process
 
@@ -106,6 +107,24 @@ def test_a_run_started_again_in_its_folder_resumes_every_stage_from_its_checkpoi
     for tag, entry in first["subsystems"].items():
         assert results["subsystems"][tag]["final_loss"] == entry["final_loss"]
     assert results["team"]["components"]["success"] == first["team"]["components"]["success"]
+
+
+def test_a_run_started_again_continues_its_tensorboard_run(learned_run, tmp_path):
+    """One tensorboard run per run folder: the stages done before are in it once, and the attempt
+    that resumes them logs into it (not into a run of its own beside it)."""
+    run_dir, first = learned_run
+    again = tmp_path / "again"
+    shutil.copytree(run_dir, again)
+    (again / "results.json").unlink()  # as a kill before the end leaves it
+    load_entry_point("desirability").run(compose_entry("desirability"), again)
+    (board,) = (again / "tensorboard").iterdir()
+    assert board.name == "desirability_new_target__seed0"
+    events = EventAccumulator(str(board))
+    events.Reload()
+    trained = first["subsystems"]["subsystem_1"]
+    steps = trained["steps"] + sum(r["steps"] for r in trained["team_rounds"])  # the first stage's, then the team round's
+    assert [e.step for e in events.Scalars("loss/subsystem_1")] == list(range(1, steps + 1))
+    assert "final_loss/subsystem_1" in events.Tags()["scalars"]
 
 
 def test_learned_from_reads_the_last_stages_networks(learned_run):

@@ -18,6 +18,7 @@ import pytest
 import torch
 from common.rundir import RunDirectoryError, check_run_dir, claimed, identity
 from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from .conftest import CONFIGS, ROOT, TINY, TRAIN, main_in_process, run_entry_point, without_figures
 
@@ -98,6 +99,19 @@ def test_a_killed_rerun_leaves_no_results_and_the_next_one_finishes(finished, tm
     without_figures(monkeypatch)
     assert main_in_process("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}") == 0
     assert json.loads((run_dir / "results.json").read_text())["converged"] is True
+
+
+def test_a_rerun_replaces_the_earlier_attempts_tensorboard_run(finished, tmp_path, monkeypatch):
+    """Everything is logged again: one tensorboard run, with each step once, not one per attempt."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished, run_dir)
+    without_figures(monkeypatch)
+    assert main_in_process("discrete", *TINY, "progress=false", f"hydra.run.dir={run_dir}") == 0
+    (board,) = (run_dir / "tensorboard").iterdir()
+    assert board.name == "tiny__seed0" and len(list(board.glob("events.out.tfevents.*"))) == 1
+    events = EventAccumulator(str(board))
+    events.Reload()
+    assert [e.step for e in events.Scalars("gap/subsystem_1")] == [0]
 
 
 def test_sigterm_mid_write_removes_the_temporary_file(tmp_path):

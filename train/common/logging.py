@@ -3,7 +3,6 @@ hyper-parameters in the same run, so a sweep's runs compare in the HParams view.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -12,8 +11,10 @@ from torch.utils.tensorboard.summary import hparams as hparams_summary
 
 
 def run_name(experiment: str, seed: int) -> str:
-    """``experiment__seed__time``: unique per run, sortable, readable in tensorboard's run list."""
-    return f"{experiment}__seed{seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    """``experiment__seed``: readable in tensorboard's run list, beside the run folder's own name
+    (its time and pid). Without a time of its own, every attempt of a run logs into its one run:
+    a rerun replaces it (common.rundir), a resumed train/desirability.py run continues it."""
+    return f"{experiment}__seed{seed}"
 
 
 def select(config: Mapping, keys: Sequence[str]) -> dict[str, object]:

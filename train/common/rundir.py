@@ -6,13 +6,16 @@ Another run — a different configuration, or the same one still running — is 
 line. The same configuration again (a re-run after a kill, or on purpose) may take the directory
 back: it first removes what the previous attempt may have left half done (``results.json``, the
 failure note of a sweep job, atomic writers' ``.NAME.*.tmp`` files), so a run killed part way
-never looks finished. ``results.json`` is the last file a run writes.
+never looks finished, and its tensorboard run, which the run logs anew (unless it is
+``resumable``: train/desirability.py continues its checkpoints and its tensorboard run).
+``results.json`` is the last file a run writes.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import time
 from collections.abc import Iterator, Mapping
@@ -31,7 +34,8 @@ except ImportError:  # Windows: no flock; the configuration check still holds
 
 LOCK_NAME = "run.lock"
 # What a run leaves in its directory besides Hydra's .hydra/ and log: another run's results.
-RESULT_ENTRIES = (RESULTS_NAME, "components", "recordings", "learned", "figures", "tensorboard")
+TENSORBOARD_DIR = "tensorboard"
+RESULT_ENTRIES = (RESULTS_NAME, "components", "recordings", "learned", "figures", TENSORBOARD_DIR)
 # Keys that change how a run looks, not what it computes: a re-run may differ in them.
 COSMETIC_KEYS = ("progress",)
 
@@ -115,20 +119,25 @@ def _lock_exclusively(fd: int, run_dir: Path) -> None:
         ) from None
 
 
-def remove_leftovers(run_dir: Path) -> list[Path]:
+def remove_leftovers(run_dir: Path, resumable: bool = False) -> list[Path]:
     """Remove what an earlier attempt of this run may have left: ``results.json`` (it is written
-    last, so it belongs to that attempt), a sweep job's failure note, and ``.NAME.*.tmp`` files of
-    interrupted atomic writes anywhere below ``run_dir``. Returns the removed paths."""
+    last, so it belongs to that attempt), a sweep job's failure note, ``.NAME.*.tmp`` files of
+    interrupted atomic writes anywhere below ``run_dir``, and (unless ``resumable``) its
+    ``tensorboard/`` folder, whose event files would stand beside this attempt's. Returns the removed paths."""
     removed = [p for p in (run_dir / RESULTS_NAME, run_dir / FAILED_NAME) if p.exists()]
     removed += [p for p in run_dir.rglob(".*.tmp") if p.is_file()]
     for path in removed:
         path.unlink(missing_ok=True)
+    if not resumable and (run_dir / TENSORBOARD_DIR).is_dir():
+        shutil.rmtree(run_dir / TENSORBOARD_DIR)
+        removed.append(run_dir / TENSORBOARD_DIR)
     return removed
 
 
 @contextmanager
-def claimed(run_dir: Path, ours: dict) -> Iterator[Path]:
-    """Hold ``run_dir`` for this run (see the module doc); released when the block ends."""
+def claimed(run_dir: Path, ours: dict, resumable: bool = False) -> Iterator[Path]:
+    """Hold ``run_dir`` for this run (see the module doc); released when the block ends.
+    ``resumable``: the run continues an earlier attempt's work, its tensorboard run included."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
@@ -142,7 +151,7 @@ def claimed(run_dir: Path, ours: dict) -> Iterator[Path]:
         os.ftruncate(fd, 0)
         os.pwrite(fd, data, 0)
         os.fsync(fd)
-        remove_leftovers(run_dir)
+        remove_leftovers(run_dir, resumable)
         yield run_dir
     finally:
         os.close(fd)  # releases the flock
