@@ -10,6 +10,7 @@ import io
 import json
 import math
 import os
+import re
 
 import pytest
 from omegaconf import OmegaConf
@@ -86,3 +87,14 @@ def test_objective_sums_over_a_star_and_names_what_is_missing():
         objective({"a": 1.0}, "b")
     with pytest.raises(ValueError, match="names a dict, not a number"):
         objective(results, "modes.a")
+
+
+def test_another_search_into_the_folder_of_one_is_refused_before_hydra_writes_into_it(tmp_path):
+    code, stderr = search(tmp_path)
+    assert code == 0, stderr
+    saved = {path: path.read_bytes() for path in tmp_path.glob("*/.hydra/*.yaml")}
+    code, stderr = search(tmp_path, "hydra.sweeper.sampler.seed=1")
+    assert code == 2
+    assert re.fullmatch(rf"error: sweep directory {tmp_path} holds another sweep \(the same overrides, other sweeper settings: "
+                        r"hydra.sweeper.sampler.seed: 0 there, 1 here\): give this sweep its own folder[^\n]*\n", stderr), stderr
+    assert {path: path.read_bytes() for path in tmp_path.glob("*/.hydra/*.yaml")} == saved  # every trial's record of itself

@@ -7,10 +7,12 @@ import contextlib
 import csv
 import io
 import re
+import shutil
+from pathlib import Path
 
 import pytest
 
-from .conftest import TINY, load_entry_point, main_in_process, without_figures
+from .conftest import ROOT, TINY, load_entry_point, main_in_process, without_figures
 
 PRECISIONS = ("[1,1]", "[1,-1]", "[1,4]")  # job 1 is refused by the kernel
 
@@ -66,3 +68,25 @@ def test_another_sweep_into_the_same_folder_is_refused(failed_sweep, capsys):
     stderr = capsys.readouterr().err
     assert re.fullmatch(rf"error: sweep directory {sweep_dir} holds another sweep \(\S*discrete.py [^\n]*\): give this sweep its own folder[^\n]*\n", stderr), stderr
     assert (sweep_dir / "multirun.yaml").read_text() == before
+
+
+def test_the_same_sweep_runs_again_but_not_after_its_configuration_changed(tmp_path, monkeypatch, capsys):
+    """After a config file is edited, the same command line gives other jobs: refused before Hydra
+    writes into any job's folder (a job would refuse its folder only after that)."""
+    experiments = tmp_path / "configs" / "experiment"
+    experiments.mkdir(parents=True)
+    tiny = Path(shutil.copy(ROOT / "tests" / "train" / "configs" / "experiment" / "tiny.yaml", experiments))
+    sweep_dir = tmp_path / "sweep"
+    sweep = ["-m", f"hydra.searchpath=[file://{tmp_path / 'configs'}]", "experiment=tiny", "kernel.precision=[1,1],[1,4]",
+             "episodes=2", "progress=false", f"hydra.sweep.dir={sweep_dir}"]  # fmt: skip
+    without_figures(monkeypatch)
+    assert main_in_process("discrete", *sweep) == 0
+    assert main_in_process("discrete", *sweep) == 0  # each job takes its own folder back
+    saved = {path: path.read_bytes() for path in sweep_dir.glob("*/.hydra/*.yaml")}
+    capsys.readouterr()
+    tiny.write_text(tiny.read_text().replace("kappa: 100.0", "kappa: 90.0"))
+    assert main_in_process("discrete", *sweep) == 2
+    stderr = capsys.readouterr().err
+    assert re.fullmatch(rf"error: sweep directory {sweep_dir} holds another sweep \(the same overrides, another configuration "
+                        r"\(a config file changed since\?\): tasks.kappa: 100.0 there, 90.0 here\): [^\n]*\n", stderr), stderr
+    assert {path: path.read_bytes() for path in sweep_dir.glob("*/.hydra/*.yaml")} == saved

@@ -68,10 +68,15 @@ def _flat(tree, prefix: str = "") -> dict[str, object]:
 def _differences(theirs: dict, ours: dict) -> str:
     if theirs.get("entry") != ours["entry"]:
         return f"it is a run of train/{theirs.get('entry')}.py"
-    a, b = _flat(theirs.get("config", {})), _flat(ours["config"])
+    return f"its configuration differs ({differences(theirs.get('config', {}), ours['config'])})"
+
+
+def differences(theirs: Mapping, ours: Mapping, prefix: str = "") -> str:
+    """The first keys in which two nested dicts differ, in words (``prefix`` before each key)."""
+    a, b = _flat(theirs), _flat(ours)
     keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
-    shown = "; ".join(f"{k}: {json.dumps(a.get(k))} there, {json.dumps(b.get(k))} here" for k in keys[:3])
-    return f"its configuration differs ({shown}{'; ...' if len(keys) > 3 else ''})"
+    shown = "; ".join(f"{prefix}{k}: {json.dumps(a.get(k))} there, {json.dumps(b.get(k))} here" for k in keys[:3])
+    return shown + ("; ..." if len(keys) > 3 else "")
 
 
 def _read_lock(path: Path) -> dict | None:

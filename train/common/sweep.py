@@ -5,8 +5,9 @@ as ``JOB_DIR/.hydra/``, whatever the launcher (basic, joblib, Ray, submitit: the
 a job runs); a job finished when its folder holds ``results.json`` (the last file a run writes).
 A job that failed holds ``failed.txt`` with its one-line error instead. The basic sweeper's jobs
 are its expansion of the overrides; the Optuna sweeper's are its ``n_trials`` trials, whose
-overrides only the trials' own folders know (it writes no ``multirun.yaml``), and it writes the
-best one to ``optimization_results.yaml``.
+overrides only the trials' own folders know, and it writes the best one to
+``optimization_results.yaml`` (and no ``multirun.yaml``: :class:`common.callbacks.RunDirectories`
+writes it, as it does for every sweeper, to know the sweep again).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
     ``multirun.yaml`` or its sweeper is neither Hydra's basic one (whose expansion this repeats)
     nor the Optuna sweeper."""
     path = Path(sweep_dir) / SWEEP_CONFIG
-    if not path.exists():  # the Optuna sweeper writes none: each trial's own hydra.yaml names it
+    if not path.exists():  # a sweep from before the callback wrote one: each trial's own hydra.yaml names it
         path = next(Path(sweep_dir).glob("*/.hydra/hydra.yaml"), None)
         if path is None:
             return None
