@@ -105,7 +105,7 @@ def test_experiment_runs_tiny_and_writes_everything(continuous, experiment, tmp_
     assert (tmp_path / "results.json").exists() and not list(tmp_path.rglob(".tmp-*"))
     assert {p.name for p in (tmp_path / "figures").glob("*.png")} == {f"{m}.png" for m in mode_names(n_tasks)} | {"success_rates.png"}
     assert len(list((tmp_path / "recordings").glob("*.pt"))) == n_tasks * SEEDS
-    (event_file,) = tmp_path.glob(f"tensorboard/{experiment}__seed0__*/events.out.tfevents.*")
+    (event_file,) = tmp_path.glob(f"tensorboard/{experiment}__seed0/events.out.tfevents.*")
     events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
     tags = events.Tags()
     for tag in (

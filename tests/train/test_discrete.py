@@ -77,7 +77,7 @@ def test_default_run_writes_results_figures_components_and_tensorboard(default_r
         f"{kind}_subsystem_{j}.pt" for kind in ("tasks", "basis") for j in (1, 2, 3)
     )
     assert not list(run_dir.rglob("*.tmp"))
-    (event_file,) = run_dir.glob("tensorboard/uav_grid__seed0__*/events.out.tfevents.*")
+    (event_file,) = run_dir.glob("tensorboard/uav_grid__seed0/events.out.tfevents.*")
     events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
     tags = events.Tags()
     residual = events.Scalars("residual/components/subsystem_2")
@@ -285,7 +285,7 @@ def test_allow_unconverged_marks_every_result_and_composing_checks_it(discrete, 
     assert "[NOT CONVERGED]" in report
     saved = SolvedComponents.load(tmp_path / "solved" / "components" / "tasks_subsystem_1.pt", allow_unconverged=True)
     assert saved.converged is False and saved.metadata["converged"] is False and saved.metadata["solve"].startswith("2 iterations")
-    (event_file,) = (tmp_path / "solved").glob("tensorboard/tiny__seed0__*/events.out.tfevents.*")
+    (event_file,) = (tmp_path / "solved").glob("tensorboard/tiny__seed0/events.out.tfevents.*")
     events = EventAccumulator(str(event_file), size_guidance={"scalars": 0}).Reload()
     assert events.Scalars("converged/subsystem_1/components")[0].value == 0.0
     assert events.Scalars("converged/subsystem_1/policy_evaluation")[0].value == 1.0
