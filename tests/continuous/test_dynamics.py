@@ -70,6 +70,17 @@ def test_the_closed_form_follows_in_place_changes_and_reassignments_of_a_and_b()
     torch.testing.assert_close(sde.integrate(x0, controls, 0.0, 0.1), step_loop(sde, x0, controls, 0.0, 0.1), rtol=1e-13, atol=1e-13)
 
 
+def test_a_closed_form_built_under_inference_mode_does_not_serve_autograd():
+    # The cached transfer matrix was an inference tensor: "Inference tensors cannot be saved for backward".
+    sde = LinearSDE(-0.1 * torch.eye(2, dtype=F64), torch.ones(2, 1, dtype=F64))
+    with torch.inference_mode():
+        sde.integrate(torch.zeros(2, 2, dtype=F64), torch.zeros(9, 2, 1, dtype=F64), 0.0, 0.1)
+    controls = torch.ones(9, 2, 1, dtype=F64, requires_grad=True)
+    sde.integrate(torch.zeros(2, 2, dtype=F64), controls, 0.0, 0.1).sum().backward()
+    expected = torch.autograd.grad(step_loop(sde, torch.zeros(2, 2, dtype=F64), controls, 0.0, 0.1).sum(), controls)[0]
+    torch.testing.assert_close(controls.grad, expected, rtol=1e-12, atol=1e-12)  # the same sums, rounded differently
+
+
 def test_a_trainable_a_gets_fresh_gradients_after_every_optimizer_step():
     A = torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))
     sde = LinearSDE(A, torch.eye(2, dtype=F64))

@@ -122,11 +122,12 @@ class LinearSDE(ControlAffineSDE):
         # made by .to(), a reassigned sde.A or an in-place change of A or B (the caller's tensor
         # itself, or an optimizer step) must not get the old dynamics' states. A transfer matrix
         # built from A or B under autograd is not kept (a second backward would go through its graph),
-        # nor one from inference tensors (they have no version counter to key on).
+        # nor one from inference tensors (they have no version counter to key on). One built under
+        # inference mode is an inference tensor itself, which autograd cannot save: keyed on the mode too.
         A, B = self.A, self.B
         cacheable = not (A.is_inference() or B.is_inference()
                          or (torch.is_grad_enabled() and (A.requires_grad or B.requires_grad)))
-        key = (T, dt, A._version, B._version) if cacheable else None
+        key = (T, dt, A._version, B._version, torch.is_inference_mode_enabled()) if cacheable else None
         cached = getattr(self, "_transfer_cache", None)
         if key is not None and cached is not None and cached[0] is A and cached[1] is B and cached[2] == key:
             return cached[3]
