@@ -1,10 +1,10 @@
 import pytest
 import torch
 
-from torch_lsoc.discrete import KroneckerPassive, SolvedComponents, joint_control, solve
+from torch_lsoc.discrete import KroneckerPassive, PassiveFactor, SolvedComponents, joint_control, solve
 
 from ..archives import flip_a_bit
-from .oracles import random_problem
+from .oracles import random_problem, random_stochastic
 
 
 def test_save_load_round_trip(tmp_path):
@@ -146,3 +146,14 @@ def test_a_saved_problem_the_solver_would_refuse_is_refused_on_load(tmp_path, ch
     torch.save({**payload, **change(payload)}, path)
     with pytest.raises(ValueError, match=f"c.pt holds an invalid problem \\(.*{message}"):
         SolvedComponents.load(path)
+
+
+def test_mismatch_takes_any_p_that_solve_takes():
+    # A plain (S, S) tensor, as solve takes it, raised AttributeError: 'Tensor' object has no attribute 'dense'.
+    g = torch.Generator().manual_seed(4)
+    P = random_stochastic(6, generator=g)
+    q, boundary = torch.rand(6, generator=g, dtype=torch.float64), torch.arange(6) < 2
+    saved = SolvedComponents.from_solution(solve(P, q, boundary, torch.zeros(1, 6, dtype=torch.float64)))
+    assert saved.mismatch(P, q, boundary, 1.0) is None
+    assert saved.mismatch(PassiveFactor(P), q, boundary, 1.0) is None
+    assert saved.mismatch(P.flip(0), q, boundary, 1.0) == "passive"

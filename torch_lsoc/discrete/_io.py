@@ -14,7 +14,7 @@ from torch import Tensor
 from .._atomic import write_atomic
 from .._safe_load import check_archive, check_loadable, one_line
 from .._validate import tolerance
-from ._passive import KroneckerPassive, PassiveFactor
+from ._passive import KroneckerPassive, PassiveFactor, as_passive
 from ._problem import FirstExitProblem, check_lam, format_state, make_problem
 
 FORMAT = "torch_lsoc.components/1"
@@ -114,7 +114,7 @@ class SolvedComponents:
         """
         p = self.problem
         saved_members = self.metadata.get("members") if isinstance(self.metadata, dict) else None
-        factors = passive.factors if isinstance(passive, KroneckerPassive) else [passive]
+        factors = as_passive(passive).factors  # any P that solve takes: a tensor, a factor, factors
         checks = [
             ("members", lambda: saved_members is None or members is None or list(saved_members) == list(members)),
             ("state_shape", lambda: p.state_shape == tuple(q.shape)),
