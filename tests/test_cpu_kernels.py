@@ -87,3 +87,20 @@ def test_log_into_a_strided_out_writes_only_its_view_and_other_dtypes_take_torch
     assert torch.equal(base[:, 1], torch.zeros(12, dtype=torch.float64))
     half = x.to(torch.bfloat16)
     assert torch.equal(log_into(half, torch.empty_like(half)), torch.log(half))
+
+
+def test_a_tensor_autograd_saved_and_changed_since_is_refused_at_backward():
+    # numpy's write bypassed the version counter: the gradient used the new values (e^x instead of x).
+    a = torch.ones(3, dtype=torch.float64, requires_grad=True)
+    x = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    y = (a * x).sum()  # saves x for a's gradient
+    exp_(x)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        y.backward()
+
+
+def test_an_inference_tensor_outside_inference_mode_is_refused_as_torch_refuses_it():
+    with torch.inference_mode():
+        t = torch.ones(4, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="Inplace update to inference tensor outside InferenceMode"):
+        log_(t)

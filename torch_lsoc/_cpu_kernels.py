@@ -15,13 +15,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import Tensor
+from torch.autograd.graph import increment_version
 
 _NUMPY_DTYPES = (torch.float32, torch.float64)
 
 
 def _numpy_view(t: Tensor) -> np.ndarray | None:
-    """A numpy array sharing ``t``'s memory, or ``None`` where numpy cannot take it."""
+    """A numpy array sharing ``t``'s memory, or ``None`` where numpy cannot take it (or torch would
+    refuse the write: an inference tensor outside inference mode)."""
     if t.device.type != "cpu" or t.dtype not in _NUMPY_DTYPES or t.requires_grad or t.is_conj() or t.is_neg():
+        return None
+    if t.is_inference() and not torch.is_inference_mode_enabled():
         return None
     if not t.is_contiguous() and any(stride == 0 and size > 1 for stride, size in zip(t.stride(), t.shape, strict=True)):
         return None  # an expanded tensor: torch refuses to write it in place, and says so
@@ -34,6 +38,9 @@ def _in_place(t: Tensor, ufunc, fallback) -> Tensor:
         return fallback(t)
     with np.errstate(all="ignore"):  # 0, inf and NaN are results here, as in torch, not warnings
         ufunc(a, out=a)
+    # A write torch did not see: bump the version as its in-place op would, so that autograd
+    # refuses a tensor it saved and was changed since, instead of using the new values.
+    increment_version(t)
     return t
 
 
@@ -43,6 +50,7 @@ def _into(t: Tensor, out: Tensor, ufunc, fallback) -> Tensor:
         return fallback(t, out=out)
     with np.errstate(all="ignore"):
         ufunc(a, out=b)
+    increment_version(out)
     return out
 
 
