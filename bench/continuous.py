@@ -13,7 +13,11 @@ the closed-loop cost is positive, so its ratio means something.
 (a) F = 1: median time per control update, ratio theirs/ours.
 (b) F = 8 final costs (8 targets): theirs needs 8 controllers, or MPPI_Batched with the final cost
     folded into the last step's running cost; ours shares one batch of rollouts. Ratio against the
-    faster of the two.
+    faster of the two. The batched one evaluates all 8 × 8 task/environment final costs and keeps
+    the 8 it needs (about 0.27 ms of its 8.7 ms measured): the ratio overstates ours by 3–6 %.
+Running costs: pytorch-mppi charges ``q`` of the state after each step, the library of the state
+before it (the left-point rule its closed-loop cost is scored with), so the two plans differ (the
+first control by 14 % on the same rollouts) while the closed-loop cost ratio moved by 0.2 % at most.
 (a'), (b') the same two update timings at train/continuous.py's default controller (K = 64, the
     whole 100-step window, dt = 0.2, λ = 0.0125, σ = (0.05, 0.025), final-cost scale 80):
     ``experiment_defaults``. Few rollouts over long windows: per-step overhead weighs more here.
@@ -119,15 +123,18 @@ class Workload:
 
 def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
     """Median seconds per call of each function, timed interleaved (one call of each per round),
-    so that load from other processes falls on every side alike."""
+    so that load from other processes falls on every side alike, in an order rotated from one
+    round to the next: in a fixed order the F = 1 update always ran right after MPPI_Batched's
+    and was measured about 15 % slower than in any other slot."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
     times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    names = list(fns)
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[: r % len(names)]:
             start = time.perf_counter()
-            fn()
+            fns[name]()
             times[name].append(time.perf_counter() - start)
     return {name: statistics.median(ts) for name, ts in times.items()}
 

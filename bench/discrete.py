@@ -21,8 +21,9 @@ elementwise ops too), so the baselines use one core: that is how they run, not a
 1b. batch: the paper's subsystem with F = 64 final costs (seeded, uniform in [0, 100] on the
    boundary) in one ``solve`` against F = 1 (the first of them): time per task, best of 7 interleaved
    (a 64-task solve measured 49–52 ms in quiet stretches and 75 ms as the best of 3 in a busy one).
-1c. factors: the paper's subsystem solved with its grid stencils (what GridTeam builds) and with
-   the same matrices as general factors (PassiveFactor: dense matmul mode products).
+1c. factors (in 1b's JSON): the F-task batch of 1b solved with its grid stencils (what GridTeam
+   builds) and with the same matrices as general factors (PassiveFactor: dense matmul mode
+   products), best of 1b's repeats, interleaved; at F = 2 both would take the dense path.
 4. slow: 2 agents on 12×12, q = 0.05 per joint state, goals the corners, F = 4 corner tasks:
    iterations and time (best of 2, interleaved) of each method, and how far their ``log_z`` are
    apart (relative to 1 + |log_z|, the solver's own measure).
@@ -136,15 +137,21 @@ def corner_problem(size: int, n_agents: int, q_state: float, q_same_cell: float,
 
 
 def max_diff(ours: np.ndarray, theirs: np.ndarray) -> float:
-    """``max |ours - theirs|`` over states where ours ``log_z > -700`` (inf if theirs is not finite there)."""
+    """``max |ours - theirs|`` over states where ours ``log_z > -700`` (inf if theirs is not finite
+    there, or if ours is NaN anywhere: a comparison must be able to fail)."""
+    if np.isnan(ours).any():
+        return math.inf
     compared = ours > COMPARED_ABOVE
     return float(np.abs(ours[compared] - theirs[compared]).max())
 
 
 def rel_diff(a: torch.Tensor, b: torch.Tensor) -> float:
-    """``max |a - b| / (1 + |b|)`` (0 where both are -inf), the solver's own measure."""
-    d = (a.double() - b).abs() / (1 + b.abs())
-    return float(torch.nan_to_num(d, nan=0.0).max())
+    """``max |a - b| / (1 + |b|)``, the solver's own measure: 0 where both are -inf, inf where one
+    is NaN or only one is -inf."""
+    a = a.double()
+    both = torch.isneginf(a) & torch.isneginf(b)
+    d = torch.where(both, 0.0, (a - b).abs() / (1 + b.abs()))
+    return float(torch.nan_to_num(d, nan=math.inf).max())
 
 
 def batch_section(n_tasks: int, repeats: int) -> dict:
@@ -156,10 +163,19 @@ def batch_section(n_tasks: int, repeats: int) -> dict:
         {"F1": lambda: solve(passive, q, boundary, h[:1]), "batch": lambda: solve(passive, q, boundary, h)}, repeats
     )
     per_task = times["batch"] / n_tasks
+    # The same batch with the grids' matrices as general factors (dense matmul mode products). At
+    # F = 2 both took the dense matmul path (below the stencil's 2^17 elements), so it is compared here.
+    general = KroneckerPassive([PassiveFactor(f.dense()) for f in passive.factors])
+    factor_times, factor_sols = interleaved_best(
+        {"stencil": lambda: solve(passive, q, boundary, h), "general": lambda: solve(general, q, boundary, h)}, repeats
+    )
     return {"F": n_tasks, "time_s": {"F1": times["F1"], f"F{n_tasks}": times["batch"], "per_task_batched": per_task},
             "ratio_F1_over_per_task_batched": times["F1"] / per_task,
             "iterations": {"F1": sols["F1"].iterations, "batch": sols["batch"].iterations},
-            "max_rel_log_z_diff_task0": rel_diff(sols["batch"].log_z[:1], sols["F1"].log_z)}
+            "max_rel_log_z_diff_task0": rel_diff(sols["batch"].log_z[:1], sols["F1"].log_z),
+            "factors": {"stencil_s": factor_times["stencil"], "general_s": factor_times["general"],
+                        "ratio_general_over_stencil": factor_times["general"] / factor_times["stencil"],
+                        "max_rel_log_z_diff": rel_diff(factor_sols["stencil"].log_z, factor_sols["general"].log_z)}}
 
 
 def scaled_system(passive, q, boundary):
@@ -188,10 +204,6 @@ def paper_section(repeats: int) -> dict:
     torch.set_num_threads(1)
     one_thread, _ = best_time(ours("auto"), repeats)
     torch.set_num_threads(2)
-    general = KroneckerPassive([PassiveFactor(f.dense()) for f in passive.factors])
-    factor_times, factor_sols = interleaved_best(
-        {"stencil": ours("auto"), "general": lambda: solve(general, q, boundary, h, tol=OURS_TOL)}, repeats
-    )
     auto, fixed = results["auto"], results["fixed_point"]
     base_log_z = np.stack([lz for lz, _ in results["baseline"]])
     ours_log_z = auto.log_z.numpy().reshape(base_log_z.shape)
@@ -209,9 +221,6 @@ def paper_section(repeats: int) -> dict:
         "max_abs_log_z_diff_vs_baseline": max_diff(ours_log_z, base_log_z),
         "max_abs_log_z_diff_fixed_point_vs_baseline": max_diff(fixed.log_z.numpy().reshape(base_log_z.shape), base_log_z),
         "compared_states_per_task": int((ours_log_z > COMPARED_ABOVE).sum(1).min()),
-        "factors": {"stencil_s": factor_times["stencil"], "general_s": factor_times["general"],
-                    "ratio_general_over_stencil": factor_times["general"] / factor_times["stencil"],
-                    "max_rel_log_z_diff": rel_diff(factor_sols["stencil"].log_z, factor_sols["general"].log_z)},
         "materialised_matrix": {"nnz_interior_rows": system.p_ii.nnz + system.p_ib.nnz, "build_s": build_s},
     }
 
