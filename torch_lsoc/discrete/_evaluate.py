@@ -125,20 +125,21 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     cost = q.reshape(-1) + lam * (U * log_ratio).sum(1)
     h_flat = -lam * problem.log_z_boundary.reshape(problem.n_tasks, -1)  # +inf at a forbidden exit
     interior = ~b
+    # Solved only where the policy cannot reach a forbidden exit: elsewhere V = +inf exactly (an
+    # exit term 0 · inf of a policy that never enters it read NaN, and spread through the solve).
+    # One batched solve: each task's other states are identity rows, decoupled from the rest.
+    infinite = _reaching(U > 0, interior, b & torch.isinf(h_flat))  # (F, n)
+    solved = (interior & ~infinite)[:, interior]  # (F, n_I)
+    exit_cost = torch.where(b & ~infinite, h_flat, 0)[:, b]  # (F, n_B)
+    couple = solved[:, :, None] & solved[:, None, :]
+    eye = torch.eye(int(interior.sum()), dtype=q.dtype, device=q.device)
+    A = eye - torch.where(couple, U[interior][:, interior], 0)
+    rhs = torch.where(solved, cost[interior] + exit_cost @ U[interior][:, b].T, 0)
+    v = torch.linalg.solve(A, rhs)
+    gap = (A @ v.unsqueeze(-1)).squeeze(-1) - rhs
+    linear = float((gap.norm(dim=1) / rhs.norm(dim=1).clamp_min(torch.finfo(q.dtype).tiny)).max()) if v.numel() else 0.0
     value = torch.where(b, h_flat, 0)
-    gaps = []
-    for f in range(problem.n_tasks):
-        # Solved only where the policy cannot reach a forbidden exit: elsewhere V = +inf exactly
-        # (an exit term 0 · inf of a policy that never enters it read NaN, and spread through the solve).
-        infinite = _reaching(U > 0, interior, b & torch.isinf(h_flat[f]))
-        solved, exits = interior & ~infinite, b & ~infinite
-        A = torch.eye(int(solved.sum()), dtype=q.dtype, device=q.device) - U[solved][:, solved]
-        rhs = cost[solved] + U[solved][:, exits] @ h_flat[f, exits]
-        v = torch.linalg.solve(A, rhs)
-        gaps.append(float((A @ v - rhs).norm() / rhs.norm().clamp_min(torch.finfo(q.dtype).tiny)) if v.numel() else 0.0)
-        value[f, solved] = v
-        value[f, interior & infinite] = math.inf
-    linear = max(gaps, default=0.0)
+    value[:, interior] = torch.where(solved, v, math.inf)
     inner = value[:, interior]
     # Solved states put no probability on infinite ones: their V enters the expectation as 0.
     expected = torch.where(torch.isinf(value), 0, value) @ U[interior].T
@@ -149,10 +150,11 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
 
 
 def _reaching(moves: Tensor, interior: Tensor, targets: Tensor) -> Tensor:
-    """``targets`` and the interior states from which ``moves (n, n)`` (bool, ``x → x'``) lead to them."""
+    """``targets (F, n)`` and, per task, the interior states from which ``moves (n, n)`` (bool,
+    ``x → x'``) lead to them."""
     reached = targets
     while True:
-        new = reached | (interior & (moves & reached).any(1))
+        new = reached | (interior & (moves & reached[:, None, :]).any(2))
         if bool((new == reached).all()):
             return reached
         reached = new

@@ -140,17 +140,17 @@ def _checked_problem(path, payload: dict) -> FirstExitProblem:
     finite and ``>= 0``, a bool boundary, ``λ > 0``, one dtype and device, final costs ``-inf`` off the
     boundary): a damaged or hand-edited file would otherwise compose on another problem than it says."""
     try:
-        factors = [_checked_factor(f) for f in payload["factors"]]
+        passive = KroneckerPassive([_checked_factor(f) for f in payload["factors"]])
         log_z_b, boundary, lam = payload["log_z_boundary"], payload["boundary"], float(payload["lam"])
         if not isinstance(log_z_b, Tensor) or not isinstance(boundary, Tensor) or boundary.dtype != torch.bool:
             raise TypeError("its boundary must be a bool mask and its final costs a tensor")
         if log_z_b.shape[1:] != boundary.shape or bool((~boundary & (log_z_b > -math.inf)).any()):
             raise ValueError("its final costs (log_z_boundary) must be -inf off the boundary")
         # Validated as the solver's inputs, h = -λ log_z_b on the boundary; the saved values are kept as they are.
-        make_problem(KroneckerPassive(factors), payload["q"], boundary, torch.where(boundary, log_z_b * -check_lam(lam), 0), lam)
+        make_problem(passive, payload["q"], boundary, torch.where(boundary, log_z_b * -check_lam(lam), 0), lam)
     except (TypeError, ValueError, KeyError, IndexError, RuntimeError) as err:
         raise ValueError(f"{path} holds an invalid problem ({one_line(err)}): the file is damaged, re-run the run that solved it") from None
-    return FirstExitProblem(KroneckerPassive(factors), payload["q"], boundary, log_z_b, lam)
+    return FirstExitProblem(passive, payload["q"], boundary, log_z_b, lam)
 
 
 def _checked_factor(saved: dict) -> PassiveFactor:

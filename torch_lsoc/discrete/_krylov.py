@@ -83,7 +83,8 @@ class KrylovRun:
         """The error floor of the present iterate in its dtype, ``ROUND_OFF_RESIDUAL ε max t`` (see the
         class). ``t`` is bounded by the costs alone where that bound keeps the floor within ``tol``
         (no operator application), else solved for by GMRES in at most ``max_matvecs`` applications
-        (counted in ``matvecs``); ``inf`` where it did not get there within them."""
+        (counted in ``matvecs``); where GMRES does not get there within them, the floor from the
+        bound (``inf`` where some interior ``q`` is 0)."""
         eps = torch.finfo(self.log_z.dtype).eps
         bounded = ROUND_OFF_RESIDUAL * eps * self._exit_time_bound()
         if bounded <= tol:
@@ -105,14 +106,12 @@ class KrylovRun:
         ``E[steps] ≤ λ (max_b L_b - L) / q_min`` per task; ``inf`` where some interior ``q`` is 0."""
         problem, log_z = self.problem, self.log_z
         finite = problem.interior & torch.isfinite(log_z)
-        q_min = float(problem.q.masked_fill(problem.boundary, math.inf).amin())
         if not bool(finite.any()):
             return 0.0
-        if not q_min > 0:
+        if not problem.least_interior_q > 0:
             return math.inf
         lowest = log_z.masked_fill(~finite, math.inf).flatten(1).amin(1)
-        top = problem.boundary_log_z.amax(1)
-        return float((problem.lam * (top - lowest) / q_min).max())
+        return float((problem.lam * (problem.largest_boundary_log_z - lowest) / problem.least_interior_q).max())
 
     def _active(self) -> Tensor:
         """The flat ``(F, n)`` states the Newton step solves for: interior and finite."""

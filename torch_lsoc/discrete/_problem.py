@@ -71,6 +71,17 @@ class FirstExitProblem:
         return self.boundary.reshape(-1).nonzero().squeeze(1)
 
     @functools.cached_property
+    def largest_boundary_log_z(self) -> Tensor:
+        """``(F,)`` every task's largest ``-h/λ``: an upper bound of its solution (``q >= 0``);
+        finite, as :func:`make_problem` refuses a task that forbids every exit."""
+        return self.boundary_log_z.amax(1)
+
+    @functools.cached_property
+    def least_interior_q(self) -> float:
+        """The smallest ``q`` on the interior (``inf`` where there is none)."""
+        return float(self.q.masked_fill(self.boundary, math.inf).amin())
+
+    @functools.cached_property
     def boundary_log_z(self) -> Tensor:
         """``(F, n_B)`` ``-h/λ`` on the boundary states, in ``boundary_index`` order."""
         return self.log_z_boundary.reshape(self.n_tasks, -1).index_select(1, self.boundary_index)

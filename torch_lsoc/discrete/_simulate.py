@@ -119,12 +119,12 @@ def run_team(
     policies = {j: policies[j] for j in sorted(policies)}
     some = next(iter(policies.values()))
     dtype, device = some.q.dtype, some.q.device
-    n_states = {}
+    n_states, counted_in = {}, {}
     for j, pol in policies.items():
         for a, count in zip(pol.members, pol.q.shape, strict=True):
-            if n_states.setdefault(a, (count, j))[0] != count:
-                raise ValueError(f"agent {a} has {n_states[a][0]} states in subsystem {n_states[a][1]} but {count} in subsystem {j}")
-    n_states = {a: count for a, (count, _) in n_states.items()}
+            if n_states.setdefault(a, count) != count:
+                raise ValueError(f"agent {a} has {n_states[a]} states in subsystem {counted_in[a]} but {count} in subsystem {j}")
+            counted_in.setdefault(a, j)
     limit = torch.tensor([n_states[a] for a in range(1, n_agents + 1)], device=x0.device)
     for name, cells in (("x0", x0), ("targets", targets)):
         if cells.device != device:

@@ -220,7 +220,7 @@ def solve(
 
 def fast_mixing(problem: FirstExitProblem) -> bool:
     """Every interior state's ``q/λ`` is at least :data:`AUTO_ABOVE_MIN_Q` (a contraction bound that holds for any ``P``)."""
-    least = float(problem.q.masked_fill(problem.boundary, math.inf).amin())  # q is finite: inf iff no interior
+    least = problem.least_interior_q  # q is finite: inf iff no interior
     return math.isfinite(least) and least / problem.lam >= AUTO_ABOVE_MIN_Q
 
 

@@ -62,9 +62,8 @@ def warm_start(problem: FirstExitProblem, init: Tensor | str, allow_unreachable:
     ``init`` is lowered to that bound wherever it lies above it (the solution does not: ``q >= 0``).
     """
     shape = problem.state_shape
-    # Every task's largest -h/λ bounds its solution from above (q >= 0): "above" starts there.
-    # Finite: make_problem refuses a task that forbids every exit.
-    above = problem.boundary_log_z.amax(1).reshape((-1,) + (1,) * len(shape))
+    # Every task's largest -h/λ bounds its solution from above: "above" starts there.
+    above = problem.largest_boundary_log_z.reshape((-1,) + (1,) * len(shape))
     if isinstance(init, str):
         if init != "above":
             raise ValueError(f"init must be a tensor, 'above', 'auto' or None, got {init!r}")
