@@ -159,23 +159,21 @@ def batch_section(n_tasks: int, repeats: int) -> dict:
     g = torch.Generator().manual_seed(0)
     h = torch.rand((n_tasks, *q.shape), generator=g, dtype=F64) * KAPPA
     solve(passive, q, boundary, h[:1])  # warm-up
+    # "general": the same batch with the grids' matrices as general factors (dense matmul mode
+    # products). At F = 2 both took the dense matmul path (below the stencil's 2^17 elements).
+    general = KroneckerPassive([PassiveFactor(f.dense()) for f in passive.factors])
     times, sols = interleaved_best(
-        {"F1": lambda: solve(passive, q, boundary, h[:1]), "batch": lambda: solve(passive, q, boundary, h)}, repeats
+        {"F1": lambda: solve(passive, q, boundary, h[:1]), "batch": lambda: solve(passive, q, boundary, h),
+         "general": lambda: solve(general, q, boundary, h)}, repeats
     )
     per_task = times["batch"] / n_tasks
-    # The same batch with the grids' matrices as general factors (dense matmul mode products). At
-    # F = 2 both took the dense matmul path (below the stencil's 2^17 elements), so it is compared here.
-    general = KroneckerPassive([PassiveFactor(f.dense()) for f in passive.factors])
-    factor_times, factor_sols = interleaved_best(
-        {"stencil": lambda: solve(passive, q, boundary, h), "general": lambda: solve(general, q, boundary, h)}, repeats
-    )
     return {"F": n_tasks, "time_s": {"F1": times["F1"], f"F{n_tasks}": times["batch"], "per_task_batched": per_task},
             "ratio_F1_over_per_task_batched": times["F1"] / per_task,
             "iterations": {"F1": sols["F1"].iterations, "batch": sols["batch"].iterations},
             "max_rel_log_z_diff_task0": rel_diff(sols["batch"].log_z[:1], sols["F1"].log_z),
-            "factors": {"stencil_s": factor_times["stencil"], "general_s": factor_times["general"],
-                        "ratio_general_over_stencil": factor_times["general"] / factor_times["stencil"],
-                        "max_rel_log_z_diff": rel_diff(factor_sols["stencil"].log_z, factor_sols["general"].log_z)}}
+            "factors": {"stencil_s": times["batch"], "general_s": times["general"],
+                        "ratio_general_over_stencil": times["general"] / times["batch"],
+                        "max_rel_log_z_diff": rel_diff(sols["batch"].log_z, sols["general"].log_z)}}
 
 
 def scaled_system(passive, q, boundary):

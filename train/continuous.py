@@ -41,7 +41,7 @@ from common.learned import learned_run_config, load_learned
 from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.plots import mode_bars, plane_trajectories, save_figure, success_grid
 from common.results import write_results
-from common.rundir import claimed, identity
+from common.rundir import TENSORBOARD_DIR, claimed, identity
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
@@ -51,7 +51,7 @@ from torch_lsoc.continuous import (
     ControlNoise,
 )
 from torch_lsoc.models import UnicycleTeam
-from torch_lsoc.studies import COMPOSITE, ContinuousProblem, NoiseStreams, continuous_study
+from torch_lsoc.studies import ContinuousProblem, NoiseStreams, continuous_study
 
 ENTRY = "continuous"
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -163,9 +163,9 @@ def build(cfg: DictConfig) -> ContinuousProblem:
             points[key] = torch.tensor(tasks[key], dtype=dtype, device=device)
     for key in ("duration", "seeds", "radius", "controller.dt"):
         _positive(cfg, key)
-    streams = NoiseStreams(cfg.seed)
-    check_seed(cfg.seed, {f"{purpose} stream (index {index})": streams.seed_of(purpose, index)
-                          for purpose, index in (("controller", COMPOSITE), ("fresh_episode", cfg.seeds - 1))})  # fmt: skip
+    # The largest seed the run derives: the last fresh episode's (its stream has the largest stride).
+    last = cfg.seeds - 1
+    check_seed(cfg.seed, {f"fresh_episode stream (index {last})": NoiseStreams(cfg.seed).seed_of("fresh_episode", last)})
     final_cost = instantiate(cfg.tasks.final_cost, "tasks.final_cost")
     controllers = instantiate(cfg.controller, "controller")
     for key in ("horizon", "n_rollouts"):
@@ -230,7 +230,7 @@ def load_learned_values(exp: ContinuousProblem, cfg: DictConfig) -> dict | None:
 
 def experiment(exp: ContinuousProblem, cfg: DictConfig, run_dir: Path, learned: dict | None = None) -> dict:
     """The run itself, in its claimed ``run_dir``: the study, then its figures, tensorboard and results.json."""
-    board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
+    board = TensorboardRun(run_dir / TENSORBOARD_DIR / run_name(cfg.name, cfg.seed))
     study = continuous_study(exp, episodes=cfg.seeds, radius=cfg.radius, streams=NoiseStreams(cfg.seed, exp.starts.device),
                              recordings_dir=run_dir / RECORDINGS_DIR, sampled=cfg.sampled, learned=learned,
                              progress=cfg.progress)  # fmt: skip

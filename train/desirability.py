@@ -30,7 +30,7 @@ from common.learned import LEARNED_DIR
 from common.logging import TensorboardRun, print_outputs, run_name
 from common.plots import loss_curves, save_figure, success_by_round, team_closed_loop_costs, value_along_path
 from common.results import write_results
-from common.rundir import claimed, identity
+from common.rundir import TENSORBOARD_DIR, claimed, identity
 from continuous import CONFIGS, ContinuousConfig, build, shrink
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -158,7 +158,7 @@ def board_hooks(board: TensorboardRun) -> TrainingHooks:
 
 def train_all(exp: ContinuousProblem, spec: LearnedTraining, cfg: DictConfig, run_dir: Path) -> dict:
     """The run itself, in its claimed ``run_dir``: the study, then its figures, tensorboard and results.json."""
-    board = TensorboardRun(run_dir / "tensorboard" / run_name(f"{ENTRY}_{cfg.name}", cfg.seed))
+    board = TensorboardRun(run_dir / TENSORBOARD_DIR / run_name(f"{ENTRY}_{cfg.name}", cfg.seed))
     try:
         study = learned_training_study(exp, spec, streams=NoiseStreams(cfg.seed, exp.starts.device), folder=run_dir / LEARNED_DIR,
                                        hooks=board_hooks(board), progress=cfg.progress)  # fmt: skip

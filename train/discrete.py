@@ -37,7 +37,7 @@ from common.logging import TensorboardRun, print_outputs, run_name, select
 from common.memory import check_fits
 from common.plots import grid_trajectories, grid_values, save_figure
 from common.results import write_results
-from common.rundir import claimed, identity
+from common.rundir import TENSORBOARD_DIR, claimed, identity
 from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
@@ -278,7 +278,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 def experiment(exp: DiscreteProblem, cfg: DictConfig, run_dir: Path, loaded: tuple | None, convergence: Convergence,
                seconds: dict[str, float]) -> dict:
     """The run itself, in its claimed ``run_dir``; ``loaded``: the components of ``compose_from``."""
-    board = TensorboardRun(run_dir / "tensorboard" / run_name(cfg.name, cfg.seed))
+    board = TensorboardRun(run_dir / TENSORBOARD_DIR / run_name(cfg.name, cfg.seed))
     study = discrete_study(exp, episodes=cfg.episodes, max_steps=cfg.max_steps,
                            generator=torch.Generator(device=exp.team.device).manual_seed(cfg.seed), saved=loaded,
                            hooks=RunHooks(exp, run_dir, board, convergence), progress=cfg.progress)  # fmt: skip

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from common.overrides import override_key
+
 HERE = Path(__file__).resolve().parent
 EXAMPLES = ("new_target", "final_cost")
 EXPERIMENTS = ["discrete", *(f"{kind}_{name}" for name in EXAMPLES for kind in ("desirability", "continuous"))]
@@ -32,10 +34,6 @@ MAIN_JOB_SCHEDULE = ["learned.starts.reference_episodes=1"]
 
 # Keys this script sets for each experiment itself: the user's would give every experiment the same.
 OWN_KEYS = ("experiment", "hydra.run.dir")
-
-
-def override_key(word: str) -> str:
-    return word.split("=", 1)[0].lstrip("+~")
 
 
 def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:

@@ -44,6 +44,11 @@ def check_overrides(args: list[str]) -> None:
 _DICT_ENTRY = re.compile(r"[^\[\]{}:,]+:")
 
 
+def override_key(word: str) -> str:
+    """The key an override word sets: ``+a.b=1`` and ``~a.b`` set ``a.b``."""
+    return word.split("=", 1)[0].lstrip("+~")
+
+
 def check_brace_expanded(args: list[str]) -> None:
     """Refuse the words a shell makes of an unquoted dict override: bash and zsh brace-expand
     ``k={1:[2,2],2:[2,3]}`` into ``k=1:[2 k=2] k=2:[2 k=3]`` (values whose brackets do not balance)
@@ -53,7 +58,7 @@ def check_brace_expanded(args: list[str]) -> None:
         key, sep, value = word.partition("=")
         if not sep:
             continue
-        name = key.lstrip("+~")
+        name = override_key(word)
         if value.count("[") != value.count("]") or value.count("{") != value.count("}"):
             raise ConfigError(
                 f"{name}: {value!r} is a piece of a dict override the shell brace-expanded into several words: "
@@ -116,7 +121,7 @@ def integer_key_hint(err: BaseException, args: list[str]) -> str | None:
     if "$KEY" not in text and "is not in struct" not in text:
         return None
     for word in args:
-        key = word.split("=", 1)[0].lstrip("+~")
+        key = override_key(word)
         parts = key.split(".")
         digits = [i for i, part in enumerate(parts) if part.isdigit()]
         if "=" in word and digits and key in text:
