@@ -80,8 +80,7 @@ def load_checked(path, what: str):
     if not path.is_file():
         raise FileNotFoundError(f"no {what} at {path}")
     try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
+        bad = _bad_member(path)
         payload = None if bad else torch.load(os.fspath(path), map_location="cpu", weights_only=True)
     except Exception as err:  # truncated, empty or not a torch file: one line, not a traceback
         raise ValueError(f"{path} is not a readable {what} ({type(err).__name__}: {one_line(err)})") from None
@@ -97,12 +96,17 @@ def check_archive(path) -> None:
     # torch.load does not check the CRC-32 of the members it reads: a flipped bit in a weight would
     # load as another network. Reading the archive once more costs a small fraction of the load.
     try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
+        bad = _bad_member(path)
     except (zipfile.BadZipFile, EOFError, ValueError, OSError):
         return
     if bad:
         raise _corrupted(path, bad)
+
+
+def _bad_member(path) -> str | None:
+    """The first member of the zip archive at ``path`` that fails its CRC-32, or ``None``."""
+    with zipfile.ZipFile(path) as archive:
+        return archive.testzip()
 
 
 def _corrupted(path, member: str) -> ValueError:

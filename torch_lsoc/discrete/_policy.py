@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._compose import compose_log_z, mixing_weights
+from .._compose import check_log_weights, compose_log_z, mixing_weights
 from .._validate import check_like
 from ._passive import KroneckerPassive, as_passive
 
@@ -109,11 +109,13 @@ def composite_joint_control(log_z: Tensor, log_weights: Tensor, P, states: Tenso
         the composite control (``F = 1``) and the mixing weights ``W (F, B)``.
     """
     components = joint_control(log_z, P, states)
-    weights = mixing_weights(components.log_gain, log_weights)
+    gain = components.log_gain
+    log_weights = check_log_weights(log_weights, gain.shape[0], gain.dtype, gain.device)  # once, for both uses
+    weights = mixing_weights(gain, log_weights, checked=True)
     k = len(components.successors)
     log_w = weights.log().reshape(weights.shape + (1,) * k)
     log_prob = torch.logsumexp(log_w + components.log_prob, dim=0, keepdim=True)
-    log_gain = compose_log_z(components.log_gain, log_weights).unsqueeze(0)
+    log_gain = compose_log_z(gain, log_weights, checked=True).unsqueeze(0)
     return JointControl(log_prob, log_gain, components.successors, components.log_passive), weights
 
 

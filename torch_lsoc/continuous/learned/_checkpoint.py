@@ -120,6 +120,18 @@ def saved_architecture(payload: dict) -> dict:
     return {**_ARCHITECTURE_BEFORE, **payload["architecture"]}
 
 
+def changed_keys(saved: dict, ours: dict) -> list[str]:
+    """The keys whose values differ between two settings dicts (one missing counts), sorted."""
+    return sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
+
+
+def check_same_config(path, saved: dict, ours: dict) -> None:
+    """Refuse to resume ``path``, trained with ``saved``, under another configuration ``ours``, naming what differs."""
+    if saved != ours:
+        raise ValueError(f"{path} was trained with another configuration ({', '.join(changed_keys(saved, ours))} differ): "
+                         "resume with the same one or start a new checkpoint")
+
+
 def architecture_mismatch(payload: dict, network) -> str | None:
     """What of ``network``'s kind, architecture and dtype differs from the checkpoint's, described, or ``None``."""
     if payload["kind"] != type(network).__name__:
@@ -128,7 +140,7 @@ def architecture_mismatch(payload: dict, network) -> str | None:
     if saved["actuated"] is None:
         saved["actuated"] = [True] * network.nx
     ours = {**network.architecture, "dtype": str(network.dtype).removeprefix("torch.")}
-    changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
+    changed = changed_keys(saved, ours)
     if not changed:
         return None
     return ", ".join(f"{k}: {saved.get(k)!r} when trained, {ours.get(k)!r} now" for k in changed)

@@ -35,7 +35,7 @@ from .._gradient import lsoc_control
 from .._noise import ControlNoise
 from .._rollout import euler_maruyama_step
 from .._team import TeamDynamics
-from ._checkpoint import network_record, resume_mismatch
+from ._checkpoint import check_same_config, network_record, resume_mismatch
 from ._losses import check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
@@ -222,10 +222,7 @@ class TeamClosedLoopTrainer:
             raise ValueError(f"{self.checkpoint} is not a torch_lsoc team closed-loop training state ({STATE_FORMAT}): "
                              "delete it to start the stage afresh")
         saved, ours = state["config"], self.config()
-        if saved != ours:
-            changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
-            raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
-                             "resume with the same one or start a new checkpoint")
+        check_same_config(self.checkpoint, saved, ours)
         if set(state["values"]) != {str(j) for j in self.values}:
             raise ValueError(f"{self.checkpoint} holds the values of subsystems {sorted(state['values'])}, not {sorted(self.values)}")
         for j, value in self.values.items():

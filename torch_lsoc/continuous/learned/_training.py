@@ -26,7 +26,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int, grid_steps
-from ._checkpoint import read_checkpoint, resume_mismatch, save_checkpoint
+from ._checkpoint import check_same_config, read_checkpoint, resume_mismatch, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
@@ -425,10 +425,7 @@ class ValueTrainer:
         saved.pop("relative_entropy_chunk", None)
         ours = asdict(self.config)
         ours.pop("relative_entropy_chunk")
-        if saved != ours:
-            changed = sorted(k for k in saved.keys() | ours.keys() if saved.get(k) != ours.get(k))
-            raise ValueError(f"{self.checkpoint} was trained with another configuration ({', '.join(changed)} differ): "
-                             "resume with the same one or start a new checkpoint")
+        check_same_config(self.checkpoint, saved, ours)
         differs = resume_mismatch(payload, self.network, self.dynamics, self.noise, self.running_cost)
         if differs is not None:
             raise ValueError(f"{self.checkpoint} {differs}")
