@@ -2,22 +2,9 @@
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Iterable
 
-from torch import Tensor
-
-
-def is_integer(value) -> bool:
-    """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
-    if isinstance(value, Tensor) and value.ndim == 0:
-        value = value.item()
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, numbers.Integral):
-        return True
-    return isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer()
+from ._validate import is_integer
 
 
 def agent_id(value, what: str = "got agent") -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 
 import torch
 from torch import Tensor
@@ -124,6 +125,17 @@ def check_finite(name: str, tensor: Tensor) -> None:
     if bool(bad.any()):
         index = tuple(int(i) for i in bad.nonzero()[0])
         raise ValueError(f"{name} must be finite, got {tensor[index].item()} at index {index}")
+
+
+def is_integer(value) -> bool:
+    """An int, or a float with an integral value (``5.0``): never a bool, never a truncation."""
+    if isinstance(value, Tensor) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, numbers.Integral):
+        return True
+    return isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer()
 
 
 def check_positive_int(name: str, value) -> int:

@@ -11,7 +11,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from .._compose import check_log_weights
+from .._compose import check_log_weights, compose_log_z
 from .._validate import as_float
 from ._composition import compose_estimate_trusted
 from ._estimate import DesirabilityEstimate, DesirabilityModel
@@ -164,10 +164,12 @@ class BlendedPolicy(ComposedPolicy):
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
         components = self._estimate(x, t)
-        weights = torch.softmax(self.log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
+        # The composite's log_z alone (its control, plan and ESS would be thrown away); as_float
+        # refuses log-weights of another dtype, as the composite estimate did.
+        log_weights = as_float("log_weights", self.log_weights, components.log_z.dtype, components.log_z.device)
+        weights = torch.softmax(log_weights, 0).reshape(-1, *(1,) * (components.control.ndim - 1))
         control = (weights * components.control).sum(0)
-        log_z = compose_estimate_trusted(components, self.log_weights).log_z[0]
-        return PolicyStep(control, log_z, None, components)
+        return PolicyStep(control, compose_log_z(components.log_z, log_weights, checked=True), None, components)
 
 
 def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,

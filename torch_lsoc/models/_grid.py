@@ -7,7 +7,7 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
-from .._graph import is_integer
+from .._validate import is_integer
 from ..discrete import GridStencil
 
 
