@@ -52,10 +52,20 @@ class ControlAffineSDE(TensorHolder):
         (the same states to rounding), which on small states is many times faster than ``T`` steps.
         """
         T = controls.shape[0]
-        states = x0.new_empty(T + 1, *controls.shape[1:-1], self.nx)
-        states[0] = x0
+        x = x0.expand(*controls.shape[1:-1], self.nx)
+        velocity = self.velocity(x, t0, controls[0]) if T else None
+        if velocity is not None and velocity.requires_grad:
+            # The first step has a graph (to x0, the controls or the model's parameters): out= is not
+            # differentiable, so the steps are collected and stacked.
+            path = [x, torch.add(x, velocity, alpha=dt)]
+            for n in range(1, T):
+                path.append(torch.add(path[n], self.velocity(path[n], t0 + n * dt, controls[n]), alpha=dt))
+            return torch.stack(path)
+        states = x.new_empty(T + 1, *x.shape)
+        states[0] = x
         for n in range(T):
-            torch.add(states[n], self.velocity(states[n], t0 + n * dt, controls[n]), alpha=dt, out=states[n + 1])
+            step = velocity if n == 0 else self.velocity(states[n], t0 + n * dt, controls[n])
+            torch.add(states[n], step, alpha=dt, out=states[n + 1])
         return states
 
 

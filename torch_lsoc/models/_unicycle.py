@@ -79,7 +79,10 @@ class Unicycle(ControlAffineSDE):
         differently).
         """
         T, batch = controls.shape[0], controls.shape[1:-1]
-        if controls.device.type == "cpu" and math.prod(batch) > CLOSED_FORM_MAX_ROWS:
+        differentiable = torch.is_grad_enabled() and (x0.requires_grad or controls.requires_grad)
+        # Under autograd the step loop, whose graph backward can take: the closed form writes its
+        # cos and sin with out=, which autograd refuses.
+        if differentiable or (controls.device.type == "cpu" and math.prod(batch) > CLOSED_FORM_MAX_ROWS):
             return super().integrate(x0, controls, t0, dt)
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
         x0 = x0.expand(*batch, 4)

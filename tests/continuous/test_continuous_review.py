@@ -1,0 +1,111 @@
+"""Adversarial checks of the sampled half: exact discrete-time oracles, gradients of whole horizons, team costs."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.continuous import (
+    ControlNoise,
+    LinearSDE,
+    PathIntegralEstimator,
+    QuadraticCost,
+    QuadraticFinalCost,
+    TeamDynamics,
+)
+from torch_lsoc.models import Unicycle
+
+from .oracles import F64, log_z_standard_error
+
+
+def step_loop(dynamics, x0, controls, t0, dt):
+    """Euler–Maruyama written out, by plain differentiable tensor operations."""
+    states = [x0.expand(*controls.shape[1:-1], dynamics.nx)]
+    for n in range(controls.shape[0]):
+        states.append(states[-1] + dt * (dynamics.drift(states[-1], t0 + n * dt) + dynamics.apply_control(states[-1], controls[n])))
+    return torch.stack(states)
+
+
+def test_a_trainable_linear_model_gets_gradients_over_a_horizon_too_long_for_the_closed_form():
+    # (T+1)·nx = 302 states: past LINEAR_CLOSED_FORM_MAX_STATES, the step loop runs.
+    g = torch.Generator().manual_seed(0)
+    A0 = torch.tensor([[0.0, 1.0], [-1.0, -0.2]], dtype=F64)
+    x0, controls = torch.randn(3, 2, generator=g, dtype=F64), torch.randn(150, 3, 1, generator=g, dtype=F64)
+    B = torch.tensor([[0.0], [1.0]], dtype=F64)
+    A = A0.clone().requires_grad_(True)
+    LinearSDE(A, B).integrate(x0, controls, 0.0, 0.01)[-1].square().sum().backward()
+    A_ref = A0.clone().requires_grad_(True)
+    expected = torch.autograd.grad(step_loop(LinearSDE(A_ref, B), x0, controls, 0.0, 0.01)[-1].square().sum(), A_ref)[0]
+    torch.testing.assert_close(A.grad, expected, rtol=1e-12, atol=1e-12)  # the same operations: rounding only
+
+
+@pytest.mark.parametrize("model", ["unicycle", "unicycle_team", "mixed_team"])
+def test_whole_horizons_pass_gradcheck_in_the_controls_and_the_start(model):
+    dynamics = {"unicycle": Unicycle(), "unicycle_team": TeamDynamics.replicate(Unicycle(), 2),
+                "mixed_team": TeamDynamics([Unicycle(), LinearSDE(torch.tensor([[0.0, 1.0], [0.0, -0.5]], dtype=F64),
+                                                                  torch.tensor([[0.0], [1.0]], dtype=F64))])}[model]
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(2, dynamics.nx, generator=g, dtype=F64, requires_grad=True)
+    controls = torch.randn(6, 2, dynamics.nu, generator=g, dtype=F64, requires_grad=True)
+    # gradcheck compares with central differences in float64 (its default tolerances).
+    assert torch.autograd.gradcheck(lambda x, u: dynamics.integrate(x, u, 0.0, 0.1), (x0, controls))
+    with torch.no_grad():
+        torch.testing.assert_close(dynamics.integrate(x0, controls, 0.0, 0.1), step_loop(dynamics, x0, controls, 0.0, 0.1),
+                                   rtol=1e-12, atol=1e-12)  # closed forms round their sums differently
+
+
+def test_a_unicycle_horizon_after_one_under_inference_mode_is_differentiable():
+    x0 = torch.tensor([0.0, 0.0, 1.0, 0.3], dtype=F64)
+    with torch.inference_mode():
+        Unicycle().integrate(x0, torch.zeros(5, 3, 2, dtype=F64), 0.0, 0.1)
+    controls = torch.zeros(5, 3, 2, dtype=F64, requires_grad=True)
+    Unicycle().integrate(x0, controls, 0.0, 0.1)[-1, :, 1].sum().backward()
+    # y_5 = Σ_{n<5} dt v_n sin φ_n with v_n = 1 + dt Σ_{s<n} a_s, φ_n = 0.3 + dt Σ_{s<n} ω_s: ∂y_5/∂a_s = dt² (4 − s) sin 0.3.
+    expected = 0.01 * (4 - torch.arange(5, dtype=F64)) * math.sin(0.3)
+    torch.testing.assert_close(controls.grad[:, 0, 0], expected, rtol=1e-14, atol=1e-16)
+
+
+def euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0):
+    """The exact ``log Z`` of the Euler–Maruyama chain ``x' = (I + A dt) x + Bσ√dt z`` with the
+    left-point cost ``Σ ½xᵀQx dt + ½(x_T − g)ᵀQ_f(x_T − g)``: ``log Z_n(x) = −½xᵀW_n x + b_nᵀx + c_n``
+    backwards by Gaussian integrals, so it has no O(dt) bias for a sampled estimate to hide in."""
+    n = A.shape[0]
+    eye = torch.eye(n, dtype=F64)
+    M, G = eye + A * dt, B @ sigma * math.sqrt(dt)
+    S = G @ G.T  # covariance of one step's noise
+    W, b, c = Qf / lam, Qf @ goal / lam, -0.5 * goal @ Qf @ goal / lam
+    for _ in range(steps):
+        # E over y ~ N(m, S) of exp(−½yᵀWy + bᵀy): det(I + SW)^{−½} exp(−½mᵀW(I + SW)⁻¹m + bᵀ(I + SW)⁻¹m + ½bᵀS(I + WS)⁻¹b).
+        inv = torch.linalg.inv(eye + S @ W)
+        c = c - 0.5 * torch.logdet(eye + S @ W) + 0.5 * b @ S @ torch.linalg.inv(eye + W @ S) @ b
+        W, b = M.T @ W @ inv @ M + Q * dt / lam, M.T @ inv.T @ b
+    return -0.5 * x0 @ W @ x0 + b @ x0 + c
+
+
+@pytest.mark.parametrize("proposal", ["passive", "open_loop", "feedback"])
+def test_log_z_of_a_linear_quadratic_chain_is_its_exact_value_with_or_without_a_proposal(proposal):
+    A = torch.tensor([[0.0, 1.0], [-0.5, -0.2]], dtype=F64)
+    B = torch.tensor([[0.3, 0.0], [1.0, 0.5]], dtype=F64)
+    sigma = torch.tensor([[0.9, 0.2], [0.1, 0.7]], dtype=F64)  # a full σ: R = λ(σσᵀ)⁻¹ is not diagonal
+    Q, Qf, goal = torch.tensor([[1.0, 0.2], [0.2, 0.5]], dtype=F64), torch.diag(torch.tensor([2.0, 1.0], dtype=F64)), \
+        torch.tensor([0.5, -0.3], dtype=F64)
+    lam, dt, steps, x0 = 0.8, 0.05, 10, torch.tensor([0.7, -0.4], dtype=F64)
+    estimator = PathIntegralEstimator(LinearSDE(A, B), ControlNoise(sigma, lam), QuadraticFinalCost(goal[None], matrix=Qf),
+                                      horizon=steps, dt=dt, n_rollouts=100_000, running_cost=QuadraticCost(Q),
+                                      generator=torch.Generator().manual_seed(5))
+    u_hat = {"passive": None, "open_loop": torch.full((steps, 2), 0.4, dtype=F64), "feedback": lambda x, t: -0.5 * x}[proposal]
+    estimate = estimator.estimate(x0, 0.0, proposal=u_hat)
+    exact = euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0)
+    # Sampling error only (the oracle is the discrete chain's): 4 delta-method standard errors (about 0.003).
+    assert abs(estimate.log_z.item() - exact.item()) < 4 * log_z_standard_error(estimate.log_sample_weights).item()
+
+
+def test_with_no_costs_log_z_is_zero_and_a_proposal_only_reweights():
+    estimator = PathIntegralEstimator(LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.ones(2, dtype=F64), 0.5),
+                                      QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), weight=0.0), horizon=8, dt=0.1,
+                                      n_rollouts=20_000, generator=torch.Generator().manual_seed(2))
+    x0 = torch.zeros(3, 2, dtype=F64)
+    assert torch.equal(estimator.estimate(x0).log_z, torch.zeros(1, 3, dtype=F64))
+    tilted = estimator.estimate(x0, proposal=torch.full((8, 2), 0.3, dtype=F64))
+    # E_û[exp(−S̃/λ)] = 1 by Girsanov: log Ẑ = 0 up to sampling error (4 standard errors).
+    assert (tilted.log_z.abs() < 4 * log_z_standard_error(tilted.log_sample_weights)).all()
