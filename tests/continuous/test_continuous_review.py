@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
     LinearSDE,
@@ -13,7 +14,7 @@ from torch_lsoc.continuous import (
     QuadraticFinalCost,
     TeamDynamics,
 )
-from torch_lsoc.models import Unicycle
+from torch_lsoc.models import Unicycle, UnicycleTeam
 
 from .oracles import F64, log_z_standard_error
 
@@ -109,3 +110,14 @@ def test_with_no_costs_log_z_is_zero_and_a_proposal_only_reweights():
     tilted = estimator.estimate(x0, proposal=torch.full((8, 2), 0.3, dtype=F64))
     # E_û[exp(−S̃/λ)] = 1 by Girsanov: log Ẑ = 0 up to sampling error (4 standard errors).
     assert (tilted.log_z.abs() < 4 * log_z_standard_error(tilted.log_sample_weights)).all()
+
+
+@pytest.mark.parametrize(("pairs", "match"), [
+    ([(1, 3)], r"pairs \[\(1, 3\)\] join agents that are not neighbours"),
+    ([(1, 2), (2, 1)], r"pairs \[\(1, 2\)\] are given more than once"),
+])
+def test_a_pair_term_no_subsystem_would_hold_or_one_given_twice_is_refused(pairs, match):
+    graph = AgentGraph(3, [(1, 2), (2, 3)])  # 1 and 3 share subsystem 2, but neither is its central agent
+    starts = torch.tensor([[10, 10, 0.3, 0], [10, 30, 0.3, 0], [10, 20, 0.3, 0]], dtype=F64)
+    with pytest.raises(ValueError, match=match):
+        UnicycleTeam.build(graph, starts, [35.0, 20.0], [[35.0, 28.0]], pairs=pairs)

@@ -92,6 +92,14 @@ class UnicycleTeam:
         unknown = [p for p in pairs if len(p) != 2 or not set(p) <= set(graph.agents) or p[0] == p[1]]
         if unknown:
             raise ValueError(f"pairs must be [j, k] of two agents of the graph (1..{graph.n_agents}), got {unknown}")
+        # A pair term lives in the subsystems of its two agents: of two agents that are not
+        # neighbours no subsystem has it, and a pair given twice would count twice.
+        apart = [p for p in pairs if p[1] not in graph.neighbours(p[0])]
+        if apart:
+            raise ValueError(f"pairs {apart} join agents that are not neighbours in the graph: their distance term would be in no running cost")
+        twice = sorted({tuple(sorted(p)) for p in pairs if sum(set(q) == set(p) for q in pairs) > 1})
+        if twice:
+            raise ValueError(f"pairs {twice} are given more than once ([j, k] and [k, j] are one pair): their distance term would count again")
         p0 = starts[:, :2]
         running, final = {}, {}
         for j, members in graph.subsystems().items():
