@@ -1,8 +1,10 @@
 """Exact policy evaluation: the expected cost-to-go of a joint policy, by a linear solve.
 
 ``V(x̄) = q(x̄) + λ KL(u(·|x̄) ‖ p̄(·|x̄)) + Σ_x̄' u(x̄'|x̄) V(x̄')`` on the interior, ``V = h`` on
-the boundary. ``V = +inf`` where the policy reaches a forbidden exit (``h = +inf``) with positive
-probability or is undefined (no successor with ``u > 0``).
+the boundary. ``V = +inf`` where, with positive probability, the policy reaches a forbidden exit
+(``h = +inf``) or never exits: it reaches an interior state from which it cannot reach the
+boundary (one where it is undefined, no successor with ``u > 0``, or a set of interior states it
+never leaves), as a first-exit cost is infinite where no exit is reachable.
 """
 
 from __future__ import annotations
@@ -16,9 +18,9 @@ from torch import Tensor
 from .._validate import check_like, tolerance
 from ._expectation import evaluation_operator, linear_expectation, policy_expectation
 from ._gmres import gmres
-from ._operator import log_passive_apply
 from ._passive import as_passive
 from ._problem import check_lam, check_state_tensor, make_problem
+from ._support import successor_in
 
 
 @dataclass(frozen=True)
@@ -37,16 +39,20 @@ class PolicyValue:
 
 
 def _infinite_cost_states(potential: Tensor, passive, boundary: Tensor, h: Tensor) -> Tensor:
-    """States from which the policy reaches a forbidden exit or an undefined state: ``(F, *S)``."""
-    gain = log_passive_apply(potential, passive)
-    bad = torch.where(boundary, torch.isinf(h), torch.isneginf(gain))
-    zero, neg_inf = potential.new_zeros(()), potential.new_full((), -math.inf)
-    while True:
-        hits = torch.isfinite(log_passive_apply(potential + torch.where(bad, zero, neg_inf), passive))
-        new = bad | (~boundary & hits)
-        if bool((new == bad).all()):
-            return bad
-        bad = new
+    """States from which the policy reaches, with positive probability, a forbidden exit or a state
+    from which it cannot reach the boundary: ``(F, *S)``. Exact, on the policy's support (bool masks)."""
+    allowed = torch.isfinite(potential)  # the successors the policy moves to (u > 0)
+
+    def reaching(targets: Tensor) -> Tensor:
+        reached = targets
+        while True:
+            new = reached | (~boundary & successor_in(reached & allowed, passive))
+            if torch.equal(new, reached):
+                return reached
+            reached = new
+
+    trapped = ~boundary & ~reaching(boundary.expand(potential.shape))
+    return reaching((boundary & torch.isinf(h)) | trapped)
 
 
 def evaluate_policy(
@@ -70,7 +76,12 @@ def evaluate_policy(
     potential = policy_log_z if policy_log_z.ndim == len(shape) + 1 else policy_log_z.unsqueeze(0)
     if tuple(potential.shape[1:]) != shape or bool(torch.isnan(potential).any()) or bool((potential == math.inf).any()):
         raise ValueError(f"policy_log_z must be (F, *{shape}) without NaN or +inf, got {tuple(policy_log_z.shape)}")
+    # u ∝ p̄ e^φ is the same policy for φ - max φ; unshifted, E_u[φ] and log G[e^φ] (both ~φ) cancel
+    # in the KL term and leave an error ~ ε |φ| (measured 3e-7 at φ ~ 10^4).
+    potential = potential - torch.nan_to_num(potential.amax(tuple(range(1, potential.ndim)), keepdim=True), neginf=0.0)
     h = torch.where(boundary, h if h.ndim == len(shape) + 1 else h.unsqueeze(0), 0)
+    if potential.shape[0] != h.shape[0] and 1 not in (potential.shape[0], h.shape[0]):
+        raise ValueError(f"policy_log_z holds {potential.shape[0]} tasks and h {h.shape[0]}: give as many of each, or one of either")
     n_tasks = max(potential.shape[0], h.shape[0])
     potential, h = potential.expand(n_tasks, *shape), h.expand(n_tasks, *shape)
     infinite = _infinite_cost_states(potential, passive, boundary, h)
@@ -125,10 +136,13 @@ def evaluate_matrix_policy(U: Tensor, P, q: Tensor, boundary: Tensor, h: Tensor,
     cost = q.reshape(-1) + lam * (U * log_ratio).sum(1)
     h_flat = -lam * problem.log_z_boundary.reshape(problem.n_tasks, -1)  # +inf at a forbidden exit
     interior = ~b
-    # Solved only where the policy cannot reach a forbidden exit: elsewhere V = +inf exactly (an
-    # exit term 0 · inf of a policy that never enters it read NaN, and spread through the solve).
+    # Solved only where the policy exits with probability 1 and cannot reach a forbidden exit:
+    # elsewhere V = +inf exactly (an exit term 0 · inf of a policy that never enters it read NaN and
+    # spread through the solve; a set of states it never leaves makes the system singular).
     # One batched solve: each task's other states are identity rows, decoupled from the rest.
-    infinite = _reaching(U > 0, interior, b & torch.isinf(h_flat))  # (F, n)
+    moves = U > 0
+    trapped = interior & ~_reaching(moves, interior, b[None])  # (1, n): states the policy never exits from
+    infinite = _reaching(moves, interior, (b & torch.isinf(h_flat)) | trapped)  # (F, n)
     solved = (interior & ~infinite)[:, interior]  # (F, n_I)
     exit_cost = torch.where(b & ~infinite, h_flat, 0)[:, b]  # (F, n_B)
     couple = solved[:, :, None] & solved[:, None, :]

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._compose import check_log_weights, compose_log_z, mixing_weights
+from .._compose import check_log_weights, compose_log_z, log_mixing_weights
 from .._validate import check_like
 from ._passive import KroneckerPassive, as_passive
 
@@ -23,7 +23,9 @@ class JointControl:
     """``ū(x̄'|x̄)`` at a batch of joint states.
 
     Attributes:
-        log_prob: ``(F, B, D_1..D_k)`` log-probabilities over successor combinations.
+        log_prob: ``(F, B, D_1..D_k)`` log-probabilities over successor combinations; ``-inf``
+            throughout where ``log_gain`` is (no successor has finite ``log_z``: the state cannot
+            exit, and no move has positive probability).
         log_gain: ``(F, B)`` ``log G[Z](x̄)``, the normaliser (the paper's ``H_f``).
         successors: per member, ``(B, D_a)`` next-state index of each slot.
         log_passive: per member, ``(B, D_a)`` ``log p_a`` of each slot.
@@ -96,7 +98,8 @@ def joint_control(log_z: Tensor, P, states: Tensor) -> JointControl:
     logits = successor_log_z + log_joint_p
     dims = tuple(range(2, 2 + k))
     log_gain = torch.logsumexp(logits, dim=dims)
-    log_prob = logits - log_gain.reshape(log_gain.shape + (1,) * k)
+    # Where G = 0 every logit is -inf: subtracting 0 keeps them -inf (-inf - -inf would be NaN).
+    log_prob = logits - torch.nan_to_num(log_gain, neginf=0.0).reshape(log_gain.shape + (1,) * k)
     return JointControl(log_prob, log_gain, tuple(succ), tuple(log_p))
 
 
@@ -106,15 +109,18 @@ def composite_joint_control(log_z: Tensor, log_weights: Tensor, P, states: Tenso
     Args:
         log_z: ``(F, S_1..S_k)`` component solutions; ``log_weights``: ``(F,)``.
     Returns:
-        the composite control (``F = 1``) and the mixing weights ``W (F, B)``.
+        the composite control (``F = 1``) and the mixing weights ``W (F, B)``: they sum to one
+        where some component of positive weight can exit, and are 0 where none can (there the
+        composite, like :func:`joint_control`, has ``log_gain`` and ``log_prob`` ``-inf``).
     """
     components = joint_control(log_z, P, states)
     gain = components.log_gain
     log_weights = check_log_weights(log_weights, gain.shape[0], gain.dtype, gain.device)  # once, for both uses
-    weights = mixing_weights(gain, log_weights, checked=True)
+    # In log space: a weight that underflows (e^-120 in float32) still carries its component's moves.
+    log_w = torch.nan_to_num(log_mixing_weights(gain, log_weights, checked=True), nan=-math.inf, neginf=-math.inf)
     k = len(components.successors)
-    log_w = weights.log().reshape(weights.shape + (1,) * k)
-    log_prob = torch.logsumexp(log_w + components.log_prob, dim=0, keepdim=True)
+    log_prob = torch.logsumexp(log_w.reshape(log_w.shape + (1,) * k) + components.log_prob, dim=0, keepdim=True)
+    weights = log_w.exp()
     log_gain = compose_log_z(gain, log_weights, checked=True).unsqueeze(0)
     return JointControl(log_prob, log_gain, components.successors, components.log_passive), weights
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._validate import check_like
+from .._validate import check_like, is_integer
 from ._passive import KroneckerPassive
 from ._policy import joint_control
 from ._problem import check_lam
@@ -65,6 +65,29 @@ class TeamTrajectory:
         return self.costs.sum(1)
 
 
+def _check_members(j: int, pol: SubsystemPolicy, n_agents: int) -> None:
+    """``policies[j]`` acts for agent ``j``: distinct member ids in ``1..N``, ``j`` among them, one
+    axis of ``q`` each."""
+    members = tuple(pol.members)
+    if pol.central != j:
+        raise ValueError(f"policies[{j}] is the policy of agent {pol.central}: its central agent must be {j}")
+    if not all(is_integer(a) and 1 <= a <= n_agents for a in members) or len(set(members)) != len(members):
+        raise ValueError(f"policies[{j}].members must be distinct agent ids in 1..{n_agents}, got {list(members)}")
+    if j not in members:
+        raise ValueError(f"policies[{j}].members {list(members)} must include its central agent {j}")
+    if pol.q.ndim != len(members):
+        raise ValueError(f"policies[{j}] has {len(members)} members {list(members)}, but its q is {tuple(pol.q.shape)}: one axis per member")
+
+
+def _check_shapes(j: int, pol: SubsystemPolicy) -> None:
+    """``policies[j]``'s passive operator and boundary have its ``q``'s state shape."""
+    shape = tuple(pol.q.shape)
+    if tuple(pol.passive.state_shape) != shape:
+        raise ValueError(f"policies[{j}].passive has the state shape {tuple(pol.passive.state_shape)}, but its q is {shape}")
+    if pol.boundary.dtype != torch.bool or tuple(pol.boundary.shape) != shape:
+        raise ValueError(f"policies[{j}].boundary must be a bool mask of shape {shape}, got {pol.boundary.dtype} {tuple(pol.boundary.shape)}")
+
+
 def _joint_index(positions: Tensor, members: tuple[int, ...]) -> tuple[Tensor, ...]:
     return tuple(positions[:, a - 1] for a in members)
 
@@ -109,6 +132,7 @@ def run_team(
         raise ValueError(f"need episodes >= 1 and max_steps >= 0, got {episodes}, {max_steps}")
     lam = check_lam(lam)
     for j, pol in policies.items():
+        _check_members(j, pol, n_agents)
         shape = tuple(pol.q.shape)
         for name in ("log_z", "final_cost"):
             value = getattr(pol, name)
@@ -125,6 +149,8 @@ def run_team(
             if n_states.setdefault(a, count) != count:
                 raise ValueError(f"agent {a} has {n_states[a]} states in subsystem {counted_in[a]} but {count} in subsystem {j}")
             counted_in.setdefault(a, j)
+    for j, pol in policies.items():
+        _check_shapes(j, pol)
     limit = torch.tensor([n_states[a] for a in range(1, n_agents + 1)], device=x0.device)
     for name, cells in (("x0", x0), ("targets", targets)):
         if cells.device != device:
@@ -160,6 +186,14 @@ def run_team(
                 continue
             states = positions[active][:, [a - 1 for a in pol.members]]
             control = joint_control(pol.log_z, pol.passive, states)
+            stuck = torch.isneginf(control.log_gain[0])
+            if bool(stuck.any()):
+                row = int(stuck.nonzero()[0, 0])
+                raise ValueError(
+                    f"agent {j} cannot move in episode {int(active[row])} at step {step}: its subsystem's joint state "
+                    f"{states[row].tolist()} (agents {list(pol.members)}) has no successor with finite log_z, so no exit is "
+                    f"reachable from it under policies[{j}].log_z"
+                )
             axis = pol.members.index(j)
             local = control.local(axis)[0]
             choice = torch.multinomial(local.exp(), 1, generator=generator).squeeze(1)

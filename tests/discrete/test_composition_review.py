@@ -1,0 +1,217 @@
+"""Composition, controls, policy evaluation, team runs and grid teams against dense float64 oracles
+on small problems, and the refusals of inputs they cannot use."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc import compose_log_z
+from torch_lsoc.discrete import (
+    KroneckerPassive,
+    SubsystemPolicy,
+    composite_joint_control,
+    evaluate_matrix_policy,
+    evaluate_policy,
+    joint_control,
+    run_team,
+    solve,
+    solve_basis,
+)
+
+from .oracles import random_problem, random_stochastic
+
+F64 = torch.float64
+
+
+def _chain_with_a_one_sided_state():
+    """States 0..4, exits 0 and 4; state 1 reaches only exit 0 and state 3 only exit 4."""
+    P = torch.tensor([[1, 0, 0, 0, 0], [.5, .5, 0, 0, 0], [0, 1 / 3, 1 / 3, 1 / 3, 0], [0, 0, 0, .5, .5], [0, 0, 0, 0, 1.]], dtype=F64)
+    return P, torch.ones(5, dtype=F64), torch.tensor([True, False, False, False, True])
+
+
+def test_composite_control_of_basis_components_that_cannot_exit_somewhere_is_the_control_of_the_composite():
+    # Each basis component has G[Z^f] = 0 at the states that only reach the other exit: its own
+    # control is undefined there and its mixing weight 0, so the composite is the other component's.
+    P, q, boundary = _chain_with_a_one_sided_state()
+    basis = solve_basis(P, q, boundary).log_z
+    states = torch.arange(5)[:, None]
+    log_w = torch.tensor([0.0, -0.5], dtype=F64)
+    mixture, weights = composite_joint_control(basis, log_w, P, states)
+    direct = joint_control(compose_log_z(basis, log_w), P, states)
+    assert not mixture.log_prob.isnan().any() and not weights.isnan().any()
+    torch.testing.assert_close(mixture.log_prob.exp(), direct.log_prob.exp(), rtol=0, atol=1e-15)  # two roundings of a softmax
+    torch.testing.assert_close(mixture.log_gain, direct.log_gain, rtol=0, atol=1e-15)
+
+
+def test_control_at_a_state_with_no_finite_successor_has_no_mass_not_nan():
+    P, q, boundary = _chain_with_a_one_sided_state()
+    basis = solve_basis(P, q, boundary).log_z
+    control = joint_control(basis, P, torch.tensor([[1], [3]]))
+    # Component 1 (exit 4) cannot exit from state 1: G = 0 and no move has positive probability.
+    assert control.log_gain[1, 0] == -math.inf and bool((control.log_prob[1, 0] == -math.inf).all())
+    assert torch.isfinite(control.log_gain[0, 0]) and torch.isfinite(control.log_gain[1, 1])
+    torch.testing.assert_close(control.log_prob[0, 0].exp().sum(), torch.tensor(1.0, dtype=F64), rtol=0, atol=1e-15)
+
+
+def test_float32_composite_keeps_log_probabilities_its_mixing_weight_underflows():
+    # W_1 = e^-120 / (1 + e^-120) underflows float32, but the composite's move to state 1 from
+    # state 1 has log-probability log W_1 + log u^1 ≈ -120 + log(0.5): representable in log space.
+    P, q, boundary = _chain_with_a_one_sided_state()
+    log_z = torch.tensor([[0.0, -1.0, -2.0, -math.inf, -math.inf], [-math.inf, -5.0, -1.0, 0.0, 0.0]], dtype=F64)
+    log_w = torch.tensor([0.0, -120.0], dtype=F64)
+    states = torch.tensor([[1], [2]])
+    wide, _ = composite_joint_control(log_z, log_w, P, states)
+    narrow, _ = composite_joint_control(log_z.float(), log_w.float(), P.float(), states)
+    assert bool(torch.isfinite(wide.log_prob[0, 1, 1]))
+    # float32 round-off of values near 118: a few ulps (ulp 7.6e-6).
+    torch.testing.assert_close(narrow.log_prob.double(), wide.log_prob, rtol=0, atol=1e-4)
+
+
+def test_composite_where_no_component_of_positive_weight_can_exit_has_no_mass_and_zero_weights():
+    P, q, boundary = _chain_with_a_one_sided_state()
+    basis = solve_basis(P, q, boundary).log_z
+    # Only the exit-4 component has weight: state 1 reaches only exit 0.
+    mixture, weights = composite_joint_control(basis, torch.tensor([-math.inf, 0.0], dtype=F64), P, torch.tensor([[1], [3]]))
+    assert mixture.log_gain[0, 0] == -math.inf and bool((mixture.log_prob[0, 0] == -math.inf).all())
+    assert torch.equal(weights[:, 0], torch.zeros(2, dtype=F64)) and torch.equal(weights[:, 1], torch.tensor([0.0, 1.0], dtype=F64))
+
+
+def _two_agent_problem():
+    """Agents 1 and 2 with 3 states each, both acting on one joint problem (subsystem (1, 2))."""
+    g = torch.Generator().manual_seed(0)
+    factors = [random_stochastic(3, generator=g) for _ in range(2)]
+    K = KroneckerPassive(factors)
+    q = torch.rand(3, 3, generator=g, dtype=F64) + 0.5
+    boundary = torch.zeros(3, 3, dtype=torch.bool)
+    boundary[0, 0] = boundary[2, 1] = True
+    h = torch.rand(3, 3, generator=g, dtype=F64) * 3
+    return K, q, boundary, h, solve(K, q, boundary, h).log_z[0]
+
+
+def test_team_costs_agree_with_the_exact_expectation_of_the_product_of_local_marginals():
+    # Both agents act at once, each on its own marginal of the joint control: the team moves by
+    # the product of the marginals, and each agent's expected cost solves a linear system over it.
+    K, q, boundary, h, log_z = _two_agent_problem()
+    states = torch.cartesian_prod(torch.arange(3), torch.arange(3))
+    control = joint_control(log_z, K, states)
+    u1, u2 = control.local(0)[0], control.local(1)[0]  # (9, D) log-probabilities
+    kl1 = u1 - control.log_passive[0]
+    kl2 = u2 - control.log_passive[1]
+    both = (u1[:, :, None] + u2[:, None, :]).exp()  # (9, D1, D2)
+    nxt = control.successors[0][:, :, None] * 3 + control.successors[1][:, None, :]
+    T = torch.zeros(9, 9, dtype=F64).scatter_add_(1, nxt.reshape(9, -1), both.reshape(9, -1))
+    step = [q.reshape(-1) + (both * torch.where(both > 0, kl, 0)).sum((1, 2)) for kl in (kl1[:, :, None], kl2[:, None, :])]
+    b, interior = boundary.reshape(-1), ~boundary.reshape(-1)
+    A = torch.eye(int(interior.sum()), dtype=F64) - T[interior][:, interior]
+    exact = [torch.linalg.solve(A, c[interior] + T[interior][:, b] @ h.reshape(-1)[b])[-1] for c in step]  # start (2, 2): last
+    policies = {j: SubsystemPolicy(j, (1, 2), K, q, boundary, log_z, h) for j in (1, 2)}
+    E = 20000
+    run = run_team(policies, torch.tensor([2, 2]), torch.tensor([0, 0]), episodes=E, max_steps=400, generator=torch.Generator().manual_seed(1))
+    assert bool((run.freeze_steps >= 0).all())  # P(not frozen in 400 steps) is negligible: no truncation bias
+    for a in range(2):
+        mean, sem = run.costs[:, a].mean().item(), run.costs[:, a].std().item() / math.sqrt(E)
+        assert abs(mean - exact[a].item()) < 4 * sem, (a, mean, exact[a].item(), sem)  # 4 standard errors of the mean
+
+
+def test_seeded_team_runs_repeat_exactly():
+    K, q, boundary, h, log_z = _two_agent_problem()
+    policies = {j: SubsystemPolicy(j, (1, 2), K, q, boundary, log_z, h) for j in (1, 2)}
+    a, b = (run_team(policies, torch.tensor([2, 2]), torch.tensor([0, 0]), episodes=64, generator=torch.Generator().manual_seed(7)) for _ in range(2))
+    assert torch.equal(a.states, b.states) and torch.equal(a.costs, b.costs) and torch.equal(a.freeze_steps, b.freeze_steps)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(central=2), r"policies\[1\] is the policy of agent 2: its central agent must be 1"),
+        (dict(members=(2, 3)), r"policies\[1\].members must be distinct agent ids in 1..2, got \[2, 3\]"),
+        (dict(members=(1, 1)), r"policies\[1\].members must be distinct agent ids in 1..2, got \[1, 1\]"),
+        (dict(members=(2,)), r"policies\[1\].members \[2\] must include its central agent 1"),
+        (dict(members=(1,)), r"policies\[1\] has 1 members \[1\], but its q is \(3, 3\)"),
+        (dict(passive=KroneckerPassive([torch.eye(3, dtype=F64)])), r"policies\[1\].passive has the state shape \(3,\), but its q is \(3, 3\)"),
+        (dict(boundary="float"), r"policies\[1\].boundary must be a bool mask of shape \(3, 3\), got torch.float64"),
+    ],
+)
+def test_a_subsystem_policy_that_cannot_act_for_its_agent_is_refused(change, message):
+    # These ran with an IndexError, a zip() error, a bitwise_and error, or silently (agent 1 read twice).
+    K, q, boundary, h, log_z = _two_agent_problem()
+    fields = dict(central=1, members=(1, 2), passive=K, q=q, boundary=boundary, log_z=log_z, final_cost=h)
+    fields.update(change)
+    if fields["boundary"] == "float":
+        fields["boundary"] = boundary.double()
+    policies = {1: SubsystemPolicy(**fields), 2: SubsystemPolicy(2, (1, 2), K, q, boundary, log_z, h)}
+    with pytest.raises(ValueError, match=message):
+        run_team(policies, torch.tensor([2, 2]), torch.tensor([0, 0]), generator=torch.Generator().manual_seed(0))
+
+
+def test_an_agent_at_a_state_from_which_its_policy_cannot_exit_is_a_clear_error():
+    # State 1 is absorbing and interior: log_z = -inf there. multinomial failed on NaN probabilities.
+    P = torch.tensor([[1.0, 0, 0], [0, 1, 0], [0.5, 0, 0.5]], dtype=F64)
+    q, boundary, h = torch.ones(3, dtype=F64), torch.tensor([True, False, False]), torch.zeros(3, dtype=F64)
+    log_z = solve(P, q, boundary, h, allow_unreachable=True).log_z[0]
+    policies = {1: SubsystemPolicy(1, (1,), KroneckerPassive([P]), q, boundary, log_z, h)}
+    with pytest.raises(ValueError, match=r"agent 1 cannot move in episode 0 at step 1: its subsystem's joint state \[1\]"):
+        run_team(policies, torch.tensor([1]), torch.tensor([0]), generator=torch.Generator().manual_seed(0))
+    fine = run_team(policies, torch.tensor([2]), torch.tensor([0]), episodes=50, generator=torch.Generator().manual_seed(0))
+    assert bool(fine.success.all())
+
+
+def _trap_chain():
+    """States 0, 1 interior; exits 2 (cost 2) and 3 (cost 1)."""
+    P = torch.tensor([[.4, .3, .2, .1], [.3, .4, .1, .2], [0, 0, 1, 0], [0, 0, 0, 1.]], dtype=F64)
+    return P, torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=F64), torch.tensor([False, False, True, True]), torch.tensor([0.0, 0.0, 2.0, 1.0], dtype=F64)
+
+
+def test_a_policy_that_never_exits_has_infinite_value_not_a_singular_solve():
+    # U keeps states 0 and 1 among themselves: V = +inf (q > 0 forever, and never a first exit).
+    # evaluate_matrix_policy returned -1.2e16 with a Bellman residual of 1.6e-16, evaluate_policy 0.
+    P, q, boundary, h = _trap_chain()
+    U = P.clone()
+    U[:2, 2:] = 0
+    U[:2] /= U[:2].sum(1, keepdim=True)
+    expected = torch.tensor([[math.inf, math.inf, 2.0, 1.0]], dtype=F64)
+    assert torch.equal(evaluate_matrix_policy(U, P, q, boundary, h).value, expected)
+    phi = torch.tensor([0.0, 0.0, -math.inf, -math.inf], dtype=F64)  # the same policy as a desirability
+    value = evaluate_policy(phi, P, q, boundary, h)
+    assert torch.equal(value.value, expected) and value.converged
+
+
+def test_a_state_that_reaches_a_trap_with_positive_probability_has_infinite_value():
+    # State 0 stays put forever; state 1 moves to it with probability 0.3 (this raised a LinAlgError).
+    P, q, boundary, h = _trap_chain()
+    U = P.clone()
+    U[0] = torch.tensor([1.0, 0, 0, 0], dtype=F64)
+    assert torch.equal(evaluate_matrix_policy(U, P, q, boundary, h).value, torch.tensor([[math.inf, math.inf, 2.0, 1.0]], dtype=F64))
+    # Only state 0 trapped, state 1 avoiding it: state 1's value is a 1-state solve.
+    U[1] = torch.tensor([0, 0.4, 0.1, 0.2], dtype=F64) / 0.7
+    kl = (U[1, 1:] * (U[1, 1:] / P[1, 1:]).log()).sum()
+    v1 = (q[1] + kl + U[1, 2] * h[2] + U[1, 3] * h[3]) / (1 - U[1, 1])
+    value = evaluate_matrix_policy(U, P, q, boundary, h).value
+    assert value[0, 0] == math.inf
+    torch.testing.assert_close(value[0, 1], v1, rtol=1e-15, atol=0)  # a few roundings of a scalar formula
+
+
+def test_policy_value_does_not_depend_on_a_constant_added_to_the_desirability():
+    # u ∝ p̄ e^(φ + c) is the policy of φ; at c = 1e4 the KL term cancelled two ~1e4 numbers and
+    # the value was 3.3e-7 off, reported converged with a residual of 9e-13.
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=1, seed=3)
+    K = KroneckerPassive(factors)
+    phi = torch.randn((4, 5), generator=torch.Generator().manual_seed(0), dtype=F64)
+    P = K.dense()
+    U = torch.softmax(torch.where(P > 0, P.log(), -math.inf) + phi.reshape(1, -1), 1)
+    dense = evaluate_matrix_policy(U, K, q, boundary, h[0]).value
+    for offset in (1e4, -1e4):
+        shifted = evaluate_policy(phi + offset, K, q, boundary, h[0])
+        # φ + 1e4 itself rounds φ by up to 1e4 ε ≈ 2e-12: that, not the evaluation, bounds the agreement.
+        torch.testing.assert_close(shifted.value, dense, rtol=0, atol=1e-10)
+
+
+def test_policy_and_final_costs_of_different_task_counts_are_refused_clearly():
+    factors, q, boundary, h = random_problem((4, 5), n_tasks=3, seed=3)
+    K = KroneckerPassive(factors)
+    log_z = solve(K, q, boundary, h[:2]).log_z
+    with pytest.raises(ValueError, match="policy_log_z holds 2 tasks and h 3: give as many of each, or one of either"):
+        evaluate_policy(log_z, K, q, boundary, h)
+    # One of either broadcasts.
+    assert evaluate_policy(log_z[:1], K, q, boundary, h).value.shape == (3, 4, 5)
