@@ -8,6 +8,7 @@ import torch
 from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
+    DesirabilityEstimate,
     LinearSDE,
     PathIntegralEstimator,
     QuadraticCost,
@@ -121,3 +122,12 @@ def test_a_pair_term_no_subsystem_would_hold_or_one_given_twice_is_refused(pairs
     starts = torch.tensor([[10, 10, 0.3, 0], [10, 30, 0.3, 0], [10, 20, 0.3, 0]], dtype=F64)
     with pytest.raises(ValueError, match=match):
         UnicycleTeam.build(graph, starts, [35.0, 20.0], [[35.0, 28.0]], pairs=pairs)
+
+
+def test_one_task_of_an_estimate_is_that_task_or_an_index_error():
+    estimate = DesirabilityEstimate(torch.tensor([[1.0], [2.0], [3.0]], dtype=F64), torch.arange(6, dtype=F64).reshape(3, 1, 2))
+    assert torch.equal(estimate.task(-1).log_z, torch.tensor([[3.0]], dtype=F64))
+    assert torch.equal(estimate.task(-3).control, estimate.task(0).control)
+    for f in (3, -4):
+        with pytest.raises(IndexError, match=f"task {f} is out of range for an estimate of F = 3 tasks"):
+            estimate.task(f)

@@ -37,7 +37,11 @@ class DesirabilityEstimate:
         return self.log_z.shape[0]
 
     def task(self, f: int) -> DesirabilityEstimate:
-        """Task ``f`` alone, keeping a leading task dimension of size 1."""
+        """Task ``f`` alone (``-F <= f < F``, negative from the end), keeping a leading task dimension of size 1."""
+        n = self.n_tasks
+        if not -n <= f < n:
+            raise IndexError(f"task {f} is out of range for an estimate of F = {n} tasks")
+        f = f % n  # slice(-1, 0) would be empty
         pick = slice(f, f + 1)
         return DesirabilityEstimate(*(None if v is None else v[pick] for v in (
             self.log_z, self.control, self.ess, self.control_sequence, self.log_sample_weights)))
