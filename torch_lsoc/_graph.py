@@ -33,6 +33,8 @@ class AgentGraph:
         self._neighbours: dict[int, set[int]] = {a: set() for a in self.agents}
         seen: set[tuple[int, int]] = set()
         for edge in edges:
+            if not isinstance(edge, Iterable):
+                raise ValueError(f"edges must be pairs (i, j) of agent ids, got the edge {edge!r} (one edge is [(1, 2)], not (1, 2))")
             ids = tuple(edge)
             pair = tuple(agent_id(a, f"edge {ids!r} names agent") for a in ids)
             if len(pair) != 2:

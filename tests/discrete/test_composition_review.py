@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torch_lsoc import compose_log_z
+from torch_lsoc import AgentGraph, compose_log_z
 from torch_lsoc.discrete import (
     KroneckerPassive,
     SubsystemPolicy,
@@ -18,6 +18,7 @@ from torch_lsoc.discrete import (
     solve,
     solve_basis,
 )
+from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld
 
 from .oracles import random_problem, random_stochastic
 
@@ -215,3 +216,41 @@ def test_policy_and_final_costs_of_different_task_counts_are_refused_clearly():
         evaluate_policy(log_z, K, q, boundary, h)
     # One of either broadcasts.
     assert evaluate_policy(log_z[:1], K, q, boundary, h).value.shape == (3, 4, 5)
+
+
+def test_an_edge_that_is_not_a_pair_is_refused_naming_it():
+    # AgentGraph(2, (1, 2)) (one edge, not wrapped in a list) raised "'int' object is not iterable".
+    with pytest.raises(ValueError, match=r"edges must be pairs \(i, j\) of agent ids, got the edge 1"):
+        AgentGraph(2, (1, 2))
+    assert AgentGraph(3, torch.tensor([[1, 2], [2, 3]])).edges == ((1, 2), (2, 3))
+
+
+def test_grid_cells_and_flat_indices_outside_the_grid_are_refused():
+    grid = GridWorld(3, 4)
+    assert [grid.cell(i) for i in (0, 3, 4, 11)] == [(1, 1), (1, 4), (2, 1), (3, 4)]
+    assert all(grid.index(grid.cell(i)) == i for i in range(12))
+    # cell(12) was (4, 1) and cell(-1) (0, 4): cells of no grid.
+    for index in (12, -1, 2.5):
+        with pytest.raises(ValueError, match=rf"cell index {index} is not a flat index of the 3×4 grid \(0..11\)"):
+            grid.cell(index)
+    with pytest.raises(ValueError, match=r"cell 5 must be two integers \(row, col\)"):
+        grid.index(5)
+
+
+def test_a_cost_term_without_one_axis_per_member_is_refused():
+    # An (S,) term of a 2-member subsystem broadcast along agent 2's axis: a cost of agent 2's cell.
+    grid, graph, goals = GridWorld(3, 3), AgentGraph(2, [(1, 2)]), {1: [(1, 1)], 2: [(3, 3)]}
+
+    def per_cell(grid, members, dtype, device):
+        return torch.arange(grid.n_cells, dtype=dtype, device=device)
+
+    with pytest.raises(ValueError, match=r"subsystem 1 \(members \[1, 2\]\) gave shape \(9,\): it must have one axis per member"):
+        GridTeam(grid, graph, goals, {1: [per_cell], 2: []}, dtype=F64)
+    team = GridTeam(grid, graph, goals, {1: [lambda *args: 1.5, GridObstacleCost()], 2: []}, dtype=F64)  # numbers broadcast
+    torch.testing.assert_close(team.subsystems[1].q, torch.full((9, 9), 1.5 + 2.5**2, dtype=F64), rtol=0, atol=0)
+
+
+def test_a_distance_cost_between_an_agent_and_itself_is_refused():
+    # It was accepted and always 0.
+    with pytest.raises(ValueError, match=r"GridPairDistanceCost couples two different agents, got \[1, 1\]"):
+        GridPairDistanceCost(3.5, (1, 1))

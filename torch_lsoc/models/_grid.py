@@ -32,6 +32,8 @@ class GridWorld:
     def check_cell(self, cell: Iterable[int], what: str = "cell") -> tuple[int, int]:
         """``(r, c)`` as ints; a cell outside the grid, or not of two integers (``[3.9, 2]`` is not
         cell ``(3, 2)``), is a ``ValueError``."""
+        if not isinstance(cell, Iterable) or isinstance(cell, str):
+            raise ValueError(f"{what} {cell!r} must be two integers (row, col)")
         values = list(cell)
         if not all(map(is_integer, values)):
             raise ValueError(f"{what} {values} must be two integers (row, col)")
@@ -46,7 +48,10 @@ class GridWorld:
         return self.cols * (r - 1) + (c - 1)
 
     def cell(self, index: int) -> tuple[int, int]:
-        """1-based ``(r, c)`` of a flat index."""
+        """1-based ``(r, c)`` of a flat index ``0..S-1``; another index is a ``ValueError``."""
+        if not is_integer(index) or not 0 <= index < self.n_cells:
+            raise ValueError(f"cell index {index!r} is not a flat index of the {self.rows}×{self.cols} grid (0..{self.n_cells - 1})")
+        index = int(index)
         return index // self.cols + 1, index % self.cols + 1
 
     def coordinates(self, dtype=None, device=None) -> Tensor:

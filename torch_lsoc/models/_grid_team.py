@@ -33,9 +33,10 @@ class GridPairDistanceCost:
     """``weight · (|r_i - r_j| + |c_i - c_j|)`` between two member agents (Manhattan coupling)."""
 
     def __init__(self, weight: float, agents: Sequence[int]):
-        if len(agents) != 2:
-            raise ValueError(f"GridPairDistanceCost couples two agents, got {list(agents)}")
-        self.weight, self.agents = float(weight), tuple(agent_id(a, "GridPairDistanceCost names agent") for a in agents)
+        agents = tuple(agent_id(a, "GridPairDistanceCost names agent") for a in agents)
+        if len(set(agents)) != 2 or len(agents) != 2:
+            raise ValueError(f"GridPairDistanceCost couples two different agents, got {list(agents)}")
+        self.weight, self.agents = float(weight), agents
 
     def __call__(self, grid: GridWorld, members: tuple[int, ...], dtype, device) -> Tensor:
         missing = [a for a in self.agents if a not in members]
@@ -100,6 +101,20 @@ class SolveSize(NamedTuple):
     n_boundary: int
 
 
+def _checked_term(term, grid: GridWorld, members: tuple[int, ...], central: int, dtype, device):
+    """A cost term's value, a number or a tensor with one axis per member (size 1 or ``S``): an
+    ``(S,)`` term of a 2-member subsystem would broadcast along the last member's axis alone."""
+    value = term(grid, members, dtype, device)
+    if isinstance(value, Tensor) and value.ndim > 0:
+        k, n = len(members), grid.n_cells
+        if value.ndim != k or any(size not in (1, n) for size in value.shape):
+            raise ValueError(
+                f"running-cost term {term!r} of subsystem {central} (members {list(members)}) gave shape {tuple(value.shape)}: "
+                f"it must have one axis per member, each of size 1 or {n} (see member_view)"
+            )
+    return value
+
+
 class GridTeam:
     """A team of agents on one grid world with shared passive wind.
 
@@ -142,7 +157,7 @@ class GridTeam:
             k = len(members)
             q = torch.zeros((grid.n_cells,) * k, dtype=dtype, device=device)
             for term in costs[central]:
-                q = q + term(grid, members, dtype, device)
+                q = q + _checked_term(term, grid, members, central, dtype, device)
             boundary = torch.ones((1,) * k, dtype=torch.bool, device=device)
             for axis, a in enumerate(members):
                 boundary = boundary & member_view(self.goal_mask(a), axis, k)
