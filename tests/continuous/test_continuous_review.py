@@ -131,3 +131,29 @@ def test_one_task_of_an_estimate_is_that_task_or_an_index_error():
     for f in (3, -4):
         with pytest.raises(IndexError, match=f"task {f} is out of range for an estimate of F = 3 tasks"):
             estimate.task(f)
+
+
+@pytest.mark.parametrize(("feedback", "error", "match"), [
+    (lambda x, t: torch.zeros(x.shape[:-1] + (2,)), TypeError, "a feedback proposal returned torch.float32 on cpu for states torch.float64"),
+    (lambda x, t: 0.0, TypeError, r"a feedback proposal û\(x, t\) must return a tensor \(4, 2\), got float"),
+    (lambda x, t: torch.zeros(3, dtype=F64), ValueError, r"must map \(\*B, K, nx\) to \(\*B, K, nu\) = \(4, 2\), got \(3,\)"),
+    (lambda x, t: torch.zeros(4, 1, dtype=F64), ValueError, r"= \(4, 2\), got \(4, 1\)"),
+    (lambda x, t: torch.zeros(5, 4, 2, dtype=F64), ValueError, r"= \(4, 2\), got \(5, 4, 2\)"),
+    (lambda x, t: torch.full(x.shape, torch.nan, dtype=F64), ValueError, "log Ẑ is NaN .*or a feedback proposal, returned NaN"),
+])
+def test_a_feedback_proposal_of_another_dtype_or_shape_or_nan_is_named(feedback, error, match):
+    estimator = PathIntegralEstimator(LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.ones(2, dtype=F64)),
+                                      QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), weight=1.0), horizon=3, dt=0.1, n_rollouts=4)
+    with pytest.raises(error, match=match):
+        estimator.estimate(torch.zeros(2, dtype=F64), proposal=feedback)
+
+
+def test_a_feedback_proposal_that_broadcasts_over_the_rollouts_is_the_same_law():
+    estimator = PathIntegralEstimator(LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.ones(2, dtype=F64)),
+                                      QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), weight=1.0), horizon=3, dt=0.1, n_rollouts=4,
+                                      generator=torch.Generator().manual_seed(0))
+    u = torch.tensor([0.3, -0.2], dtype=F64)
+    shared = estimator.estimate(torch.zeros(2, dtype=F64), proposal=lambda x, t: u)
+    estimator.generator.manual_seed(0)
+    full = estimator.estimate(torch.zeros(2, dtype=F64), proposal=lambda x, t: u.expand(*x.shape[:-1], 2))
+    assert torch.equal(shared.log_z, full.log_z) and torch.equal(shared.control, full.control)

@@ -179,8 +179,8 @@ class PathIntegralEstimator:
     def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, horizon: int | None = None) -> DesirabilityEstimate:
         """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts.
 
-        Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost returned
-        NaN), ``+inf`` (a cost returned ``-inf``), or ``-inf`` (every rollout has infinite cost)
+        Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost or a feedback
+        proposal returned NaN), ``+inf`` (a cost returned ``-inf``), or ``-inf`` (every rollout has infinite cost)
         unless ``allow_unreachable``.
         """
         return self._estimate(x, t, proposal, horizon, check_proposal=True)
@@ -199,7 +199,7 @@ class PathIntegralEstimator:
             return
         nan, unbounded, unreachable = torch.isnan(log_z), torch.isposinf(log_z), torch.isneginf(log_z)
         if bool(nan.any()):
-            raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost returned NaN on a rollout")
+            raise ValueError(f"log Ẑ is NaN for {_where(nan)}: a running or final cost, or a feedback proposal, returned NaN on a rollout")
         if bool(unbounded.any()):
             raise ValueError(
                 f"log Ẑ is +inf for {_where(unbounded)}: a running or final cost returned -inf on a rollout "

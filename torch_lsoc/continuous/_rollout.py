@@ -74,7 +74,8 @@ def sample_rollouts(
     """Simulate ``dx = f dt + B(û dt + σ dw)`` ``K`` times from each start state.
 
     Inputs are trusted (see :class:`~torch_lsoc.continuous._path_integral.PathIntegralEstimator`
-    for the checked entry point), except an open-loop proposal's number of steps.
+    for the checked entry point), except an open-loop proposal's number of steps and a feedback
+    proposal's first output (its dtype, device and shape).
 
     Args:
         x0: ``(*B, nx)`` start states.
@@ -162,6 +163,19 @@ def _noise_term(drive: Tensor, z: Tensor) -> Tensor:
     return (z @ drive.transpose(-1, -2)).squeeze(-1).sum(0)
 
 
+def _check_feedback(u_hat, x: Tensor, nu: int) -> None:
+    """A feedback proposal's first output: a tensor of ``x``'s dtype and device, ``(*B, K, nu)`` or a
+    shape whose leading axes broadcast to it."""
+    expected = (*x.shape[:-1], nu)
+    if not isinstance(u_hat, Tensor):
+        raise TypeError(f"a feedback proposal û(x, t) must return a tensor {expected}, got {type(u_hat).__name__}")
+    if u_hat.dtype != x.dtype or u_hat.device != x.device:
+        raise TypeError(f"a feedback proposal returned {u_hat.dtype} on {u_hat.device} for states {x.dtype} on {x.device}")
+    leading = zip(u_hat.shape[-2::-1], expected[-2::-1], strict=False)  # u_hat's axes before nu, from the last
+    if not 1 <= u_hat.ndim <= len(expected) or u_hat.shape[-1] != nu or any(n not in (1, e) for n, e in leading):
+        raise ValueError(f"a feedback proposal û(x, t) must map (*B, K, nx) to (*B, K, nu) = {expected}, got {tuple(u_hat.shape)}")
+
+
 def _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0: float, dt: float):
     """Step by step under a feedback proposal ``û(x, t)``: ``(states, controls, girsanov)``."""
     T = z.shape[0]
@@ -172,6 +186,8 @@ def _feedback_rollouts(dynamics, noise, x, z, noise_velocity, proposal, t0: floa
         t = t0 + i * dt
         states[i] = x
         u_hat = proposal(x, t)
+        if i == 0:
+            _check_feedback(u_hat, x, noise.nu)
         girsanov = (girsanov + 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum(-1)
                     + math.sqrt(dt) * ((u_hat @ noise.weight_sigma) * z[i]).sum(-1))
         controls[i] = u_hat + noise_velocity[i]
