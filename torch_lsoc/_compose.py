@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._validate import as_float, check_shape
+from ._validate import as_float, check_positive_float, check_shape
 
 
 def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision) -> Tensor:
@@ -43,6 +43,12 @@ def kernel_log_weights(component_targets: Tensor, new_target: Tensor, precision)
     if not bool(torch.isfinite(prec).all()) or bool((prec <= 0).any()):
         raise ValueError(f"precision must be finite and positive, got {prec.tolist()}")
     log_w_bar = -0.5 * ((new - targets) ** 2 * prec).sum(-1)
+    if not bool(torch.isfinite(log_w_bar).any()):
+        # Every kernel value underflowed from an infinite exponent: log_softmax would be NaN.
+        raise ValueError(
+            f"the kernel exponents ½ (x^d - x^(d,f))ᵀ P (x^d - x^(d,f)) overflow {targets.dtype} for all {targets.shape[0]} components: "
+            "use a smaller precision or rescale the targets"
+        )
     return torch.log_softmax(log_w_bar, dim=0)
 
 
@@ -84,7 +90,10 @@ def compose_log_z(log_z: Tensor, log_weights: Tensor, *, checked: bool = False) 
 
 
 def compose_final_cost(final_costs: Tensor, log_weights: Tensor, lam: float = 1.0, *, checked: bool = False) -> Tensor:
-    """Composite final cost ``h = -λ log Σ_f w_f exp(-h^f/λ)``: ``(F, *S) -> (*S)``."""
+    """Composite final cost ``h = -λ log Σ_f w_f exp(-h^f/λ)``: ``(F, *S) -> (*S)``; ``λ`` finite
+    and positive, else a ``ValueError`` (with ``checked``, the caller checked it with the weights)."""
+    if not checked:
+        lam = check_positive_float("lam", lam)
     return -lam * torch.logsumexp(_check_log_weights(final_costs, log_weights, checked) - final_costs / lam, dim=0)
 
 

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torch_lsoc import AgentGraph, compose_log_z
+from torch_lsoc import AgentGraph, compose_final_cost, compose_log_z, kernel_log_weights
 from torch_lsoc.discrete import (
     KroneckerPassive,
     SubsystemPolicy,
@@ -254,3 +254,28 @@ def test_a_distance_cost_between_an_agent_and_itself_is_refused():
     # It was accepted and always 0.
     with pytest.raises(ValueError, match=r"GridPairDistanceCost couples two different agents, got \[1, 1\]"):
         GridPairDistanceCost(3.5, (1, 1))
+
+
+@pytest.mark.parametrize("lam", [0.0, -1.0, math.nan, math.inf])
+def test_a_composite_final_cost_at_a_temperature_that_is_not_finite_and_positive_is_refused(lam):
+    # λ = 0, NaN or inf gave NaN everywhere; λ = -1 a finite composite of the wrong sign convention.
+    h = torch.tensor([[1.0, 2.0], [3.0, 0.0]], dtype=F64)
+    with pytest.raises(ValueError, match="lam must be finite and positive"):
+        compose_final_cost(h, torch.log(torch.tensor([0.5, 0.5], dtype=F64)), lam)
+
+
+def test_composite_final_cost_against_its_definition():
+    h = torch.tensor([[1.0, 2.0, math.inf], [3.0, 0.0, math.inf]], dtype=F64)
+    w = torch.tensor([0.25, 0.75], dtype=F64)
+    lam = 0.7
+    expected = -lam * torch.log((w[:, None] * torch.exp(-h / lam)).sum(0))
+    torch.testing.assert_close(compose_final_cost(h, w.log(), lam), expected, rtol=1e-15, atol=0)  # a few roundings
+
+
+def test_kernel_weights_whose_exponents_all_overflow_are_refused_not_nan():
+    # A squared distance times the precision of inf for every component: log_softmax of all -inf is NaN.
+    with pytest.raises(ValueError, match="the kernel exponents .* overflow torch.float64 for all 2 components"):
+        kernel_log_weights(torch.tensor([[0.0], [5.0]], dtype=F64), torch.tensor([2.0], dtype=F64), 1e308)
+    # One finite exponent is a proper limit: that component alone.
+    log_w = kernel_log_weights(torch.tensor([[0.0], [1e200]], dtype=F64), torch.tensor([1.0], dtype=F64), 1.0)
+    assert torch.equal(log_w, torch.tensor([0.0, -math.inf], dtype=F64))
