@@ -14,6 +14,7 @@ from torch_lsoc.discrete import (
     evaluate_matrix_policy,
     evaluate_policy,
     joint_control,
+    local_control,
     run_team,
     solve,
     solve_basis,
@@ -279,3 +280,16 @@ def test_kernel_weights_whose_exponents_all_overflow_are_refused_not_nan():
     # One finite exponent is a proper limit: that component alone.
     log_w = kernel_log_weights(torch.tensor([[0.0], [1e200]], dtype=F64), torch.tensor([1.0], dtype=F64), 1.0)
     assert torch.equal(log_w, torch.tensor([0.0, -math.inf], dtype=F64))
+
+
+def test_a_local_control_of_a_member_axis_outside_the_joint_state_is_refused():
+    # member=-1 summed over every axis and returned (F, B) zeros with the last member's successors.
+    factors, q, boundary, h = random_problem((3, 4), n_tasks=1, seed=0)
+    K = KroneckerPassive(factors)
+    log_z = solve(K, q, boundary, h).log_z
+    states = torch.tensor([[0, 1], [2, 3]])
+    for member in (-1, 2, 0.5):
+        with pytest.raises(ValueError, match=rf"member must be a member axis 0..1 of the joint state, got {member}"):
+            local_control(log_z, K, states, member)
+    log_prob, successors = local_control(log_z, K, states, 1)
+    assert log_prob.shape == (1, 2, K.factors[1].max_successors) and successors.shape == (2, K.factors[1].max_successors)

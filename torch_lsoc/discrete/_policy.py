@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from .._compose import check_log_weights, compose_log_z, log_mixing_weights
-from .._validate import check_like
+from .._validate import check_like, is_integer
 from ._passive import KroneckerPassive, as_passive
 
 
@@ -37,8 +37,11 @@ class JointControl:
     log_passive: tuple[Tensor, ...]
 
     def local(self, member: int) -> Tensor:
-        """``(F, B, D_member)`` marginal of member axis ``member`` (sum over the others' moves)."""
+        """``(F, B, D_member)`` marginal of member axis ``member`` ``0..k-1`` (sum over the others' moves)."""
         k = len(self.successors)
+        if not is_integer(member) or not 0 <= member < k:
+            raise ValueError(f"member must be a member axis 0..{k - 1} of the joint state, got {member!r}")
+        member = int(member)
         others = tuple(2 + a for a in range(k) if a != member)
         return torch.logsumexp(self.log_prob, dim=others) if others else self.log_prob
 
@@ -131,4 +134,4 @@ def local_control(log_z: Tensor, P, states: Tensor, member: int) -> tuple[Tensor
     Returns ``(log_prob (F, B, D_member), successors (B, D_member))``.
     """
     control = joint_control(log_z, P, states)
-    return control.local(member), control.successors[member]
+    return control.local(member), control.successors[member]  # local() checks member
