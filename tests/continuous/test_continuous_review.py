@@ -13,6 +13,7 @@ from torch_lsoc.continuous import (
     PathIntegralEstimator,
     QuadraticCost,
     QuadraticFinalCost,
+    RecedingHorizonController,
     TeamDynamics,
 )
 from torch_lsoc.models import Unicycle, UnicycleTeam
@@ -157,3 +158,18 @@ def test_a_feedback_proposal_that_broadcasts_over_the_rollouts_is_the_same_law()
     estimator.generator.manual_seed(0)
     full = estimator.estimate(torch.zeros(2, dtype=F64), proposal=lambda x, t: u.expand(*x.shape[:-1], 2))
     assert torch.equal(shared.log_z, full.log_z) and torch.equal(shared.control, full.control)
+
+
+@pytest.mark.parametrize("t", [math.nan, math.inf])
+@pytest.mark.parametrize("final_time", [None, 1.0])
+def test_a_time_that_is_not_finite_is_refused_by_the_estimator_and_the_controller(t, final_time):
+    estimator = PathIntegralEstimator(LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64)),
+                                      QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), weight=1.0), horizon=3, dt=0.1,
+                                      n_rollouts=4, running_cost=lambda x, t: t * x[..., 0] ** 2)
+    x = torch.zeros(1, dtype=F64)
+    with pytest.raises(ValueError, match=f"t must be a finite time, got {t}"):
+        estimator.estimate(x, t)
+    with pytest.raises(ValueError, match=f"t must be a finite time, got {t}"):
+        RecedingHorizonController(estimator, final_time=final_time).act(x, t)
+    with pytest.raises(ValueError, match=f"final_time must be a finite time or None, got {t}"):
+        RecedingHorizonController(estimator, final_time=t)

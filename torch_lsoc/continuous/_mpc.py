@@ -5,6 +5,7 @@ Shapes: ``B`` any batch of states (e.g. ``E`` parallel episodes), ``T`` horizon,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -81,6 +82,8 @@ class RecedingHorizonController:
             raise ValueError(f"task must be in 0..{estimator.n_tasks - 1}, got {task}")
         self.task = task
         self.final_time = None if final_time is None else float(final_time)
+        if self.final_time is not None and not math.isfinite(self.final_time):
+            raise ValueError(f"final_time must be a finite time or None, got {self.final_time}")
         self.warm_start = bool(warm_start)
         self.plan: Tensor | None = None
 
@@ -96,6 +99,7 @@ class RecedingHorizonController:
         return max(1, min(self.horizon, left))
 
     def act(self, x: Tensor, t: float) -> PolicyStep:
+        t = self.estimator.check_time(t)  # before the window, which rounds the steps left to final_time
         batch, steps = x.shape[:-1], self.window(t)
         if self.plan is None or self.plan.shape[1:-1] != batch or not self.warm_start:
             self.plan = x.new_zeros(self.horizon, *batch, self.nu)

@@ -133,6 +133,14 @@ class PathIntegralEstimator:
         check_compatible(noise=self.noise, x=x)
         check_finite("x (state)", x)
 
+    @staticmethod
+    def check_time(t) -> float:
+        """``t`` as a finite float (a time-dependent cost would turn NaN or ``inf`` into NaN costs)."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be a finite time, got {t}")
+        return t
+
     def check_horizon(self, horizon: int | None) -> int:
         """The horizon of one call: the estimator's, or a shorter one (e.g. near a fixed final time)."""
         if horizon is None:
@@ -166,13 +174,13 @@ class PathIntegralEstimator:
 
     def _sample(self, x: Tensor, t: float, proposal: Proposal, store_states: bool, horizon: int | None,
                 check_proposal: bool) -> Rollouts:  # fmt: skip
-        horizon = self.check_horizon(horizon)
+        horizon, t = self.check_horizon(horizon), self.check_time(t)
         self.check_state(x)
         if check_proposal:
             self.check_proposal(x, proposal, horizon)
         return sample_rollouts(
             self.dynamics, self.noise, x, dt=self.dt, horizon=horizon, n_rollouts=self.n_rollouts,
-            t0=float(t), proposal=proposal, running_cost=self.running_cost, generator=self.generator,
+            t0=t, proposal=proposal, running_cost=self.running_cost, generator=self.generator,
             store_states=store_states,
         )
 
@@ -181,7 +189,7 @@ class PathIntegralEstimator:
 
         Raises ``ValueError`` naming the task and state where ``log Ẑ`` is NaN (a cost or a feedback
         proposal returned NaN), ``+inf`` (a cost returned ``-inf``), or ``-inf`` (every rollout has infinite cost)
-        unless ``allow_unreachable``.
+        unless ``allow_unreachable``; and on a time ``t`` that is not finite.
         """
         return self._estimate(x, t, proposal, horizon, check_proposal=True)
 
