@@ -293,3 +293,12 @@ def test_a_local_control_of_a_member_axis_outside_the_joint_state_is_refused():
             local_control(log_z, K, states, member)
     log_prob, successors = local_control(log_z, K, states, 1)
     assert log_prob.shape == (1, 2, K.factors[1].max_successors) and successors.shape == (2, K.factors[1].max_successors)
+
+
+def test_obstacle_costs_are_built_in_the_teams_dtype():
+    # The values went through float32 first: 0.1 became 0.10000000149011612 in a float64 team.
+    grid = GridWorld(2, 2, [(1, 1)])
+    o = GridObstacleCost(weight=1.0, obstacle=0.1, free=0.3)(grid, (1,), F64, None)
+    assert o.dtype == F64 and o.tolist() == [0.1, 0.3, 0.3, 0.3]
+    pair = GridObstacleCost(weight=2.0, obstacle=0.1, free=0.3)(grid, (1, 2), F64, None)
+    assert pair[0, 0].item() == 2.0 * 0.1 * 0.1 and pair[1, 2].item() == 2.0 * 0.3 * 0.3

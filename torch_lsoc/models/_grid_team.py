@@ -65,7 +65,8 @@ class GridObstacleCost:
         if missing:
             raise ValueError(f"GridObstacleCost names agents {missing} outside the subsystem {members}")
         mask = grid.obstacle_mask(device)
-        o = torch.where(mask, self.obstacle, self.free).to(dtype)
+        # Built in dtype: torch.where of two Python floats is float32, which rounds 0.1 in a float64 team.
+        o = torch.full(mask.shape, self.free, dtype=dtype, device=device).masked_fill_(mask, self.obstacle)
         k = len(members)
         out = torch.ones((1,) * k, dtype=dtype, device=device)
         for a in agents:
