@@ -34,7 +34,7 @@ class LearnedDesirability:
             raise ValueError(f"noise.lam = {noise.lam} differs from the learned value's lam = {value.lam}")
         if value.nx != dynamics.nx or noise.nu != dynamics.nu:
             raise ValueError(f"dimensions differ: value nx = {value.nx}, dynamics (nx, nu) = ({dynamics.nx}, {dynamics.nu}), noise nu = {noise.nu}")
-        check_compatible(noise=noise, dynamics=dynamics)
+        check_compatible(value=value, noise=noise, dynamics=dynamics)
         self.value, self.dynamics, self.noise = value, dynamics, noise
         self.n_tasks, self.nx, self.nu = value.n_tasks, dynamics.nx, dynamics.nu
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from ..._atomic import write_atomic
 from ..._graph import AgentGraph
 from ..._safe_load import load_checked
-from ..._validate import check_positive_float, check_positive_int, grid_steps
+from ..._validate import check_compatible, check_positive_float, check_positive_int, grid_steps
 from .._dynamics import ControlAffineSDE
 from .._gradient import lsoc_control
 from .._noise import ControlNoise
@@ -159,8 +159,24 @@ class TeamClosedLoopTrainer:
         self.starts, self.tasks, self.seed = starts, tasks, int(seed)
         self.lr, self.lr_final = check_positive_float("lr", lr), check_positive_float("lr_final", lr_final)
         self.members = graph.subsystems()
+        if set(self.values) != set(self.members) or set(self.running) != set(self.members):
+            raise ValueError(f"values and running need one entry per agent {sorted(self.members)}, got {sorted(self.values)} and {sorted(self.running)}")
+        # Checked here, once: inside the loss a part of another dtype or size fails in a matmul, naming none.
+        check_compatible(**{f"subsystem {j}'s value": v for j, v in self.values.items()}, noise=noise, agent_dynamics=agent_dynamics,
+                         **{f"subsystem {j}'s running cost": q for j, q in self.running.items()}, starts=starts, tasks=tasks)
+        stacked = graph.n_agents * agent_dynamics.nx
+        if starts.nx != stacked:
+            raise ValueError(f"starts give nx = {starts.nx} states, the team's stacked state has {graph.n_agents} × {agent_dynamics.nx} = {stacked}")
         self.models = subsystem_models(graph, agent_dynamics, noise)
-        self.parameters = [p for value in self.values.values() for p in value.parameters()]
+        for j, value in self.values.items():
+            if value.nx != self.models[j][0].nx:
+                raise ValueError(f"subsystem {j}'s value takes nx = {value.nx}, its subsystem's joint state has nx = {self.models[j][0].nx}")
+            if (tasks is None) != (value.n_params == 0) or (tasks is not None and tasks.n_params * len(self.members[j]) != value.n_params):
+                raise ValueError(f"subsystem {j}'s value takes p = {value.n_params} task parameters, its {len(self.members[j])} members' "
+                                 f"tasks give {'none' if tasks is None else tasks.n_params * len(self.members[j])}")
+        # Each parameter once: a network that serves two subsystems (a pair's are both {1, 2}) listed
+        # twice would take two Adam steps per step and count twice in the clipped norm.
+        self.parameters = list({id(p): p for value in self.values.values() for p in value.parameters()}.values())
         self.optimizer = torch.optim.Adam(self.parameters, lr=self.lr)
         self.schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.steps, eta_min=self.lr_final)
         device = next(iter(self.values.values())).device

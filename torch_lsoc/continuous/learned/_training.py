@@ -15,17 +15,18 @@ reproduces the uninterrupted one exactly (the random stream is part of the state
 from __future__ import annotations
 
 import math
+import numbers
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from ..._validate import as_float, check_compatible, check_positive_float, check_positive_int, grid_steps
+from ..._validate import as_float, check_compatible, check_finite, check_positive_float, check_positive_int, grid_steps
 from ._checkpoint import check_same_config, read_checkpoint, resume_mismatch, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
@@ -118,6 +119,14 @@ class TrainingConfig:
     seed: int = 0
 
     def __post_init__(self):
+        # Numbers as Python ints and floats, whatever they came as (numpy scalars from a sweep): the
+        # configuration is part of every checkpoint, and torch's safe loader refuses numpy scalars.
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, int(value))
+            elif isinstance(value, numbers.Real) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
         # Sequences as tuples of floats, whatever they came as (a list, a Hydra ListConfig): the
         # configuration a checkpoint records then compares equal to the same one given again.
         for key in ("exploration", "control_limit", "restart_noise"):
@@ -156,12 +165,12 @@ class TrainingConfig:
             raise ValueError(f"checkpoint_every must be a non-negative multiple of reuse = {self.reuse}, got {self.checkpoint_every}")
 
 
-def exploration_vector(value, nu: int, like) -> torch.Tensor:
-    """``(nu,)`` per-channel values (exploration s.d., control limits): a number for every channel, ``nu`` values, or one member's
-    pattern repeated over the members of a stacked team (a length dividing ``nu``)."""
-    std = as_float("exploration", value, like.dtype, like.device).reshape(-1)
+def exploration_vector(value, nu: int, like, name: str = "exploration") -> torch.Tensor:
+    """``(nu,)`` per-channel values (exploration s.d., control limits, restart noise): a number for every channel, ``nu`` values,
+    or one member's pattern repeated over the members of a stacked team (a length dividing ``nu``); ``name`` names the setting."""
+    std = as_float(name, value, like.dtype, like.device).reshape(-1)
     if std.numel() == 0 or nu % std.numel():
-        raise ValueError(f"per-channel values (exploration, control_limit) must be a number, {nu} values, or a per-member pattern whose length divides {nu}; "
+        raise ValueError(f"{name}: per-channel values must be a number, {nu} values, or a per-member pattern whose length divides {nu}; "
                          f"got {std.tolist()}")
     return std.repeat(nu // std.numel())
 
@@ -236,7 +245,7 @@ class ValueTrainer:
             raise ValueError("a conditioned network needs tasks= (a distribution of task parameters)")
         if tasks is not None and tasks.n_params != network.n_params:
             raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
-        check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost)
+        check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost, tasks=tasks)
         if config.ito_correction and not hasattr(network.final_cost, "value_and_grad"):
             # Its gradient would come from autograd, detached: the Hessian products would miss h's part.
             raise ValueError(f"ito_correction needs a final cost with a closed-form value_and_grad (the Hessian products "
@@ -247,15 +256,17 @@ class ValueTrainer:
         self.network, self.dynamics, self.noise, self.running_cost = network, dynamics, noise, running_cost
         self.starts, self.closed_loop_starts, self.tasks, self.config = starts, closed_loop_starts, tasks, config
         self.exploration = exploration_vector(config.exploration, noise.nu, network)
-        self.control_limit = None if config.control_limit is None else exploration_vector(config.control_limit, noise.nu, network)
+        self.control_limit = (None if config.control_limit is None else
+                              exploration_vector(config.control_limit, noise.nu, network, "control_limit"))
         if self.control_limit is not None and not bool((self.control_limit > 0).all()):
             raise ValueError(f"control_limit must be positive, got {self.control_limit.tolist()}")
-        self.restart_noise = exploration_vector(config.restart_noise, network.nx, network)
+        self.restart_noise = exploration_vector(config.restart_noise, network.nx, network, "restart_noise")
         self.correlation = math.exp(-config.dt / config.exploration_time) if config.exploration_time > 0 else 0.0
         if normalise_from is not None:
             check_compatible(network=network, normalise_from=normalise_from)
             if normalise_from.shape[-1] != network.nx:
                 raise ValueError(f"normalise_from must be (*, nx) with nx = {network.nx}, got {tuple(normalise_from.shape)}")
+            check_finite("normalise_from", normalise_from)
         if normalised and (normalise_from is not None or value_scale is not None):
             raise ValueError("normalised=True keeps the network's normalisation: normalise_from and value_scale would not be used")
         self.normalise_from = normalise_from

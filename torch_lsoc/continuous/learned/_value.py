@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..._validate import check_positive_float
+from ..._validate import check_finite, check_positive_float
 from .._gradient import autograd_on, ordinary, task_gradients
 from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_layers
 from ._quadratic import TimeQuadratic
@@ -178,6 +178,8 @@ class _LearnedValue(nn.Module):
             raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
         if x.dtype != self.dtype or x.device != self.device:
             raise TypeError(f"x is {x.dtype} on {x.device} but the network is {self.dtype} on {self.device}")
+        # A NaN or infinite state would come back as NaN values and controls, far from its cause.
+        check_finite("x", x)
 
     def _network(self, x: Tensor, t: Tensor, params: Tensor | None, grad: bool,
                  heads: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
@@ -414,6 +416,7 @@ class ConditionedValueNetwork(_LearnedValue):
         if params.shape[-1:] != (self.n_params,) or params.dtype != x.dtype or params.device != x.device:
             raise ValueError(f"params must be (*B, p) with p = {self.n_params}, {x.dtype} on {x.device}; "
                              f"got {tuple(params.shape)} {params.dtype} on {params.device}")
+        check_finite("params", params)
 
     def value_and_grad(self, x: Tensor, t, params: Tensor) -> tuple[Tensor, Tensor]:
         """``V (1, *B)`` and ``∇_x V (1, *B, nx)`` for tasks ``params (*B, p)``."""
@@ -435,6 +438,14 @@ class TaskValues:
     def __init__(self, network: ConditionedValueNetwork, params: Tensor):
         self.network, self.params = network, params
         self.n_tasks, self.nx, self.lam, self.t_final = params.shape[0], network.nx, network.lam, network.t_final
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.network.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.network.device
 
     def _expand(self, x: Tensor) -> tuple[Tensor, Tensor]:
         batch = x.shape[:-1]

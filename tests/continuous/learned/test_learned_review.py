@@ -1,0 +1,153 @@
+"""Learned values at their boundaries: parts of another dtype, non-finite inputs, conditioned tasks
+in the composite, configurations of numpy numbers, and the team trainer's parts."""
+
+import numpy as np
+import pytest
+import torch
+
+from torch_lsoc.continuous import (
+    ControlNoise,
+    DistanceFinalCost,
+    LinearSDE,
+    QuadraticFinalCost,
+    TargetDistanceFinalCost,
+    TeamDynamics,
+)
+from torch_lsoc.continuous.learned import (
+    BoxStarts,
+    BoxTasks,
+    ConditionedValueNetwork,
+    GaussianStarts,
+    LearnedDesirability,
+    TeamClosedLoopTrainer,
+    TrainingConfig,
+    ValueNetwork,
+    ValueTrainer,
+    composite_log_z,
+)
+from torch_lsoc.models import Unicycle
+
+from .test_team_closed_loop import SIGMA, pair_problem
+
+F64 = torch.float64
+GOALS = torch.tensor([[1.0, -0.5, 0.0], [-1.0, 1.0, 2.0]])
+
+
+def value(dtype=F64):
+    torch.manual_seed(0)
+    net = ValueNetwork(QuadraticFinalCost(GOALS.to(dtype), 1.5), lam=0.5, t_final=2.0, width=8, dtype=dtype)
+    torch.nn.init.normal_(net.mlp.head.weight)
+    return net
+
+
+def conditioned():
+    torch.manual_seed(0)
+    net = ConditionedValueNetwork(TargetDistanceFinalCost(2, scale=3.0, dtype=F64), lam=0.3, t_final=2.0, width=8, dtype=F64)
+    torch.nn.init.normal_(net.mlp.head.weight)
+    return net
+
+
+def test_a_value_in_another_dtype_than_its_dynamics_and_noise_is_refused_naming_both():
+    brownian, noise = LinearSDE.brownian(3, dtype=F64), ControlNoise(torch.ones(3, dtype=F64), 0.5)
+    with pytest.raises(TypeError, match="dtype mismatch: value is torch.float32 but noise is torch.float64"):
+        LearnedDesirability(value(torch.float32), brownian, noise)
+
+
+def test_fixed_tasks_of_a_conditioned_network_compose_and_control_like_heads():
+    net = conditioned()
+    params = torch.tensor([[35.0, 28.0] * 2, [35.0, 14.0] * 2], dtype=F64) / 10
+    tasks = net.tasks(params)
+    assert (tasks.dtype, tasks.device) == (F64, torch.device("cpu"))
+    x, log_w = torch.randn(5, 8, dtype=F64) * 2, torch.log(torch.tensor([0.3, 0.7], dtype=F64))
+    # The same logsumexp of the same numbers: equal to round-off.
+    expected = torch.logsumexp(log_w.unsqueeze(-1) + tasks.log_z(x, 0.5), 0)
+    torch.testing.assert_close(composite_log_z(tasks, log_w)(x, 0.5)[0], expected, rtol=1e-14, atol=0)
+    dynamics, noise = LinearSDE.brownian(8, dtype=F64), ControlNoise(torch.full((8,), 0.4, dtype=F64), 0.3)
+    assert LearnedDesirability(tasks, dynamics, noise).estimate(x, 0.5).control.shape == (2, 5, 8)
+
+
+def test_non_finite_states_and_task_parameters_are_refused():
+    net = value()
+    bad = torch.tensor([[0.0, 0.0, 0.0], [float("nan"), 1.0, 0.0]], dtype=F64)
+    for call in (net.value, net.value_and_grad, net.log_z):
+        with pytest.raises(ValueError, match=r"x must be finite, got nan at index \(1, 0\)"):
+            call(bad, 0.5)
+    model = LearnedDesirability(net, LinearSDE.brownian(3, dtype=F64), ControlNoise(torch.ones(3, dtype=F64), 0.5))
+    with pytest.raises(ValueError, match="x must be finite"):
+        model.estimate(bad.clone().fill_(float("inf")), 0.5)
+    family = conditioned()
+    with pytest.raises(ValueError, match="params must be finite"):
+        family.value_and_grad(torch.zeros(8, dtype=F64), 0.5, torch.tensor([1.0, float("nan"), 0.0, 0.0], dtype=F64))
+    with pytest.raises(ValueError, match="params must be finite"):
+        family.tasks(torch.full((2, 4), float("inf"), dtype=F64))
+
+
+def brownian_trainer(config, checkpoint):
+    torch.manual_seed(0)
+    network = ValueNetwork(QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), 1.0), lam=1.0, t_final=1.0, width=8, dtype=F64)
+    starts = GaussianStarts(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), latest=0.5)
+    return ValueTrainer(network, LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64), 1.0), None, starts, config,
+                        checkpoint=checkpoint)
+
+
+def test_a_configuration_of_numpy_numbers_writes_a_checkpoint_it_resumes_from(tmp_path):
+    """Numbers from numpy (a sweep's np.logspace, a seed array) are stored as Python numbers: torch's
+    safe loader refuses numpy scalars, so the checkpoint could not be read back."""
+    config = TrainingConfig(steps=np.int64(4), paths=8, dt=np.float64(0.25), lr=np.float64(3e-3), exploration=np.float32(0.1),
+                            seed=np.int64(3))
+    assert type(config.steps) is int and type(config.lr) is float and type(config.exploration) is float and type(config.seed) is int
+    path = tmp_path / "value.pt"
+    first = brownian_trainer(config, path)
+    first.train()
+    again = brownian_trainer(TrainingConfig(steps=4, paths=8, dt=0.25, lr=3e-3, exploration=float(np.float32(0.1)), seed=3), path)
+    assert again.resume() and again.step == 4
+    for a, b in zip(first.network.state_dict().values(), again.network.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_the_trainer_refuses_tasks_of_another_dtype_non_finite_normalisation_states_and_names_restart_noise():
+    net = conditioned()
+    dynamics, noise = TeamDynamics.replicate(Unicycle(), 2), ControlNoise(torch.tensor([0.5, 0.3] * 2, dtype=F64), 0.3)
+    starts = BoxStarts([-1.0, -1.0, 0.2, -0.5] * 2, [1.0, 1.0, 0.5, 0.5] * 2, dtype=F64)
+    config = TrainingConfig(steps=2, paths=8, dt=0.25)
+    with pytest.raises(TypeError, match="dtype mismatch: network is torch.float64 but tasks is torch.float32"):
+        ValueTrainer(net, dynamics, noise, None, starts, config, tasks=BoxTasks([1.0, -1.0], [2.0, 1.0], repeat=2))
+    tasks = BoxTasks([1.0, -1.0], [2.0, 1.0], repeat=2, dtype=F64)
+    with pytest.raises(ValueError, match="normalise_from must be finite"):
+        ValueTrainer(net, dynamics, noise, None, starts, config, tasks=tasks, normalise_from=torch.full((4, 8), float("nan"), dtype=F64))
+    with pytest.raises(ValueError, match=r"restart_noise: per-channel values must be a number, 8 values, or a per-member pattern"):
+        ValueTrainer(net, dynamics, noise, None, starts, TrainingConfig(steps=2, paths=8, dt=0.25, restart_noise=(0.1, 0.2, 0.3)),
+                     tasks=tasks)
+
+
+def team_trainer(values, starts, noise=None):
+    graph, _, _, _, running = pair_problem()
+    return TeamClosedLoopTrainer(graph, Unicycle(), ControlNoise(SIGMA, 0.5) if noise is None else noise, values, {1: running, 2: running},
+                                 starts, steps=1, paths=4, lr=1e-3, lr_final=1e-4, clip=10.0, dt=0.25)  # fmt: skip
+
+
+def test_the_team_trainer_refuses_parts_that_do_not_fit_naming_them():
+    _, _, _, pair, _ = pair_problem()
+    start = torch.tensor([0.0, 0.5, 0.5, 0.1, 0.0, -0.5, 0.4, -0.1], dtype=F64)
+    spread = torch.full((8,), 0.05, dtype=F64)
+    with pytest.raises(TypeError, match="dtype mismatch: .* is torch.float64 but starts is torch.float32"):
+        team_trainer({1: pair, 2: pair}, GaussianStarts(start.float(), spread.float()))
+    with pytest.raises(TypeError, match="dtype mismatch: .* is torch.float64 but noise is torch.float32"):
+        team_trainer({1: pair, 2: pair}, GaussianStarts(start, spread), ControlNoise(SIGMA.float(), 0.5))
+    with pytest.raises(ValueError, match=r"starts give nx = 6 states, the team's stacked state has 2 × 4 = 8"):
+        team_trainer({1: pair, 2: pair}, GaussianStarts(start[:6], spread[:6]))
+    one = DistanceFinalCost(torch.tensor([[[3.0, 1.0]], [[2.0, 2.0]]], dtype=F64), scale=2.0, dtype=F64)
+    alone = ValueNetwork(one, lam=0.5, t_final=2.0, width=8, dtype=F64)
+    with pytest.raises(ValueError, match=r"subsystem 2's value takes nx = 4, its subsystem's joint state has nx = 8"):
+        team_trainer({1: pair, 2: alone}, GaussianStarts(start, spread))
+
+
+def test_a_network_shared_by_two_subsystems_takes_one_adam_step_per_step():
+    """Both subsystems of a pair are {1, 2}: one network may serve both. Adam's first step moves every
+    entry by at most lr (|m̂|/√v̂ = 1); a parameter listed twice was stepped twice, by up to 2·lr."""
+    _, _, _, pair, _ = pair_problem()
+    before = [p.detach().clone() for p in pair.parameters()]
+    start = torch.tensor([0.0, 0.5, 0.5, 0.1, 0.0, -0.5, 0.4, -0.1], dtype=F64)
+    team_trainer({1: pair, 2: pair}, GaussianStarts(start, torch.full((8,), 0.05, dtype=F64))).train()
+    moved = max((p.detach() - b).abs().max().item() for p, b in zip(pair.parameters(), before, strict=True))
+    assert 0.5e-3 < moved <= 1e-3 * (1 + 1e-9)  # lr = 1e-3
