@@ -2,6 +2,8 @@
 on small problems, and the refusals of inputs they cannot use."""
 
 import math
+from dataclasses import replace
+from functools import partial
 
 import pytest
 import torch
@@ -20,7 +22,9 @@ from torch_lsoc.discrete import (
     solve_basis,
 )
 from torch_lsoc.models import GridObstacleCost, GridPairDistanceCost, GridTeam, GridWorld
+from torch_lsoc.studies import discrete_study
 
+from ..studies.test_discrete import problem
 from .oracles import random_problem, random_stochastic
 
 F64 = torch.float64
@@ -302,3 +306,13 @@ def test_obstacle_costs_are_built_in_the_teams_dtype():
     assert o.dtype == F64 and o.tolist() == [0.1, 0.3, 0.3, 0.3]
     pair = GridObstacleCost(weight=2.0, obstacle=0.1, free=0.3)(grid, (1, 2), F64, None)
     assert pair[0, 0].item() == 2.0 * 0.1 * 0.1 and pair[1, 2].item() == 2.0 * 0.3 * 0.3
+
+
+@pytest.mark.parametrize("option", [dict(allow_unreachable=True), dict(callback=lambda iteration, change: None)])
+def test_the_study_runs_with_solver_options_that_the_basis_solve_sets_itself(option):
+    # The basis solve got them twice: "solve_basis() got multiple values for keyword argument",
+    # after every component had been solved.
+    p = replace(problem(), solver=partial(solve, tol=1e-13, **option))
+    result = discrete_study(p, episodes=5, max_steps=10, generator=torch.Generator().manual_seed(0), progress=False)
+    assert all(s.converged for s in result.solved_basis.values())
+    assert all(r.basis_vs_resolved_max_abs < 1e-9 for r in result.subsystems.values())  # both solves to 1e-13 relative

@@ -232,9 +232,11 @@ def discrete_study(
     if solving:
         with _timed(timings, "solve_components_s"):
             solved = solve_each("components", h_comp)
+        # The basis shares the solver's options but the two it sets itself: it allows unreachable
+        # states by construction, and reports to the study's callback.
+        options = {k: v for k, v in getattr(problem.solver, "keywords", {}).items() if k not in ("allow_unreachable", "callback")}
         with _timed(timings, "solve_basis_s"):
-            solved_basis = solve_all("boundary basis", lambda sub, cb: solve_basis(sub.passive, sub.q, sub.boundary, lam,
-                                                                                  **getattr(problem.solver, "keywords", {}),
+            solved_basis = solve_all("boundary basis", lambda sub, cb: solve_basis(sub.passive, sub.q, sub.boundary, lam, **options,
                                                                                   callback=cb))  # fmt: skip
         hooks.components_solved(solved, solved_basis)
         components = {j: s.log_z for j, s in solved.items()}
