@@ -19,11 +19,14 @@ from torch_lsoc.continuous.learned import (
     ConditionedValueNetwork,
     GaussianStarts,
     LearnedDesirability,
+    MixedStarts,
     TeamClosedLoopTrainer,
     TrainingConfig,
     ValueNetwork,
     ValueTrainer,
     composite_log_z,
+    load_value_network,
+    save_checkpoint,
 )
 from torch_lsoc.models import Unicycle
 
@@ -151,3 +154,25 @@ def test_a_network_shared_by_two_subsystems_takes_one_adam_step_per_step():
     team_trainer({1: pair, 2: pair}, GaussianStarts(start, torch.full((8,), 0.05, dtype=F64))).train()
     moved = max((p.detach() - b).abs().max().item() for p, b in zip(pair.parameters(), before, strict=True))
     assert 0.5e-3 < moved <= 1e-3 * (1 + 1e-9)  # lr = 1e-3
+
+
+def test_mixed_starts_draw_on_the_device_of_their_parts_and_generator(device):
+    """A trainer's generator lives on the network's device: on CUDA the choice of part was drawn
+    from CPU weights with a CUDA generator, which torch refuses (on the CPU the draws are unchanged)."""
+    parts = [BoxStarts([0.0], [1.0], dtype=F64, device=device), GaussianStarts([5.0], [0.1], latest=0.5, dtype=F64, device=device)]
+    x, t = MixedStarts(parts, [0.25, 0.75]).sample(400, torch.Generator(device=device).manual_seed(0))
+    assert x.device.type == device.type and x.shape == (400, 1) and t.shape == (400,)
+    from_gaussian = (x[:, 0] > 2.5).double().mean().item()
+    assert abs(from_gaussian - 0.75) < 4 * (0.75 * 0.25 / 400) ** 0.5  # four binomial standard errors
+
+
+def test_a_checkpoint_of_another_noise_names_where_it_differs(tmp_path):
+    """σ's first entries agree here: the message says where the two differ, not only how they begin."""
+    dynamics, final = LinearSDE.brownian(3, dtype=F64), QuadraticFinalCost(GOALS.to(F64), 1.5)
+    torch.manual_seed(0)
+    network = ValueNetwork(final, lam=0.5, t_final=2.0, width=8, dtype=F64)
+    path = save_checkpoint(tmp_path / "net.pt", network, dynamics=dynamics, noise=ControlNoise(torch.tensor([0.5, 0.5, 0.2], dtype=F64), 0.5),
+                           running_cost=None)
+    other = ControlNoise(torch.tensor([0.5, 0.5, 0.3], dtype=F64), 0.5)
+    with pytest.raises(ValueError, match=r"its model noise σ: .* \(most at index \(2, 2\): 0.2 when trained, 0.3 now\)"):
+        load_value_network(path, final, dynamics=dynamics, noise=other, running_cost=None)

@@ -77,8 +77,17 @@ def fingerprint_mismatch(saved: dict, current: dict, dtype: torch.dtype) -> str 
         else:
             same = a == b
         if not same:
-            return f"{names[key]}: trained with {_shown(a)}, configured {_shown(b)}"
+            return f"{names[key]}: trained with {_shown(a)}, configured {_shown(b)}{_largest_difference(a, b)}"
     return None
+
+
+def _largest_difference(a, b) -> str:
+    """Where two tensors of one shape differ most, and both values there (their first entries may agree)."""
+    if not isinstance(a, Tensor) or a.shape != b.shape or a.numel() == 0:
+        return ""
+    gap = (a.double() - b.double()).abs().nan_to_num(nan=torch.inf)
+    index = tuple(int(i) for i in torch.unravel_index(gap.argmax(), gap.shape))
+    return f" (most at index {index}: {a[index].item()!r} when trained, {b[index].item()!r} now)"
 
 
 def _shown(value) -> str:

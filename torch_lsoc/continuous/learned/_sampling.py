@@ -113,10 +113,10 @@ class MixedStarts:
 
     def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         draws = [p.sample(n, generator) for p in self.parts]
-        pick = torch.multinomial(self.weights, n, replacement=True, generator=generator)
         x = torch.stack([d[0] for d in draws])  # (parts, n, nx)
         t = torch.stack([d[1] for d in draws])
-        index = pick.to(x.device)
+        # On the draws' device, the generator's: a CUDA generator cannot draw from CPU weights.
+        index = torch.multinomial(self.weights.to(x.device), n, replacement=True, generator=generator)
         rows = torch.arange(n, device=x.device)
         return x[index, rows], t[index, rows]
 
