@@ -9,12 +9,16 @@ from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
     DesirabilityEstimate,
+    GoalDistanceCost,
+    GradientDesirability,
     LinearSDE,
+    PairDistanceCost,
     PathIntegralEstimator,
     QuadraticCost,
     QuadraticFinalCost,
     RecedingHorizonController,
     TeamDynamics,
+    path_cost,
 )
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
@@ -173,3 +177,36 @@ def test_a_time_that_is_not_finite_is_refused_by_the_estimator_and_the_controlle
         RecedingHorizonController(estimator, final_time=final_time).act(x, t)
     with pytest.raises(ValueError, match=f"final_time must be a finite time or None, got {t}"):
         RecedingHorizonController(estimator, final_time=t)
+
+
+def test_distance_costs_of_no_terms_are_zero():
+    x = torch.randn(5, 8, generator=torch.Generator().manual_seed(0), dtype=F64)
+    assert torch.equal(GoalDistanceCost(2, [], torch.zeros(0, 2, dtype=F64), 0.9)(x), torch.zeros(5, dtype=F64))
+    assert torch.equal(PairDistanceCost(2, [], 1.5, dtype=F64)(x), torch.zeros(5, dtype=F64))
+
+
+@pytest.mark.parametrize(("args", "error", "match"), [
+    ((torch.zeros(3, 2, 1), torch.zeros(2, 2, 1), -0.1), ValueError, "dt must be finite and positive, got -0.1"),
+    ((torch.zeros(3, 2, 1), torch.zeros(2, 2, 1), 0.0), ValueError, "dt must be finite and positive, got 0.0"),
+    ((torch.zeros(3, 2, 1), torch.zeros(2, 1, 1), 0.1), ValueError, r"states must be \(n\+1, \*E, nx\) for controls \(n, \*E, nu\): got \(3, 2, 1\) and \(2, 1, 1\)"),
+    ((torch.zeros(3, 2, 1), torch.zeros(2, 1), 0.1), ValueError, r"got \(3, 2, 1\) and \(2, 1\)"),
+])
+def test_path_cost_refuses_a_step_that_is_not_positive_and_episodes_that_differ(args, error, match):
+    with pytest.raises(error, match=match):
+        path_cost(*args)
+
+
+def test_path_cost_refuses_a_control_weight_of_another_size():
+    with pytest.raises(ValueError, match=r"control_weight R must be \(nu, nu\) = \(2, 2\) for the controls, got \(3, 3\)"):
+        path_cost(torch.zeros(3, 2), torch.zeros(2, 2), 0.1, control_weight=torch.eye(3))
+
+
+@pytest.mark.parametrize("n_tasks", [1, 2])
+def test_a_log_z_that_does_not_depend_on_the_state_has_zero_control(n_tasks):
+    dynamics, noise = LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.ones(2, dtype=F64))
+    x = torch.ones(3, 2, dtype=F64)
+    for log_z in (lambda x, t: torch.full((n_tasks, *x.shape[:-1]), -2.0, dtype=F64),  # no graph at all
+                  lambda x, t: torch.round(x).sum(-1).expand(n_tasks, *x.shape[:-1])):  # a graph with zero gradient
+        estimate = GradientDesirability(log_z, dynamics, noise, n_tasks).estimate(x, 0.0)
+        assert torch.equal(estimate.control, torch.zeros(n_tasks, 3, 2, dtype=F64))
+        assert torch.equal(estimate.log_z, log_z(x, 0.0))

@@ -61,7 +61,9 @@ class _PositionCost(TensorHolder):
 
 
 def member_slice(members: Tensor) -> Tensor | slice:
-    """``members`` as a slice where they are consecutive increasing indices (one member, say), else the tensor itself."""
+    """``members`` as a slice where they are consecutive increasing indices (one member, say; none), else the tensor itself."""
+    if members.numel() == 0:  # no terms: the cost is 0
+        return slice(0, 0)
     first, n = int(members[0]), members.numel()
     consecutive = bool((members == torch.arange(first, first + n, device=members.device)).all())
     return slice(first, first + n) if consecutive else members

@@ -44,14 +44,22 @@ def task_gradients(fn: Callable[[Tensor], Tensor], x: Tensor, n_tasks: int) -> t
             xg = x.detach().requires_grad_(True)
             values = fn(xg)
             _check_tasks(values, 1, x)
-            (grad,) = torch.autograd.grad(values.sum(), xg)
-            return values.detach(), grad.unsqueeze(0)
+            return values.detach(), _gradient(values, xg).unsqueeze(0)
         copies = x.detach().unsqueeze(0).expand(n_tasks, *x.shape).clone().requires_grad_(True)
         every = fn(copies)  # (F, F, *B): task f' at copy f
         _check_tasks(every, n_tasks, copies)
         own = torch.diagonal(every, dim1=0, dim2=1).movedim(-1, 0)  # (F, *B)
-        (grad,) = torch.autograd.grad(own.sum(), copies)
+        grad = _gradient(own, copies)
     return own.detach(), grad
+
+
+def _gradient(values: Tensor, x: Tensor) -> Tensor:
+    """``∂(Σ values)/∂x``; zeros where ``values`` do not depend on ``x`` (a constant ``log_z``, whose
+    graph autograd has no gradient to follow)."""
+    if not values.requires_grad:
+        return torch.zeros_like(x)
+    (grad,) = torch.autograd.grad(values.sum(), x, allow_unused=True, materialize_grads=True)
+    return grad
 
 
 def _check_tasks(values: Tensor, n_tasks: int, x: Tensor) -> None:
