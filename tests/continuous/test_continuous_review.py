@@ -9,6 +9,7 @@ from torch_lsoc._graph import AgentGraph
 from torch_lsoc.continuous import (
     ControlNoise,
     DesirabilityEstimate,
+    DistanceFinalCost,
     GoalDistanceCost,
     GradientDesirability,
     LinearSDE,
@@ -17,6 +18,7 @@ from torch_lsoc.continuous import (
     QuadraticCost,
     QuadraticFinalCost,
     RecedingHorizonController,
+    SumCost,
     TeamDynamics,
     path_cost,
 )
@@ -210,3 +212,14 @@ def test_a_log_z_that_does_not_depend_on_the_state_has_zero_control(n_tasks):
         estimate = GradientDesirability(log_z, dynamics, noise, n_tasks).estimate(x, 0.0)
         assert torch.equal(estimate.control, torch.zeros(n_tasks, 3, 2, dtype=F64))
         assert torch.equal(estimate.log_z, log_z(x, 0.0))
+
+
+def test_a_sum_of_running_costs_of_another_state_size_is_named_by_the_estimator():
+    # UnicycleTeam's running costs are SumCosts: one built for a 2-member subsystem, used on 3 members.
+    q = SumCost(GoalDistanceCost(2, [0], [[0.0, 0.0]], 0.9, dtype=F64))
+    h = DistanceFinalCost(torch.zeros(1, 3, 2, dtype=F64), 1.0)
+    with pytest.raises(ValueError, match="running_cost acts on nx = 8 states but dynamics has nx = 12"):
+        PathIntegralEstimator(TeamDynamics.replicate(Unicycle(), 3), ControlNoise(torch.ones(6, dtype=F64)), h, horizon=3,
+                              dt=0.1, n_rollouts=4, running_cost=q)
+    with pytest.raises(ValueError, match=r"SumCost's costs act on states of different sizes nx = \[8, 12\]"):
+        SumCost(GoalDistanceCost(3, [0], [[0.0, 0.0]], 0.9, dtype=F64), q)

@@ -156,12 +156,18 @@ class QuadraticCost(TensorHolder):
 
 
 class SumCost(TensorHolder):
-    """The sum of running costs ``Σ_i q_i(x, t)``: ``(*B, nx) -> (*B,)``."""
+    """The sum of running costs ``Σ_i q_i(x, t)``: ``(*B, nx) -> (*B,)``; its ``nx`` is its costs'
+    (where they say it), so an estimator can name a mismatch."""
 
     def __init__(self, *costs):
         if not costs:
             raise ValueError("SumCost needs at least one cost")
         self.costs = list(costs)
+        sizes = sorted({c.nx for c in costs if hasattr(c, "nx")})
+        if len(sizes) > 1:
+            raise ValueError(f"SumCost's costs act on states of different sizes nx = {sizes}")
+        if sizes:
+            self.nx = sizes[0]
 
     @property
     def time_invariant(self) -> bool:
