@@ -21,6 +21,7 @@ from torch_lsoc.continuous import (
     SumCost,
     TeamDynamics,
     path_cost,
+    subsystem_controllers,
 )
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
@@ -223,3 +224,13 @@ def test_a_sum_of_running_costs_of_another_state_size_is_named_by_the_estimator(
                               dt=0.1, n_rollouts=4, running_cost=q)
     with pytest.raises(ValueError, match=r"SumCost's costs act on states of different sizes nx = \[8, 12\]"):
         SumCost(GoalDistanceCost(3, [0], [[0.0, 0.0]], 0.9, dtype=F64), q)
+
+
+def test_subsystem_controllers_name_the_agents_without_a_final_cost_or_log_weights():
+    graph, final = AgentGraph(3, [(1, 2), (2, 3)]), QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), weight=1.0)
+    kw = dict(horizon=3, dt=0.1, n_rollouts=4)
+    with pytest.raises(ValueError, match=r"final_costs has no entry for agents \[2, 3\]"):
+        subsystem_controllers(graph, LinearSDE.brownian(1, dtype=F64), {}, {1: final}, [1.0], **kw)
+    with pytest.raises(ValueError, match=r"log_weights has no entry for agents \[3\]"):
+        subsystem_controllers(graph, LinearSDE.brownian(1, dtype=F64), {}, {1: final, 2: final, 3: final}, [1.0],
+                              log_weights={1: torch.zeros(1, dtype=F64), 2: torch.zeros(1, dtype=F64)}, **kw)

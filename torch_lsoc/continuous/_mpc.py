@@ -192,6 +192,10 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
         warm_start: see :class:`RecedingHorizonController`.
     """
+    for name, given in (("final_costs", final_costs), ("log_weights", log_weights)):
+        missing = [a for a in graph.agents if given is not None and a not in given]
+        if missing:
+            raise ValueError(f"{name} has no entry for agents {missing}: one per agent j of the graph")
     like = agent_dynamics if getattr(agent_dynamics, "dtype", None) is not None else next(iter(final_costs.values()), None)
     sigma = as_float("noise_sigma", noise_sigma, getattr(like, "dtype", None), getattr(like, "device", None))
     controllers = {}
