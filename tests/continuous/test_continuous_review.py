@@ -234,3 +234,11 @@ def test_subsystem_controllers_name_the_agents_without_a_final_cost_or_log_weigh
     with pytest.raises(ValueError, match=r"log_weights has no entry for agents \[3\]"):
         subsystem_controllers(graph, LinearSDE.brownian(1, dtype=F64), {}, {1: final, 2: final, 3: final}, [1.0],
                               log_weights={1: torch.zeros(1, dtype=F64), 2: torch.zeros(1, dtype=F64)}, **kw)
+
+
+def test_path_cost_refuses_controls_or_a_control_weight_of_another_dtype():
+    states = torch.zeros(3, 2, dtype=F64)
+    with pytest.raises(TypeError, match="dtype mismatch: states is torch.float64 but controls is torch.float32"):
+        path_cost(states, torch.ones(2, 2), 0.1, control_weight=torch.eye(2, dtype=F64))
+    with pytest.raises(TypeError, match="dtype mismatch: states is torch.float64 but control_weight is torch.float32"):
+        path_cost(states, torch.ones(2, 2, dtype=F64), 0.1, control_weight=torch.eye(2))

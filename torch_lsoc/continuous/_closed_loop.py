@@ -184,6 +184,7 @@ def path_cost(states: Tensor, controls: Tensor, dt: float, running_cost=None, co
     if states.ndim < 2 or controls.ndim != states.ndim or states.shape[0] != controls.shape[0] + 1 \
             or states.shape[1:-1] != controls.shape[1:-1]:
         raise ValueError(f"states must be (n+1, *E, nx) for controls (n, *E, nu): got {tuple(states.shape)} and {tuple(controls.shape)}")
+    check_compatible(states=states, controls=controls, control_weight=control_weight)
     nu = controls.shape[-1]
     if control_weight is not None and tuple(control_weight.shape) != (nu, nu):
         raise ValueError(f"control_weight R must be (nu, nu) = ({nu}, {nu}) for the controls, got {tuple(control_weight.shape)}")
