@@ -176,3 +176,22 @@ def test_a_checkpoint_of_another_noise_names_where_it_differs(tmp_path):
     other = ControlNoise(torch.tensor([0.5, 0.5, 0.3], dtype=F64), 0.5)
     with pytest.raises(ValueError, match=r"its model noise σ: .* \(most at index \(2, 2\): 0.2 when trained, 0.3 now\)"):
         load_value_network(path, final, dynamics=dynamics, noise=other, running_cost=None)
+
+
+@pytest.mark.parametrize("cost", [lambda x, t: 0.5 * (x * x).sum(), lambda x, t: 0.5 * (x * x).sum(-1, keepdim=True)])
+def test_a_running_cost_of_another_shape_is_refused_before_training(cost):
+    """A cost summed over the batch trained silently on wrong increments (left point); one of shape
+    (*B, 1) failed inside the loss in a broadcast naming nothing."""
+    config = TrainingConfig(steps=2, paths=4, dt=0.25, quadrature="left")
+    torch.manual_seed(0)
+    network = ValueNetwork(QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), 1.0), lam=1.0, t_final=1.0, width=8, dtype=F64)
+    starts = GaussianStarts(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), latest=0.5)
+    with pytest.raises(ValueError, match=r"running_cost must map \(\*B, nx\) to \(\*B,\) = \(2,\) on a \(2, 1\) probe"):
+        ValueTrainer(network, LinearSDE.brownian(1, dtype=F64), ControlNoise(torch.ones(1, dtype=F64), 1.0), cost, starts, config)
+    _, _, _, pair, _ = pair_problem()
+    graph = pair_problem()[0]
+    start = torch.tensor([0.0, 0.5, 0.5, 0.1, 0.0, -0.5, 0.4, -0.1], dtype=F64)
+    with pytest.raises(ValueError, match=r"subsystem 1's running cost must map \(\*B, nx\) to \(\*B,\) = \(2,\) on a \(2, 8\) probe"):
+        TeamClosedLoopTrainer(graph, Unicycle(), ControlNoise(SIGMA, 0.5), {1: pair, 2: pair}, {1: cost, 2: cost},
+                              GaussianStarts(start, torch.full((8,), 0.05, dtype=F64)), steps=1, paths=4, lr=1e-3, lr_final=1e-4,
+                              clip=10.0, dt=0.25)  # fmt: skip

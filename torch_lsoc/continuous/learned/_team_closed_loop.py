@@ -39,7 +39,7 @@ from ._checkpoint import check_same_config, network_record, resume_mismatch
 from ._losses import check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
-from ._training import TrainingDiverged, step_done
+from ._training import TrainingDiverged, check_running_cost, step_done
 
 STATE_FORMAT = "torch_lsoc.team_closed_loop_state/1"
 
@@ -171,6 +171,7 @@ class TeamClosedLoopTrainer:
         for j, value in self.values.items():
             if value.nx != self.models[j][0].nx:
                 raise ValueError(f"subsystem {j}'s value takes nx = {value.nx}, its subsystem's joint state has nx = {self.models[j][0].nx}")
+            check_running_cost(f"subsystem {j}'s running cost", self.running[j], value)
             if (tasks is None) != (value.n_params == 0) or (tasks is not None and tasks.n_params * len(self.members[j]) != value.n_params):
                 raise ValueError(f"subsystem {j}'s value takes p = {value.n_params} task parameters, its {len(self.members[j])} members' "
                                  f"tasks give {'none' if tasks is None else tasks.n_params * len(self.members[j])}")

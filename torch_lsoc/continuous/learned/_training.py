@@ -175,6 +175,18 @@ def exploration_vector(value, nu: int, like, name: str = "exploration") -> torch
     return std.repeat(nu // std.numel())
 
 
+def check_running_cost(name: str, running_cost, network) -> None:
+    """``q`` maps ``(*B, nx) -> (*B,)``, evaluated once on two probe states (``None``: no running cost):
+    a ``(*B, 1)`` or summed output would broadcast against the losses' ``(F, N, B)`` terms."""
+    if running_cost is None:
+        return
+    probe = network.x_mean.new_ones(2, network.nx)
+    q = running_cost(probe, 0.0)
+    if not isinstance(q, Tensor) or q.shape != (2,):
+        raise ValueError(f"{name} must map (*B, nx) to (*B,) = (2,) on a (2, {network.nx}) probe, "
+                         f"got {tuple(q.shape) if isinstance(q, Tensor) else type(q).__name__}")
+
+
 class TrainingDiverged(RuntimeError):
     """The loss or its gradient stopped being finite; the last good checkpoint is kept."""
 
@@ -246,6 +258,7 @@ class ValueTrainer:
         if tasks is not None and tasks.n_params != network.n_params:
             raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
         check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost, tasks=tasks)
+        check_running_cost("running_cost", running_cost, network)
         if config.ito_correction and not hasattr(network.final_cost, "value_and_grad"):
             # Its gradient would come from autograd, detached: the Hessian products would miss h's part.
             raise ValueError(f"ito_correction needs a final cost with a closed-form value_and_grad (the Hessian products "
