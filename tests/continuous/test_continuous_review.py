@@ -242,3 +242,11 @@ def test_path_cost_refuses_controls_or_a_control_weight_of_another_dtype():
         path_cost(states, torch.ones(2, 2), 0.1, control_weight=torch.eye(2, dtype=F64))
     with pytest.raises(TypeError, match="dtype mismatch: states is torch.float64 but control_weight is torch.float32"):
         path_cost(states, torch.ones(2, 2, dtype=F64), 0.1, control_weight=torch.eye(2))
+
+
+def test_fractional_member_indices_are_refused_not_truncated():
+    with pytest.raises(ValueError, match="members must be whole member indices"):
+        GoalDistanceCost(2, [0.7], [[0.0, 0.0]], 0.9, dtype=F64)
+    with pytest.raises(ValueError, match=r"pairs must be whole member indices, got \[\[0.5, 1.0\]\]"):
+        PairDistanceCost(3, [[0.5, 1]], 1.5, dtype=F64)
+    assert GoalDistanceCost(2, [1.0], [[0.0, 0.0]], 0.9, dtype=F64).members.tolist() == [1]  # a whole float is an index

@@ -69,6 +69,14 @@ def member_slice(members: Tensor) -> Tensor | slice:
     return slice(first, first + n) if consecutive else members
 
 
+def _indices(name: str, value, device=None) -> Tensor:
+    """Member indices as a long tensor; a fractional index is refused (``as_tensor(..., long)`` truncates it)."""
+    raw = torch.as_tensor(value, device=device)
+    if raw.is_floating_point() and not bool((raw == raw.round()).all()):
+        raise ValueError(f"{name} must be whole member indices, got {raw.tolist()}")
+    return raw.long()
+
+
 def _term_vector(name: str, value, n: int, like: Tensor) -> Tensor:
     return as_vector(name, value, n, like, " (one per term)")
 
@@ -90,7 +98,7 @@ class GoalDistanceCost(_PositionCost):
         check_shape("goals", self.goals, (None, 2))
         check_finite("goals", self.goals)
         n = self.goals.shape[0]
-        self.members = torch.as_tensor(members, dtype=torch.long, device=self.goals.device).reshape(-1)
+        self.members = _indices("members", members, self.goals.device).reshape(-1)
         check_shape("members", self.members, (n,), " (one member per goal)")
         if bool(((self.members < 0) | (self.members >= self.n_members)).any()):
             raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
@@ -113,7 +121,7 @@ class PairDistanceCost(_PositionCost):
 
     def __init__(self, n_members, pairs, weights, offsets=0.0, *, nx_member=4, position_dims=(0, 1), dtype=None, device=None):
         super().__init__(n_members, nx_member, position_dims)
-        self.pairs = torch.as_tensor(pairs, dtype=torch.long).reshape(-1, 2)
+        self.pairs = _indices("pairs", pairs).reshape(-1, 2)
         if bool(((self.pairs < 0) | (self.pairs >= self.n_members)).any()) or bool((self.pairs[:, 0] == self.pairs[:, 1]).any()):
             raise ValueError(f"pairs must join two different members in 0..{self.n_members - 1}, got {self.pairs.tolist()}")
         like = as_float("weights", weights, dtype, device)
