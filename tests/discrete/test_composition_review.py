@@ -316,3 +316,22 @@ def test_the_study_runs_with_solver_options_that_the_basis_solve_sets_itself(opt
     result = discrete_study(p, episodes=5, max_steps=10, generator=torch.Generator().manual_seed(0), progress=False)
     assert all(s.converged for s in result.solved_basis.values())
     assert all(r.basis_vs_resolved_max_abs < 1e-9 for r in result.subsystems.values())  # both solves to 1e-13 relative
+
+
+def test_policy_value_where_the_desirability_spans_1e5_is_exact_at_the_shallow_states():
+    # The KL term E_u[φ] - log G[e^φ] took E_u[φ] with one shift per task, max |φ| = 1e5: an
+    # error ~ ε · 1e5 at every state, 1.5e-11 to 4.7e-11 relative in V on these problems.
+    for seed in range(4):
+        factors, q, boundary, h = random_problem((6, 5), n_tasks=1, seed=seed)
+        K = KroneckerPassive(factors)
+        P = K.dense()
+        g = torch.Generator().manual_seed(seed)
+        phi = torch.randn((6, 5), generator=g, dtype=F64)
+        deep = torch.rand((6, 5), generator=g) < 0.3
+        phi, q = torch.where(deep, phi - 1e5, phi), torch.where(deep, q + 1e5, q)
+        U = torch.softmax(torch.where(P > 0, P.log(), -math.inf) + phi.reshape(1, -1), 1)
+        dense = evaluate_matrix_policy(U, K, q, boundary, h[0]).value
+        value = evaluate_policy(phi, K, q, boundary, h[0]).value
+        # What remains is the linear solve's own log-space products (one shift per task): measured
+        # up to 1.4e-12 relative.
+        assert ((value - dense).abs() / (1 + dense.abs())).max().item() < 5e-12, seed

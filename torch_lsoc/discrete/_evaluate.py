@@ -87,7 +87,9 @@ def evaluate_policy(
     infinite = _infinite_cost_states(potential, passive, boundary, h)
     active = (~boundary & ~infinite).reshape(n_tasks, -1)
     expect, normaliser = policy_expectation(potential, passive)
-    kl = expect(torch.where(torch.isfinite(potential), potential, 0)) - normaliser
+    # KL = E_u[φ] - log G[e^φ]; with φ <= 0, E_u[-φ] of a non-negative g keeps its relative precision
+    # state by state (E_u[φ] of a negative g is shifted by the task's max |φ|: error ε max |φ| everywhere).
+    kl = -expect(torch.where(torch.isfinite(potential), -potential, 0)) - normaliser
     exit_cost = torch.where(boundary & ~infinite, h, 0)
     rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
 
