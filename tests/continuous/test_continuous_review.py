@@ -21,11 +21,12 @@ from torch_lsoc.continuous import (
     SumCost,
     TeamDynamics,
     path_cost,
+    path_integral_estimate,
     subsystem_controllers,
 )
 from torch_lsoc.models import Unicycle, UnicycleTeam
 
-from .oracles import F64, log_z_standard_error
+from .oracles import F64, control_standard_error, log_z_standard_error
 
 
 def step_loop(dynamics, x0, controls, t0, dt):
@@ -75,10 +76,10 @@ def test_a_unicycle_horizon_after_one_under_inference_mode_is_differentiable():
     torch.testing.assert_close(controls.grad[:, 0, 0], expected, rtol=1e-14, atol=1e-16)
 
 
-def euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0):
-    """The exact ``log Z`` of the Euler–Maruyama chain ``x' = (I + A dt) x + Bσ√dt z`` with the
-    left-point cost ``Σ ½xᵀQx dt + ½(x_T − g)ᵀQ_f(x_T − g)``: ``log Z_n(x) = −½xᵀW_n x + b_nᵀx + c_n``
-    backwards by Gaussian integrals, so it has no O(dt) bias for a sampled estimate to hide in."""
+def euler_chain(A, B, sigma, Q, Qf, goal, lam, dt, steps):
+    """The exact ``log Z_0(x) = −½xᵀWx + bᵀx + c`` of the Euler–Maruyama chain ``x' = (I + A dt) x + Bσ√dt z``
+    with the left-point cost ``Σ ½xᵀQx dt + ½(x_T − g)ᵀQ_f(x_T − g)``, backwards by Gaussian integrals,
+    so it has no O(dt) bias for a sampled estimate to hide in: ``(W, b, c)``."""
     n = A.shape[0]
     eye = torch.eye(n, dtype=F64)
     M, G = eye + A * dt, B @ sigma * math.sqrt(dt)
@@ -89,7 +90,20 @@ def euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0):
         inv = torch.linalg.inv(eye + S @ W)
         c = c - 0.5 * torch.logdet(eye + S @ W) + 0.5 * b @ S @ torch.linalg.inv(eye + W @ S) @ b
         W, b = M.T @ W @ inv @ M + Q * dt / lam, M.T @ inv.T @ b
+    return W, b, c
+
+
+def euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0):
+    W, b, c = euler_chain(A, B, sigma, Q, Qf, goal, lam, dt, steps)
     return -0.5 * x0 @ W @ x0 + b @ x0 + c
+
+
+def euler_chain_control(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0):
+    """The chain's path-integral control ``σ E[z_0] / √dt`` under the weight ``exp(−S/λ)``: ``z_0`` tilted
+    by ``Z_1(Mx_0 + Gz_0)`` is Gaussian with mean ``(I + GᵀW_1G)⁻¹Gᵀ(b_1 − W_1Mx_0)``."""
+    W1, b1, _ = euler_chain(A, B, sigma, Q, Qf, goal, lam, dt, steps - 1)
+    M, G = torch.eye(A.shape[0], dtype=F64) + A * dt, B @ sigma * math.sqrt(dt)
+    return sigma @ torch.linalg.solve(torch.eye(G.shape[1], dtype=F64) + G.T @ W1 @ G, G.T @ (b1 - W1 @ M @ x0)) / math.sqrt(dt)
 
 
 @pytest.mark.parametrize("proposal", ["passive", "open_loop", "feedback"])
@@ -104,10 +118,15 @@ def test_log_z_of_a_linear_quadratic_chain_is_its_exact_value_with_or_without_a_
                                       horizon=steps, dt=dt, n_rollouts=100_000, running_cost=QuadraticCost(Q),
                                       generator=torch.Generator().manual_seed(5))
     u_hat = {"passive": None, "open_loop": torch.full((steps, 2), 0.4, dtype=F64), "feedback": lambda x, t: -0.5 * x}[proposal]
-    estimate = estimator.estimate(x0, 0.0, proposal=u_hat)
+    rollouts = estimator.sample(x0, 0.0, proposal=u_hat)
+    estimate = path_integral_estimate(rollouts, estimator.final_cost, lam)
     exact = euler_chain_log_z(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0)
-    # Sampling error only (the oracle is the discrete chain's): 4 delta-method standard errors (about 0.003).
+    # Sampling error only (the oracles are the discrete chain's): 4 delta-method standard errors (0.005 to 0.007 here).
     assert abs(estimate.log_z.item() - exact.item()) < 4 * log_z_standard_error(estimate.log_sample_weights).item()
+    control = euler_chain_control(A, B, sigma, Q, Qf, goal, lam, dt, steps, x0)
+    # 4 standard errors of the self-normalised mean Σ_k w_k v_k (0.04 to 0.06 per channel here).
+    error = control_standard_error(estimate.log_sample_weights, rollouts.controls[0], estimate.control)
+    assert ((estimate.control[0] - control).abs() < 4 * error[0]).all()
 
 
 def test_with_no_costs_log_z_is_zero_and_a_proposal_only_reweights():
