@@ -11,6 +11,7 @@ import torch
 from torch_lsoc import AgentGraph, compose_final_cost, compose_log_z, kernel_log_weights
 from torch_lsoc.discrete import (
     KroneckerPassive,
+    SolvedComponents,
     SubsystemPolicy,
     composite_joint_control,
     evaluate_matrix_policy,
@@ -335,3 +336,27 @@ def test_policy_value_where_the_desirability_spans_1e5_is_exact_at_the_shallow_s
         # What remains is the linear solve's own log-space products (one shift per task): measured
         # up to 1.4e-12 relative.
         assert ((value - dense).abs() / (1 + dense.abs())).max().item() < 5e-12, seed
+
+
+def _damaged_central_header(path, offset: int, value: int) -> None:
+    """Overwrite the 2-byte field at ``offset`` of the archive's first central directory record."""
+    data = bytearray(path.read_bytes())
+    start = data.index(b"PK\x01\x02")
+    data[start + offset : start + offset + 2] = value.to_bytes(2, "little")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "offset, value, reason",
+    [(10, 99, "That compression method is not supported"), (8, 1, "is encrypted, password required")],
+)
+def test_a_components_file_with_a_damaged_zip_header_is_one_clear_error(tmp_path, offset, value, reason):
+    # zipfile's NotImplementedError (an unknown compression method) and RuntimeError (an
+    # encryption flag) came out of the CRC scan as they were, naming no file.
+    factors, q, boundary, h = random_problem((4, 3), n_tasks=2, seed=0)
+    path = SolvedComponents.from_solution(solve(KroneckerPassive(factors), q, boundary, h)).save(tmp_path / "c.pt")
+    loaded = SolvedComponents.load(path)
+    assert torch.equal(loaded.log_z, solve(KroneckerPassive(factors), q, boundary, h).log_z) and torch.equal(loaded.problem.q, q)
+    _damaged_central_header(path, offset, value)
+    with pytest.raises(ValueError, match=rf"c.pt cannot be read as a torch_lsoc components file \(.*{reason}"):
+        SolvedComponents.load(path)

@@ -75,16 +75,16 @@ class SolvedComponents:
         torch file), is not a components file, its ``log_z`` does not fit its problem (shape,
         dtype, NaN or ``+inf``), or its solve did not converge (unless ``allow_unconverged``).
         """
-        check_archive(path)
+        try:
+            check_archive(path)
+        except (NotImplementedError, RuntimeError) as err:  # a damaged zip header: an unknown compression, an encryption flag
+            raise _unreadable(path, err) from None
         try:
             payload = torch.load(path, map_location=map_location, weights_only=True)
         except (FileNotFoundError, PermissionError, IsADirectoryError):
             raise
         except Exception as err:  # zip/pickle errors of a truncated, empty or foreign file
-            raise ValueError(
-                f"{path} cannot be read as a torch_lsoc components file ({one_line(err)}): it is empty, truncated or "
-                "not such a file; save it again (re-run the run that solved it)"
-            ) from None
+            raise _unreadable(path, err) from None
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
             raise ValueError(f"{path} is not a torch_lsoc components file (format {found!r})")
@@ -127,6 +127,13 @@ class SolvedComponents:
         if h is not None:
             checks.append(("final_costs", lambda: _close(p.log_z_boundary, torch.where(boundary, -h / lam, -torch.inf))))
         return next((part for part, same in checks if not same()), None)
+
+
+def _unreadable(path, err: Exception) -> ValueError:
+    return ValueError(
+        f"{path} cannot be read as a torch_lsoc components file ({one_line(err)}): it is empty, truncated or "
+        "not such a file; save it again (re-run the run that solved it)"
+    )
 
 
 def _close(saved: Tensor, given: Tensor) -> bool:
