@@ -360,3 +360,11 @@ def test_a_components_file_with_a_damaged_zip_header_is_one_clear_error(tmp_path
     _damaged_central_header(path, offset, value)
     with pytest.raises(ValueError, match=rf"c.pt cannot be read as a torch_lsoc components file \(.*{reason}"):
         SolvedComponents.load(path)
+
+
+def test_running_costs_that_are_not_a_list_of_terms_are_refused_naming_the_agent():
+    # {1: GridObstacleCost()} raised "'GridObstacleCost' object is not iterable", {1: [3.0]} "'float' object is not callable".
+    grid, graph, goals = GridWorld(3, 3), AgentGraph(1, []), {1: [(1, 1)]}
+    for costs in ({1: GridObstacleCost()}, {1: [3.0]}):
+        with pytest.raises(ValueError, match="running costs of agent 1 must be a list of cost terms"):
+            GridTeam(grid, graph, goals, costs, dtype=F64)

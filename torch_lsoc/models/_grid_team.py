@@ -140,6 +140,9 @@ class GridTeam:
         self.grid, self.graph, self.dtype, self.device = grid, graph, dtype, device
         goals = {agent_id(a, "goal cells name agent"): [grid.check_cell(c, f"goal cell of agent {a}") for c in cells] for a, cells in goals.items()}
         costs = {agent_id(a, "running costs name agent"): terms for a, terms in costs.items()}
+        for a, terms in costs.items():
+            if not isinstance(terms, Sequence) or not all(map(callable, terms)):
+                raise ValueError(f"running costs of agent {a} must be a list of cost terms (callables), got {terms!r}")
         for agents, what in ((goals, "goal cells"), (costs, "running costs")):
             missing = sorted(set(graph.agents) - set(agents))
             extra = sorted(set(agents) - set(graph.agents))
