@@ -195,3 +195,23 @@ def test_a_running_cost_of_another_shape_is_refused_before_training(cost):
         TeamClosedLoopTrainer(graph, Unicycle(), ControlNoise(SIGMA, 0.5), {1: pair, 2: pair}, {1: cost, 2: cost},
                               GaussianStarts(start, torch.full((8,), 0.05, dtype=F64)), steps=1, paths=4, lr=1e-3, lr_final=1e-4,
                               clip=10.0, dt=0.25)  # fmt: skip
+
+
+def test_times_that_do_not_broadcast_to_the_batch_are_refused():
+    """(B, 1) times at (B,) states were broadcast with the batch: one task's values came back (1, B, B)."""
+    torch.manual_seed(0)
+    one = ValueNetwork(QuadraticFinalCost(GOALS[:1].to(F64), 1.5), lam=0.5, t_final=2.0, width=8, dtype=F64)
+    x = torch.randn(5, 3, dtype=F64)
+    for call in (one.value, one.value_and_grad, one.log_z):
+        with pytest.raises(ValueError, match=r"t must be a number or a tensor broadcastable to the batch \(5,\), got shape \(5, 1\)"):
+            call(x, torch.full((5, 1), 0.5, dtype=F64))
+    # Times of the batch's shape, or broadcastable to it, give each point its own time.
+    t = torch.rand(5, dtype=F64) * 2
+    rows = torch.stack([one.value(x[i], float(t[i]))[0] for i in range(5)])
+    torch.testing.assert_close(one.value(x, t)[0], rows, rtol=1e-14, atol=1e-14)  # the same numbers, one batch: round-off
+    assert one.value(x.expand(2, 5, 3), torch.full((1, 5), 0.5, dtype=F64)).shape == (1, 2, 5)
+    family = conditioned()
+    params = torch.zeros(4, 4, dtype=F64)
+    assert family.value_and_grad(torch.zeros(8, dtype=F64), torch.full((4,), 0.5, dtype=F64), params)[0].shape == (1, 4)
+    with pytest.raises(ValueError, match=r"broadcastable to the batch \(4,\), got shape \(4, 1\)"):
+        family.value_and_grad(torch.zeros(8, dtype=F64), torch.full((4, 1), 0.5, dtype=F64), params)

@@ -23,8 +23,9 @@ from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_l
 from ._quadratic import TimeQuadratic
 
 
-def check_times(t, t_final: float, like: Tensor) -> Tensor:
-    """``t`` (a number or a tensor broadcastable to the batch) as a tensor like ``like``, inside ``[0, t_f]``."""
+def check_times(t, t_final: float, like: Tensor, batch: tuple[int, ...] | None = None) -> Tensor:
+    """``t`` (a number or a tensor broadcastable to the batch, ``like``'s ``*B`` unless ``batch`` is given)
+    as a tensor like ``like``, inside ``[0, t_f]``."""
     slack = 1e-9 * max(1.0, t_final)
     number = float(t) if isinstance(t, (int, float)) else None
     t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
@@ -32,6 +33,10 @@ def check_times(t, t_final: float, like: Tensor) -> Tensor:
     low, high = (number, number) if number is not None else (t.min().item(), t.max().item())
     if not (low >= -slack and high <= t_final + slack):
         raise ValueError(f"t must be in [0, t_f] = [0, {t_final:g}], got values in [{low:g}, {high:g}]")
+    batch = torch.Size(like.shape[:-1] if batch is None else batch)
+    # A time of another shape would be broadcast with the batch: (B, 1) times at (B,) states gave (F, B, B) values.
+    if t.ndim and (t.ndim > len(batch) or any(a not in (1, b) for a, b in zip(reversed(t.shape), reversed(batch), strict=False))):
+        raise ValueError(f"t must be a number or a tensor broadcastable to the batch {tuple(batch)}, got shape {tuple(t.shape)}")
     return t
 
 
@@ -422,7 +427,8 @@ class ConditionedValueNetwork(_LearnedValue):
         """``V (1, *B)`` and ``∇_x V (1, *B, nx)`` for tasks ``params (*B, p)``."""
         self._check_input(x)
         self._check_params(params, x)
-        return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x), params)
+        batch = torch.broadcast_shapes(x.shape[:-1], params.shape[:-1])
+        return self.value_and_grad_unchecked(x, check_times(t, self.t_final, x, batch), params)
 
     def tasks(self, params: Tensor) -> TaskValues:
         """The network at ``F`` fixed tasks ``params (F, p)``: an ``F``-task value like :class:`ValueNetwork`."""
