@@ -76,8 +76,8 @@ def evaluate_policy(
     potential = policy_log_z if policy_log_z.ndim == len(shape) + 1 else policy_log_z.unsqueeze(0)
     if tuple(potential.shape[1:]) != shape or bool(torch.isnan(potential).any()) or bool((potential == math.inf).any()):
         raise ValueError(f"policy_log_z must be (F, *{shape}) without NaN or +inf, got {tuple(policy_log_z.shape)}")
-    # u ∝ p̄ e^φ is the same policy for φ - max φ; unshifted, E_u[φ] and log G[e^φ] (both ~φ) cancel
-    # in the KL term and leave an error ~ ε |φ| (measured 3e-7 at φ ~ 10^4).
+    # u ∝ p̄ e^φ is the same policy for φ - max φ <= 0, whose KL term below is exact state by state;
+    # unshifted, E_u[φ] and log G[e^φ] (both ~φ) cancelled to an error ~ ε |φ| (3e-7 at φ ~ 10^4).
     potential = potential - torch.nan_to_num(potential.amax(tuple(range(1, potential.ndim)), keepdim=True), neginf=0.0)
     h = torch.where(boundary, h if h.ndim == len(shape) + 1 else h.unsqueeze(0), 0)
     if potential.shape[0] != h.shape[0] and 1 not in (potential.shape[0], h.shape[0]):
@@ -87,8 +87,8 @@ def evaluate_policy(
     infinite = _infinite_cost_states(potential, passive, boundary, h)
     active = (~boundary & ~infinite).reshape(n_tasks, -1)
     expect, normaliser = policy_expectation(potential, passive)
-    # KL = E_u[φ] - log G[e^φ]; with φ <= 0, E_u[-φ] of a non-negative g keeps its relative precision
-    # state by state (E_u[φ] of a negative g is shifted by the task's max |φ|: error ε max |φ| everywhere).
+    # KL = E_u[φ] - log G[e^φ], with E_u[-φ] of a non-negative g, which keeps its relative precision
+    # state by state (a negative g is shifted by the task's max |φ|: an error ε max |φ| everywhere).
     kl = -expect(torch.where(torch.isfinite(potential), -potential, 0)) - normaliser
     exit_cost = torch.where(boundary & ~infinite, h, 0)
     rhs = torch.where(active, (q + problem.lam * kl + expect(exit_cost)).reshape(n_tasks, -1), 0)
