@@ -368,3 +368,12 @@ def test_running_costs_that_are_not_a_list_of_terms_are_refused_naming_the_agent
     for costs in ({1: GridObstacleCost()}, {1: [3.0]}):
         with pytest.raises(ValueError, match="running costs of agent 1 must be a list of cost terms"):
             GridTeam(grid, graph, goals, costs, dtype=F64)
+
+
+def test_the_largest_solve_counts_a_goal_cell_given_twice_once():
+    # The memory bound counted [(2, 2), (2, 2)] as two cells: a "lower bound" with twice the basis (4 tasks, not 2).
+    grid, graph = GridWorld(3, 3), AgentGraph(2, [(1, 2)])
+    goals = {1: [(2, 2), (2, 2)], 2: [[2, 2], (3, 3)]}
+    size = GridTeam.largest_solve(grid, graph, goals, 1, F64)
+    team = GridTeam(grid, graph, goals, {1: [], 2: []}, dtype=F64)
+    assert size.n_boundary == int(team.subsystems[1].boundary.sum()) == 2

@@ -220,7 +220,8 @@ class GridTeam:
         sizes = []
         for central, members in graph.subsystems().items():
             joint = grid.n_cells ** len(members)
-            n_boundary = math.prod(max(1, len(goals.get(a, ()))) for a in members)
+            # Distinct cells: a goal given twice is one boundary cell (GridTeam's goal mask).
+            n_boundary = math.prod(max(1, len({tuple(c) for c in goals.get(a, ())})) for a in members)
             sizes.append(SolveSize(joint * itemsize * (4 * n_boundary + 5 * n_tasks), central, members, joint, n_boundary))
         return max(sizes, key=lambda size: size.bytes)
 
