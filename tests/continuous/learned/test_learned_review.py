@@ -9,6 +9,7 @@ from torch_lsoc.continuous import (
     ControlNoise,
     DistanceFinalCost,
     LinearSDE,
+    QuadraticCost,
     QuadraticFinalCost,
     TargetDistanceFinalCost,
     TeamDynamics,
@@ -215,3 +216,21 @@ def test_times_that_do_not_broadcast_to_the_batch_are_refused():
     assert family.value_and_grad(torch.zeros(8, dtype=F64), torch.full((4,), 0.5, dtype=F64), params)[0].shape == (1, 4)
     with pytest.raises(ValueError, match=r"broadcastable to the batch \(4,\), got shape \(4, 1\)"):
         family.value_and_grad(torch.zeros(8, dtype=F64), torch.full((4, 1), 0.5, dtype=F64), params)
+
+
+def test_a_float32_checkpoint_loads_in_float64_against_the_float64_problem(tmp_path):
+    """Its probes were computed in float32: compared to float64's tolerance (1e-9) they always differed,
+    and the network was refused as "trained for another problem"."""
+    def parts(dtype):
+        return (LinearSDE.brownian(3, dtype=dtype), ControlNoise(torch.tensor([0.3, 0.7, 0.2], dtype=dtype), 0.5),
+                QuadraticCost(torch.eye(3, dtype=dtype) * 0.3), QuadraticFinalCost(GOALS.to(dtype), 1.5))
+    dynamics, noise, running, final = parts(torch.float32)
+    torch.manual_seed(0)
+    network = ValueNetwork(final, lam=0.5, t_final=2.0, width=8, dtype=torch.float32)
+    torch.nn.init.normal_(network.mlp.head.weight)
+    path = save_checkpoint(tmp_path / "net.pt", network, dynamics=dynamics, noise=noise, running_cost=running)
+    dynamics, noise, running, final = parts(F64)
+    loaded = load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=running, dtype=F64)
+    x = torch.randn(5, 3, dtype=F64)
+    # The float32 weights exactly, evaluated in float64 against float32: float32 round-off of values of size ~10.
+    torch.testing.assert_close(loaded.value(x, 0.7), network.value(x.float(), 0.7).double(), rtol=1e-5, atol=1e-5)

@@ -180,7 +180,7 @@ def load_value_network(path, final_cost, *, dynamics, noise, running_cost, devic
             trained on; dynamics, noise, running_cost: the configured problem, in the network's dtype.
         dtype: the dtype to build the network in (``None``: the one it was saved in); another one
             casts the saved weights (float64 to float32 rounds them) and checks the fingerprint to
-            that dtype's tolerance.
+            the float32 tolerance (the saved probes or the new ones hold float32 rounding).
     Raises:
         ValueError: when the checkpoint belongs to another problem (naming what differs).
         TypeError: when the configured problem is in another dtype or on another device than the network.
@@ -204,7 +204,9 @@ def load_value_network(path, final_cost, *, dynamics, noise, running_cost, devic
         raise TypeError(f"{path} holds a {saved_dtype} network{built}, which does not match the configured problem: {err} "
                         "(configure the problem in the network's dtype and device, or pass dtype= and device= to load it in the problem's)") from None
     network.load_state_dict(payload["state_dict"])
-    differs = fingerprint_mismatch(fp, problem_fingerprint(network, dynamics, noise, running_cost), dtype)
+    # The saved probes carry the saved dtype's rounding, these the load dtype's: the coarser one's tolerance bounds both.
+    coarser = torch.float32 if torch.float32 in (saved_dtype, dtype) else torch.float64
+    differs = fingerprint_mismatch(fp, problem_fingerprint(network, dynamics, noise, running_cost), coarser)
     if differs is not None:
         raise ValueError(f"{path} was trained for another problem: its {differs}")
     return network
