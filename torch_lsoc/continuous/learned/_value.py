@@ -9,6 +9,12 @@ Two kinds share this: :class:`ValueNetwork`, one trunk and ``F`` heads for ``F``
 of a final cost ``h: (*B, nx) -> (F, *B)``, and :class:`ConditionedValueNetwork`, one head with the
 task's parameters as an input, for a family ``h(x; c): (*B, nx), (*B, p) -> (*B,)``;
 :meth:`ConditionedValueNetwork.tasks` fixes ``F`` parameter vectors and gives the same interface.
+
+In inference mode (a control step) a network reuses layers folded from its parameters and
+normalisation, rebuilt when one of them changes version or storage: an optimiser step, a load, an
+in-place change under ``torch.no_grad()``, a move. An in-place change through ``.data`` bumps no
+version and is not seen there (the control steps keep the old function): change parameters under
+``torch.no_grad()`` instead.
 Shapes: ``F`` tasks, ``B`` any batch, ``nx`` state dim, ``p`` task parameters.
 """
 
