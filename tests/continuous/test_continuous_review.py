@@ -269,3 +269,13 @@ def test_fractional_member_indices_are_refused_not_truncated():
     with pytest.raises(ValueError, match=r"pairs must be whole member indices, got \[\[0.5, 1.0\]\]"):
         PairDistanceCost(3, [[0.5, 1]], 1.5, dtype=F64)
     assert GoalDistanceCost(2, [1.0], [[0.0, 0.0]], 0.9, dtype=F64).members.tolist() == [1]  # a whole float is an index
+
+
+@pytest.mark.parametrize(("dtype", "offset"), [(torch.float32, 1e-23), (torch.float32, 1e-40), (F64, 1e-170), (F64, 3.0)])
+def test_the_distance_cost_gradient_is_a_unit_vector_however_close_to_the_target(dtype, offset):
+    # ∇_p (d/2)‖p − p^d‖ = (d/2)(p − p^d)/‖p − p^d‖ for p ≠ p^d: here (d/2) (2, −1)/√5, whatever |p − p^d|.
+    h = DistanceFinalCost(torch.zeros(1, 1, 2, dtype=dtype), 2.0)
+    _, grad = h.value_and_grad(torch.tensor([offset, -offset / 2, 0.0, 0.0], dtype=dtype))
+    expected = torch.tensor([2.0, -1.0, 0.0, 0.0], dtype=dtype) / math.sqrt(5.0)
+    torch.testing.assert_close(grad[0], expected, rtol=2 * torch.finfo(dtype).eps, atol=0.0)  # a few roundings
+    assert torch.equal(h.value_and_grad(torch.zeros(4, dtype=dtype))[1], torch.zeros(1, 4, dtype=dtype))  # on the target

@@ -26,7 +26,11 @@ def _distance_cost_and_grad(offset: Tensor, scale: Tensor, c: Tensor, bonus: Ten
     as autograd gives). ``scale``, ``c``, ``bonus`` broadcast against ``(*B, M)``."""
     distance = planar_norm(offset)
     h = (0.5 * scale * (distance - c) + bonus).sum(-1)
-    unit = offset / distance.clamp_min(torch.finfo(offset.dtype).tiny).unsqueeze(-1)
+    # o/‖o‖ from o scaled by its larger coordinate: ‖o‖ itself is 0 where o² underflows (|o| < 1e-154
+    # in float64, 4e-23 in float32), and o/tiny there is ~1e14 or more, not a unit vector.
+    tiny = torch.finfo(offset.dtype).tiny
+    scaled = offset / torch.maximum(offset[..., 0].abs(), offset[..., 1].abs()).clamp_min(tiny).unsqueeze(-1)
+    unit = scaled / planar_norm(scaled).clamp_min(tiny).unsqueeze(-1)
     position_grad = (0.5 * scale).unsqueeze(-1) * unit
     grad = nnf.pad(position_grad, (position_dims.start, nx_member - position_dims.stop))  # zeros off the positions
     return h, grad.flatten(-2)
