@@ -20,6 +20,7 @@ from torch_lsoc.continuous import (
     RecedingHorizonController,
     SumCost,
     TeamDynamics,
+    effective_sample_size,
     path_cost,
     path_integral_estimate,
     subsystem_controllers,
@@ -279,3 +280,8 @@ def test_the_distance_cost_gradient_is_a_unit_vector_however_close_to_the_target
     expected = torch.tensor([2.0, -1.0, 0.0, 0.0], dtype=dtype) / math.sqrt(5.0)
     torch.testing.assert_close(grad[0], expected, rtol=2 * torch.finfo(dtype).eps, atol=0.0)  # a few roundings
     assert torch.equal(h.value_and_grad(torch.zeros(4, dtype=dtype))[1], torch.zeros(1, 4, dtype=dtype))  # on the target
+
+
+def test_the_ess_of_weights_that_are_all_zero_is_zero_not_nan():
+    log_weights = torch.tensor([[-torch.inf] * 3, [0.0, 0.0, -torch.inf]], dtype=F64)
+    assert torch.equal(effective_sample_size(log_weights), torch.tensor([0.0, 2.0], dtype=F64))

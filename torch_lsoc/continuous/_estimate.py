@@ -68,5 +68,8 @@ class DesirabilityModel(Protocol):
 
 
 def effective_sample_size(log_weights: Tensor, dim: int = -1) -> Tensor:
-    """``ESS = (Σ w)² / Σ w² = exp(2·lse(l) − lse(2l))`` of unnormalised log weights ``l``, in log space."""
-    return torch.exp(2 * torch.logsumexp(log_weights, dim) - torch.logsumexp(2 * log_weights, dim))
+    """``ESS = (Σ w)² / Σ w² = exp(2·lse(l) − lse(2l))`` of unnormalised log weights ``l``, in log space;
+    0 where every weight is 0 (``l = -inf``: no sample counts), as
+    :func:`~torch_lsoc.continuous._path_integral.path_integral_estimate` reports it."""
+    total = torch.logsumexp(log_weights, dim)
+    return torch.where(torch.isneginf(total), 0.0, torch.exp(2 * total - torch.logsumexp(2 * log_weights, dim)))
