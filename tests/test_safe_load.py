@@ -9,7 +9,7 @@ import zipfile
 import pytest
 import torch
 
-from torch_lsoc._safe_load import check_loadable, load_checked
+from torch_lsoc._safe_load import check_archive, check_loadable, load_checked
 
 
 def weights_only_round_trip(value):
@@ -70,3 +70,24 @@ def test_a_corrupted_or_foreign_file_is_refused_naming_it(tmp_path):
         load_checked(tmp_path / "text.pt", "state")
     with pytest.raises(FileNotFoundError, match="no state at"):
         load_checked(tmp_path / "missing.pt", "state")
+
+
+@pytest.mark.parametrize("header, field, change", [("local", 26, 8), ("central", 10, 99), ("central", 8, 1)],
+                         ids=["local_name_length", "central_compression", "central_encrypted_flag"])
+def test_a_member_with_a_damaged_header_is_refused_not_loaded(tmp_path, header, field, change):
+    # Local file header: name length at byte 26; central directory entry (46 bytes, then the name):
+    # flags at 8, method at 10. torch.load reads members at the directory's offsets and checks no
+    # CRC: a local name length off by 8 loaded other bytes.
+    path = tmp_path / "state.pt"
+    torch.save({"x": torch.arange(64.0)}, path)
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        info = next(i for i in archive.infolist() if i.filename.endswith("/data/0"))
+    start = info.header_offset if header == "local" else raw.rindex(info.filename.encode()) - 46
+    at = start + field
+    raw[at : at + 2] = (int.from_bytes(raw[at : at + 2], "little") + change).to_bytes(2, "little")
+    path.write_bytes(raw)
+    with pytest.raises(ValueError, match=r"state.pt is corrupted: its member .*/data/0 (has a damaged header|cannot be read)"):
+        load_checked(path, "state")
+    with pytest.raises(ValueError, match=r"state.pt is corrupted: its member .*/data/0"):
+        check_archive(path)

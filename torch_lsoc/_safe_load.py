@@ -103,11 +103,28 @@ def check_archive(path) -> None:
         raise _corrupted(path, bad)
 
 
-def _bad_member(path) -> str | None:
-    """The first member of the zip archive at ``path`` that fails its CRC-32, or ``None``."""
+def _bad_member(path) -> tuple[str, str] | None:
+    """``(member, what is wrong)`` of the first member of the zip archive at ``path`` that cannot
+    be read back intact, or ``None``; what fails to open as an archive raises.
+
+    Only the central directory decides what is an archive: a member whose local header was
+    damaged (its name length, compression method or flags) fails here as a corrupted member, not
+    as "no archive", since ``torch.load``, which checks no CRC, reads it at the directory's offsets
+    (a name length off by 8 loaded a ``log_z`` off by 3.6, with no error).
+    """
     with zipfile.ZipFile(path) as archive:
-        return archive.testzip()
+        for info in archive.infolist():
+            try:
+                with archive.open(info) as member:
+                    while member.read(1 << 20):
+                        pass
+            except zipfile.BadZipFile as err:
+                return info.filename, "fails its CRC-32 check" if "CRC" in str(err) else f"has a damaged header ({one_line(err)})"
+            except Exception as err:  # an unknown compression or an encryption flag from a damaged header, truncated data
+                return info.filename, f"cannot be read ({type(err).__name__}: {one_line(err)})"
+    return None
 
 
-def _corrupted(path, member: str) -> ValueError:
-    return ValueError(f"{path} is corrupted: its member {member} fails its CRC-32 check (restore it or delete it to start afresh)")
+def _corrupted(path, bad: tuple[str, str]) -> ValueError:
+    member, what = bad
+    return ValueError(f"{path} is corrupted: its member {member} {what} (restore it or delete it to start afresh)")

@@ -352,13 +352,13 @@ def _damaged_central_header(path, offset: int, value: int) -> None:
 )
 def test_a_components_file_with_a_damaged_zip_header_is_one_clear_error(tmp_path, offset, value, reason):
     # zipfile's NotImplementedError (an unknown compression method) and RuntimeError (an
-    # encryption flag) came out of the CRC scan as they were, naming no file.
+    # encryption flag) came out of the CRC scan as they were, naming no file; the member is named.
     factors, q, boundary, h = random_problem((4, 3), n_tasks=2, seed=0)
     path = SolvedComponents.from_solution(solve(KroneckerPassive(factors), q, boundary, h)).save(tmp_path / "c.pt")
     loaded = SolvedComponents.load(path)
     assert torch.equal(loaded.log_z, solve(KroneckerPassive(factors), q, boundary, h).log_z) and torch.equal(loaded.problem.q, q)
     _damaged_central_header(path, offset, value)
-    with pytest.raises(ValueError, match=rf"c.pt cannot be read as a torch_lsoc components file \(.*{reason}"):
+    with pytest.raises(ValueError, match=rf"c.pt is corrupted: its member \S+ cannot be read \(.*{reason}"):
         SolvedComponents.load(path)
 
 

@@ -75,10 +75,7 @@ class SolvedComponents:
         torch file), is not a components file, its ``log_z`` does not fit its problem (shape,
         dtype, NaN or ``+inf``), or its solve did not converge (unless ``allow_unconverged``).
         """
-        try:
-            check_archive(path)
-        except (NotImplementedError, RuntimeError) as err:  # a damaged zip header: an unknown compression, an encryption flag
-            raise _unreadable(path, err) from None
+        check_archive(path)
         try:
             payload = torch.load(path, map_location=map_location, weights_only=True)
         except (FileNotFoundError, PermissionError, IsADirectoryError):
