@@ -285,3 +285,14 @@ def test_the_distance_cost_gradient_is_a_unit_vector_however_close_to_the_target
 def test_the_ess_of_weights_that_are_all_zero_is_zero_not_nan():
     log_weights = torch.tensor([[-torch.inf] * 3, [0.0, 0.0, -torch.inf]], dtype=F64)
     assert torch.equal(effective_sample_size(log_weights), torch.tensor([0.0, 2.0], dtype=F64))
+
+
+@pytest.mark.parametrize(("x", "error", "match"), [
+    (torch.ones(2), TypeError, "dtype mismatch: noise is torch.float64 but x is torch.float32"),
+    (torch.ones(3, dtype=F64), ValueError, r"x must have shape \(\*B, nx\) with nx = 2, got \(3,\)"),
+    (torch.ones(2, dtype=torch.long), TypeError, "x must be float32 or float64, got torch.int64"),
+])
+def test_gradient_desirability_refuses_states_of_another_size_or_dtype(x, error, match):
+    model = GradientDesirability(lambda x, t: -(x**2).sum(-1)[None], LinearSDE.brownian(2, dtype=F64), ControlNoise(torch.ones(2, dtype=F64)), 1)
+    with pytest.raises(error, match=match):
+        model.estimate(x, 0.0)
