@@ -1,10 +1,12 @@
 """The dtype policy and the named tolerances shared by both time settings."""
 
+import math
+
 import pytest
 import torch
 
 from torch_lsoc import compose_log_z
-from torch_lsoc._validate import TOLERANCES, as_float, check_like, tolerance
+from torch_lsoc._validate import TOLERANCES, as_float, check_like, check_positive_int, tolerance
 from torch_lsoc.continuous import ControlNoise
 
 F32, F64 = torch.float32, torch.float64
@@ -42,3 +44,20 @@ def test_kernel_weights_follow_the_policy_too():
     assert kernel_log_weights([[0, 0], [2, 0]], [1, 0], 1.0).dtype == torch.get_default_dtype()
     with pytest.raises(TypeError, match="new_target is torch.float32, expected torch.float64"):
         kernel_log_weights(torch.zeros(2, 2, dtype=F64), torch.zeros(2, dtype=F32), 1.0)
+
+
+@pytest.mark.parametrize("bad", [math.inf, math.nan, None, "5", 2.5, True, 0, -3])
+def test_a_count_that_is_not_a_positive_whole_number_is_refused_naming_it(bad):
+    # inf raised OverflowError, NaN "cannot convert float NaN to integer", None and "5" TypeErrors from int().
+    with pytest.raises(ValueError, match="n_rollouts must be a positive integer"):
+        check_positive_int("n_rollouts", bad)
+
+
+def test_a_positive_whole_number_is_accepted_as_an_int():
+    assert [check_positive_int("n", v) for v in (5, 5.0, torch.tensor(3))] == [5, 5, 3]
+
+
+def test_noise_with_no_channel_is_refused():
+    # sigma = [] failed in torch's min() with "operation does not have an identity".
+    with pytest.raises(ValueError, match="sigma has no control channel"):
+        ControlNoise([])

@@ -139,7 +139,9 @@ def is_integer(value) -> bool:
 
 
 def check_positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or int(value) != value or value <= 0:
+    """``value`` as an ``int``: a ValueError naming ``name`` unless it is a whole number > 0
+    (``5`` or ``5.0``; never a bool, ``None``, NaN, ``inf`` or ``"5"``)."""
+    if not is_integer(value) or value <= 0:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
 

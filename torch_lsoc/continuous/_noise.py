@@ -32,6 +32,8 @@ class ControlNoise(TensorHolder):
         if raw.ndim not in (1, 2):
             raise ValueError(f"sigma must be (nu,) per channel or (nu, nu), got shape {tuple(raw.shape)}")
         nu = raw.shape[0]
+        if nu == 0:
+            raise ValueError("sigma has no control channel (shape (0,)): give at least one noise scale")
         # Private copies of σ and R: σσᵀ, R and Rσ are derived from them once, here, so a later
         # in-place change of the caller's tensors must not reach the rollouts' σ alone.
         self.sigma = noise_matrix("sigma", raw, nu).clone()
