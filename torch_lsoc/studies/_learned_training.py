@@ -174,7 +174,7 @@ class StageSummary:
 
     final_loss: float
     final_loss_per_task: list[float]
-    final_relative_entropy: float | None  # the closed loop's mean cost over the value scale
+    final_relative_entropy: float | None  # each task's mean closed-loop cost, summed over the tasks, over the value scale
 
     @classmethod
     def of(cls, history: TrainingHistory) -> StageSummary:

@@ -194,7 +194,7 @@ class TrainingDiverged(RuntimeError):
 @dataclass
 class TrainingHistory:
     """Per optimisation step: the loss, its per-task parts, the learning rate and the gradient norm;
-    per step of the second phase its relative-entropy part (the closed loop's mean cost / value scale)."""
+    per step of the second phase its relative-entropy part (each task's mean closed-loop cost over its paths, summed over the tasks, / value scale)."""
 
     loss: list[float] = field(default_factory=list)
     per_task: list[list[float]] = field(default_factory=list)
