@@ -260,3 +260,13 @@ def test_path_integral_estimate_refuses_a_temperature_that_is_not_positive(gener
     rollouts = sample_rollouts(dynamics, noise, torch.ones(1, dtype=F64), dt=0.1, horizon=3, n_rollouts=8, generator=generator)
     with pytest.raises(ValueError, match="lam must be finite and positive"):
         path_integral_estimate(rollouts, QuadraticFinalCost(torch.zeros(1, 1, dtype=F64), weight=1.0), lam)
+
+
+def test_an_estimate_at_another_lam_than_the_rollouts_noise_is_refused(generator):
+    # The Girsanov term holds R = λ(σσᵀ)⁻¹ of the noise's λ: weighted at another λ the estimate
+    # was silently of no LSOC problem.
+    est = brownian_estimator(generator, n_rollouts=50)
+    rollouts = est.sample(torch.zeros(2, dtype=F64), proposal=torch.ones(est.horizon, 2, dtype=F64))
+    assert rollouts.lam == est.noise.lam
+    with pytest.raises(ValueError, match=rf"lam = {2 * LAM} but the rollouts were drawn with noise of lam = {LAM}"):
+        path_integral_estimate(rollouts, est.final_cost, 2 * LAM)

@@ -33,7 +33,7 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
     Args:
         rollouts: ``K`` rollouts from ``*B`` start states.
         final_cost: ``h: (*B, K, nx) -> (F, *B, K)``.
-        lam: temperature ``λ > 0``.
+        lam: temperature ``λ > 0``: the rollouts' noise's (another is refused).
     Returns:
         ``log_z (F, *B)``, ``control (F, *B, nu)``, ``ess (F, *B)``,
         ``control_sequence (F, T, *B, nu)``, ``log_sample_weights (F, *B, K)``. Where every
@@ -41,6 +41,10 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         weights are uniform, so the control is the rollouts' mean, and the ESS is 0.
     """
     lam = check_positive_float("lam", lam)
+    if rollouts.lam is not None and lam != rollouts.lam:
+        # R = λ(σσᵀ)⁻¹ in the Girsanov term and the weights e^{-S/λ} belong to one λ: at another,
+        # the estimate is of no LSOC problem (and wrong by the likelihood ratio under a proposal).
+        raise ValueError(f"lam = {lam} but the rollouts were drawn with noise of lam = {rollouts.lam}: estimate at the noise's lam")
     log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
     K = log_w.shape[-1]
     log_norm = torch.logsumexp(log_w, dim=-1)

@@ -34,6 +34,8 @@ class Rollouts:
         controls: ``(T, *B, K, nu)`` applied controls ``v = û + σ Δw / dt`` (noise included).
         states: ``(T+1, *B, K, nx)`` full paths, or ``None`` unless asked for.
         t0, dt: start time and step.
+        lam: the temperature of the noise they were drawn with (its ``R = λ(σσᵀ)⁻¹`` is in the
+            Girsanov term), or ``None`` where not known.
     """
 
     final_states: Tensor
@@ -43,6 +45,7 @@ class Rollouts:
     states: Tensor | None
     t0: float
     dt: float
+    lam: float | None = None
 
     @property
     def n_rollouts(self) -> int:
@@ -118,7 +121,7 @@ def sample_rollouts(
             cost.add_(running_cost(states[i], t0 + i * dt))
     x = states[T]
     states = states if store_states else None
-    return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt))
+    return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt), noise.lam)
 
 
 def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype,
