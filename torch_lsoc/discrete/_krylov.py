@@ -56,6 +56,7 @@ class KrylovRun:
         self.history: list[float] = []
         self.error_estimate = math.inf
         self.buffers = Buffers()
+        self.above = problem.largest_boundary_log_z.reshape((-1,) + (1,) * len(problem.state_shape))
 
     def step(self, rtol: float, max_matvecs: int) -> float:
         """One Newton step; returns its relative size (the error of the previous iterate)."""
@@ -70,13 +71,23 @@ class KrylovRun:
             max_matvecs=max_matvecs,
         )
         self.matvecs += used
-        delta = torch.where(active, delta, 0).reshape(log_z.shape)
-        new = log_z + delta
+        # Lowered to every task's largest -h/λ, which bounds the solution from above: where the
+        # policy's exit weights underflow, (I - Π) is singular to the dtype and GMRES's step can
+        # land any distance above (measured: +6e11 at states whose solution is -6.7e4), where
+        # every later correction is small relative to 1 + |log_z| and so passed for convergence.
+        # A step cut by more than its own size (or round-off, where a solution lies on the bound)
+        # is no Newton step: its size says nothing of the error.
+        active = active.reshape(log_z.shape)
+        stepped = log_z + delta.reshape(log_z.shape)
+        excess = torch.where(active, stepped - self.above, 0).clamp_min_(0) / (1 + self.above.abs())
+        new = torch.where(active, torch.minimum(stepped, self.above), log_z)
+        delta = torch.where(active, new - log_z, 0)
         size = float((delta.abs() / (1 + new.abs())).flatten(1).amax(1).max())
+        cut = float(excess.max()) > max(size, ROUND_OFF_RESIDUAL * torch.finfo(log_z.dtype).eps)
         self.log_z = new
         self.history.append(size)
         r = float(linear_residual.max())
-        self.error_estimate = size / (1 - r) if r < 1 else math.inf
+        self.error_estimate = size / (1 - r) if r < 1 and not cut else math.inf
         return size
 
     def round_off(self, tol: float, max_matvecs: int) -> float:

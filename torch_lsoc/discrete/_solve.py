@@ -36,7 +36,8 @@ RATE_SAMPLES = 5
 AUTO_ABOVE_ENTRIES = 1 << 20
 # ... and at any size where every interior q/λ is at least this: the linear operator
 # diag(e^{-q/λ}) P then contracts by e^{-1} or more per sweep, so the fixed point mixes fast and
-# never hands over to Newton (where a start from -inf needs fewer steps), while the early sweeps
+# seldom hands over to Newton (where a start from -inf needs fewer steps; it does where exits lie
+# hundreds of nats apart, as log_z then falls by about q/λ a sweep: see solve), while the early sweeps
 # from above all take the joint fast path (the paper's subsystem: 38.7 against 46 ms, F = 64 in
 # one batch 0.72 against 1.29 s).
 AUTO_ABOVE_MIN_Q = 1.0
@@ -167,7 +168,11 @@ def solve(
     is unique, the change is judged per state, and the error estimate ``Δ ρ̂/(1-ρ̂)`` uses the
     contraction measured on this run (infinite while states still turn finite or ``-inf``).
     Krylov (Newton) steps need no sub-solution to start from: by convexity of ``T`` every
-    Newton iterate after the first is one, and they rise from there.
+    Newton iterate after the first is one, and they rise from there. That holds in exact
+    arithmetic: far above the solution the policy's weight on the exits can underflow, and a
+    Newton step is then singular to the dtype. So no Newton iterate is let above ``"above"``'s bound, and where
+    Newton stalls from a start other than ``-inf``, the run starts again from ``-inf`` with the
+    budget left (``iterations`` and ``history`` count both runs).
 
     Returns:
         a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
@@ -182,40 +187,69 @@ def solve(
         init = "above" if problem.log_z_boundary.numel() >= AUTO_ABOVE_ENTRIES or fast_mixing(problem) else None
     start, may_fall = (None, False) if init is None else warm_start(problem, init, allow_unreachable)
     run = FixedPointRun(problem, allow_unreachable, start, may_fall)
-    use_krylov = method == "krylov"
+    history: list[float] = []  # every round's, in order: the callback numbers its entries
+    used = 0  # sweeps and operator applications of the rounds before
+    from_below = start is None
     while True:
-        if len(run.history) >= max_iter:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.change_options)
-        notify(len(run.history) + 1, run.step())
-        if run.error_estimate <= tol or run.stagnated:
-            return _finish(run.log_z, problem, len(run.history), run.error_estimate, tol, "fixed_point", run.history, run.change_options)
-        if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
-            use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
-        if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
-            break
+        switch = _fixed_point_until(run, method, tol, max_iter - used, notify, len(history))
+        history += run.history
+        used += len(run.history)
+        if not switch:
+            return _finish(run.log_z, problem, used, run.error_estimate, tol, "fixed_point", history, run.change_options)
+        krylov = _newton(problem, run.log_z, tol, max_iter - used, history, notify)
+        # Never an estimate below what the dtype resolves on this problem (a float32 chain stopped
+        # "converged" 6.8e-5 off at tol 1e-5 with its last correction 3.5e-6); where the budget left
+        # cannot bound that floor, a run it would have passed is not converged.
+        estimate = krylov.error_estimate
+        floor = krylov.round_off(tol, max(0, max_iter - used - krylov.matvecs))
+        used += krylov.matvecs  # the floor's operator applications included
+        if math.isfinite(floor) or estimate <= tol:
+            estimate = max(estimate, floor)
+        if from_below or not (math.isinf(estimate) and used < max_iter):
+            return _finish(krylov.log_z, problem, used, estimate, tol, "krylov", history)
+        # Newton stalled from a start above the solution: GMRES could not solve a step, as where
+        # the policy's exit weights underflow (I - Π) is singular to the dtype (from "above" with
+        # exits 750 nats apart: 32 iterations, 2 000 nats off, not converged). The iterates from
+        # -inf are sub-solutions, whose policies exit: the run starts again from there, with the
+        # budget left (its unreachable states were checked already).
+        run = FixedPointRun(problem, True)
+        from_below = True
 
-    restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (run.log_z.numel() * run.log_z.element_size()) - 1))
-    krylov = KrylovRun(problem, run.log_z, restart)
-    history = list(run.history)
+
+def _newton(problem: FirstExitProblem, log_z: Tensor, tol: float, budget: int, history: list[float], notify) -> KrylovRun:
+    """Newton steps from the settled iterate ``log_z`` until the error estimate passes ``tol``, ``budget``
+    operator applications are spent or the corrections stop shrinking; each step's size is appended
+    to ``history`` and passed to ``notify``."""
+    restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (log_z.numel() * log_z.element_size()) - 1))
+    krylov = KrylovRun(problem, log_z, restart)
     eps = torch.finfo(problem.q.dtype).eps
-    while krylov.error_estimate > tol and len(run.history) + krylov.matvecs < max_iter:
+    while krylov.error_estimate > tol and krylov.matvecs < budget:
         # Inexact Newton: each step solved only as accurately as the next can use (forcing term
         # = the last step's size); the floor is what GMRES reaches at round-off.
         previous = krylov.history[-1] if krylov.history else 1.0
         rtol = min(1e-2, max(previous, 1e4 * eps))
-        size = krylov.step(rtol=rtol, max_matvecs=max_iter - len(run.history) - krylov.matvecs)
+        size = krylov.step(rtol=rtol, max_matvecs=budget - krylov.matvecs)
         history.append(size)
         notify(len(history), size)
         if len(krylov.history) > 1 and size >= krylov.history[-2] and size < round_off_step(problem.q.dtype):
             break  # small corrections stopped shrinking: round-off level
-    # Never an estimate below what the dtype resolves on this problem (a float32 chain stopped
-    # "converged" 6.8e-5 off at tol 1e-5 with its last correction 3.5e-6); where the budget left
-    # cannot bound that floor, a run it would have passed is not converged.
-    estimate = krylov.error_estimate
-    floor = krylov.round_off(tol, max(0, max_iter - len(run.history) - krylov.matvecs))
-    if math.isfinite(floor) or estimate <= tol:
-        estimate = max(estimate, floor)
-    return _finish(krylov.log_z, problem, len(run.history) + krylov.matvecs, estimate, tol, "krylov", history)
+    return krylov
+
+
+def _fixed_point_until(run: FixedPointRun, method: str, tol: float, max_iter: int, notify, before: int) -> bool:
+    """Sweep ``run`` until its error estimate passes ``tol``, it stagnates or ``max_iter`` sweeps are
+    done (``False``), or until Krylov should take over (``True``: ``method`` "krylov", or "auto" where
+    the measured contraction predicts a slow fixed point); ``notify`` numbers the sweeps from ``before + 1``."""
+    use_krylov = method == "krylov"
+    while len(run.history) < max_iter:
+        notify(before + len(run.history) + 1, run.step())
+        if run.error_estimate <= tol or run.stagnated:
+            return False
+        if method == "auto" and len(run.ratios) >= RATE_SAMPLES:
+            use_krylov = predicted_iterations(run, tol) > AUTO_SWITCH_ITERATIONS
+        if use_krylov and run.settled and len(run.history) >= KRYLOV_WARMUP:
+            return True
+    return False
 
 
 def fast_mixing(problem: FirstExitProblem) -> bool:

@@ -1,0 +1,86 @@
+"""The solver on problems where a Newton step is singular to the dtype: exits hundreds of nats apart."""
+
+import math
+
+import pytest
+import torch
+
+from torch_lsoc.discrete import solve
+
+from .oracles import direct_log_z
+
+
+def _exact_single_exit(P, q, boundary, h, exit_state, lam=1.0):
+    """``log_z`` where every interior state exits only through ``exit_state``: the direct solve with
+    that exit's cost 0, shifted by ``-h/λ`` (e^{-h/λ} itself is 0 in float64); ``-h/λ`` on the boundary."""
+    zero = torch.zeros(1, *h.shape, dtype=torch.float64)
+    exact = direct_log_z(P, q, boundary, zero, lam) - h[exit_state] / lam
+    return torch.where(boundary, -h / lam, exact)
+
+
+def _relative_error(log_z, exact):
+    return float(((log_z - exact).abs() / (1 + exact.abs())).max())
+
+
+# Interior states 2 and 3 exit only to state 1 (h = 66 878); state 0 (h = 45 640) is an exit no
+# interior state reaches, so "above" starts 21 238 nats above the solution, where the policy's
+# weight on the exit (e^-21238 relative) is 0 in float64 and Newton's (I - Π) is singular.
+FAR_EXITS_P = torch.tensor(
+    [
+        [0.07119902086413898, 0.5973515351115177, 0.0, 0.33144944402434323],
+        [0.0, 0.6629415485079884, 0.3370584514920116, 0.0],
+        [0.0, 0.23427760479881876, 0.7657223952011812, 0.0],
+        [0.0, 0.0, 0.9076904276714853, 0.09230957232851458],
+    ],
+    dtype=torch.float64,
+)
+FAR_EXITS_Q = torch.tensor([802.91599744795508, 0.27940567753406509, 1.7229928612084193, 2.3244992618353013], dtype=torch.float64)
+FAR_EXITS_BOUNDARY = torch.tensor([True, True, False, False])
+FAR_EXITS_H = torch.tensor([45640.0, 66878.0, 0.0, 0.0], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("options", [{"method": "krylov", "init": "above"}, {}])
+def test_newton_from_above_with_far_exits_is_right_where_it_says_converged(options):
+    # GMRES's step on the singular system put both interior states at +6.2e11 (the solution is
+    # -6.7e4, and never above the largest -h/λ), where the next corrections were 1e-7 relative
+    # to 1 + |log_z|: "converged" at tol 1e-6, 9.3e6 off. q/λ >= 1 on the interior, so the
+    # default init is "above" too.
+    sol = solve(FAR_EXITS_P, FAR_EXITS_Q, FAR_EXITS_BOUNDARY, FAR_EXITS_H, tol=1e-6, **options)
+    exact = _exact_single_exit(FAR_EXITS_P, FAR_EXITS_Q, FAR_EXITS_BOUNDARY, FAR_EXITS_H, 1)
+    assert bool((sol.log_z <= -45640.0).all())
+    # The error the solve is judged on, against its tolerance 1e-6 (the direct solve: ~1e-16).
+    assert sol.converged and _relative_error(sol.log_z[0], exact[0]) <= 1e-6
+
+
+@pytest.mark.parametrize("exit_cost", [800.0, 20000.0])
+def test_default_solve_with_exits_far_apart_converges(exit_cost):
+    # A fair coin between staying and exiting at cost exit_cost; the other exit (cost 0) is
+    # unreachable. The default (auto, from "above" since q/λ = 1) handed over to Newton at 30
+    # sweeps, whose policy there never exits (e^{-exit_cost + 51} is 0): GMRES returned a zero
+    # step and the solve stopped after 32 iterations, log_z = -50.8, not converged, with the
+    # budget almost whole.
+    P = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0.5, 0.5]], dtype=torch.float64)
+    q = torch.tensor([0, 0, 1.0], dtype=torch.float64)
+    boundary = torch.tensor([True, True, False])
+    h = torch.tensor([0, exit_cost, 0], dtype=torch.float64)
+    sol = solve(P, q, boundary, h)
+    # z = e^-1 (z / 2 + e^{-exit_cost} / 2): log z = -exit_cost - 1 + log(1 / 2 / (1 - 1 / (2e))).
+    exact = -exit_cost - 1 + math.log(0.5 / (1 - 0.5 / math.e))
+    assert sol.converged
+    # The solver's tolerance 1e-12 relative to 1 + |log_z| (2e4 here): 2e-8 absolute, plus round-off.
+    assert sol.log_z[0, 2].item() == pytest.approx(exact, rel=0, abs=1e-12 * (1 + abs(exact)) + 1e-9)
+    assert sol.log_z[0, 0].item() == 0 and sol.log_z[0, 1].item() == -exit_cost
+
+
+def test_newton_stall_from_above_restarts_from_below_with_the_budget_left():
+    # The iterations count every sweep and operator application of both runs, within max_iter;
+    # the callback numbers history's entries.
+    P = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0.5, 0.5]], dtype=torch.float64)
+    q, boundary = torch.tensor([0, 0, 1.0], dtype=torch.float64), torch.tensor([True, True, False])
+    h = torch.tensor([0, 2000.0, 0], dtype=torch.float64)
+    seen = []
+    sol = solve(P, q, boundary, h, method="krylov", init="above", callback=lambda it, change: seen.append(it))
+    assert sol.converged and 32 < sol.iterations < 100
+    assert seen == list(range(1, len(sol.history) + 1))
+    limited = solve(P, q, boundary, h, method="krylov", init="above", max_iter=33)
+    assert limited.iterations <= 33 and not limited.converged
