@@ -84,3 +84,11 @@ def test_newton_stall_from_above_restarts_from_below_with_the_budget_left():
     assert seen == list(range(1, len(sol.history) + 1))
     limited = solve(P, q, boundary, h, method="krylov", init="above", max_iter=33)
     assert limited.iterations <= 33 and not limited.converged
+
+
+def test_a_row_sum_past_the_tolerance_is_shown_with_the_digits_that_say_so():
+    # Off by 1e-7, a hundred times float64's row-sum tolerance 1e-10: shown to 6 digits it read
+    # "row 0 sums to 1", which is no reason to refuse it.
+    P = torch.tensor([[0.5, 0.5000001], [0.0, 1.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"row 0 sums to 1\.0000000999999998 \(off by 1e-07, more than the torch.float64 tolerance 1e-10\)"):
+        solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(2, dtype=torch.float64))

@@ -38,10 +38,16 @@ class PassiveFactor:
             r, c = (dense < 0).nonzero()[0].tolist()
             raise ValueError(f"P must be non-negative: P[{r}, {c}] = {dense[r, c].item():.3g}")
         sums = dense.sum(1)
-        bad = ((sums - 1).abs() > tolerance("row_sum", dense.dtype)).nonzero()
+        row_tol = tolerance("row_sum", dense.dtype)
+        bad = ((sums - 1).abs() > row_tol).nonzero()
         if len(bad):
             r = bad[0].item()
-            raise ValueError(f"P must be row-stochastic: row {r} sums to {sums[r].item():.6g}")
+            # Every digit the sum needs: at 6 a row off by 1e-7 (past float64's 1e-10) read "sums to 1".
+            total = sums[r].item()
+            raise ValueError(
+                f"P must be row-stochastic: row {r} sums to {total!r} (off by {abs(total - 1):.3g}, more than "
+                f"the {dense.dtype} tolerance {row_tol:g})"
+            )
         self.n_states = dense.shape[0]
         self.dtype, self.device = dense.dtype, dense.device
         support = dense > 0
