@@ -92,3 +92,17 @@ def test_a_row_sum_past_the_tolerance_is_shown_with_the_digits_that_say_so():
     P = torch.tensor([[0.5, 0.5000001], [0.0, 1.0]], dtype=torch.float64)
     with pytest.raises(ValueError, match=r"row 0 sums to 1\.0000000999999998 \(off by 1e-07, more than the torch.float64 tolerance 1e-10\)"):
         solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(2, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("tracked", ["P", "q", "h"])
+def test_an_input_that_requires_grad_is_refused_by_name(tracked):
+    # The sweeps write into reused buffers: autograd refused them deep inside, with
+    # "mm(): functions with out=... arguments don't support automatic differentiation".
+    inputs = {
+        "P": torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64),
+        "q": torch.ones(2, dtype=torch.float64),
+        "h": torch.zeros(2, dtype=torch.float64),
+    }
+    inputs[tracked].requires_grad_()
+    with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
+        solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"])

@@ -105,6 +105,12 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     lam = check_lam(lam)
     q = check_state_tensor(q, "q", shape)
     check_like(q, "q", dtype, device)
+    # The sweeps write into reused buffers (out=), which autograd refuses deep inside with a message
+    # that names none of these inputs.
+    grads = {"P": any(f.log_p.requires_grad for f in passive.factors), "q": q.requires_grad, "h": isinstance(h, Tensor) and h.requires_grad}
+    for name, tracked in grads.items():
+        if tracked:
+            raise ValueError(f"{name} requires grad, but the discrete solvers do not differentiate their inputs: detach {name} (its tensors)")
     least, most = torch.aminmax(q)  # one pass for the usual case; NaN propagates into both
     if not (bool(least >= 0) and bool(most < math.inf)):
         if not bool(torch.isfinite(q).all()):
