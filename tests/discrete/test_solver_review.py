@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from torch_lsoc.discrete import solve
+from torch_lsoc.discrete import KroneckerPassive, solve
 
-from .oracles import direct_log_z
+from .oracles import direct_log_z, random_problem
 
 
 def _exact_single_exit(P, q, boundary, h, exit_state, lam=1.0):
@@ -106,3 +106,15 @@ def test_an_input_that_requires_grad_is_refused_by_name(tracked):
     inputs[tracked].requires_grad_()
     with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
         solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"])
+
+
+def test_batched_fixed_point_judges_each_task_at_its_own_contraction():
+    # Three final costs of one problem contract at different rates: the ratio of the batch's
+    # largest changes (0.108, the fastest task's) stopped it at 4 sweeps, "converged" at tol 3e-4
+    # with an error estimate 2.85e-4 and a true error 6.7e-4 (task 0).
+    factors, q, boundary, h = random_problem((3, 4), n_tasks=3, seed=9, q_scale=1.0)
+    h = h * torch.tensor([1.0, 3.0, 0.2], dtype=torch.float64)[:, None, None]
+    K = KroneckerPassive(factors)
+    exact = direct_log_z(K.dense(), q, boundary, h, 0.3)  # |log_z| < 60: float64 round-off only
+    sol = solve(K, q, boundary, h, 0.3, tol=3e-4, method="fixed_point", init=None)
+    assert sol.converged and _relative_error(sol.log_z, exact) <= 3e-4

@@ -119,6 +119,12 @@ class FixedPointRun:
         self.linear = LinearSweeps.start(problem, self.log_z, self.buffers, self.any_neg_inf)
         self.history: list[float] = []
         self.ratios: list[float] = []
+        # Per task, where F > 1: the tasks contract at their own rates, and the ratio of the largest
+        # changes is the fast task's while the slow one's smaller change is what remains (F = 3:
+        # "converged" at tol 5e-6 on the rate 0.32 of the task with the largest change, 6.3e-6
+        # off in a task contracting at 0.59).
+        self.task_changes: list[list[float]] = []
+        self.task_ratios: list[list[float]] = []
         self.settled = False  # the set of finite states has stopped growing
         self.best, self.since_best = math.inf, 0
 
@@ -129,7 +135,8 @@ class FixedPointRun:
 
     @property
     def error_estimate(self) -> float:
-        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂.
+        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂
+        (with ``F > 1`` tasks, each task's own, and the largest of them).
 
         Where the change is exactly 0 the iterate is a fixed point of the rounded sweep, which can
         lie a rounding ``ε`` of the dtype per sweep, accumulated at the contraction measured above
@@ -138,9 +145,17 @@ class FixedPointRun:
         """
         if not self.settled or not self.history:
             return math.inf
-        delta, rho = self.history[-1], self.rate
+        if self.task_changes:
+            ratios = list(zip(*self.task_ratios[-RATE_WINDOW:], strict=True)) or [()] * len(self.task_changes[-1])
+            return max(self._estimate(delta, [r for r in task if not math.isnan(r)])
+                       for delta, task in zip(self.task_changes[-1], ratios, strict=True))
+        return self._estimate(self.history[-1], self.ratios[-RATE_WINDOW:])
+
+    def _estimate(self, delta: float, ratios: list[float]) -> float:
+        """``Δ ρ̂/(1 - ρ̂)`` of one series of changes, ``ρ̂`` the max of its last few ratios."""
         if delta == 0:
             return self._rounding_error()
+        rho = max(ratios) if len(ratios) >= 2 else math.nan
         if math.isnan(rho) or rho >= 1:
             return math.inf
         return delta * rho / (1 - rho)
@@ -172,7 +187,9 @@ class FixedPointRun:
         if new is None:
             self.linear = None
             new = bellman_update(self.problem, self.log_z, self.buffers)
-        delta = float(self.change(new, self.log_z).max())
+        per_task = self.change(new, self.log_z)
+        changes = per_task.tolist() if per_task.numel() > 1 else None
+        delta = max(changes) if changes is not None else float(per_task.max())
         self.buffers.give(self.log_z)
         self.log_z = new
         if not self.settled and math.isfinite(delta):
@@ -184,6 +201,10 @@ class FixedPointRun:
         # of 3e-4 that stopped a float32 run 6e-4 off after 3 sweeps.
         if self.settled and self.history and 0 < self.history[-1] <= 1:
             self.ratios.append(delta / self.history[-1])
+        if changes is not None:
+            if self.settled and self.task_changes:
+                self.task_ratios.append([b / a if 0 < a <= 1 else math.nan for a, b in zip(self.task_changes[-1], changes, strict=True)])
+            self.task_changes.append(changes)
         self.history.append(delta)
         if delta < self.best:
             self.best, self.since_best = delta, 0
