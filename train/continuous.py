@@ -140,6 +140,9 @@ def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfi
         cfg = cfg.copy()
         with open_dict(cfg):
             for key, value in QUICK.items():
+                parent = key.rpartition(".")[0]
+                if parent and OmegaConf.select(cfg, parent) is None:
+                    continue  # a stage set to null is off: shrinking it would make a partial one of quick's keys
                 OmegaConf.update(cfg, key, value)
     return cfg
 

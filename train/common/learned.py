@@ -50,7 +50,7 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
     """
     models = subsystem_models(exp.graph, exp.dynamics, exp.noise)
     learned = learned_run_config(run_dir)["learned"]
-    rounds = int(learned.get("team", {}).get("rounds", 0))  # the networks of the last round
+    rounds = int((learned.get("team") or {}).get("rounds", 0))  # the networks of the last round (team: null, none)
     closed_loop = int((learned.get("team_closed_loop") or {}).get("steps", 0)) > 0  # or of the team closed-loop stage after it
     out = {}
     for j, (dynamics, noise) in models.items():

@@ -13,7 +13,7 @@ import difflib
 import re
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
-from hydra.core.override_parser.types import OverrideType
+from hydra.core.override_parser.types import OverrideType, ValueType
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
@@ -29,8 +29,8 @@ def check_overrides(args: list[str]) -> None:
             override = parser.parse_override(word)
         except HydraException:
             continue  # Hydra reports it
-        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD) or override.is_interval_sweep():
-            continue  # an interval (an Optuna search range) holds no values to check
+        if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD) or override.is_interval_sweep() or override.value_type == ValueType.GLOB_CHOICE_SWEEP:
+            continue  # an interval (an Optuna search range) holds no values to check, a glob only config group names
         values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
         if any(isinstance(v, dict) and not v for v in values):
             key = override.get_key_element()

@@ -94,6 +94,14 @@ def _trials(sweep_dir: Path, n_trials: int) -> list[Job]:
     return jobs
 
 
+def _own_overrides(job_dir: Path) -> tuple[str, ...]:
+    """A started job's overrides (its ``.hydra/overrides.yaml``; empty where it cannot be read)."""
+    try:
+        return tuple(str(o) for o in OmegaConf.load(Path(job_dir) / ".hydra" / "overrides.yaml"))
+    except (OSError, OmegaConfBaseException, TypeError):
+        return ()
+
+
 def optuna_best(sweep_dir: Path) -> dict | None:
     """``{"best_params": {...}, "best_value": x}`` of a finished Optuna sweep; None for any other folder."""
     path = Path(sweep_dir) / OPTUNA_RESULTS
@@ -122,11 +130,16 @@ def job_dirs(sweep_dir: Path) -> dict[int, Path]:
 
 
 def unfinished_jobs(sweep_dir: Path) -> list[Unfinished] | None:
-    """The sweep's jobs whose folder has no ``results.json``, in job order; None if the job list is unknown."""
+    """The sweep's jobs whose folder has no ``results.json``, in job order. Where the job list
+    cannot be rebuilt (a glob over config groups), the jobs that started, each with its own
+    overrides: a job that failed or was killed is still named, one that never started cannot be;
+    None where no job started either."""
     jobs = sweep_jobs(sweep_dir)
-    if jobs is None:
-        return None
     dirs = job_dirs(sweep_dir)
+    if jobs is None:
+        if not dirs:
+            return None
+        jobs = [Job(number, _own_overrides(dirs[number])) for number in sorted(dirs)]
     out = []
     for job in jobs:
         path = dirs.get(job.number)

@@ -1,0 +1,77 @@
+"""Entry points: quick shrinking around disabled stages, settings refused before the run claims its
+folder, learned_from runs without team rounds, glob sweeps and their summaries."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from .conftest import CONFIGS, TINY, TRAIN, load_entry_point, run_entry_point
+
+
+def compose_entry(name: str, *overrides: str):
+    load_entry_point(name)  # registers its config schema
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose(name, overrides=["progress=false", "quick=true", *overrides])
+
+
+@pytest.fixture(scope="module")
+def run_without_team_rounds(tmp_path_factory):
+    """A quick learned run with ``learned.team=null`` (no team rounds): ``(run_dir, results)``."""
+    run_dir = tmp_path_factory.mktemp("no_team_rounds")
+    overrides = ("learned.team=null", "learned.conditioned.enabled=false")
+    return run_dir, load_entry_point("desirability").run(compose_entry("desirability", *overrides), run_dir)
+
+
+def test_quick_leaves_a_disabled_stage_disabled(run_without_team_rounds):
+    """quick=true shrinks the stages that run; a stage set to null stays off (it made a partial
+    learned.team of quick's keys, refused as missing lr, noise, ...)."""
+    run_dir, results = run_without_team_rounds
+    assert results["config"]["learned"]["team"] is None
+    assert not (run_dir / "learned" / "team_round_1").exists()
+    assert all(entry["team_rounds"] == [] for entry in results["subsystems"].values())
+
+
+def test_learned_from_a_run_without_team_rounds(run_without_team_rounds, tmp_path):
+    """learned.team=null is a run with no team rounds: its networks load (an AttributeError before)."""
+    run_dir, _ = run_without_team_rounds
+    results = load_entry_point("continuous").run(compose_entry("continuous", f"learned_from={run_dir}", "sampled=false"), tmp_path)
+    assert "learned_component_1" in results["modes"]
+
+
+@pytest.mark.parametrize(("override", "key"), [
+    ("learned.training.relative_entropy_dt=0.3", "learned.training.relative_entropy_dt"),
+    ("learned.training.exploration=[0.3,0.1,0.2]", "learned.training.exploration"),
+    ("learned.training.control_limit=[3.0,1.5,1.0]", "learned.training.control_limit"),
+    ("learned.training.restart_noise=[1.0,1.0,0.2]", "learned.training.restart_noise"),
+])
+def test_training_settings_the_trainer_refuses_are_refused_before_the_folder_is_claimed(tmp_path, override, key):
+    """A training setting that cannot run is a configuration error naming its key before any work:
+    the folder is not claimed, so the corrected command runs into it (they were refused by the
+    first trainer, after the reference episodes, with the folder claimed by the refused config)."""
+    desirability = load_entry_point("desirability")
+    run_dir = tmp_path / "run"
+    with pytest.raises(desirability.ConfigError, match=key.replace(".", r"\.")):
+        desirability.run(compose_entry("desirability", override), run_dir)
+    assert not (run_dir / "run.lock").exists() and not (run_dir / "tensorboard").exists()
+
+
+def test_a_glob_sweep_runs_and_summarize_names_its_failed_jobs(tmp_path):
+    """A glob over a config group (solver=glob(...)) is one of Hydra's sweeps: it ran into a
+    traceback ('ConfigLoader is not set') before composing; and as its job list cannot be rebuilt
+    from multirun.yaml, summarize took its failed jobs for none and exited 0."""
+    sweep_dir = tmp_path / "sweep"
+    done = run_entry_point("discrete", "-m", *TINY, "progress=false", "episodes=2", "solver=glob(fixed_point)", "tasks.kappa=100,-1",
+                           f"hydra.sweep.dir={sweep_dir}")
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    assert (sweep_dir / "0" / "results.json").is_file() and (sweep_dir / "1" / "failed.txt").is_file()
+    assert "job 1 (" in done.stderr.splitlines()[-1] and "tasks.kappa must be positive" in done.stderr.splitlines()[-1]
+    summarize = subprocess.run([sys.executable, str(TRAIN / "summarize.py"), str(sweep_dir)], capture_output=True, text=True,
+                               timeout=120)  # fmt: skip
+    assert summarize.returncode == 1, summarize.stderr
+    assert re.fullmatch(r"warning: 1 of the sweep's jobs did not finish and are not in the table: job 1 \([^)]*tasks.kappa=-1\) "
+                        r"failed: tasks.kappa must be positive and finite, got -1.0\n", summarize.stderr), summarize.stderr
