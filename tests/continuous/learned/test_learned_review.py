@@ -234,3 +234,29 @@ def test_a_float32_checkpoint_loads_in_float64_against_the_float64_problem(tmp_p
     x = torch.randn(5, 3, dtype=F64)
     # The float32 weights exactly, evaluated in float64 against float32: float32 round-off of values of size ~10.
     torch.testing.assert_close(loaded.value(x, 0.7), network.value(x.float(), 0.7).double(), rtol=1e-5, atol=1e-5)
+
+
+def test_a_network_moved_to_another_dtype_takes_its_final_cost_along():
+    """After .to(float32) the final cost stayed float64: V came back float64 and ∇V float32."""
+    net = value()
+    x = torch.randn(5, 3, dtype=F64)
+    v64, g64 = net.value_and_grad(x, 0.7)
+    net.to(torch.float32)
+    v32, g32 = net.value_and_grad(x.float(), 0.7)
+    assert (v32.dtype, g32.dtype, net.final_cost.dtype) == (torch.float32, torch.float32, torch.float32)
+    # The same function in float32: float32 round-off of values of size ~10.
+    torch.testing.assert_close(v32.double(), v64, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(g32.double(), g64, rtol=1e-5, atol=1e-5)
+    with torch.inference_mode():
+        control = LearnedDesirability(net, LinearSDE.brownian(3), ControlNoise(torch.ones(3), 0.5)).estimate(x.float(), 0.7)
+    assert control.log_z.dtype == control.control.dtype == torch.float32
+
+
+def test_a_final_cost_of_another_dtype_than_the_network_is_refused_naming_both():
+    """Built so, V came back in the final cost's dtype and ∇V in the network's."""
+    net = ValueNetwork(QuadraticFinalCost(GOALS.to(F64), 1.5), lam=0.5, t_final=2.0, width=8, dtype=torch.float32)
+    with pytest.raises(TypeError, match="dtype mismatch: network is torch.float32 but final_cost is torch.float64"):
+        net.value_and_grad(torch.zeros(2, 3), 0.5)
+    starts = GaussianStarts(torch.zeros(3), torch.ones(3))
+    with pytest.raises(TypeError, match="dtype mismatch: network is torch.float32 but final_cost is torch.float64"):
+        ValueTrainer(net, LinearSDE.brownian(3), ControlNoise(torch.ones(3), 0.5), None, starts, TrainingConfig(steps=1, paths=4, dt=0.5))

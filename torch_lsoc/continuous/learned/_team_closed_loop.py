@@ -162,7 +162,8 @@ class TeamClosedLoopTrainer:
         if set(self.values) != set(self.members) or set(self.running) != set(self.members):
             raise ValueError(f"values and running need one entry per agent {sorted(self.members)}, got {sorted(self.values)} and {sorted(self.running)}")
         # Checked here, once: inside the loss a part of another dtype or size fails in a matmul, naming none.
-        check_compatible(**{f"subsystem {j}'s value": v for j, v in self.values.items()}, noise=noise, agent_dynamics=agent_dynamics,
+        check_compatible(**{f"subsystem {j}'s value": v for j, v in self.values.items()},
+                         **{f"subsystem {j}'s final cost": v.final_cost for j, v in self.values.items()}, noise=noise, agent_dynamics=agent_dynamics,
                          **{f"subsystem {j}'s running cost": q for j, q in self.running.items()}, starts=starts, tasks=tasks)
         stacked = graph.n_agents * agent_dynamics.nx
         if starts.nx != stacked:

@@ -257,7 +257,8 @@ class ValueTrainer:
             raise ValueError("a conditioned network needs tasks= (a distribution of task parameters)")
         if tasks is not None and tasks.n_params != network.n_params:
             raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
-        check_compatible(network=network, noise=noise, dynamics=dynamics, running_cost=running_cost, tasks=tasks)
+        check_compatible(network=network, final_cost=network.final_cost, noise=noise, dynamics=dynamics, running_cost=running_cost,
+                         tasks=tasks)
         check_running_cost("running_cost", running_cost, network)
         if config.ito_correction and not hasattr(network.final_cost, "value_and_grad"):
             # Its gradient would come from autograd, detached: the Hessian products would miss h's part.

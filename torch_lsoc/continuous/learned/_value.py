@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..._validate import check_finite, check_positive_float
+from ..._validate import TensorHolder, check_compatible, check_finite, check_positive_float
 from .._gradient import autograd_on, ordinary, task_gradients
 from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_layers
 from ._quadratic import TimeQuadratic
@@ -184,11 +184,23 @@ class _LearnedValue(nn.Module):
             self.value_scale.copy_(value_scale)
         return changed
 
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        # The final cost is part of the value: it follows the parameters (.to, .double(), .cuda()),
+        # else V = h + … would come back in h's dtype and ∇V in the network's.
+        final = self.__dict__.get("final_cost")
+        if isinstance(final, TensorHolder) and (final.dtype, final.device) != (self.dtype, self.device):
+            self.final_cost = final.to(self.dtype, self.device)
+        return out
+
     def _check_input(self, x: Tensor) -> None:
         if x.ndim == 0 or x.shape[-1] != self.nx:
             raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
         if x.dtype != self.dtype or x.device != self.device:
             raise TypeError(f"x is {x.dtype} on {x.device} but the network is {self.dtype} on {self.device}")
+        if self.__dict__.get("_final_cost_checked") != (self.dtype, self.device):  # once per dtype and device
+            check_compatible(network=self, final_cost=self.final_cost)
+            self._final_cost_checked = (self.dtype, self.device)
         # A NaN or infinite state would come back as NaN values and controls, far from its cause.
         check_finite("x", x)
 
