@@ -4,6 +4,7 @@ folder, learned_from runs without team rounds, glob sweeps and their summaries."
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 
@@ -75,3 +76,15 @@ def test_a_glob_sweep_runs_and_summarize_names_its_failed_jobs(tmp_path):
     assert summarize.returncode == 1, summarize.stderr
     assert re.fullmatch(r"warning: 1 of the sweep's jobs did not finish and are not in the table: job 1 \([^)]*tasks.kappa=-1\) "
                         r"failed: tasks.kappa must be positive and finite, got -1.0\n", summarize.stderr), summarize.stderr
+
+
+def test_summarize_a_folder_of_single_runs_names_no_job(tmp_path):
+    """summarize.py takes any folder of runs: two finished single runs are the whole folder (it
+    read one run's own overrides as a sweep's job list and said 'job 0 (...) never started', exit 1)."""
+    done = run_entry_point("discrete", *TINY, "progress=false", "episodes=2", f"hydra.run.dir={tmp_path / 'a'}")
+    assert done.returncode == 0, done.stderr
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    summarize = subprocess.run([sys.executable, str(TRAIN / "summarize.py"), str(tmp_path)], capture_output=True, text=True,
+                               timeout=120)  # fmt: skip
+    assert summarize.returncode == 0 and summarize.stderr == "", summarize.stderr
+    assert [line.split()[0] for line in summarize.stdout.splitlines()[1:3]] == ["a", "b"]

@@ -58,11 +58,13 @@ class Unfinished:
 
 
 def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
-    """Every job the sweep in ``sweep_dir`` launches, in job order; None when ``sweep_dir`` has no
-    ``multirun.yaml`` or its sweeper is neither Hydra's basic one (whose expansion this repeats)
-    nor the Optuna sweeper."""
+    """Every job the sweep in ``sweep_dir`` launches, in job order; None when its sweeper is
+    neither Hydra's basic one (whose expansion of ``multirun.yaml`` this repeats) nor the Optuna
+    sweeper (whose ``n_trials`` every trial's hydra.yaml holds), or when ``sweep_dir`` has no
+    ``multirun.yaml`` and is no Optuna sweep (e.g. a folder of single runs)."""
     path = Path(sweep_dir) / SWEEP_CONFIG
-    if not path.exists():  # a sweep from before the callback wrote one: each trial's own hydra.yaml names it
+    from_a_job = not path.exists()
+    if from_a_job:  # a sweep from before the callback wrote one: each trial's own hydra.yaml names it
         path = next(Path(sweep_dir).glob("*/.hydra/hydra.yaml"), None)
         if path is None:
             return None
@@ -72,8 +74,8 @@ def sweep_jobs(sweep_dir: Path) -> list[Job] | None:
         sweeper = OmegaConf.select(hydra, "sweeper._target_")
         if sweeper == OPTUNA_SWEEPER:
             return _trials(sweep_dir, int(hydra.sweeper.n_trials))
-        if sweeper != BASIC_SWEEPER:
-            return None
+        if sweeper != BASIC_SWEEPER or from_a_job:
+            return None  # a job's (or a single run's) hydra.yaml holds its own overrides, not the sweep's
         params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
         arguments = [f"{k}={v}" for k, v in params.items()] + list(OmegaConf.to_container(hydra.overrides.task))
         # The basic sweeper's own expansion (one batch: max_batch_size None), as it launched the jobs.
