@@ -66,6 +66,8 @@ def main() -> int:
                      "run train/discrete.py, continuous.py or desirability.py directly for another")
     stamp = f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{os.getpid()}"
     chosen = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
+    if args.no_learned and args.only and all(name.startswith("desirability_") for name in chosen):
+        parser.error(f"--no-learned skips {' and '.join(chosen)}, which is all that --only chose: nothing would run")
     if not args.no_learned:
         missing = [f"desirability_{n}" for n in EXAMPLES if f"continuous_{n}" in chosen and f"desirability_{n}" not in chosen]
         if missing:

@@ -88,3 +88,14 @@ def test_summarize_a_folder_of_single_runs_names_no_job(tmp_path):
                                timeout=120)  # fmt: skip
     assert summarize.returncode == 0 and summarize.stderr == "", summarize.stderr
     assert [line.split()[0] for line in summarize.stdout.splitlines()[1:3]] == ["a", "b"]
+
+
+def test_main_job_refuses_a_choice_that_runs_nothing(monkeypatch, capsys):
+    """--no-learned with --only naming learned runs alone ran nothing and exited 0."""
+    paper = load_entry_point("paper")
+    monkeypatch.setattr(paper.subprocess, "run", lambda *args, **kwargs: pytest.fail("an experiment ran"))
+    monkeypatch.setattr(sys, "argv", ["paper.py", "--no-learned", "--only", "desirability_new_target"])
+    with pytest.raises(SystemExit) as exit_info:
+        paper.main()
+    assert exit_info.value.code == 2
+    assert "--no-learned skips desirability_new_target" in capsys.readouterr().err
