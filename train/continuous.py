@@ -149,7 +149,7 @@ def shrink(cfg: DictConfig, explicit=(), quick: dict | None = None) -> DictConfi
 
 def _positive(cfg: DictConfig, key: str) -> float:
     value = OmegaConf.select(cfg, key)
-    if not 0 < value < math.inf:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
         raise ConfigError(f"{key} must be positive and finite, got {value}")
     return value
 

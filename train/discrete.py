@@ -136,7 +136,7 @@ def build(cfg: DictConfig) -> DiscreteProblem:
     dtype = getattr(torch, cfg.dtype.value)
     check_memory(world, graph, tasks, dtype, device)
     with config_errors("tasks.goals, cost"):
-        team = GridTeam(world, graph, tasks["goals"], instantiate(cfg.cost, "cost"), dtype, device)
+        team = GridTeam(world, graph, tasks["goals"], instantiate(cfg.cost, "cost", target=False), dtype, device)
     with config_errors("starts"):
         starts = {a: world.check_cell(c, f"start of agent {a}") for a, c in cfg.starts.items()}
         if sorted(starts) != list(graph.agents):

@@ -11,7 +11,7 @@ import sys
 import pytest
 from hydra import compose, initialize_config_dir
 
-from .conftest import CONFIGS, TINY, TRAIN, load_entry_point, run_entry_point
+from .conftest import CONFIGS, TINY, TRAIN, load_entry_point, main_in_process, run_entry_point
 
 
 def compose_entry(name: str, *overrides: str):
@@ -99,3 +99,20 @@ def test_main_job_refuses_a_choice_that_runs_nothing(monkeypatch, capsys):
         paper.main()
     assert exit_info.value.code == 2
     assert "--no-learned skips desirability_new_target" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("name", "args", "message"), [
+    # The deleted group's node is left with the keys the experiment sets: a plain dict, no GridWorld
+    # ('dict' object has no attribute 'n_cells').
+    ("discrete", [*TINY, "~world"], "error: world: needs a _target_ node"),
+    # quick's controller keys alone, no dt ('<' not supported between 'int' and 'NoneType').
+    ("continuous", ["quick=true", "~controller"], "error: controller.dt must be positive and finite, got None"),
+    ("continuous", ["quick=true", "controller.dt=null"], "error: controller.dt must be positive and finite, got None"),
+    # Hydra's bare ValueError 'Config group override must be a string or a list. Got NoneType'.
+    ("discrete", [*TINY, "kernel=null"], "error: kernel: a config group takes the name of one of its configs"),
+])
+def test_a_deleted_or_null_group_is_one_line(tmp_path, capsys, name, args, message):
+    assert main_in_process(name, *args, "progress=false", f"hydra.run.dir={tmp_path}") == 2
+    err = capsys.readouterr().err
+    assert err.startswith(message) and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run.lock").exists()

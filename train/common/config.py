@@ -88,12 +88,17 @@ def config_errors(key: str | None, names: dict[str, str] | None = None) -> Itera
         raise ConfigError(f"{key}{message}" if key.endswith(".") else f"{key}: {message}") from None
 
 
-def instantiate(node, key: str, **kwargs):
+def instantiate(node, key: str, *, target: bool = True, **kwargs):
     """``hydra.utils.instantiate(node)`` to plain containers; failures become a :class:`ConfigError`.
 
-    A ``_partial_`` node's keywords are bound to the target's signature now, so a misspelt
-    argument fails here rather than at the first call.
+    ``target``: ``node`` must be a ``_target_`` node (Hydra returns any other mapping as a plain
+    dict, which the run would misread: e.g. a deleted group, ``~world``, left only the keys an
+    experiment sets). A ``_partial_`` node's keywords are bound to the target's signature now, so
+    a misspelt argument fails here rather than at the first call.
     """
+    if target and not (OmegaConf.is_dict(node) and "_target_" in node):
+        what = f"the keys {sorted(map(str, node))}" if OmegaConf.is_dict(node) else f"{OmegaConf.to_container(node) if OmegaConf.is_config(node) else node!r}"
+        raise ConfigError(f"{key}: needs a _target_ node (one of the configs of its group, see --cfg job), got {what}")
     try:
         obj = hydra.utils.instantiate(node, _convert_="all", **kwargs)
     except InstantiationException as err:
@@ -247,7 +252,7 @@ def run_hydra(task_function: Callable, *, config_path: str, config_name: str) ->
     _export_train_path()
     try:
         check_brace_expanded(args)
-        check_overrides(args)
+        check_overrides(args, config_path)
     except ConfigError as err:
         fail(err)
     app = hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(task)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import re
+from pathlib import Path
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import OverrideType, ValueType
@@ -20,20 +21,25 @@ from omegaconf import DictConfig, OmegaConf
 from .config import ConfigError, one_line
 
 
-def check_overrides(args: list[str]) -> None:
+def check_overrides(args: list[str], config_dir: str | None = None) -> None:
     """Refuse, before composing, overrides Hydra would apply without effect: ``key={}`` merges an
-    empty dict into the configured one and leaves it as it was."""
+    empty dict into the configured one and leaves it as it was; and ``group=null`` for a config
+    group of ``config_dir`` (Hydra raises a bare ValueError for it: ``~group`` deletes one)."""
     parser = OverridesParser.create()
     for word in args:
         try:
             override = parser.parse_override(word)
         except HydraException:
             continue  # Hydra reports it
+        key = override.get_key_element()
+        if (config_dir is not None and override.type == OverrideType.CHANGE and not override.is_sweep_override()
+                and override.value() is None and (Path(config_dir) / override.key_or_group).is_dir()):  # fmt: skip
+            raise ConfigError(f"{key}: a config group takes the name of one of its configs (in {Path(config_dir) / override.key_or_group}), "
+                              "not null")
         if override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD) or override.is_interval_sweep() or override.value_type == ValueType.GLOB_CHOICE_SWEEP:
             continue  # an interval (an Optuna search range) holds no values to check, a glob only config group names
         values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
         if any(isinstance(v, dict) and not v for v in values):
-            key = override.get_key_element()
             raise ConfigError(
                 f"{key}: an empty dict {{}} changes nothing (Hydra merges a dict override into the configured value, "
                 f"which stays as it was); give the values, e.g. '{key}={{1:[2,3],...}}' (quoted), or delete the key with ~{key}"
