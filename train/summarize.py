@@ -110,15 +110,19 @@ def _format(value) -> str:
     return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
-def plot(path: Path, keys: list[str], columns: list[str], rows: list[dict], show: tuple[str, ...]) -> None:
+def plot(path: Path, keys: list[str], columns: list[str], rows: list[dict], show: tuple[str, ...]) -> Path | None:
+    """The plot of the ``show`` columns at ``path``; None (and an earlier summary's plot removed,
+    as it would stand beside this table as its own) where no column matches."""
     labels = [" ".join(row[k] for k in keys) or row["run"] for row in rows]
     panels = {}
     for name in show:
         lines = {c: [row.get(c, float("nan")) for row in rows] for c in columns if name in c.split(".")}
         if lines:
             panels[name] = lines
-    if panels:
-        save_figure(sweep_lines(labels, panels, ", ".join(keys) or "run"), path)
+    if not panels:
+        Path(path).unlink(missing_ok=True)
+        return None
+    return save_figure(sweep_lines(labels, panels, ", ".join(keys) or "run"), path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -138,9 +142,9 @@ def main(argv: list[str] | None = None) -> None:
     show = tuple(args.show)
     write_csv(args.sweep_dir / "summary.csv", ["run", *keys, *columns], rows)
     print_table(["run", *keys, *shown(columns, show)], rows)
-    plot(args.sweep_dir / "summary.png", keys, shown(columns, show), rows, show)
+    plotted = plot(args.sweep_dir / "summary.png", keys, shown(columns, show), rows, show)
     print(f"table: {args.sweep_dir / 'summary.csv'}")
-    print(f"plot:  {args.sweep_dir / 'summary.png'}")
+    print(f"plot:  {plotted}" if plotted else f"plot:  none (no column's name has a part among --show {' '.join(show)})")
     try:
         report_best(args.sweep_dir, runs, rows)
     except ValueError as err:

@@ -3,6 +3,7 @@ folder, learned_from runs without team rounds, glob sweeps and their summaries."
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -116,3 +117,17 @@ def test_a_deleted_or_null_group_is_one_line(tmp_path, capsys, name, args, messa
     err = capsys.readouterr().err
     assert err.startswith(message) and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run.lock").exists()
+
+
+def test_summarize_without_a_column_to_plot_says_so(tmp_path, capsys):
+    """--show naming no column: no plot, said so, and an earlier summary.png removed (it printed
+    'plot: .../summary.png' with no file written, or an earlier call's plot left beside the table)."""
+    for run, gap in (("0", 1.0), ("1", 2.0)):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "results.json").write_text(json.dumps({"subsystems": {"1": {"gap": gap}}, "config": {"seed": int(run)}}))
+    summarize = load_entry_point("summarize")
+    summarize.main([str(tmp_path), "--show", "gap"])
+    assert (tmp_path / "summary.png").is_file() and f"plot:  {tmp_path / 'summary.png'}" in capsys.readouterr().out
+    summarize.main([str(tmp_path), "--show", "nothing"])
+    assert "plot:  none (no column's name has a part among --show nothing)" in capsys.readouterr().out
+    assert not (tmp_path / "summary.png").exists()
