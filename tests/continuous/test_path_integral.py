@@ -270,3 +270,21 @@ def test_an_estimate_at_another_lam_than_the_rollouts_noise_is_refused(generator
     assert rollouts.lam == est.noise.lam
     with pytest.raises(ValueError, match=rf"lam = {2 * LAM} but the rollouts were drawn with noise of lam = {LAM}"):
         path_integral_estimate(rollouts, est.final_cost, 2 * LAM)
+
+
+def test_a_plain_callable_final_cost_gives_the_same_estimate_as_its_class():
+    # The documented h: (*B, nx) -> (F, *B) as a plain function raised AttributeError ('n_tasks').
+    def plain(x):
+        return 0.5 * ALPHAS.view(2, *(1,) * (x.ndim - 1)) * ((x.unsqueeze(0) - GOALS.view(2, *(1,) * (x.ndim - 1), 2)) ** 2).sum(-1)
+
+    ours = brownian_estimator(torch.Generator().manual_seed(3), n_rollouts=200)
+    dynamics, noise = ours.dynamics, ours.noise
+    theirs = PathIntegralEstimator(dynamics, noise, plain, horizon=ours.horizon, dt=ours.dt, n_rollouts=200,
+                                   generator=torch.Generator().manual_seed(3))
+    assert theirs.n_tasks == 2
+    a, b = ours.estimate(X), theirs.estimate(X)
+    # Same rollouts, the same costs up to rounding: agreement to a few roundings of log Z.
+    assert torch.allclose(a.log_z, b.log_z, rtol=1e-13, atol=1e-13)
+    assert torch.allclose(a.control, b.control, rtol=1e-12, atol=1e-13)
+    with pytest.raises(ValueError, match=r"final_cost must map \(\*B, nx\) to \(F, \*B\)"):
+        PathIntegralEstimator(dynamics, noise, lambda x: x.sum(-1), horizon=2, dt=0.1, n_rollouts=4)

@@ -116,14 +116,20 @@ class PathIntegralEstimator:
         self.dynamics, self.noise, self.final_cost, self.running_cost = dynamics, noise, final_cost, running_cost
         self.generator = generator
         self.allow_unreachable = bool(allow_unreachable)
-        self.n_tasks = final_cost.n_tasks
         self.nx, self.nu = dynamics.nx, dynamics.nu
         self._check_cost_shapes()
 
     def _check_cost_shapes(self) -> None:
-        """Evaluate the costs once on two probe states: ``h`` must give ``(F, 2)`` and ``q`` ``(2,)``."""
+        """Evaluate the costs once on two probe states: ``h`` must give ``(F, 2)`` and ``q`` ``(2,)``.
+        ``F`` is the final cost's ``n_tasks``, or for a plain callable what the probe gives."""
         probe = self.noise.sigma.new_ones(2, self.nx)
         h = self.final_cost(probe)
+        self.n_tasks = getattr(self.final_cost, "n_tasks", None)
+        if self.n_tasks is None:
+            if not isinstance(h, Tensor) or h.ndim != 2 or h.shape[0] < 1:
+                found = tuple(h.shape) if isinstance(h, Tensor) else type(h).__name__
+                raise ValueError(f"final_cost must map (*B, nx) to (F, *B) = (F, 2) on a (2, {self.nx}) probe, got {found}")
+            self.n_tasks = h.shape[0]
         if h.shape != (self.n_tasks, 2):
             raise ValueError(f"final_cost must map (*B, nx) to (F, *B) = ({self.n_tasks}, 2) on a (2, {self.nx}) probe, got {tuple(h.shape)}")
         if self.running_cost is not None and (q := self.running_cost(probe, 0.0)).shape != (2,):
