@@ -2,10 +2,11 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from torch_lsoc.discrete import KroneckerPassive, solve
+from torch_lsoc.discrete import GridStencil, KroneckerPassive, solve
 
 from .oracles import direct_log_z, random_problem
 
@@ -19,7 +20,9 @@ def _exact_single_exit(P, q, boundary, h, exit_state, lam=1.0):
 
 
 def _relative_error(log_z, exact):
-    return float(((log_z - exact).abs() / (1 + exact.abs())).max())
+    """``max |log_z - exact| / (1 + |exact|)``, 0 where both are ``-inf``."""
+    both = torch.isneginf(log_z) & torch.isneginf(exact)
+    return float(((log_z - exact).abs() / (1 + exact.abs())).masked_fill(both, 0).max())
 
 
 # Interior states 2 and 3 exit only to state 1 (h = 66 878); state 0 (h = 45 640) is an exit no
@@ -118,3 +121,50 @@ def test_batched_fixed_point_judges_each_task_at_its_own_contraction():
     exact = direct_log_z(K.dense(), q, boundary, h, 0.3)  # |log_z| < 60: float64 round-off only
     sol = solve(K, q, boundary, h, 0.3, tol=3e-4, method="fixed_point", init=None)
     assert sol.converged and _relative_error(sol.log_z, exact) <= 3e-4
+
+
+def _random_grid(rows, cols, rng):
+    """A random walk on a rows × cols grid: 15% blocked cells (self-loop only), random weights on
+    staying (present with probability 0.8) and on each open 4-neighbour (0.85)."""
+    n = rows * cols
+    blocked = rng.random(n) < 0.15
+    m = np.zeros((n, n))
+    for x in range(n):
+        r, c = divmod(x, cols)
+        if blocked[x]:
+            m[x, x] = 1.0
+            continue
+        m[x, x] = rng.random() * (rng.random() < 0.8)
+        for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < rows and 0 <= cc < cols and not blocked[rr * cols + cc] and rng.random() < 0.85:
+                m[x, rr * cols + cc] = rng.random()
+        if m[x].sum() == 0:
+            m[x, x] = 1.0
+    return torch.tensor(m / m.sum(1, keepdims=True))
+
+
+def test_newton_from_above_that_cannot_solve_a_step_starts_again_from_below():
+    # A 1-row grid of 51 cells times a 7 × 3 grid, walls and blocked cells (unreachable states),
+    # q = 50 on a fifth of the states, 3 tasks with 30% of their exits forbidden. From "above",
+    # after a step GMRES could not solve, Newton's iterates swung between -1e5 and -1e12 for
+    # all of 30 000 operator applications (not converged, 0.74 off); from -inf 39 sweeps.
+    rng = np.random.default_rng(2)
+    rng.integers(1, 3), rng.random(), rng.integers(20, 140), rng.random(), rng.integers(2, 14), rng.integers(2, 14)
+    factors = [GridStencil(_random_grid(1, 51, rng), 1, 51), GridStencil(_random_grid(7, 3, rng), 7, 3)]
+    n = 51 * 21
+    rng.choice([1.0, 0.05])
+    q = rng.random(n) * 3 + (rng.random(n) < 0.2) * float(rng.choice([0, 800, 50]))
+    boundary = rng.random(n) < 0.03
+    boundary[rng.integers(0, n)] = True
+    n_tasks = int(rng.integers(1, 4))
+    h = rng.random((n_tasks, n)) * float(rng.choice([5, 1e3, 1e5]))
+    h = np.where(rng.random((n_tasks, n)) < 0.3, np.inf, h)
+    K = KroneckerPassive(factors)
+    q, boundary, h = torch.tensor(q).reshape(51, 21), torch.tensor(boundary).reshape(51, 21), torch.tensor(h).reshape(-1, 51, 21)
+    reference = solve(K, q, boundary, h, allow_unreachable=True, init=None, method="fixed_point")
+    sol = solve(K, q, boundary, h, allow_unreachable=True, init="above", max_iter=3000)
+    assert reference.converged and sol.converged
+    # Both within tol 1e-12 relative to 1 + |log_z| of the solution: 3e-12 apart at most.
+    assert _relative_error(sol.log_z, reference.log_z) <= 3e-12
+    assert bool((torch.isneginf(sol.log_z) == torch.isneginf(reference.log_z)).all())

@@ -196,7 +196,7 @@ def solve(
         used += len(run.history)
         if not switch:
             return _finish(run.log_z, problem, used, run.error_estimate, tol, "fixed_point", history, run.change_options)
-        krylov = _newton(problem, run.log_z, tol, max_iter - used, history, notify)
+        krylov = _newton(problem, run.log_z, tol, max_iter - used, history, notify, stop_on_stall=not from_below)
         # Never an estimate below what the dtype resolves on this problem (a float32 chain stopped
         # "converged" 6.8e-5 off at tol 1e-5 with its last correction 3.5e-6); where the budget left
         # cannot bound that floor, a run it would have passed is not converged.
@@ -209,17 +209,20 @@ def solve(
             return _finish(krylov.log_z, problem, used, estimate, tol, "krylov", history)
         # Newton stalled from a start above the solution: GMRES could not solve a step, as where
         # the policy's exit weights underflow (I - Π) is singular to the dtype (from "above" with
-        # exits 750 nats apart: 32 iterations, 2 000 nats off, not converged). The iterates from
-        # -inf are sub-solutions, whose policies exit: the run starts again from there, with the
-        # budget left (its unreachable states were checked already).
+        # exits 750 nats apart: 32 iterations, 2 000 nats off, not converged; on 51 × 21 states
+        # the steps after such a one swung between -1e5 and -1e12 for all of 30 000 operator
+        # applications). The iterates from -inf are sub-solutions, whose policies exit: the run
+        # starts again from there, with the budget left (its unreachable states were checked already).
         run = FixedPointRun(problem, True)
         from_below = True
 
 
-def _newton(problem: FirstExitProblem, log_z: Tensor, tol: float, budget: int, history: list[float], notify) -> KrylovRun:
+def _newton(problem: FirstExitProblem, log_z: Tensor, tol: float, budget: int, history: list[float], notify,
+            stop_on_stall: bool = False) -> KrylovRun:
     """Newton steps from the settled iterate ``log_z`` until the error estimate passes ``tol``, ``budget``
-    operator applications are spent or the corrections stop shrinking; each step's size is appended
-    to ``history`` and passed to ``notify``."""
+    operator applications are spent or the corrections stop shrinking (or, with ``stop_on_stall``, at
+    the first step GMRES did not solve or the bound cut: its estimate is infinite); each step's size
+    is appended to ``history`` and passed to ``notify``."""
     restart = max(5, min(GMRES_RESTART, GMRES_BASIS_BYTES // (log_z.numel() * log_z.element_size()) - 1))
     krylov = KrylovRun(problem, log_z, restart)
     eps = torch.finfo(problem.q.dtype).eps
@@ -233,6 +236,8 @@ def _newton(problem: FirstExitProblem, log_z: Tensor, tol: float, budget: int, h
         notify(len(history), size)
         if len(krylov.history) > 1 and size >= krylov.history[-2] and size < round_off_step(problem.q.dtype):
             break  # small corrections stopped shrinking: round-off level
+        if stop_on_stall and math.isinf(krylov.error_estimate):
+            break
     return krylov
 
 
