@@ -131,3 +131,16 @@ def test_summarize_without_a_column_to_plot_says_so(tmp_path, capsys):
     summarize.main([str(tmp_path), "--show", "nothing"])
     assert "plot:  none (no column's name has a part among --show nothing)" in capsys.readouterr().out
     assert not (tmp_path / "summary.png").exists()
+
+
+def test_learned_values_of_another_duration_are_refused_before_the_run(run_without_team_rounds, tmp_path):
+    """A learned run of duration 1 (quick) used for the default duration 20: refused naming it (the
+    checkpoint's own t_f was taken, and the closed loop failed part way, its folder claimed: 't must
+    be in [0, t_f] = [0, 1], got values in [1.2, 1.2]')."""
+    run_dir, _ = run_without_team_rounds
+    continuous = load_entry_point("continuous")
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose("continuous", overrides=["progress=false", f"learned_from={run_dir}", "sampled=false", "seeds=1"])
+    with pytest.raises(continuous.ConfigError, match=r"learned_from: .* was trained for duration = 1, this run's is 20"):
+        continuous.run(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

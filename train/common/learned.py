@@ -11,6 +11,7 @@ another problem's run is one clear line; a run in another dtype is loaded cast t
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from torch_lsoc import studies
@@ -66,4 +67,9 @@ def load_learned(run_dir: Path, exp, conditioned: bool = False) -> dict[int, obj
                                         device=exp.starts.device, dtype=exp.starts.dtype)  # fmt: skip
         except (ValueError, TypeError, FileNotFoundError) as err:
             raise ConfigError(f"learned_from: {err}") from None
+        # The checkpoint holds its own t_f, which load_value_network takes: a value of another final
+        # time is another problem, whose closed loop would leave the network's time range part way.
+        if not math.isclose(out[j].t_final, exp.duration, rel_tol=1e-9):
+            raise ConfigError(f"learned_from: {path} was trained for duration = {out[j].t_final:g}, this run's is {exp.duration:g}: "
+                              f"run with the duration (and quick) of that run, or train for this one")
     return out
