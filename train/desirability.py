@@ -240,7 +240,9 @@ def report(results: dict, results_path: Path, figures: list[Path], log_dir: Path
                      f"{', '.join(f'{v:.3f}' for v in e['control_rel_l2'])}")
         print(f"{tag}: {e['steps']} steps in {e['train_s']:.1f} s, final loss {e['final_loss']:.3g}{valid}")
     print_outputs(results_path, figures, log_dir)
-    print(f"learned:     {run_dir / 'learned'} (use: python train/continuous.py learned_from={run_dir})")
+    config = results["config"]  # the closed loop needs this run's problem: its experiment, and quick's duration
+    use = f"experiment={config['name']}{' quick=true' if config['quick'] else ''} learned_from={run_dir}"
+    print(f"learned:     {run_dir / 'learned'} (use: python train/continuous.py {use})")
 
 
 def hydra_task(cfg: DictConfig) -> float | None:

@@ -144,3 +144,16 @@ def test_learned_values_of_another_duration_are_refused_before_the_run(run_witho
     with pytest.raises(continuous.ConfigError, match=r"learned_from: .* was trained for duration = 1, this run's is 20"):
         continuous.run(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_the_printed_learned_from_command_runs(run_without_team_rounds, tmp_path, capsys):
+    """The command train/desirability.py prints for its learned values runs them (it named
+    learned_from alone: after quick=true, or for experiment=final_cost, another problem)."""
+    run_dir, results = run_without_team_rounds
+    load_entry_point("desirability").report(results, run_dir / "results.json", [], run_dir / "tensorboard", run_dir)
+    line = capsys.readouterr().out.splitlines()[-1]
+    words = line.split("(use: python train/continuous.py ", 1)[1].rstrip(")").split()
+    assert words == ["experiment=new_target", "quick=true", f"learned_from={run_dir}"], line
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose("continuous", overrides=["progress=false", "sampled=false", *words])
+    assert "learned_component_1" in load_entry_point("continuous").run(cfg, tmp_path, explicit=[w.split("=")[0] for w in words])["modes"]
