@@ -157,3 +157,14 @@ def test_the_printed_learned_from_command_runs(run_without_team_rounds, tmp_path
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose("continuous", overrides=["progress=false", "sampled=false", *words])
     assert "learned_component_1" in load_entry_point("continuous").run(cfg, tmp_path, explicit=[w.split("=")[0] for w in words])["modes"]
+
+
+@pytest.mark.parametrize("name", ["discrete", "continuous"])
+def test_the_meta_device_is_one_line(tmp_path, capsys, name):
+    """device=meta made tensors with no values: 'Tensor.item() cannot be called on meta tensors'
+    part way into the run, its folder claimed."""
+    args = [*TINY] if name == "discrete" else ["quick=true"]
+    assert main_in_process(name, *args, "device=meta", "progress=false", f"hydra.run.dir={tmp_path}") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: device: 'meta' holds no values") and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run.lock").exists()

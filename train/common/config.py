@@ -332,9 +332,12 @@ def usable_device(name: str):
     import torch  # here: the config helpers load without torch
 
     try:
-        return torch.empty(0, device=name).device
+        device = torch.empty(0, device=name).device
     except Exception as err:  # RuntimeError or AssertionError, depending on the device
         raise ConfigError(f"device: {name!r} is not usable here ({str(err).splitlines()[0]})") from None
+    if device.type == "meta":  # its tensors have shapes and no values: the first number read fails deep in a run
+        raise ConfigError(f"device: {name!r} holds no values (tensors of shapes only), so nothing can run on it: give cpu or cuda")
+    return device
 
 
 def explicit_keys() -> list[str]:
