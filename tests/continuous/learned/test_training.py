@@ -9,8 +9,10 @@ import torch
 import torch_lsoc.continuous.learned._losses as losses
 from torch_lsoc.continuous import ControlNoise, LinearSDE, QuadraticCost, QuadraticFinalCost
 from torch_lsoc.continuous.learned import (
+    BoxStarts,
     GaussianStarts,
     LearnedDesirability,
+    MixedStarts,
     TrainingConfig,
     TrainingDiverged,
     ValueNetwork,
@@ -237,3 +239,24 @@ def test_a_trained_network_trained_further_keeps_its_normalisation():
     assert not torch.equal(dict(fresh.named_buffers())["x_mean"], buffers["x_mean"])  # what normalised=True avoids
     with pytest.raises(ValueError, match="normalised=True keeps"):
         ValueTrainer(network, dynamics, noise, None, narrow, config, normalised=True, value_scale=2.0)
+
+
+def test_a_resume_under_other_start_distributions_is_refused_naming_them(tmp_path):
+    # The configuration and the problem were checked, the starts not: a resume from another box
+    # trained on a mixture of both silently.
+    network, dynamics, noise, starts = brownian()
+    path, config = tmp_path / "value.pt", TrainingConfig(steps=2, paths=8, dt=0.25)
+    mixed = MixedStarts([starts, BoxStarts([-1.0], [1.0], dtype=F64)], weights=[0.5, 0.5])
+    ValueTrainer(network, dynamics, noise, None, mixed, config, checkpoint=path).train()
+    same = MixedStarts([GaussianStarts(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), latest=0.9),
+                        BoxStarts([-1.0], [1.0], dtype=F64)], weights=[1.0, 1.0])
+    assert ValueTrainer(network, dynamics, noise, None, same, config, checkpoint=path).resume()
+    other = MixedStarts([starts, BoxStarts([-1.0], [2.0], dtype=F64)], weights=[0.5, 0.5])
+    with pytest.raises(ValueError, match=r"value.pt was trained with other starts \(parts\[1\].high differs\)"):
+        ValueTrainer(network, dynamics, noise, None, other, config, checkpoint=path).resume()
+    with pytest.raises(ValueError, match=r"trained with other closed_loop_starts \(kind differs\)"):
+        ValueTrainer(network, dynamics, noise, None, mixed, config, checkpoint=path, closed_loop_starts=starts).resume()
+    payload = read_checkpoint(path)
+    del payload["training"]["distributions"]  # a checkpoint from before they were recorded
+    torch.save(payload, path)
+    assert ValueTrainer(network, dynamics, noise, None, other, config, checkpoint=path).resume()

@@ -68,6 +68,9 @@ class BoxStarts(TensorHolder):
         t = torch.rand((n,), generator=generator, dtype=self.low.dtype, device=self.low.device) * self.latest
         return self.low + u * (self.high - self.low), t
 
+    def description(self) -> dict:
+        return {"kind": "BoxStarts", "low": self.low.cpu(), "high": self.high.cpu(), "latest": self.latest}
+
 
 class GaussianStarts(TensorHolder):
     """States ``mean + std ⊙ N(0, I)`` and times uniform in ``[0, latest]``.
@@ -93,6 +96,9 @@ class GaussianStarts(TensorHolder):
         z = torch.randn((n, self.nx), generator=generator, dtype=self.mean.dtype, device=self.mean.device)
         t = torch.rand((n,), generator=generator, dtype=self.mean.dtype, device=self.mean.device) * self.latest
         return self.mean + z * self.std, t
+
+    def description(self) -> dict:
+        return {"kind": "GaussianStarts", "mean": self.mean.cpu(), "std": self.std.cpu(), "latest": self.latest}
 
 
 class MixedStarts:
@@ -120,6 +126,10 @@ class MixedStarts:
         rows = torch.arange(n, device=x.device)
         return x[index, rows], t[index, rows]
 
+    def description(self) -> dict | None:
+        parts = [describe(p) for p in self.parts]
+        return None if None in parts else {"kind": "MixedStarts", "parts": parts, "weights": self.weights}
+
 
 class BoxTasks(TensorHolder):
     """Task parameters uniform in ``[low, high]``, each draw repeated ``repeat`` times.
@@ -138,6 +148,9 @@ class BoxTasks(TensorHolder):
     def sample(self, n: int, generator: torch.Generator) -> Tensor:
         u = torch.rand((n, self.low.shape[0]), generator=generator, dtype=self.low.dtype, device=self.low.device)
         return (self.low + u * (self.high - self.low)).repeat(1, self.repeat)
+
+    def description(self) -> dict:
+        return {"kind": "BoxTasks", "low": self.low.cpu(), "high": self.high.cpu(), "repeat": self.repeat}
 
 
 class TrajectoryStarts(TensorHolder):
@@ -174,3 +187,39 @@ class TrajectoryStarts(TensorHolder):
         episode = torch.randint(0, episodes, (n,), generator=generator, device=device)
         z = torch.randn((n, self.nx), generator=generator, dtype=self.states.dtype, device=device)
         return self.states[step, episode] + z * self.std, self.times[step]
+
+    def description(self) -> dict:
+        return {"kind": "TrajectoryStarts", "states": self.states.cpu(), "times": self.times.cpu(), "std": self.std.cpu()}
+
+
+def describe(distribution) -> dict | None:
+    """What a start or task distribution draws from (its kind and parameters: tensors and numbers),
+    which a checkpoint keeps so that a resume under another distribution is refused; ``None`` for
+    a distribution that does not say (one of the user's own), or none."""
+    describe_fn = getattr(distribution, "description", None)
+    return None if describe_fn is None else describe_fn()
+
+
+def description_difference(saved, ours, where: str = "") -> str | None:
+    """Where two :func:`describe` results differ (``kind``, ``parts[1].low``, ...), or ``None``."""
+    if isinstance(saved, Tensor) or isinstance(ours, Tensor):
+        same = isinstance(saved, Tensor) and isinstance(ours, Tensor) and saved.shape == ours.shape and bool(
+            torch.equal(saved.to(ours.dtype), ours))
+        return None if same else where or "value"
+    if isinstance(saved, dict) and isinstance(ours, dict):
+        for key in sorted(set(saved) | set(ours)):
+            if key not in saved or key not in ours:
+                return f"{where}.{key}".lstrip(".")
+            found = description_difference(saved[key], ours[key], f"{where}.{key}")
+            if found:
+                return found.lstrip(".")
+        return None
+    if isinstance(saved, list | tuple) and isinstance(ours, list | tuple):
+        if len(saved) != len(ours):
+            return f"{where} (number of parts)".lstrip(".")
+        for i, (a, b) in enumerate(zip(saved, ours, strict=True)):
+            found = description_difference(a, b, f"{where}[{i}]")
+            if found:
+                return found.lstrip(".")
+        return None
+    return None if saved == ours else (where.lstrip(".") or "value")

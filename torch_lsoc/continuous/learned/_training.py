@@ -31,6 +31,7 @@ from ._checkpoint import check_same_config, read_checkpoint, resume_mismatch, sa
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
 from ._relative_entropy import closed_loop_costs, relative_entropy_loss
+from ._sampling import describe, description_difference
 
 
 @dataclass(frozen=True)
@@ -422,12 +423,33 @@ class ValueTrainer:
             "generator": self.generator.get_state(), "history": asdict(self.history), "config": asdict(self.config),
             # The restarts of the next batch come from the last one: part of the state, for exact resumption.
             "previous": None if self.previous is None else {"states": self.previous.states, "start": self.previous.start},
+            "distributions": self.distributions(),
         }
+
+    def distributions(self) -> dict:
+        """What the training paths' starts and tasks are drawn from (:func:`~._sampling.describe`)."""
+        return {name: describe(part) for name, part in (("starts", self.starts), ("closed_loop_starts", self.closed_loop_starts),
+                                                        ("tasks", self.tasks))}
 
     def save(self) -> None:
         if self.checkpoint is not None:
             save_checkpoint(self.checkpoint, self.network, dynamics=self.dynamics, noise=self.noise,
                             running_cost=self.running_cost, training=self.state())
+
+    def _check_same_distributions(self, saved: dict | None) -> None:
+        """Refuse a resume whose starts or tasks are drawn from another distribution than the saved
+        run's (it would train on a mixture of both, silently). A checkpoint from before they were
+        recorded, or a distribution that does not describe itself, is not compared."""
+        if saved is None:
+            return
+        for name, ours in self.distributions().items():
+            theirs = saved.get(name)
+            if ours is None or theirs is None:
+                continue
+            where = description_difference(theirs, ours)
+            if where is not None:
+                raise ValueError(f"{self.checkpoint} was trained with other {name} ({where} differs): resume with the same "
+                                 "ones or start a new checkpoint")
 
     def resume(self) -> bool:
         """Load the training state from the checkpoint if there is one; ``False`` when starting fresh.
@@ -451,6 +473,7 @@ class ValueTrainer:
         ours = asdict(self.config)
         ours.pop("relative_entropy_chunk")
         check_same_config(self.checkpoint, saved, ours)
+        self._check_same_distributions(training.get("distributions"))
         differs = resume_mismatch(payload, self.network, self.dynamics, self.noise, self.running_cost)
         if differs is not None:
             raise ValueError(f"{self.checkpoint} {differs}")
