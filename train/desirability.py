@@ -133,7 +133,8 @@ def check_trainer(exp: ContinuousProblem, spec: LearnedTraining) -> None:
     j = exp.graph.agents[0]
     dynamics, noise = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
     like = exp.starts
-    with torch.random.fork_rng(devices=[like.device] if like.device.type == "cuda" else []), config_errors("learned.training."):
+    cuda = [like.device.index if like.device.index is not None else torch.cuda.current_device()] if like.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda), config_errors("learned.training."):
         network = ValueNetwork(exp.final[j], lam=noise.lam, t_final=exp.duration, dtype=like.dtype, device=like.device,
                                actuated=actuated_coordinates(dynamics, like.new_ones(1, dynamics.nx)), **spec.network)
         ValueTrainer(network, dynamics, noise, exp.running[j], GaussianStarts(like.new_zeros(network.nx), like.new_ones(network.nx)),
