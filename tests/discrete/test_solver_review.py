@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_lsoc.discrete import GridStencil, KroneckerPassive, solve
+from torch_lsoc.discrete import GridStencil, KroneckerPassive, boundary_basis_costs, solve, solve_basis
 
 from .oracles import direct_log_z, random_problem
 
@@ -168,3 +168,15 @@ def test_newton_from_above_that_cannot_solve_a_step_starts_again_from_below():
     # Both within tol 1e-12 relative to 1 + |log_z| of the solution: 3e-12 apart at most.
     assert _relative_error(sol.log_z, reference.log_z) <= 3e-12
     assert bool((torch.isneginf(sol.log_z) == torch.isneginf(reference.log_z)).all())
+
+
+def test_basis_of_many_tasks_some_at_round_off_converges_to_the_direct_solve():
+    # One component per boundary state: some settle at round-off (changes flickering, ratios at
+    # or above 1) while others still contract. Judged per task, that read as an infinite error
+    # and auto's prediction of the sweeps left took log(0) ("math domain error").
+    factors, q, boundary, _ = random_problem((12,), seed=5, q_scale=0.02, boundary_fraction=0.3)
+    sol = solve_basis(factors[0], q, boundary)
+    exact = direct_log_z(factors[0], q, boundary, boundary_basis_costs(boundary))  # forbidden exits: z = 0
+    assert sol.converged and sol.log_z.shape == exact.shape
+    # The solver's tolerance 1e-12 relative to 1 + |log_z|, with |log_z| < 40 here.
+    assert _relative_error(sol.log_z, exact) <= 1e-10

@@ -123,8 +123,8 @@ class FixedPointRun:
         # changes is the fast task's while the slow one's smaller change is what remains (F = 3:
         # "converged" at tol 5e-6 on the rate 0.32 of the task with the largest change, 6.3e-6
         # off in a task contracting at 0.59).
-        self.task_changes: list[list[float]] = []
-        self.task_ratios: list[list[float]] = []
+        self.task_changes: list[float] = []  # the last sweep's
+        self.task_ratios: list[list[float]] = []  # per task, as ``ratios``
         self.settled = False  # the set of finite states has stopped growing
         self.best, self.since_best = math.inf, 0
 
@@ -146,9 +146,11 @@ class FixedPointRun:
         if not self.settled or not self.history:
             return math.inf
         if self.task_changes:
-            ratios = list(zip(*self.task_ratios[-RATE_WINDOW:], strict=True)) or [()] * len(self.task_changes[-1])
-            return max(self._estimate(delta, [r for r in task if not math.isnan(r)])
-                       for delta, task in zip(self.task_changes[-1], ratios, strict=True))
+            # A task whose change is at round-off flickers (ratios at or above 1 there) while the
+            # others still contract: it reads as settled at the dtype's rounding.
+            noise = ROUND_OFF_CHANGES * torch.finfo(self.log_z.dtype).eps
+            return max(self._estimate(0.0 if delta <= noise else delta, ratios[-RATE_WINDOW:])
+                       for delta, ratios in zip(self.task_changes, self.task_ratios, strict=True))
         return self._estimate(self.history[-1], self.ratios[-RATE_WINDOW:])
 
     def _estimate(self, delta: float, ratios: list[float]) -> float:
@@ -202,9 +204,13 @@ class FixedPointRun:
         if self.settled and self.history and 0 < self.history[-1] <= 1:
             self.ratios.append(delta / self.history[-1])
         if changes is not None:
-            if self.settled and self.task_changes:
-                self.task_ratios.append([b / a if 0 < a <= 1 else math.nan for a, b in zip(self.task_changes[-1], changes, strict=True)])
-            self.task_changes.append(changes)
+            if not self.task_changes:
+                self.task_ratios = [[] for _ in changes]
+            elif self.settled:
+                for ratios, a, b in zip(self.task_ratios, self.task_changes, changes, strict=True):
+                    if 0 < a <= 1:
+                        ratios.append(b / a)
+            self.task_changes = changes
         self.history.append(delta)
         if delta < self.best:
             self.best, self.since_best = delta, 0

@@ -268,12 +268,12 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     rho = run.rate
     if not run.settled or math.isnan(rho):
         return 0.0
-    if rho >= 1:
-        return math.inf
     estimate = run.error_estimate
+    if rho >= 1 or math.isinf(estimate):  # with F > 1 the estimate is per task, the rate the batch's
+        return math.inf
     if estimate <= tol:
         return 0.0
-    return math.log(tol / estimate) / math.log(rho)
+    return math.log(tol / estimate) / math.log(rho) if rho > 0 else 0.0
 
 
 def round_off_step(dtype: torch.dtype) -> float:
