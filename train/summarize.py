@@ -17,7 +17,8 @@ launcher read alike (basic, joblib, Ray, submitit: the folders are the same).
 
 A sweep with jobs that did not finish (failed, killed, still running: no ``results.json``) is
 summarised as far as it got, its unfinished jobs are named on stderr, and the exit code is 1
-(``--allow-unfinished``: 0). A ``results.json`` that cannot be read is one line, exit code 2.
+(``--allow-unfinished``: 0; where none finished, they are named and the exit code is 1). A
+``results.json`` that cannot be read is one line, exit code 2.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pathlib import Path
 
 from common.config import EXIT_CONFIG_ERROR, EXIT_RUN_FAILED
 from common.plots import save_figure, sweep_lines, trials_figure
-from common.results import Run, flatten, load_runs, objective, swept, swept_values, write_atomic
+from common.results import RESULTS_NAME, Run, flatten, load_runs, objective, swept, swept_values, write_atomic
 from common.sweep import optuna_best, unfinished_jobs
 
 DEFAULT_SHOW = ("objective", "weights", "gap", "success_rate")
@@ -134,11 +135,15 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         runs = load_runs(args.sweep_dir)
+        unfinished = unfinished_jobs(args.sweep_dir) or []
+        if not runs and unfinished:  # a sweep whose every job failed: what went wrong is the news
+            sys.stderr.write(f"error: none of the sweep's jobs finished (no {RESULTS_NAME} under {args.sweep_dir}): "
+                             + "; ".join(item.describe() for item in unfinished) + "\n")
+            sys.exit(EXIT_RUN_FAILED)
         keys, columns, rows = table(args.sweep_dir, runs, tuple(args.skip))
     except (FileNotFoundError, ValueError) as err:
         sys.stderr.write(f"error: {err}\n")
         sys.exit(EXIT_CONFIG_ERROR)
-    unfinished = unfinished_jobs(args.sweep_dir) or []
     show = tuple(args.show)
     write_csv(args.sweep_dir / "summary.csv", ["run", *keys, *columns], rows)
     print_table(["run", *keys, *shown(columns, show)], rows)

@@ -168,3 +168,17 @@ def test_the_meta_device_is_one_line(tmp_path, capsys, name):
     err = capsys.readouterr().err
     assert err.startswith("error: device: 'meta' holds no values") and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run.lock").exists()
+
+
+def test_summarize_names_the_jobs_of_a_sweep_where_none_finished(tmp_path):
+    """Every job failed: their errors are the summary (it said only 'no results.json under DIR', exit 2)."""
+    sweep_dir = tmp_path / "sweep"
+    done = run_entry_point("discrete", "-m", *TINY, "progress=false", "episodes=2", "tasks.kappa=-1,-2", f"hydra.sweep.dir={sweep_dir}")
+    assert done.returncode == 1, done.stderr
+    summarize = subprocess.run([sys.executable, str(TRAIN / "summarize.py"), str(sweep_dir)], capture_output=True, text=True,
+                               timeout=120)  # fmt: skip
+    assert summarize.returncode == 1, summarize.stderr
+    assert re.fullmatch(rf"error: none of the sweep's jobs finished \(no results.json under {re.escape(str(sweep_dir))}\): "
+                        r"job 0 \([^)]*tasks.kappa=-1\) failed: tasks.kappa must be positive and finite, got -1.0; "
+                        r"job 1 \([^)]*tasks.kappa=-2\) failed: tasks.kappa must be positive and finite, got -2.0\n",
+                        summarize.stderr), summarize.stderr
