@@ -55,9 +55,9 @@ class Solution:
             computed when first read: the stopping rule does not need it, and on the paper's
             subsystem the extra step is 1 of 13 operator applications.
         error_estimate: the estimated relative error of ``log_z`` in log space that the stopping
-            rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``;
-            Krylov: the size of the last Newton correction, enlarged by ``1/(1 - r)`` where its
-            GMRES solve stopped at relative residual ``r``, and never below the dtype's round-off
+            rule used (fixed point: ``Δ ρ̂/(1-ρ̂)`` from the measured contraction ``ρ̂``, the
+            largest of the tasks' own; Krylov: the size of the last Newton correction, enlarged
+            by ``1/(1 - r)`` where its GMRES solve stopped at relative residual ``r``, and never below the dtype's round-off
             on the problem, ``8 ε`` times the longest expected time to exit: a bound of it from
             the costs, or GMRES's solve for it where that bound would fail ``tol``).
         tol: the tolerance it was judged against.
