@@ -90,3 +90,13 @@ def test_a_problem_in_another_dtype_is_refused_naming_both_or_loaded_cast(tmp_pa
     assert loaded.dtype == torch.float32
     # The weights rounded to float32 and the value computed in it: float32 round-off of a value of order 1.
     torch.testing.assert_close(loaded.value(x.float(), 1.2).double(), network.value(x, 1.2), rtol=1e-5, atol=1e-5)
+
+
+def test_a_checkpoint_of_another_final_time_is_refused_when_the_final_time_is_given(tmp_path):
+    # The checkpoint's own t_f was taken: a value of another final time loaded as this problem's.
+    dynamics, noise, final = problem()
+    network = ValueNetwork(final, lam=0.4, t_final=3.0, width=8, dtype=F64)
+    path = save_checkpoint(tmp_path / "net.pt", network, dynamics=dynamics, noise=noise, running_cost=None)
+    assert load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=None, t_final=3.0).t_final == 3.0
+    with pytest.raises(ValueError, match="was trained for another problem: its t_final is 3, the configured one 20"):
+        load_value_network(path, final, dynamics=dynamics, noise=noise, running_cost=None, t_final=20.0)

@@ -12,6 +12,7 @@ The archive's CRCs are verified before anything is unpickled, so a corrupted wei
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 
 import torch
@@ -172,12 +173,14 @@ def resume_mismatch(record: dict, network, dynamics, noise, running_cost) -> str
     return None if differs is None else f"was trained for another problem: its {differs}"
 
 
-def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None, dtype=None):
+def load_value_network(path, final_cost, *, dynamics, noise, running_cost, device=None, dtype=None, t_final=None):
     """The network saved at ``path``, checked against the configured problem.
 
     Args:
         final_cost: the configured ``F``-task final cost (or conditioned family) the network was
             trained on; dynamics, noise, running_cost: the configured problem, in the network's dtype.
+        t_final: the configured final time, or ``None`` to take the checkpoint's (the network's
+            ``t_final`` then says which it is).
         dtype: the dtype to build the network in (``None``: the one it was saved in); another one
             casts the saved weights (float64 to float32 rounds them) and checks the fingerprint to
             the float32 tolerance (the saved probes or the new ones hold float32 rounding).
@@ -196,6 +199,9 @@ def load_value_network(path, final_cost, *, dynamics, noise, running_cost, devic
     for key, value in shape.items():
         if value != fp[key]:
             raise ValueError(f"{path} was trained for another problem: its {key} is {fp[key]}, the configured final cost has {value}")
+    # A value of another final time solves another problem: its closed loop would leave the network's time range part way.
+    if t_final is not None and not math.isclose(float(t_final), fp["t_final"], rel_tol=1e-9):
+        raise ValueError(f"{path} was trained for another problem: its t_final is {fp['t_final']:g}, the configured one {float(t_final):g}")
     network = kind(final_cost, lam=fp["lam"], t_final=fp["t_final"], dtype=dtype, device=device, **arch)
     try:
         check_compatible(network=network, final_cost=final_cost, dynamics=dynamics, noise=noise, running_cost=running_cost)
