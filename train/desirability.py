@@ -20,13 +20,11 @@ started again with the same configuration and ``hydra.run.dir`` resumes from its
 
 from __future__ import annotations
 
-import math
 import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import torch
 from common.config import ConfigError, check_seed, config_errors, explicit_keys, instantiate, run_hydra, task_objective
 from common.learned import LEARNED_DIR
 from common.logging import TensorboardRun, print_outputs, run_name
@@ -40,12 +38,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torch_lsoc import keep_freed_memory
 from torch_lsoc.continuous.learned import (
-    GaussianStarts,
     TrainingDiverged,
-    ValueNetwork,
-    ValueTrainer,
-    actuated_coordinates,
-    subsystem_models,
 )
 from torch_lsoc.studies import (
     ContinuousProblem,
@@ -114,31 +107,8 @@ def training_spec(exp: ContinuousProblem, cfg: DictConfig) -> LearnedTraining:
             team=None if team is None else TeamRounds(**_known_keys(team, TeamRounds, "learned.team", {"radius"}), radius=cfg.radius),
             team_closed_loop=None if closed_loop is None else TeamClosedLoop(**_known_keys(closed_loop, TeamClosedLoop, "learned.team_closed_loop")),
         )  # fmt: skip
-        spec.check(exp)
-    check_trainer(exp, spec)
+        spec.check(exp)  # also builds one subsystem's trainer: what it refuses, before any work
     return spec
-
-
-def check_trainer(exp: ContinuousProblem, spec: LearnedTraining) -> None:
-    """Refuse, naming the key, what the first trainer would refuse after the reference episodes, with
-    the run's folder claimed: a time step the duration is not a multiple of, per-channel values of the
-    wrong length. One subsystem's trainer is built, untrained (the global generator left as it was)."""
-    training = spec.training
-    for key, dt in (("dt", training.dt), ("relative_entropy_dt", training.relative_entropy_dt)):
-        if dt is None:
-            continue
-        n_steps = round(exp.duration / dt)
-        if n_steps < 1 or not math.isclose(n_steps * dt, exp.duration, rel_tol=1e-9, abs_tol=0.0):
-            raise ConfigError(f"learned.training.{key} = {dt} must divide duration = {exp.duration} (the paths end at t_f)")
-    j = exp.graph.agents[0]
-    dynamics, noise = subsystem_models(exp.graph, exp.dynamics, exp.noise)[j]
-    like = exp.starts
-    cuda = [like.device.index if like.device.index is not None else torch.cuda.current_device()] if like.device.type == "cuda" else []
-    with torch.random.fork_rng(devices=cuda), config_errors("learned.training."):
-        network = ValueNetwork(exp.final[j], lam=noise.lam, t_final=exp.duration, dtype=like.dtype, device=like.device,
-                               actuated=actuated_coordinates(dynamics, like.new_ones(1, dynamics.nx)), **spec.network)
-        ValueTrainer(network, dynamics, noise, exp.running[j], GaussianStarts(like.new_zeros(network.nx), like.new_ones(network.nx)),
-                     training)
 
 
 def _known_keys(values: dict, known, key: str, set_here=frozenset()) -> dict:

@@ -119,6 +119,10 @@ def test_bad_start_shares_are_refused_naming_them(changes, message):
     ({"network": {"width": 0}}, "network: width and depth must be >= 1"),
     ({"team": replace(TEAM, lr=0.0)}, "team.lr must be positive"),
     ({"team": replace(TEAM, noise=[1.0])}, r"team.noise must give one s.d. >= 0 per agent state coordinate \(4\)"),
+    # What the trainer refuses came after the reference episodes, with the folder's first files written.
+    ({"training": replace(spec().training, relative_entropy_dt=0.3)}, r"training.relative_entropy_dt = 0.3 must divide duration"),
+    ({"training": replace(spec().training, dt=0.3)}, r"training.dt = 0.3 must divide duration"),
+    ({"training": replace(spec().training, exploration=(0.1, 0.2, 0.3))}, r"training.exploration: per-channel values"),
 ])  # fmt: skip
 def test_settings_that_do_not_fit_are_refused_before_any_work(tmp_path, changes, message):
     state = torch.random.get_rng_state()

@@ -11,6 +11,7 @@ so a study started again on the same folder resumes where it stopped.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -72,14 +73,33 @@ def _agent_pattern(name: str, values, nx: int, like: Tensor) -> Tensor:
     return out
 
 
-def _named(key: str, build: Callable[[], Any]) -> None:
-    """Build something only to see that it can be built: its refusal is prefixed with ``key``
-    (the global generator, which a network's initial weights draw from, is left as it was)."""
+def _named(key: str, build: Callable[[], Any], device: torch.device | str = "cpu") -> Any:
+    """Build something to see that it can be built: its refusal is prefixed with ``key`` (the
+    global generators, which a network's initial weights draw from, are left as they were)."""
     try:
-        with torch.random.fork_rng(devices=[]):
-            build()
+        with _forked_generators(device):
+            return build()
     except (ValueError, TypeError) as err:
         raise type(err)(f"{key}: {err}") from None
+
+
+_TRAINING_KEYS = frozenset(TrainingConfig.__dataclass_fields__)
+
+
+def _check_training(training: TrainingConfig, build: Callable[[], Any], duration: float) -> None:
+    """What a trainer refuses, before any work, named by its ``training.<key>``: time steps the
+    duration is not a multiple of, per-channel values of another length."""
+    for key, dt in (("dt", training.dt), ("relative_entropy_dt", training.relative_entropy_dt)):
+        if dt is not None:
+            n_steps = round(duration / dt)
+            if n_steps < 1 or not math.isclose(n_steps * dt, duration, rel_tol=1e-9, abs_tol=0.0):
+                raise ValueError(f"training.{key} = {dt} must divide duration = {duration} (the paths end at t_f)")
+    try:
+        build()
+    except (ValueError, TypeError) as err:  # "exploration: per-channel values ..." names the setting
+        message = str(err)
+        named = message.split(":")[0].split(" ")[0] in _TRAINING_KEYS
+        raise type(err)(f"training.{message}" if named else f"training: {message}") from None
 
 
 def _forked_generators(device: torch.device):
@@ -145,10 +165,14 @@ class LearnedTraining:
         if self.conditioned is not None:
             _named("conditioned", lambda: BoxTasks(*self.conditioned, dtype=like.dtype, device=like.device))
         j = problem.graph.agents[0]
-        dynamics, _ = subsystem_models(problem.graph, problem.dynamics, problem.noise)[j]
-        _named("network", lambda: ValueNetwork(problem.final[j], lam=problem.noise.lam, t_final=problem.duration,
-                                               actuated=actuated_coordinates(dynamics, like.new_ones(1, dynamics.nx)),
-                                               dtype=like.dtype, device=like.device, **self.network))  # fmt: skip
+        dynamics, noise = subsystem_models(problem.graph, problem.dynamics, problem.noise)[j]
+        network = _named("network", lambda: ValueNetwork(problem.final[j], lam=problem.noise.lam, t_final=problem.duration,
+                                                         actuated=actuated_coordinates(dynamics, like.new_ones(1, dynamics.nx)),
+                                                         dtype=like.dtype, device=like.device, **self.network), like.device)  # fmt: skip
+        # One subsystem's trainer, untrained: what it refuses would otherwise come after the reference episodes.
+        starts = GaussianStarts(like.new_zeros(network.nx), like.new_ones(network.nx))
+        _check_training(self.training, lambda: ValueTrainer(network, dynamics, noise, problem.running[j], starts, self.training),
+                        problem.duration)
         if self.team is not None:
             self.team.check(nx)
         if self.team_closed_loop is not None:
