@@ -10,7 +10,7 @@ from torch_lsoc.continuous import LinearSDE, QuadraticFinalCost, path_cost, run_
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
-from .team_fixtures import GRAPH, STARTS, TARGETS, controllers
+from .team_fixtures import GRAPH, STARTS, TARGETS, controllers, costs
 
 DISTURBANCE = torch.tensor([0.05, 0.025], dtype=F64)
 
@@ -119,3 +119,14 @@ def test_team_run_and_offline_replay_follow_the_device(device):
 def test_path_cost_refuses_states_that_are_not_one_more_than_the_controls():
     with pytest.raises(ValueError, match=r"states must be \(n\+1, \*E, nx\) for controls \(n, \*E, nu\): got \(11, 2, 1\) and \(5, 2, 1\)"):
         path_cost(torch.zeros(11, 2, 1, dtype=F64), torch.zeros(5, 2, 1, dtype=F64), 0.1)
+
+
+def test_subsystem_controllers_take_one_agents_noise_per_channel_and_name_another_length():
+    # [0.1] for a 2-channel agent failed as the stacked model's "noise has nu = 2 control channels
+    # but dynamics has nu = 4", which does not say that one value was given per two channels.
+    running, final = costs(TARGETS)
+    kw = dict(lam=5.0, horizon=2, dt=0.1, n_rollouts=4)
+    with pytest.raises(ValueError, match=r"noise_sigma must give one agent's model noise, one value per control channel \(nu = 2\), got \[0.1\]"):
+        subsystem_controllers(GRAPH, Unicycle(), running, final, [0.1], **kw)
+    one = subsystem_controllers(GRAPH, Unicycle(), running, final, 0.3, **kw)
+    assert torch.equal(one[2].estimator.noise.sigma_diagonal, torch.full((6,), 0.3, dtype=F64))

@@ -186,7 +186,7 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         graph: the :class:`~torch_lsoc._graph.AgentGraph`.
         agent_dynamics: one agent's model; subsystem ``j`` stacks it over ``graph.subsystem(j)``.
         running_costs, final_costs: ``{agent j: q_j}`` and ``{agent j: h_j}`` on the joint state.
-        noise_sigma: one agent's model noise ``(nu_a,)``, repeated for every member; numbers take the
+        noise_sigma: one agent's model noise ``(nu_a,)`` (or one number for every channel), repeated for every member; numbers take the
             dtype and device of ``agent_dynamics`` (of the final costs where the model holds no tensors).
         log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
         final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
@@ -198,6 +198,12 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
             raise ValueError(f"{name} has no entry for agents {missing}: one per agent j of the graph")
     like = agent_dynamics if getattr(agent_dynamics, "dtype", None) is not None else next(iter(final_costs.values()), None)
     sigma = as_float("noise_sigma", noise_sigma, getattr(like, "dtype", None), getattr(like, "device", None))
+    nu = agent_dynamics.nu
+    if sigma.ndim == 0:  # one number for every channel
+        sigma = sigma.expand(nu)
+    if sigma.shape != (nu,):
+        # Caught here, not as the stacked model's "noise has nu = 2 ... dynamics has nu = 4", which does not say why.
+        raise ValueError(f"noise_sigma must give one agent's model noise, one value per control channel (nu = {nu}), got {sigma.tolist()}")
     controllers = {}
     for agent, members in graph.subsystems().items():
         noise = ControlNoise(sigma.repeat(len(members)), lam)
