@@ -3,7 +3,7 @@
     python train/paper.py                  # discrete; then per continuous example: learned values, closed loop
     python train/paper.py --only discrete
     python train/paper.py --no-learned     # the continuous examples without the learned values
-    python train/paper.py device=cuda      # KEY=VALUE: an override for every experiment (device, dtype, seed, ...)
+    python train/paper.py device=cuda      # KEY=VALUE: an override for every experiment that takes it (device, dtype, seed, quick, ...)
 
 Each experiment is its own Hydra run (its own run directory, results.json, figures and
 tensorboard logs); this script only runs them in turn and stops at the first failure. Per
@@ -36,8 +36,9 @@ MAIN_JOB_SCHEDULE = ["learned.starts.reference_episodes=1"]
 OWN_KEYS = ("experiment", "hydra.run.dir")
 
 
-def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, list[str]]:
-    """Each experiment's command line, ``overrides`` last; the learned run of an example lands where
+def commands(stamp: str, learned: bool, overrides: list[str] = (), taken: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+    """Each experiment's command line, its ``overrides`` last (``taken``: each experiment's share of
+    them, see :func:`taken_overrides`; ``None``: all of them); the learned run of an example lands where
     its closed loop reads it, under the current directory's ``outputs/`` (where Hydra puts the others).
     A key of MAIN_JOB_SCHEDULE in ``overrides`` replaces the schedule's; with ``quick=true`` (which sets
     those keys itself) the schedule is left out."""
@@ -48,14 +49,43 @@ def commands(stamp: str, learned: bool, overrides: list[str] = ()) -> dict[str, 
         learned_dir = Path.cwd() / "outputs" / "paper" / stamp / f"desirability_{name}"
         out[f"desirability_{name}"] = [str(HERE / "desirability.py"), f"experiment={name}", f"hydra.run.dir={learned_dir}", *schedule]
         out[f"continuous_{name}"] = [str(HERE / "continuous.py"), f"experiment={name}", *([f"learned_from={learned_dir}"] if learned else [])]
-    return {name: [*line, *overrides] for name, line in out.items()}
+    return {name: [*line, *(overrides if taken is None else taken.get(name, []))] for name, line in out.items()}
+
+
+def _composes(line: list[str], words: list[str]) -> tuple[bool, str]:
+    """Whether the experiment of command ``line`` composes its configuration with ``words``
+    (Hydra's ``--cfg job``: nothing runs), and the last line of its error where not."""
+    done = subprocess.run([sys.executable, *line, *words, "--cfg", "job"], capture_output=True, text=True)
+    lines = done.stderr.strip().splitlines()
+    return done.returncode == 0, lines[-1] if lines else f"exit code {done.returncode}"
+
+
+def taken_overrides(lines: dict[str, list[str]], overrides: list[str]) -> tuple[dict[str, list[str]], dict[str, str]]:
+    """Each experiment's share of ``overrides``: those its configuration takes (``quick=true`` and the
+    ``learned.*`` keys are not the discrete experiment's, ``controller.*`` only the continuous ones'),
+    and for each override that none takes, the first experiment's error. ``lines``: the experiments'
+    command lines without the overrides."""
+    taken, refused = {}, {}
+    for name, line in lines.items():
+        if not overrides or _composes(line, list(overrides))[0]:
+            taken[name] = list(overrides)
+            continue
+        taken[name] = []
+        for word in overrides:
+            ok, error = _composes(line, [word])
+            if ok:
+                taken[name].append(word)
+            else:
+                refused.setdefault(word, f"{name}: {error}")
+    return taken, {word: error for word, error in refused.items() if not any(word in t for t in taken.values())}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=EXPERIMENTS, action="append", help="run only these (repeatable)")
     parser.add_argument("--no-learned", action="store_true", help="skip the learned values (desirability_* runs and learned modes)")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="Hydra overrides for every experiment, e.g. device=cuda dtype=float32")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="Hydra overrides, each for every experiment whose configuration takes it (checked before any runs), "
+                        "e.g. device=cuda dtype=float32")
     args = parser.parse_args()
     bad = [word for word in args.overrides if "=" not in word or word.startswith("-")]
     if bad:
@@ -72,10 +102,17 @@ def main() -> int:
         missing = [f"desirability_{n}" for n in EXAMPLES if f"continuous_{n}" in chosen and f"desirability_{n}" not in chosen]
         if missing:
             parser.error(f"the learned modes of a continuous example need its learned run: add --only {' --only '.join(missing)}, or --no-learned")
-    steps = commands(stamp, learned=not args.no_learned, overrides=args.overrides)
+    chosen = [name for name in chosen if not (args.no_learned and name.startswith("desirability_"))]
+    bare = commands(stamp, learned=not args.no_learned, overrides=args.overrides, taken={})  # the schedule as the overrides leave it
+    taken, refused = taken_overrides({name: bare[name] for name in chosen}, args.overrides)
+    if refused:
+        parser.error("; ".join(f"{word}: no experiment takes it ({error})" for word, error in refused.items()))
+    for word in args.overrides:
+        left = [name for name in chosen if word not in taken[name]]
+        if left:
+            print(f"{word}: not a key of {', '.join(left)}, which run without it", flush=True)
+    steps = commands(stamp, learned=not args.no_learned, overrides=args.overrides, taken=taken)
     for name in chosen:
-        if args.no_learned and name.startswith("desirability_"):
-            continue
         print(f"\n=== {name} ===", flush=True)
         done = subprocess.run([sys.executable, *steps[name]])
         if done.returncode:

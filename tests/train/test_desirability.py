@@ -243,3 +243,19 @@ def test_main_job_schedule_is_a_valid_training_config(example):
     training = desirability.instantiate(cfg.learned.training, "learned.training")
     assert (training.steps, training.relative_entropy_steps, cfg.learned.team.rounds) == (200, 50, 0)
     assert cfg.learned.team_closed_loop.steps == 150 and cfg.learned.starts.reference_episodes == 1
+
+
+def test_main_job_gives_each_experiment_the_overrides_its_configuration_takes():
+    # quick=true and learned.* keys went to every experiment: the discrete one, which has neither,
+    # refused them before anything ran ("Key 'quick' not in 'DiscreteConfig'").
+    paper = load_entry_point("paper")
+    overrides = ["quick=true", "seed=3", "controller.n_rollouts=8"]
+    lines = paper.commands("stamp", learned=True, overrides=overrides, taken={})
+    chosen = {name: lines[name] for name in ("discrete", "desirability_new_target", "continuous_new_target")}
+    taken, refused = paper.taken_overrides(chosen, overrides)
+    assert taken == {"discrete": ["seed=3"], "desirability_new_target": ["quick=true", "seed=3", "controller.n_rollouts=8"],
+                     "continuous_new_target": ["quick=true", "seed=3", "controller.n_rollouts=8"]} and refused == {}
+    steps = paper.commands("stamp", learned=True, overrides=overrides, taken=taken)
+    assert steps["discrete"][-1] == "seed=3" and steps["continuous_new_target"][-3:] == overrides
+    taken, refused = paper.taken_overrides({"discrete": lines["discrete"]}, ["no_such_key=1"])
+    assert taken == {"discrete": []} and "Key 'no_such_key' is not in struct" in refused["no_such_key=1"] or "no_such_key" in refused["no_such_key=1"]
