@@ -42,6 +42,7 @@ from common.timing import Stopwatch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
 
 from torch_lsoc.discrete import (
     METHODS,
@@ -132,7 +133,10 @@ def build(cfg: DictConfig) -> DiscreteProblem:
     device = usable_device(cfg.device)
     world = instantiate(cfg.world, "world")
     graph = instantiate(cfg.graph, "graph")
-    tasks = OmegaConf.to_container(cfg.tasks)
+    try:  # a deleted or partly given group leaves '???' where a value should be
+        tasks = OmegaConf.to_container(cfg.tasks, throw_on_missing=True)
+    except MissingMandatoryValue as err:
+        raise ConfigError(f"tasks.{err.full_key.removeprefix('tasks.')} has no value: give it, or keep the default tasks group") from None
     dtype = getattr(torch, cfg.dtype.value)
     check_memory(world, graph, tasks, dtype, device)
     with config_errors("tasks.goals, cost"):

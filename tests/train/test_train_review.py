@@ -111,6 +111,8 @@ def test_main_job_refuses_a_choice_that_runs_nothing(monkeypatch, capsys):
     ("continuous", ["quick=true", "controller.dt=null"], "error: controller.dt must be positive and finite, got None"),
     # Hydra's bare ValueError 'Config group override must be a string or a list. Got NoneType'.
     ("discrete", [*TINY, "kernel=null"], "error: kernel: a config group takes the name of one of its configs"),
+    # tasks.goals left '???' was read by the memory check ('str' object has no attribute 'get', a traceback).
+    ("discrete", ["~tasks"], "error: tasks.goals has no value"),
 ])
 def test_a_deleted_or_null_group_is_one_line(tmp_path, capsys, name, args, message):
     assert main_in_process(name, *args, "progress=false", f"hydra.run.dir={tmp_path}") == 2
