@@ -180,3 +180,29 @@ def test_basis_of_many_tasks_some_at_round_off_converges_to_the_direct_solve():
     assert sol.converged and sol.log_z.shape == exact.shape
     # The solver's tolerance 1e-12 relative to 1 + |log_z|, with |log_z| < 40 here.
     assert _relative_error(sol.log_z, exact) <= 1e-10
+
+
+@pytest.mark.parametrize(("lam", "message"), [("1", "lam must be a finite positive number, got '1'"), (True, "got True"),
+                                              (torch.tensor([1.0, 2.0]), r"lam must be one number, got a tensor of shape \(2,\)")])
+def test_lam_that_is_not_one_real_number_is_refused(lam, message):
+    # "1" was taken by float() and a 2-element tensor failed in torch ('only one element tensors ...').
+    P = torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64)
+    q, boundary = torch.ones(2, dtype=torch.float64), torch.tensor([False, True])
+    with pytest.raises(ValueError, match=message):
+        solve(P, q, boundary, torch.zeros(1, 2, dtype=torch.float64), lam)
+    assert solve(P, q, boundary, torch.zeros(1, 2, dtype=torch.float64), torch.tensor(2.0)).converged
+
+
+def test_an_empty_state_space_and_a_basis_of_non_tensors_are_refused():
+    # P (0, 0) failed in torch's max() ('Expected reduction dim ...'); solve_basis read q.dtype of a list.
+    with pytest.raises(ValueError, match=r"P must be a square \(S, S\) matrix with S >= 1 states, got shape \(0, 0\)"):
+        solve(torch.zeros(0, 0, dtype=torch.float64), torch.ones(0, dtype=torch.float64), torch.zeros(0, dtype=torch.bool),
+              torch.zeros(1, 0, dtype=torch.float64))
+    with pytest.raises(TypeError, match="q must be a torch.Tensor, got list"):
+        solve_basis(torch.eye(2, dtype=torch.float64), [1.0, 1.0], torch.tensor([False, True]))
+
+
+def test_one_unreachable_state_is_named_without_a_count_of_more():
+    P = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)  # state 0 never leaves
+    with pytest.raises(ValueError, match=r"^interior state 0 of task 0 cannot reach"):
+        solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(1, 2, dtype=torch.float64))

@@ -35,6 +35,9 @@ def solve_basis(P, q: Tensor, boundary: Tensor, lam: float = 1.0, **solve_kwargs
     Interior states that cannot reach a given boundary state have ``log_z = -inf`` in that
     component (allowed here by construction).
     """
+    for name, t in (("q", q), ("boundary", boundary)):  # read here before solve checks them
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     return solve(P, q, boundary, boundary_basis_costs(boundary, q.dtype), lam, allow_unreachable=True, **solve_kwargs)
 
 

@@ -95,7 +95,7 @@ def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
         task, flat = stuck.nonzero()[0].tolist()
         count = int(stuck.sum())
         raise ValueError(
-            f"interior state {format_state(flat, problem.state_shape)} (and {count - 1} more) of task {task} "
+            f"interior state {format_state(flat, problem.state_shape)}{f' (and {count - 1} more)' if count > 1 else ''} of task {task} "
             "cannot reach any finite-cost exit (log_z = -inf); fix the model or pass allow_unreachable=True"
         )
 

@@ -29,8 +29,8 @@ class PassiveFactor:
         if not isinstance(matrix, Tensor):
             raise TypeError(f"a passive matrix must be a torch.Tensor, got {type(matrix).__name__}")
         check_dtype("P", matrix)
-        if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
-            raise ValueError(f"P must be a square (S, S) matrix, got shape {tuple(matrix.shape)}")
+        if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.shape[0] == 0:
+            raise ValueError(f"P must be a square (S, S) matrix with S >= 1 states, got shape {tuple(matrix.shape)}")
         dense = matrix.to_dense() if matrix.layout != torch.strided else matrix
         if not bool(torch.isfinite(dense).all()):
             raise ValueError("P has NaN or infinite entries")

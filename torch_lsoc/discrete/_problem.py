@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -88,6 +89,13 @@ class FirstExitProblem:
 
 
 def check_lam(lam) -> float:
+    """``lam`` as a float: a real number (or one-element tensor), finite and positive."""
+    if isinstance(lam, Tensor):
+        if lam.numel() != 1:
+            raise ValueError(f"lam must be one number, got a tensor of shape {tuple(lam.shape)}")
+        lam = lam.item()
+    if isinstance(lam, bool) or not isinstance(lam, numbers.Real):  # "1" is no temperature: float() would take it
+        raise ValueError(f"lam must be a finite positive number, got {lam!r}")
     lam = float(lam)
     if not math.isfinite(lam) or lam <= 0:
         raise ValueError(f"lam must be finite and positive, got {lam}")
