@@ -33,6 +33,13 @@ def load_entry_point(name: str):
     return sys.modules[module_name]
 
 
+def compose_entry(name: str, *overrides: str):
+    """``train/<name>.py``'s configuration, quick and without progress bars, with ``overrides``."""
+    load_entry_point(name)  # registers its config schema
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose(name, overrides=["progress=false", "quick=true", *overrides])
+
+
 @pytest.fixture(scope="session")
 def discrete():
     return load_entry_point("discrete")

@@ -11,16 +11,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from .conftest import CONFIGS, load_entry_point, main_in_process
+from .conftest import CONFIGS, compose_entry, load_entry_point, main_in_process
 
 LEARNED_MODES = ["learned_component_1", "learned_component_2", "learned_composite_identity", "learned_blend_identity",
                  "learned_composite_balanced", "learned_blend_balanced", "learned_conditioned"]
-
-
-def compose_entry(name: str, *overrides: str):
-    load_entry_point(name)  # registers its config schema
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose(name, overrides=["progress=false", "quick=true", *overrides])
 
 
 @pytest.fixture(scope="module")

@@ -12,13 +12,7 @@ import sys
 import pytest
 from hydra import compose, initialize_config_dir
 
-from .conftest import CONFIGS, TINY, TRAIN, load_entry_point, main_in_process, run_entry_point
-
-
-def compose_entry(name: str, *overrides: str):
-    load_entry_point(name)  # registers its config schema
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose(name, overrides=["progress=false", "quick=true", *overrides])
+from .conftest import CONFIGS, TINY, TRAIN, compose_entry, load_entry_point, main_in_process, run_entry_point
 
 
 @pytest.fixture(scope="module")
