@@ -1,6 +1,6 @@
 # Optuna search of the continuous experiment's balanced kernel: the precision that maximises the
 # success of Example 2's offline composite with those kernel weights (under the disturbance its
-# recordings were made under: 95 % at P = 0.005, see docs/continuous_experiment.md). Needs the
+# recordings were made under: 85 % at P = 0.005, 95 % on another random stream, see docs/results.md). Needs the
 # search extra. objective=KEY on the command line optimises another number of results.json.
 #   python train/continuous.py -m hydra/sweeper=continuous_precision
 #   python train/summarize.py multirun/continuous/new_target/DATE_TIME
