@@ -225,7 +225,7 @@ def test_reachable_against_a_search_on_the_joint_matrix(case, monkeypatch):
     K = KroneckerPassive(factors)
     expected = _reachable_by_search(K.dense(), boundary, h).reshape(h.shape)
     if case == "primitive factors, every exit finite":  # every state, and no search
-        monkeypatch.setattr(start, "successor_in", lambda *a: pytest.fail("searched although every state can exit"))
+        monkeypatch.setattr(start, "leading_to", lambda *a: pytest.fail("searched although every state can exit"))
         assert bool(expected.all())
     else:
         assert not bool(expected.all())  # the case has states that cannot exit: the search must find them

@@ -20,7 +20,7 @@ from ._expectation import evaluation_operator, linear_expectation, policy_expect
 from ._gmres import gmres
 from ._passive import as_passive
 from ._problem import check_lam, check_state_tensor, make_problem
-from ._support import successor_in
+from ._support import leading_to
 
 
 @dataclass(frozen=True)
@@ -42,17 +42,8 @@ def _infinite_cost_states(potential: Tensor, passive, boundary: Tensor, h: Tenso
     """States from which the policy reaches, with positive probability, a forbidden exit or a state
     from which it cannot reach the boundary: ``(F, *S)``. Exact, on the policy's support (bool masks)."""
     allowed = torch.isfinite(potential)  # the successors the policy moves to (u > 0)
-
-    def reaching(targets: Tensor) -> Tensor:
-        reached = targets
-        while True:
-            new = reached | (~boundary & successor_in(reached & allowed, passive))
-            if torch.equal(new, reached):
-                return reached
-            reached = new
-
-    trapped = ~boundary & ~reaching(boundary.expand(potential.shape))
-    return reaching((boundary & torch.isinf(h)) | trapped)
+    trapped = ~boundary & ~leading_to(boundary.expand(potential.shape), ~boundary, passive, allowed)
+    return leading_to((boundary & torch.isinf(h)) | trapped, ~boundary, passive, allowed)
 
 
 def evaluate_policy(

@@ -18,7 +18,7 @@ from torch import Tensor
 from .._validate import check_like
 from ._fixed_point import raise_if_stuck
 from ._problem import FirstExitProblem, format_state
-from ._support import primitive, successor_in
+from ._support import leading_to, primitive
 
 
 def reachable(problem: FirstExitProblem) -> Tensor:
@@ -36,13 +36,8 @@ def reachable(problem: FirstExitProblem) -> Tensor:
         patterns, which = exits[:1], None
     else:  # tasks share most patterns
         patterns, which = torch.unique(exits, dim=0, return_inverse=True)
-    mask = patterns.reshape((-1, *shape))
-    interior = problem.interior
-    while True:
-        grown = mask | (interior & successor_in(mask, passive))
-        if torch.equal(grown, mask):
-            return mask.expand(n_tasks, *shape) if which is None else mask[which]
-        mask = grown
+    mask = leading_to(patterns.reshape((-1, *shape)), problem.interior, passive)
+    return mask.expand(n_tasks, *shape) if which is None else mask[which]
 
 
 def every_state_can_exit(problem: FirstExitProblem) -> bool:

@@ -86,6 +86,18 @@ def successor_in(mask: Tensor, passive: KroneckerPassive) -> Tensor:
     return mask
 
 
+def leading_to(targets: Tensor, interior: Tensor, passive: KroneckerPassive, through: Tensor | None = None) -> Tensor:
+    """``targets (*B, S_1..S_k)`` and the ``interior`` states from which a path of passive moves
+    (entering only states of ``through``, where given) reaches one of them: a backward search, one
+    :func:`successor_in` per step of the longest such path."""
+    reached = targets
+    while True:
+        grown = reached | (interior & successor_in(reached if through is None else reached & through, passive))
+        if torch.equal(grown, reached):
+            return reached
+        reached = grown
+
+
 def primitive(factor: PassiveFactor) -> bool:
     """Whether some power of the factor's support is positive everywhere: its graph is strongly
     connected and has a self-loop (which makes a connected chain aperiodic; a chain that is
