@@ -37,9 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torch_lsoc import keep_freed_memory
-from torch_lsoc.continuous.learned import (
-    TrainingDiverged,
-)
+from torch_lsoc.continuous.learned import TrainingDiverged
 from torch_lsoc.studies import (
     ContinuousProblem,
     LearnedTraining,

@@ -95,14 +95,14 @@ def main() -> int:
         parser.error(f"{' '.join(own)}: this script sets {' and '.join(OWN_KEYS)} for each experiment itself; "
                      "run train/discrete.py, continuous.py or desirability.py directly for another")
     stamp = f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{os.getpid()}"
-    chosen = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
-    if args.no_learned and args.only and all(name.startswith("desirability_") for name in chosen):
-        parser.error(f"--no-learned skips {' and '.join(chosen)}, which is all that --only chose: nothing would run")
+    only = [name for name in EXPERIMENTS if name in (args.only or EXPERIMENTS)]  # learned runs before their closed loops
+    chosen = [name for name in only if not (args.no_learned and name.startswith("desirability_"))]
+    if not chosen:
+        parser.error(f"--no-learned skips {' and '.join(only)}, which is all that --only chose: nothing would run")
     if not args.no_learned:
         missing = [f"desirability_{n}" for n in EXAMPLES if f"continuous_{n}" in chosen and f"desirability_{n}" not in chosen]
         if missing:
             parser.error(f"the learned modes of a continuous example need its learned run: add --only {' --only '.join(missing)}, or --no-learned")
-    chosen = [name for name in chosen if not (args.no_learned and name.startswith("desirability_"))]
     bare = commands(stamp, learned=not args.no_learned, overrides=args.overrides, taken={})  # the schedule as the overrides leave it
     taken, refused = taken_overrides({name: bare[name] for name in chosen}, args.overrides)
     if refused:
@@ -111,10 +111,9 @@ def main() -> int:
         left = [name for name in chosen if word not in taken[name]]
         if left:
             print(f"{word}: not a key of {', '.join(left)}, which run without it", flush=True)
-    steps = commands(stamp, learned=not args.no_learned, overrides=args.overrides, taken=taken)
     for name in chosen:
         print(f"\n=== {name} ===", flush=True)
-        done = subprocess.run([sys.executable, *steps[name]])
+        done = subprocess.run([sys.executable, *bare[name], *taken[name]])
         if done.returncode:
             print(f"{name} failed with exit code {done.returncode}", file=sys.stderr)
             return done.returncode

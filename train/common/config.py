@@ -342,4 +342,6 @@ def usable_device(name: str):
 
 def explicit_keys() -> list[str]:
     """The config keys given on the command line of the running Hydra job (``+key``/``~key`` as ``key``)."""
-    return [word.split("=", 1)[0].lstrip("+~") for word in HydraConfig.get().overrides.task]
+    from .overrides import override_key  # here: overrides imports this module
+
+    return [override_key(word) for word in HydraConfig.get().overrides.task]

@@ -202,24 +202,21 @@ def describe(distribution) -> dict | None:
 
 def description_difference(saved, ours, where: str = "") -> str | None:
     """Where two :func:`describe` results differ (``kind``, ``parts[1].low``, ...), or ``None``."""
-    if isinstance(saved, Tensor) or isinstance(ours, Tensor):
-        same = isinstance(saved, Tensor) and isinstance(ours, Tensor) and saved.shape == ours.shape and bool(
-            torch.equal(saved.to(ours.dtype), ours))
-        return None if same else where or "value"
     if isinstance(saved, dict) and isinstance(ours, dict):
         for key in sorted(set(saved) | set(ours)):
-            if key not in saved or key not in ours:
-                return f"{where}.{key}".lstrip(".")
-            found = description_difference(saved[key], ours[key], f"{where}.{key}")
+            path = f"{where}.{key}" if where else key
+            found = path if key not in saved or key not in ours else description_difference(saved[key], ours[key], path)
             if found:
-                return found.lstrip(".")
+                return found
         return None
     if isinstance(saved, list | tuple) and isinstance(ours, list | tuple):
         if len(saved) != len(ours):
-            return f"{where} (number of parts)".lstrip(".")
-        for i, (a, b) in enumerate(zip(saved, ours, strict=True)):
-            found = description_difference(a, b, f"{where}[{i}]")
-            if found:
-                return found.lstrip(".")
-        return None
-    return None if saved == ours else (where.lstrip(".") or "value")
+            return f"{where} (number of parts)"
+        return next((found for i, (a, b) in enumerate(zip(saved, ours, strict=True))
+                     if (found := description_difference(a, b, f"{where}[{i}]"))), None)
+    if isinstance(saved, Tensor) or isinstance(ours, Tensor):
+        same = isinstance(saved, Tensor) and isinstance(ours, Tensor) and saved.shape == ours.shape and bool(
+            torch.equal(saved.to(ours.dtype), ours))
+    else:
+        same = saved == ours
+    return None if same else where or "value"
