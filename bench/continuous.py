@@ -124,8 +124,7 @@ class Workload:
 def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
     """Median seconds per call of each function, timed interleaved (one call of each per round),
     so that load from other processes falls on every side alike, in an order rotated from one
-    round to the next: in a fixed order the F = 1 update always ran right after MPPI_Batched's
-    and was measured about 15 % slower than in any other slot."""
+    round to the next, so that no function always runs right after the same other one."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
@@ -140,17 +139,22 @@ def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
 
 
 def update_times(w: Workload, repeats: int) -> dict:
-    """Median seconds per control update at F = 1 and F = 8 on both sides (see the module doc)."""
+    """Median seconds per control update at F = 1 and F = 8 on both sides (see the module doc).
+
+    Each comparison is timed in rounds of its own contenders: ``MPPI_Batched`` faults in about
+    22 MB of fresh pages a call (5 500 faults measured), which evicts the caches of whatever runs
+    next, and in the same rounds it slowed the F = 1 updates that followed it (ours 2.3 against
+    1.9 ms in rounds of the two F = 1 updates alone).
+    """
     ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
     theirs1 = w.theirs(w.h1)
+    f1 = median_times({"ours1": lambda: ours1.act(START, 0.0), "theirs1": lambda: theirs1.command(START)}, repeats)
     ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
     plan = torch.zeros(w.T, 6, dtype=F64)
     theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
     batched = w.theirs_batched()
     start8 = START.expand(8, 12)
-    return median_times({
-        "ours1": lambda: ours1.act(START, 0.0),
-        "theirs1": lambda: theirs1.command(START),
+    return f1 | median_times({
         "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
         "theirs8_separate": lambda: [c.command(START) for c in theirs8],
         "theirs8_batched": lambda: batched.command(start8),

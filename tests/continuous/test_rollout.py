@@ -143,6 +143,35 @@ def test_standard_normal_pairs_are_independent_and_float32_is_torch_randn():
     assert torch.equal(f32, torch.randn((3, 5000), generator=torch.Generator().manual_seed(7), dtype=torch.float32))
 
 
+def test_draws_and_rollouts_are_their_own_after_another_call():
+    # The uniforms and the closed form's temporaries are kept buffers, and the controls take the
+    # draws' memory: nothing returned may be overwritten by the next call.
+    gen = torch.Generator().manual_seed(8)
+    z = standard_normal((20, 512, 6), gen, F64, torch.device("cpu"))
+    z_kept = z.clone()
+    standard_normal((20, 512, 6), gen, F64, torch.device("cpu"))
+    assert torch.equal(z, z_kept)
+    team, noise = TeamDynamics.replicate(Unicycle(), 3), ControlNoise(torch.tensor([1.0, 0.5] * 3, dtype=F64), 5.0)
+    start, plan = torch.zeros(12, dtype=F64), torch.full((20, 6), 0.1, dtype=F64)
+    first = sample_rollouts(team, noise, start, dt=0.1, horizon=20, n_rollouts=512, proposal=plan, generator=gen, store_states=True)
+    kept = [t.clone() for t in (first.final_states, first.controls, first.states, first.girsanov_cost)]
+    sample_rollouts(team, noise, start, dt=0.1, horizon=20, n_rollouts=512, proposal=plan, generator=gen, store_states=True)
+    assert all(torch.equal(a, b) for a, b in zip((first.final_states, first.controls, first.states, first.girsanov_cost), kept, strict=True))
+
+
+def test_a_proposal_that_requires_grad_gets_the_girsanov_terms_gradient():
+    # The controls take the draws' memory only where autograd did not save the draws for the noise term.
+    dyn, noise = brownian()
+    gen = torch.Generator().manual_seed(9)
+    proposal = torch.full((5, 2), 0.3, dtype=F64, requires_grad=True)
+    rollouts = sample_rollouts(dyn, noise, torch.zeros(2, dtype=F64), dt=0.1, horizon=5, n_rollouts=4096, proposal=proposal, generator=gen)
+    (grad,) = torch.autograd.grad(rollouts.girsanov_cost.sum(), proposal)
+    # d/dû of Σ_k [Σ_t ½ ûᵀRû dt + √dt Σ_t (Rσ ... )ᵀz]: R û dt per rollout, plus √dt Rσ Σ_k z_{k,t}.
+    z = (rollouts.controls - proposal.detach().unsqueeze(1)) * math.sqrt(0.1) / noise.sigma_diagonal
+    expected = 4096 * proposal.detach() @ noise.control_weight * 0.1 + math.sqrt(0.1) * z.sum(1) @ noise.weight_sigma.T
+    torch.testing.assert_close(grad, expected, rtol=1e-12, atol=1e-9)
+
+
 @pytest.mark.parametrize("steps", [1, 4])
 def test_an_open_loop_proposal_of_another_number_of_steps_is_refused(steps):
     # One step would broadcast over the horizon while its Girsanov term ½ûᵀRû dt counted once.

@@ -39,3 +39,13 @@ def test_the_closed_form_horizon_is_the_step_loop(dtype, tol):
         # The prefix sums group the additions differently from the steps: rounding only (|x| < 100 here).
         torch.testing.assert_close(states, expected, rtol=tol, atol=tol * 100)
         assert torch.equal(states[0], x0.expand(64, 3, 4))
+
+
+def test_the_closed_forms_states_are_its_own_after_another_call():
+    # Its temporaries are kept buffers, reused by the next call: the states it returns must not be one.
+    gen = torch.Generator().manual_seed(1)
+    x0 = torch.randn(64, 3, 4, generator=gen, dtype=F64)
+    first = Unicycle().integrate(x0, torch.randn(20, 64, 3, 2, generator=gen, dtype=F64), 0.0, 0.1)
+    kept = first.clone()
+    second = Unicycle().integrate(x0, torch.randn(20, 64, 3, 2, generator=gen, dtype=F64), 0.0, 0.1)
+    assert torch.equal(first, kept) and not torch.equal(first, second)

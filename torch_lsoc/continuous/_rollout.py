@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._scratch import scratch
 from ._dynamics import ControlAffineSDE
 from ._noise import ControlNoise
 
@@ -101,14 +102,16 @@ def sample_rollouts(
         states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, _noise_velocity(noise, z, dt), proposal, t0, dt)
     else:
         if proposal is None:
-            controls, girsanov = _noise_velocity(noise, z, dt), x.new_zeros(*batch, K)
+            controls, girsanov = _noise_velocity(noise, z, dt, in_place=True), x.new_zeros(*batch, K)
         else:
             if proposal.shape[0] != T:  # one step would broadcast over all T, its ½ûᵀRû dt counted once
                 raise ValueError(f"an open-loop proposal must have horizon = {T} steps, got shape {tuple(proposal.shape)}")
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
-            controls = _noise_velocity(noise, z, dt, plus=u_hat)
             girsanov = (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
                         + math.sqrt(dt) * _noise_term(u_hat @ noise.weight_sigma, z))
+            # z is done with once the noise term has it, so the controls may take its memory, unless
+            # autograd saved z for a proposal's gradient (the noise term's matmul does).
+            controls = _noise_velocity(noise, z, dt, plus=u_hat, in_place=not (torch.is_grad_enabled() and u_hat.requires_grad))
         # Open loop: the whole horizon at once (a model with a closed form takes a few passes, not T steps).
         states = dynamics.integrate(x, controls, t0, dt)
     if running_cost is None:
@@ -139,8 +142,10 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     if device.type != "cpu" or dtype != torch.float64 or n < BOX_MULLER_MIN:
         return torch.randn(shape, generator=generator, dtype=dtype, device=device)
     half = (n + 1) // 2
-    u = torch.rand(2, half, generator=generator, dtype=dtype)
-    radius = torch.log1p(u[0].neg_()).mul_(-2.0).sqrt_()
+    # The uniforms are a kept buffer (torch_lsoc._scratch), the radius computed in it in place: fresh
+    # temporaries here were part of the control update's page faults.
+    u = torch.rand(2, half, generator=generator, dtype=dtype, out=scratch("normal.uniforms", (2, half), dtype, device))
+    radius = u[0].neg_().log1p_().mul_(-2.0).sqrt_()
     angle = u[1].mul_(2.0 * math.pi)
     out = torch.empty(2, half, dtype=dtype)
     torch.cos(angle, out=out[0]).mul_(radius)
@@ -148,13 +153,15 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     return out.view(-1)[:n].view(shape)
 
 
-def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None) -> Tensor:
-    """``σ z / √dt`` (``+ plus``, broadcast), in one pass where ``σ`` is diagonal."""
+def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None, in_place: bool = False) -> Tensor:
+    """``σ z / √dt`` (``+ plus``, broadcast), in one pass where ``σ`` is diagonal; ``in_place``: into
+    ``z``'s memory there (the same numbers: one fewer buffer of the draws' size to allocate and fill)."""
     if not noise.diagonal:
         out = z @ (noise.sigma.T / math.sqrt(dt))
         return out if plus is None else out.add_(plus)
     scale = noise.sigma_diagonal / math.sqrt(dt)
-    return z * scale if plus is None else torch.addcmul(plus, z, scale)
+    out = z if in_place else None
+    return torch.mul(z, scale, out=out) if plus is None else torch.addcmul(plus, z, scale, out=out)
 
 
 def _noise_term(drive: Tensor, z: Tensor) -> Tensor:

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
+from .._scratch import scratch
 from ..continuous import ControlAffineSDE
 
 # On CPU the closed form wins where a step is small (measured against the step loop: 1.55× in
@@ -86,17 +87,21 @@ class Unicycle(ControlAffineSDE):
             return super().integrate(x0, controls, t0, dt)
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
         x0 = x0.expand(*batch, 4)
+        like = (controls.dtype, controls.device)
         # Speed and heading planar, (T+1, 2, *batch), so that cos and sin read and write contiguous
         # rows: with them interleaved in the state (stride 2 and 4), the whole integration took
         # 1.46× as long (512 × 3 unicycles, 20 steps, float64, 2 threads; the same numbers).
-        drive = x0.new_empty(T + 1, 2, *batch)
+        # The temporaries are kept buffers (torch_lsoc._scratch): fresh, they were most of the
+        # control update's page faults.
+        drive = scratch("unicycle.drive", (T + 1, 2, *batch), *like)
         drive[0] = x0[..., 2:].movedim(-1, 0)
         drive[1:] = controls.movedim(-1, 1)
-        speed_heading = (prefix @ drive.view(T + 1, -1)).view(T + 1, 2, *batch)
-        turn = x0.new_empty(2, T, *batch)
+        speed_heading = torch.mm(prefix, drive.view(T + 1, -1), out=scratch("unicycle.speed_heading", (T + 1, drive[0].numel()), *like))
+        speed_heading = speed_heading.view(T + 1, 2, *batch)
+        turn = scratch("unicycle.turn", (2, T, *batch), *like)
         torch.cos(speed_heading[:T, 1], out=turn[0])
         torch.sin(speed_heading[:T, 1], out=turn[1])
-        increments = x0.new_empty(T + 1, *batch, 4)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
+        increments = scratch("unicycle.increments", (T + 1, *batch, 4), *like)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
         increments[0] = x0
         torch.mul(turn.movedim(0, -1), speed_heading[:T, 0].unsqueeze(-1), out=increments[1:, ..., :2])
         increments[1:, ..., 2:] = controls
