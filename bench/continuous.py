@@ -121,10 +121,12 @@ class Workload:
         )
 
 
-def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
-    """Median seconds per call of each function, timed interleaved (one call of each per round),
-    so that load from other processes falls on every side alike, in an order rotated from one
-    round to the next, so that no function always runs right after the same other one."""
+def median_times(fns: dict, repeats: int, warmup: int = 3, consecutive: int = 1) -> dict:
+    """Median seconds per call of each function, timed interleaved so that load from other
+    processes falls on every side alike: in each round every function makes ``consecutive`` calls
+    in a row, in an order rotated from one round to the next, so that no function always runs
+    right after the same other one. ``consecutive > 1`` times the calls as a control loop makes
+    them, one update after another on warm caches; with 1, each call follows another side's."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
@@ -132,23 +134,30 @@ def median_times(fns: dict, repeats: int, warmup: int = 3) -> dict:
     names = list(fns)
     for r in range(repeats):
         for name in names[r % len(names):] + names[: r % len(names)]:
-            start = time.perf_counter()
-            fns[name]()
-            times[name].append(time.perf_counter() - start)
+            for _ in range(consecutive):
+                start = time.perf_counter()
+                fns[name]()
+                times[name].append(time.perf_counter() - start)
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def update_times(w: Workload, repeats: int) -> dict:
-    """Median seconds per control update at F = 1 and F = 8 on both sides (see the module doc).
+# Calls of one update in a row per round, for the timings "as a control loop calls it".
+CONSECUTIVE = 5
+
+
+def update_times(w: Workload, repeats: int, consecutive: int = 1) -> dict:
+    """Median seconds per control update at F = 1 and F = 8 on both sides (see the module doc),
+    ``consecutive`` calls of each in a row per round (:func:`median_times`).
 
     Each comparison is timed in rounds of its own contenders: ``MPPI_Batched`` faults in about
     22 MB of fresh pages a call (5 500 faults measured), which evicts the caches of whatever runs
-    next, and in the same rounds it slowed the F = 1 updates that followed it (ours 2.3 against
-    1.9 ms in rounds of the two F = 1 updates alone).
+    next; in the same rounds as it, the library's F = 1 update was measured at 2.3 ms against
+    1.9 ms in rounds of the two F = 1 updates alone.
     """
     ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
     theirs1 = w.theirs(w.h1)
-    f1 = median_times({"ours1": lambda: ours1.act(START, 0.0), "theirs1": lambda: theirs1.command(START)}, repeats)
+    f1 = median_times({"ours1": lambda: ours1.act(START, 0.0), "theirs1": lambda: theirs1.command(START)}, repeats,
+                      consecutive=consecutive)
     ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
     plan = torch.zeros(w.T, 6, dtype=F64)
     theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
@@ -158,7 +167,13 @@ def update_times(w: Workload, repeats: int) -> dict:
         "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
         "theirs8_separate": lambda: [c.command(START) for c in theirs8],
         "theirs8_batched": lambda: batched.command(start8),
-    }, repeats)
+    }, repeats, consecutive=consecutive)
+
+
+def update_ratios(t: dict) -> dict:
+    """F = 1 and F = 8 ratios theirs/ours of :func:`update_times`' medians (F = 8 against the faster of theirs)."""
+    return {"f1_ratio_theirs_over_ours": t["theirs1"] / t["ours1"],
+            "f8_ratio_theirs_over_ours": min(t["theirs8_separate"], t["theirs8_batched"]) / t["ours8"]}
 
 
 def episode(w, act, n_steps: int, seed: int) -> float:
@@ -247,7 +262,8 @@ def main():
     t = update_times(w, repeats)
     t_ours1, t_theirs1, t_ours8 = t["ours1"], t["theirs1"], t["ours8"]
     t_theirs8_separate, t_theirs8_batched = t["theirs8_separate"], t["theirs8_batched"]
-    t_theirs8 = min(t_theirs8_separate, t_theirs8_batched)
+    # The same updates as a control loop calls them: CONSECUTIVE calls of each in a row, on warm caches.
+    tc = update_times(w, max(1, repeats // CONSECUTIVE), consecutive=CONSECUTIVE)
     # The same update at train/continuous.py's defaults (configs/continuous/controller/path_integral.yaml
     # and Example 2's final-cost scale): few rollouts over the whole 20 s window.
     d = Workload(n_rollouts=16 if quick else 64, horizon=100, dt=0.2, lam=0.0125, sigma=(0.05, 0.025), scale=80.0)
@@ -267,14 +283,13 @@ def main():
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "workload": {"subsystem": [1, 2, 3], "nx": 12, "nu": 6, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam},
         "f1_update_s": {"ours": t_ours1, "theirs": t_theirs1},
-        "f1_ratio_theirs_over_ours": t_theirs1 / t_ours1,
         "f8_update_s": {"ours": t_ours8, "theirs_8_controllers": t_theirs8_separate, "theirs_mppi_batched": t_theirs8_batched},
-        "f8_ratio_theirs_over_ours": t_theirs8 / t_ours8,
+        **update_ratios(t),
+        "consecutive_calls": {"calls_in_a_row": CONSECUTIVE, "update_s": tc, **update_ratios(tc)},
         "experiment_defaults": {
             "workload": {"K": d.K, "horizon": d.T, "dt": d.dt, "lam": d.lam, "sigma": d.sigma, "final_cost_scale": d.scale},
             "update_s": td,
-            "f1_ratio_theirs_over_ours": td["theirs1"] / td["ours1"],
-            "f8_ratio_theirs_over_ours": min(td["theirs8_separate"], td["theirs8_batched"]) / td["ours8"],
+            **update_ratios(td),
         },
         "closed_loop": {"seeds": seeds, "steps": steps, "ours_mean_cost": statistics.fmean(ours_cost),
                         "theirs_mean_cost": statistics.fmean(theirs_cost), "ratio_ours_over_theirs": ratio,

@@ -74,8 +74,8 @@ class Unicycle(ControlAffineSDE):
 
         Speed and heading are driven by the controls alone, so their states are prefix sums
         ``x_0 + dt Σ_{s<n} v_s``: one matmul of ``(x_0, v_0, …, v_{T-1})`` with a lower-triangular
-        matrix. The positions are then prefix sums of ``dt · v_n (cos φ_n, sin φ_n)``, and the whole
-        state is one more such matmul of the start and the per-step increments. That replaces ``T``
+        matrix. The positions are then prefix sums of ``dt · v_n (cos φ_n, sin φ_n)``: one more such
+        matmul of the start position and the per-step increments. That replaces ``T``
         steps of several small ops each (the step loop's states to rounding: the sums are grouped
         differently).
         """
@@ -88,24 +88,27 @@ class Unicycle(ControlAffineSDE):
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
         x0 = x0.expand(*batch, 4)
         like = (controls.dtype, controls.device)
-        # Speed and heading planar, (T+1, 2, *batch), so that cos and sin read and write contiguous
-        # rows: with them interleaved in the state (stride 2 and 4), the whole integration took
-        # 1.46× as long (512 × 3 unicycles, 20 steps, float64, 2 threads; the same numbers).
+        # Planar, (T+1, 2, *batch), so that cos and sin read and write contiguous rows: with speed
+        # and heading interleaved in the state (stride 2 and 4), the whole integration took 1.46× as
+        # long (512 × 3 unicycles, 20 steps, float64, 2 threads; the same numbers). The positions'
+        # prefix sums take only their own two columns (0.91× the time of all four).
         # The temporaries are kept buffers (torch_lsoc._scratch): fresh, they were most of the
         # control update's page faults.
-        drive = scratch("unicycle.drive", (T + 1, 2, *batch), *like)
+        drive = scratch("unicycle.drive", (T + 1, 2, *batch), *like)  # (speed, heading) at 0, then (a, ω) of each step
         drive[0] = x0[..., 2:].movedim(-1, 0)
         drive[1:] = controls.movedim(-1, 1)
         speed_heading = torch.mm(prefix, drive.view(T + 1, -1), out=scratch("unicycle.speed_heading", (T + 1, drive[0].numel()), *like))
         speed_heading = speed_heading.view(T + 1, 2, *batch)
-        turn = scratch("unicycle.turn", (2, T, *batch), *like)
-        torch.cos(speed_heading[:T, 1], out=turn[0])
-        torch.sin(speed_heading[:T, 1], out=turn[1])
-        increments = scratch("unicycle.increments", (T + 1, *batch, 4), *like)  # (x_0, then (v cos φ, v sin φ, a, ω) of each step)
-        increments[0] = x0
-        torch.mul(turn.movedim(0, -1), speed_heading[:T, 0].unsqueeze(-1), out=increments[1:, ..., :2])
-        increments[1:, ..., 2:] = controls
-        return (prefix @ increments.view(T + 1, -1)).view(T + 1, *batch, 4)
+        turn = scratch("unicycle.turn", (T + 1, 2, *batch), *like)  # the position at 0, then (v cos φ, v sin φ) of each step
+        turn[0] = x0[..., :2].movedim(-1, 0)
+        torch.cos(speed_heading[:T, 1], out=turn[1:, 0])
+        torch.sin(speed_heading[:T, 1], out=turn[1:, 1])
+        turn[1:] *= speed_heading[:T, :1]
+        positions = torch.mm(prefix, turn.view(T + 1, -1), out=scratch("unicycle.positions", (T + 1, turn[0].numel()), *like))
+        states = x0.new_empty(T + 1, *batch, 4)
+        states[..., :2] = positions.view(T + 1, 2, *batch).movedim(1, -1)
+        states[..., 2:] = speed_heading.movedim(1, -1)
+        return states
 
     def __repr__(self) -> str:
         return "Unicycle()"
