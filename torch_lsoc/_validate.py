@@ -121,9 +121,9 @@ def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> N
 
 
 def check_finite(name: str, tensor: Tensor) -> None:
-    bad = ~torch.isfinite(tensor)
-    if bool(bad.any()):
-        index = tuple(int(i) for i in bad.nonzero()[0])
+    finite = torch.isfinite(tensor)
+    if not bool(finite.all()):
+        index = tuple(int(i) for i in (~finite).nonzero()[0])
         raise ValueError(f"{name} must be finite, got {tensor[index].item()} at index {index}")
 
 

@@ -108,7 +108,10 @@ class RecedingHorizonController:
         self.plan = self.plan[:steps]
         # The plan is this controller's own (zeros, or its last estimate shifted): no need to check it.
         components = self.estimator._estimate(x, t, self.plan, steps, check_proposal=False)
-        executed = components.task(self.task) if self.log_weights is None else compose_estimate_trusted(components, self.log_weights)
+        if self.log_weights is not None:
+            executed = compose_estimate_trusted(components, self.log_weights)
+        else:
+            executed = components if components.n_tasks == 1 else components.task(self.task)
         plan = executed.control_sequence[0]
         self.plan = torch.cat((plan[1:], torch.zeros_like(plan[:1])))
         return PolicyStep(plan[0], executed.log_z[0], executed.ess[0], components)

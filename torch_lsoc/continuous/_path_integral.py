@@ -45,7 +45,8 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         # R = λ(σσᵀ)⁻¹ in the Girsanov term and the weights e^{-S/λ} belong to one λ: at another,
         # the estimate is of no LSOC problem (and wrong by the likelihood ratio under a proposal).
         raise ValueError(f"lam = {lam} but the rollouts were drawn with noise of lam = {rollouts.lam}: estimate at the noise's lam")
-    log_w = -(rollouts.running_cost + rollouts.girsanov_cost + final_cost(rollouts.final_states)) / lam
+    # -(S)/λ as S/(-λ) in place (the same numbers: negation is exact).
+    log_w = torch.add(rollouts.running_cost + rollouts.girsanov_cost, final_cost(rollouts.final_states)).div_(-lam)
     K = log_w.shape[-1]
     log_norm = torch.logsumexp(log_w, dim=-1)
     unreachable = torch.isneginf(log_norm).unsqueeze(-1)
@@ -140,7 +141,7 @@ class PathIntegralEstimator:
         check_dtype("x", x)
         if x.ndim == 0 or x.shape[-1] != self.nx:
             raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
-        check_compatible(noise=self.noise, x=x)
+        check_compatible(noise=self.noise.sigma, x=x)  # the noise's tensors share sigma's dtype and device
         check_finite("x (state)", x)
 
     @staticmethod

@@ -148,8 +148,9 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     radius = u[0].neg_().log1p_().mul_(-2.0).sqrt_()
     angle = u[1].mul_(2.0 * math.pi)
     out = torch.empty(2, half, dtype=dtype)
-    torch.cos(angle, out=out[0]).mul_(radius)
-    torch.sin(angle, out=out[1]).mul_(radius)
+    torch.cos(angle, out=out[0])
+    torch.sin(angle, out=out[1])
+    out.mul_(radius)  # both halves in one pass
     return out.view(-1)[:n].view(shape)
 
 
