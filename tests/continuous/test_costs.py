@@ -50,6 +50,18 @@ def test_position_costs_on_a_batch_are_the_terms_written_out(members, pairs):
     torch.testing.assert_close(PairDistanceCost(3, pairs, pair_weights, 20.0, dtype=F64)(x), expected, rtol=1e-14, atol=0)
 
 
+def test_position_costs_without_offsets_are_the_weighted_distances():
+    # No offsets: nothing is subtracted (a pass saved), and the value is the weighted distances alone.
+    x = torch.randn(4, 5, 12, generator=torch.Generator().manual_seed(4), dtype=F64) * 10
+    position = lambda m: x[..., 4 * m : 4 * m + 2]  # noqa: E731
+    goal = GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, dtype=F64)
+    pair = PairDistanceCost(3, [[0, 2]], 1.5, dtype=F64)
+    assert not goal._has_offsets and not pair._has_offsets
+    torch.testing.assert_close(goal(x), 0.9 * (position(1) - torch.tensor([35.0, 20.0], dtype=F64)).norm(dim=-1), rtol=1e-14, atol=0)
+    torch.testing.assert_close(pair(x), 1.5 * (position(0) - position(2)).norm(dim=-1), rtol=1e-14, atol=0)
+    assert GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, 2.0, dtype=F64)._has_offsets
+
+
 def test_planar_norm_is_the_norm_and_keeps_its_gradient_at_zero():
     d = torch.randn(20, 64, 3, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
     torch.testing.assert_close(planar_norm(d), torch.linalg.vector_norm(d, dim=-1), rtol=1e-15, atol=0)

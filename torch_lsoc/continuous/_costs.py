@@ -48,7 +48,7 @@ class _PositionCost(TensorHolder):
 
     def _shifted(self, weighted: Tensor) -> Tensor:
         """``weighted − constant``, the offsets' sum: no pass where it is 0 (no offsets), the same numbers."""
-        return weighted - self.constant if self._offset else weighted
+        return weighted - self.constant if self._has_offsets else weighted
 
     def _positions(self, x: Tensor, members: Tensor | slice) -> Tensor:
         """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members`` (a tensor of
@@ -109,7 +109,7 @@ class GoalDistanceCost(_PositionCost):
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
         self.constant = (self.weights * self.offsets).sum()
-        self._offset = bool(self.constant != 0)  # settled once: no sync per call
+        self._has_offsets = bool(self.constant != 0)  # settled once: no sync per call
         self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
@@ -135,7 +135,7 @@ class PairDistanceCost(_PositionCost):
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
         self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
         self.constant = (self.weights * self.offsets).sum()
-        self._offset = bool(self.constant != 0)  # settled once: no sync per call
+        self._has_offsets = bool(self.constant != 0)  # settled once: no sync per call
         self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
