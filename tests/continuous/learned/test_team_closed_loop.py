@@ -54,6 +54,18 @@ def test_a_pair_that_follows_one_value_is_that_subsystems_own_closed_loop():
     assert costs[1].requires_grad
 
 
+@pytest.mark.parametrize("bad, message", [
+    (lambda x0: x0.float(), r"dtype mismatch: noise is torch.float64 but x0 is torch.float32"),
+    (lambda x0: x0.flatten(1), r"x0 must be a \(B, A, nx_a\) tensor, got \(6, 8\)"),
+])
+def test_a_start_of_another_dtype_or_shape_is_refused_by_name(bad, message):
+    graph, _, _, value, running = pair_problem()
+    x0 = torch.zeros(6, 2, 4, dtype=F64)
+    with pytest.raises((TypeError, ValueError), match=message):
+        team_closed_loop_costs(graph, Unicycle(), ControlNoise(SIGMA, 0.5), {1: value, 2: value}, {1: running, 2: running},
+                               bad(x0), dt=0.1, n_steps=2, follows=torch.zeros(6, dtype=torch.long))
+
+
 def test_a_pair_with_a_non_diagonal_sigma_is_that_subsystems_own_closed_loop():
     """The pair check with correlated channels: the team's controls and costs use the σ its paths are driven with."""
     graph, team, _, value, running = pair_problem()

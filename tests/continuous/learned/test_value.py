@@ -82,6 +82,11 @@ def test_conditioned_network_at_fixed_tasks_is_an_f_task_value():
         torch.testing.assert_close(grad[f], g_f[0], rtol=1e-14, atol=1e-12)
     # The built-in final condition is the family's final cost at those tasks.
     torch.testing.assert_close(fixed.log_z(x, 20.0), -family.tasks(targets)(x) / 0.0125, rtol=1e-14, atol=0)
+    # Its tasks are its own: a later in-place change of the caller's tensor does not reach them.
+    before = fixed.log_z(x, 3.0)
+    targets.add_(5.0)
+    torch.testing.assert_close(fixed.log_z(x, 3.0), before, rtol=0, atol=0)
+    targets.sub_(5.0)
     with pytest.raises(ValueError, match=r"params must be \(\*B, p\) with p = 4"):
         net.tasks(targets[:, :2])
     # As value_and_grad does: float32 targets would be rounded before a float64 network used them.

@@ -62,6 +62,9 @@ def team_closed_loop_costs(graph: AgentGraph, agent_dynamics: ControlAffineSDE, 
     members = graph.subsystems()
     if set(values) != set(members) or set(running) != set(members):
         raise ValueError(f"values and running need one entry per agent {sorted(members)}, got {sorted(values)} and {sorted(running)}")
+    if not isinstance(x0, Tensor) or x0.ndim != 3:
+        raise ValueError(f"x0 must be a (B, A, nx_a) tensor, got {tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__}")
+    check_compatible(noise=noise.sigma, x0=x0)  # before the networks meet it, whose errors would not name x0
     B, A, nx_a = x0.shape
     if A != graph.n_agents or nx_a != agent_dynamics.nx or follows.shape != (B,):
         raise ValueError(f"x0 must be (B, A, nx_a) = (B, {graph.n_agents}, {agent_dynamics.nx}) and follows (B,), "

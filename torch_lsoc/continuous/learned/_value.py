@@ -460,7 +460,8 @@ class TaskValues:
     """A :class:`ConditionedValueNetwork` at ``F`` fixed parameter vectors: ``(F, *B)`` values."""
 
     def __init__(self, network: ConditionedValueNetwork, params: Tensor):
-        self.network, self.params = network, params
+        # Its own copy: a later in-place change of the caller's tensor must not change its tasks.
+        self.network, self.params = network, params.clone()
         self.n_tasks, self.nx, self.lam, self.t_final = params.shape[0], network.nx, network.lam, network.t_final
 
     @property
