@@ -109,7 +109,8 @@ def mixing_weights(log_values: Tensor, log_weights: Tensor, *, checked: bool = F
     """Per-state mixing weights ``W_f = softmax_f(log w_f + log_values^f)``: ``(F, *B) -> (F, *B)``.
 
     ``log_values`` is ``log G[Z^f]`` in discrete time (Theorem 1) and ``log Z^f(x, t)`` in
-    continuous time (Theorem 2).
+    continuous time (Theorem 2). NaN at a state where every ``log w_f + log_values^f`` is ``-inf``:
+    no component reaches an exit there, and the mix is undefined (the composite ``log Z`` is ``-inf``).
     """
     return torch.softmax(_check_log_weights(log_values, log_weights, checked) + log_values, dim=0)
 
