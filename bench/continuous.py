@@ -18,6 +18,8 @@ the closed-loop cost is positive, so its ratio means something.
 Running costs: pytorch-mppi charges ``q`` of the state after each step, the library of the state
 before it (the left-point rule its closed-loop cost is scored with), so the two plans differ (the
 first control by 14 % on the same rollouts) while the closed-loop cost ratio moved by 0.2 % at most.
+``consecutive_calls``: (a) and (b) again with 5 updates of each side in a row per round, as a
+    control loop calls them (warm caches); in (a) and (b) every call follows the other side's.
 (a'), (b') the same two update timings at train/continuous.py's default controller (K = 64, the
     whole 100-step window, dt = 0.2, λ = 0.0125, σ = (0.05, 0.025), final-cost scale 80):
     ``experiment_defaults``. Few rollouts over long windows: per-step overhead weighs more here.
