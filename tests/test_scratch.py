@@ -40,6 +40,18 @@ def test_each_thread_has_its_own_buffers():
     assert there[0] != here
 
 
+def test_requests_inside_a_torch_func_transform_are_not_kept():
+    # A kept buffer made outside the transform is a captured tensor there, which it may not write.
+    kept = scratch("test.g", (8,), torch.float64, CPU)
+
+    def uses_scratch(x):
+        scratch("test.g", (8,), torch.float64, CPU).fill_(1.0)  # the captured buffer would raise here
+        return x.sum()
+
+    torch.func.grad(uses_scratch)(torch.ones(3))
+    assert scratch("test.g", (8,), torch.float64, CPU).data_ptr() == kept.data_ptr()  # kept outside it still
+
+
 def test_large_requests_are_not_kept():
     a = scratch("test.e", (MAX_ELEMENTS + 1,), torch.float64, CPU)
     b = scratch("test.e", (MAX_ELEMENTS + 1,), torch.float64, CPU)

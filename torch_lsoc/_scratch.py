@@ -21,6 +21,7 @@ import threading
 
 import torch
 from torch import Tensor
+from torch._C._functorch import maybe_current_level
 
 # Buffers up to this many elements are kept (8 MB in float64); a larger temporary is an ordinary
 # allocation, so that one large call does not leave its memory held by every thread that made it.
@@ -31,14 +32,17 @@ _local = threading.local()
 
 def scratch(site: str, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
     """An uninitialised ``shape`` tensor for ``site``'s temporaries: a view of this thread's kept
-    buffer for ``site`` on CPU (grown when too small), a new tensor elsewhere or above :data:`MAX_ELEMENTS`.
+    buffer for ``site`` on CPU (grown when too small), a new tensor elsewhere, above
+    :data:`MAX_ELEMENTS` or inside a ``torch.func`` transform.
 
     Keyed also by dtype and by inference mode: a buffer made under ``torch.inference_mode`` is an
     inference tensor, which may not be written outside it.
     """
     n = math.prod(shape)
     device = torch.device(device)
-    if device.type != "cpu" or n > MAX_ELEMENTS:
+    # Inside a torch.func transform (grad, jvp, vmap) a kept buffer made outside it is a captured
+    # tensor, which the transform refuses to see written in place.
+    if device.type != "cpu" or n > MAX_ELEMENTS or maybe_current_level() is not None:
         return torch.empty(shape, dtype=dtype, device=device)
     buffers = getattr(_local, "buffers", None)
     if buffers is None:

@@ -62,6 +62,23 @@ def test_position_costs_without_offsets_are_the_weighted_distances():
     assert GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, 2.0, dtype=F64)._has_offsets
 
 
+def test_offsets_that_cancel_in_the_weighted_sum_keep_the_weights_and_offsets_gradients():
+    # Offsets (2, -2) at weights (1, 1) sum to 0, but d/dw_g is Σ (distance_g − offset_g); zero
+    # offsets that require grad have d/do_g = −Σ w_g.
+    x = torch.randn(4, 12, generator=torch.Generator().manual_seed(0), dtype=F64)
+    goals = torch.tensor([[35.0, 20.0], [5.0, 5.0]], dtype=F64)
+    distance = torch.stack([(x[:, 0:2] - goals[0]).norm(dim=-1), (x[:, 4:6] - goals[1]).norm(dim=-1)], -1)
+    weights, offsets = torch.tensor([1.0, 1.0], dtype=F64, requires_grad=True), torch.tensor([2.0, -2.0], dtype=F64)
+    (grad,) = torch.autograd.grad(GoalDistanceCost(3, [0, 1], goals, weights, offsets, dtype=F64)(x).sum(), weights)
+    torch.testing.assert_close(grad, (distance - offsets).sum(0), rtol=1e-14, atol=0)
+    zero = torch.zeros(2, dtype=F64, requires_grad=True)
+    weights = torch.tensor([0.9, 0.5], dtype=F64)
+    (grad,) = torch.autograd.grad(GoalDistanceCost(3, [0, 1], goals, weights, zero, dtype=F64)(x).sum(), zero)
+    torch.testing.assert_close(grad, -4 * weights, rtol=1e-15, atol=0)
+    (grad,) = torch.autograd.grad(PairDistanceCost(3, [[0, 1]], 1.5, zero[:1], dtype=F64)(x).sum(), zero)
+    torch.testing.assert_close(grad, torch.tensor([-6.0, 0.0], dtype=F64), rtol=1e-15, atol=0)
+
+
 def test_planar_norm_is_the_norm_and_keeps_its_gradient_at_zero():
     d = torch.randn(20, 64, 3, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
     torch.testing.assert_close(planar_norm(d), torch.linalg.vector_norm(d, dim=-1), rtol=1e-15, atol=0)

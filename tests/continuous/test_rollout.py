@@ -172,6 +172,41 @@ def test_a_proposal_that_requires_grad_gets_the_girsanov_terms_gradient():
     torch.testing.assert_close(grad, expected, rtol=1e-12, atol=1e-9)
 
 
+def _statistic(sigma, proposal):
+    """A rollout statistic with every draw in it: the mean squared final state plus the mean Girsanov cost."""
+    dyn = LinearSDE(torch.zeros(2, 2, dtype=F64), torch.eye(2, dtype=F64))
+    r = sample_rollouts(dyn, ControlNoise(sigma, 1.0), torch.zeros(2, dtype=F64), dt=0.1, horizon=10, n_rollouts=4096,
+                        proposal=proposal, generator=torch.Generator().manual_seed(0))
+    return r.final_states.square().mean() + r.girsanov_cost.mean()
+
+
+@pytest.mark.parametrize("proposal", [None, torch.full((10, 2), 0.3, dtype=F64)], ids=["passive", "open loop"])
+def test_a_noise_that_requires_grad_gets_its_gradient(proposal):
+    # The controls take the draws' memory only where no autograd tracks an operand: against central
+    # differences on the same draws (a smooth statistic: error about eps² ~ 1e-10 of it).
+    sigma = torch.tensor([0.7, 1.3], dtype=F64, requires_grad=True)
+    (grad,) = torch.autograd.grad(_statistic(sigma, proposal), sigma)
+    eps = 1e-5
+    for c in range(2):
+        step = torch.zeros(2, dtype=F64)
+        step[c] = eps
+        fd = (_statistic(sigma.detach() + step, proposal) - _statistic(sigma.detach() - step, proposal)) / (2 * eps)
+        torch.testing.assert_close(grad[c], fd, rtol=1e-7, atol=1e-9)
+
+
+# torch.func's first use scripts a helper with torch.jit.script, which warns that it is deprecated.
+@pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
+def test_forward_mode_through_an_open_loop_proposal_is_its_directional_derivative():
+    # The controls must not take the draws' memory under forward mode, and the kept buffers made
+    # outside the transform (by the central differences, first) must not be written inside it.
+    sigma, proposal = torch.tensor([0.7, 1.3], dtype=F64), torch.full((10, 2), 0.3, dtype=F64)
+    direction = torch.ones_like(proposal)
+    eps = 1e-5
+    fd = (_statistic(sigma, proposal + eps * direction) - _statistic(sigma, proposal - eps * direction)) / (2 * eps)
+    _, jvp = torch.func.jvp(lambda p: _statistic(sigma, p), (proposal,), (direction,))
+    torch.testing.assert_close(jvp, fd, rtol=1e-7, atol=1e-9)
+
+
 @pytest.mark.parametrize("steps", [1, 4])
 def test_an_open_loop_proposal_of_another_number_of_steps_is_refused(steps):
     # One step would broadcast over the horizon while its Girsanov term ½ûᵀRû dt counted once.

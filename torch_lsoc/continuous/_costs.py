@@ -47,7 +47,7 @@ class _PositionCost(TensorHolder):
         self.position_dims = position_slice(position_dims, self.nx_member)
 
     def _shifted(self, weighted: Tensor) -> Tensor:
-        """``weighted − constant``, the offsets' sum: no pass where it is 0 (no offsets), the same numbers."""
+        """``weighted − constant``, the weighted offsets' sum: no pass without offsets, the same numbers."""
         return weighted - self.constant if self._has_offsets else weighted
 
     def _positions(self, x: Tensor, members: Tensor | slice) -> Tensor:
@@ -62,6 +62,13 @@ class _PositionCost(TensorHolder):
         """
         positions = x.unflatten(-1, (self.n_members, self.nx_member))[..., self.position_dims]
         return positions[..., members, :] if isinstance(members, slice) else positions.index_select(-2, members)
+
+
+def _has_offsets(offsets: Tensor) -> bool:
+    """Whether a cost's offsets are subtracted: unless every one is 0 and none needs its gradient
+    (settled once, no sync per call). Not whether their weighted sum is 0: that sum can cancel
+    while the weights' gradient still needs the offsets (weights (1, 1), offsets (2, -2))."""
+    return offsets.requires_grad or bool((offsets != 0).any())
 
 
 def member_slice(members: Tensor) -> Tensor | slice:
@@ -109,7 +116,7 @@ class GoalDistanceCost(_PositionCost):
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
         self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = bool(self.constant != 0)  # settled once: no sync per call
+        self._has_offsets = _has_offsets(self.offsets)
         self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
@@ -135,7 +142,7 @@ class PairDistanceCost(_PositionCost):
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
         self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
         self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = bool(self.constant != 0)  # settled once: no sync per call
+        self._has_offsets = _has_offsets(self.offsets)
         self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+from torch._C._functorch import is_functorch_wrapped_tensor
+from torch.autograd import forward_ad
 
 from .._scratch import scratch
 from ._dynamics import ControlAffineSDE
@@ -107,11 +109,11 @@ def sample_rollouts(
             if proposal.shape[0] != T:  # one step would broadcast over all T, its ½ûᵀRû dt counted once
                 raise ValueError(f"an open-loop proposal must have horizon = {T} steps, got shape {tuple(proposal.shape)}")
             u_hat = (proposal if proposal.ndim > 2 else proposal.reshape(T, *(1,) * len(batch), nu)).unsqueeze(-2)
-            girsanov = (0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1))
-                        + math.sqrt(dt) * _noise_term(u_hat @ noise.weight_sigma, z))
+            drive = u_hat @ noise.weight_sigma
+            girsanov = 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1)) + math.sqrt(dt) * _noise_term(drive, z)
             # z is done with once the noise term has it, so the controls may take its memory, unless
-            # autograd saved z for a proposal's gradient (the noise term's matmul does).
-            controls = _noise_velocity(noise, z, dt, plus=u_hat, in_place=not (torch.is_grad_enabled() and u_hat.requires_grad))
+            # autograd saved z for the drive's gradient (the noise term's matmul does).
+            controls = _noise_velocity(noise, z, dt, plus=u_hat, in_place=_untracked(drive))
         # Open loop: the whole horizon at once (a model with a closed form takes a few passes, not T steps).
         states = dynamics.integrate(x, controls, t0, dt)
     if running_cost is None:
@@ -155,14 +157,23 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
 
 
 def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None, in_place: bool = False) -> Tensor:
-    """``σ z / √dt`` (``+ plus``, broadcast), in one pass where ``σ`` is diagonal; ``in_place``: into
-    ``z``'s memory there (the same numbers: one fewer buffer of the draws' size to allocate and fill)."""
+    """``σ z / √dt`` (``+ plus``, broadcast), in one pass where ``σ`` is diagonal; ``in_place``: the
+    caller is done with ``z``, so the result may take its memory there (the same numbers: one fewer
+    buffer of the draws' size to allocate and fill), where no autograd tracks an operand."""
     if not noise.diagonal:
         out = z @ (noise.sigma.T / math.sqrt(dt))
         return out if plus is None else out.add_(plus)
     scale = noise.sigma_diagonal / math.sqrt(dt)
-    out = z if in_place else None
+    out = z if in_place and _untracked(z, scale, *(() if plus is None else (plus,))) else None
     return torch.mul(z, scale, out=out) if plus is None else torch.addcmul(plus, z, scale, out=out)
+
+
+def _untracked(*tensors: Tensor) -> bool:
+    """No autograd tracks ``tensors``, in reverse or forward mode (``torch.func``'s transforms
+    included): only then may an ``out=`` take their memory, which autograd refuses or, for a saved
+    tensor, finds changed at backward."""
+    return not any(t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None
+                   for t in tensors)
 
 
 def _noise_term(drive: Tensor, z: Tensor) -> Tensor:
