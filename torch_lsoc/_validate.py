@@ -120,6 +120,12 @@ def check_shape(name: str, tensor: Tensor, expected: tuple, what: str = "") -> N
         raise ValueError(f"{name} must have shape {shown}{what}, got {tuple(tensor.shape)}")
 
 
+def check_state_size(x: Tensor, nx: int) -> None:
+    """``x`` is ``(*B, nx)``, or a ValueError names both."""
+    if x.ndim == 0 or x.shape[-1] != nx:
+        raise ValueError(f"x must have shape (*B, nx) with nx = {nx}, got {tuple(x.shape)}")
+
+
 def check_finite(name: str, tensor: Tensor) -> None:
     finite = torch.isfinite(tensor)
     if not bool(finite.all()):

@@ -13,6 +13,18 @@ from torch import Tensor
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_shape
 
 
+def check_running_cost(name: str, running_cost, probe: Tensor) -> None:
+    """``q`` maps ``(*B, nx) -> (*B,)``, evaluated once on the two ``probe (2, nx)`` states
+    (``None``: no running cost): a ``(*B, 1)`` or summed output would broadcast against the
+    rollouts' or losses' batch."""
+    if running_cost is None:
+        return
+    q = running_cost(probe, 0.0)
+    if not isinstance(q, Tensor) or q.shape != (2,):
+        raise ValueError(f"{name} must map (*B, nx) to (*B,) = (2,) on a (2, {probe.shape[-1]}) probe, "
+                         f"got {tuple(q.shape) if isinstance(q, Tensor) else type(q).__name__}")
+
+
 def member_positions(x: Tensor, n_members: int, nx_member: int, position_dims: slice) -> Tensor:
     """Positions of the members of a stacked state: ``(*B, M*nx_a) -> (*B, M, len(position_dims))``."""
     return x.unflatten(-1, (n_members, nx_member))[..., position_dims]

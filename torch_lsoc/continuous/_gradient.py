@@ -12,7 +12,7 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor
 
-from .._validate import check_compatible, check_dtype
+from .._validate import check_compatible, check_dtype, check_state_size
 from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
 from ._noise import ControlNoise
@@ -91,8 +91,7 @@ class GradientDesirability:
         """``x (*B, nx)`` -> ``log_z (F, *B)``, ``control (F, *B, nu)`` (no ESS: nothing is sampled); ``x`` of
         another size, dtype or device than the dynamics and noise is refused, naming both."""
         check_dtype("x", x)
-        if x.ndim == 0 or x.shape[-1] != self.nx:
-            raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
+        check_state_size(x, self.nx)
         check_compatible(noise=self.noise, x=x)
         log_z, grad = task_gradients(lambda xg: self.log_z_fn(xg, t), x, self.n_tasks)
         return DesirabilityEstimate(log_z=log_z, control=lsoc_control(grad, x, self.dynamics, self.noise))

@@ -19,7 +19,9 @@ from .._validate import (
     check_finite,
     check_positive_float,
     check_positive_int,
+    check_state_size,
 )
+from ._costs import check_running_cost
 from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
 from ._final_costs import ComposedFinalCost
@@ -133,14 +135,12 @@ class PathIntegralEstimator:
             self.n_tasks = h.shape[0]
         if h.shape != (self.n_tasks, 2):
             raise ValueError(f"final_cost must map (*B, nx) to (F, *B) = ({self.n_tasks}, 2) on a (2, {self.nx}) probe, got {tuple(h.shape)}")
-        if self.running_cost is not None and (q := self.running_cost(probe, 0.0)).shape != (2,):
-            raise ValueError(f"running_cost must map (*B, nx) to (*B,) = (2,) on a (2, {self.nx}) probe, got {tuple(q.shape)}")
+        check_running_cost("running_cost", self.running_cost, probe)
 
     def check_state(self, x: Tensor) -> None:
         """``x`` must be a finite ``(*B, nx)`` tensor of the noise's dtype and device."""
         check_dtype("x", x)
-        if x.ndim == 0 or x.shape[-1] != self.nx:
-            raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
+        check_state_size(x, self.nx)
         check_compatible(noise=self.noise.sigma, x=x)  # the noise's tensors share sigma's dtype and device
         check_finite("x (state)", x)
 

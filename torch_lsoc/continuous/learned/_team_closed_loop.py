@@ -30,6 +30,7 @@ from ..._atomic import write_atomic
 from ..._graph import AgentGraph
 from ..._safe_load import load_checked
 from ..._validate import check_compatible, check_positive_float, check_positive_int, grid_steps
+from .._costs import check_running_cost
 from .._dynamics import ControlAffineSDE
 from .._gradient import lsoc_control
 from .._noise import ControlNoise
@@ -39,7 +40,7 @@ from ._checkpoint import check_same_config, network_record, resume_mismatch
 from ._losses import check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths
 from ._team import subsystem_models
-from ._training import TrainingDiverged, check_running_cost, step_done
+from ._training import TrainingDiverged, step_done
 
 STATE_FORMAT = "torch_lsoc.team_closed_loop_state/1"
 
@@ -175,7 +176,7 @@ class TeamClosedLoopTrainer:
         for j, value in self.values.items():
             if value.nx != self.models[j][0].nx:
                 raise ValueError(f"subsystem {j}'s value takes nx = {value.nx}, its subsystem's joint state has nx = {self.models[j][0].nx}")
-            check_running_cost(f"subsystem {j}'s running cost", self.running[j], value)
+            check_running_cost(f"subsystem {j}'s running cost", self.running[j], value.x_mean.new_ones(2, value.nx))
             if (tasks is None) != (value.n_params == 0) or (tasks is not None and tasks.n_params * len(self.members[j]) != value.n_params):
                 raise ValueError(f"subsystem {j}'s value takes p = {value.n_params} task parameters, its {len(self.members[j])} members' "
                                  f"tasks give {'none' if tasks is None else tasks.n_params * len(self.members[j])}")

@@ -27,6 +27,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from ..._validate import as_float, check_compatible, check_finite, check_positive_float, check_positive_int, grid_steps
+from .._costs import check_running_cost
 from ._checkpoint import check_same_config, read_checkpoint, resume_mismatch, save_checkpoint
 from ._losses import LOSSES, check_quadrature, path_loss, step_terms
 from ._paths import TrainingPaths, own_paths, sample_training_paths
@@ -176,18 +177,6 @@ def exploration_vector(value, nu: int, like, name: str = "exploration") -> torch
     return std.repeat(nu // std.numel())
 
 
-def check_running_cost(name: str, running_cost, network) -> None:
-    """``q`` maps ``(*B, nx) -> (*B,)``, evaluated once on two probe states (``None``: no running cost):
-    a ``(*B, 1)`` or summed output would broadcast against the losses' ``(F, N, B)`` terms."""
-    if running_cost is None:
-        return
-    probe = network.x_mean.new_ones(2, network.nx)
-    q = running_cost(probe, 0.0)
-    if not isinstance(q, Tensor) or q.shape != (2,):
-        raise ValueError(f"{name} must map (*B, nx) to (*B,) = (2,) on a (2, {network.nx}) probe, "
-                         f"got {tuple(q.shape) if isinstance(q, Tensor) else type(q).__name__}")
-
-
 class TrainingDiverged(RuntimeError):
     """The loss or its gradient stopped being finite; the last good checkpoint is kept."""
 
@@ -260,7 +249,8 @@ class ValueTrainer:
             raise ValueError(f"tasks give p = {tasks.n_params} parameters, the network takes {network.n_params}")
         check_compatible(network=network, final_cost=network.final_cost, noise=noise, dynamics=dynamics, running_cost=running_cost,
                          tasks=tasks)
-        check_running_cost("running_cost", running_cost, network)
+        # A (*B, 1) or summed q would broadcast against the losses' (F, N, B) terms.
+        check_running_cost("running_cost", running_cost, network.x_mean.new_ones(2, network.nx))
         if config.ito_correction and not hasattr(network.final_cost, "value_and_grad"):
             # Its gradient would come from autograd, detached: the Hessian products would miss h's part.
             raise ValueError(f"ito_correction needs a final cost with a closed-form value_and_grad (the Hessian products "

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..._validate import TensorHolder, check_compatible, check_finite, check_positive_float
+from ..._validate import TensorHolder, check_compatible, check_finite, check_positive_float, check_state_size
 from .._gradient import autograd_on, ordinary, task_gradients
 from ._mlp import GradientMLP, mlp_forward, mlp_forward_and_input_grad, summed_layers
 from ._quadratic import TimeQuadratic
@@ -194,8 +194,7 @@ class _LearnedValue(nn.Module):
         return out
 
     def _check_input(self, x: Tensor) -> None:
-        if x.ndim == 0 or x.shape[-1] != self.nx:
-            raise ValueError(f"x must have shape (*B, nx) with nx = {self.nx}, got {tuple(x.shape)}")
+        check_state_size(x, self.nx)
         if x.dtype != self.dtype or x.device != self.device:
             raise TypeError(f"x is {x.dtype} on {x.device} but the network is {self.dtype} on {self.device}")
         if self.__dict__.get("_final_cost_checked") != (self.dtype, self.device):  # once per dtype and device
