@@ -164,15 +164,15 @@ def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | No
         out = z @ (noise.sigma.T / math.sqrt(dt))
         return out if plus is None else out.add_(plus)
     scale = noise.sigma_diagonal / math.sqrt(dt)
-    out = z if in_place and _untracked(z, scale, *(() if plus is None else (plus,))) else None
+    out = z if in_place and _untracked(z, scale, plus) else None
     return torch.mul(z, scale, out=out) if plus is None else torch.addcmul(plus, z, scale, out=out)
 
 
-def _untracked(*tensors: Tensor) -> bool:
-    """No autograd tracks ``tensors``, in reverse or forward mode (``torch.func``'s transforms
-    included): only then may an ``out=`` take their memory, which autograd refuses or, for a saved
-    tensor, finds changed at backward."""
-    return not any(t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None
+def _untracked(*tensors: Tensor | None) -> bool:
+    """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
+    (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
+    autograd refuses or, for a saved tensor, finds changed at backward."""
+    return not any(t is not None and (t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
                    for t in tensors)
 
 
