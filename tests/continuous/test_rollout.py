@@ -1,15 +1,18 @@
 """Euler–Maruyama rollouts: left-point running cost, Girsanov terms, generator determinism."""
 
 import math
+from statistics import NormalDist
 
 import pytest
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, sample_rollouts
-from torch_lsoc.continuous._rollout import BOX_MULLER_MIN, standard_normal
+from torch_lsoc.continuous._rollout import INVERSE_CDF_MIN, normal_quantile_, standard_normal
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
+
+EPS = torch.finfo(F64).eps
 
 
 def brownian(nu=2):
@@ -118,7 +121,7 @@ def test_time_invariant_running_cost_evaluated_once_equals_per_step_sum(store_st
     assert not SumCost(q, lambda x, t: x[..., 0] * t).time_invariant
 
 
-@pytest.mark.parametrize("n", [BOX_MULLER_MIN - 1, 200_001])  # below the vectorised transform's threshold, and an odd size above it
+@pytest.mark.parametrize("n", [INVERSE_CDF_MIN - 1, 200_001])  # below the inverse CDF's threshold, and an odd size above it
 def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
     z = standard_normal((n,), torch.Generator().manual_seed(5), F64, torch.device("cpu"))
     assert z.shape == (n,) and z.dtype == F64 and bool(torch.isfinite(z).all())
@@ -133,12 +136,24 @@ def test_standard_normal_draws_are_standard_normal_and_reproducible(n):
         assert abs((z <= c).double().mean().item() - p) < 5 * math.sqrt(p * (1 - p) / n)
 
 
-def test_standard_normal_pairs_are_independent_and_float32_is_torch_randn():
+def test_standard_normal_is_the_quantile_of_each_uniform_and_float32_is_torch_randn():
     n = 100_000
     z = standard_normal((2, n), torch.Generator().manual_seed(6), F64, torch.device("cpu"))
-    # The two halves are the cos and sin of the same pairs: uncorrelated, and so are their squares.
-    for a, b in ((z[0], z[1]), (z[0] ** 2, z[1] ** 2)):
-        assert abs(torch.corrcoef(torch.stack((a, b)))[0, 1].item()) < 5 / math.sqrt(n)
+    u = torch.rand((2, n), generator=torch.Generator().manual_seed(6), dtype=F64)
+    # One draw per uniform, the quantile of its cell's midpoint, against Python's own inverse CDF
+    # (Wichura's AS 241, about 1e-16 relative): within 4 roundings, both errors included.
+    def quantile(k: int) -> float:  # of the midpoint (k + ½) 2⁻⁵³, which float64 holds exactly below ½
+        return NormalDist().inv_cdf((k + 0.5) * 2.0**-53) if k < 2**52 else -quantile(2**53 - 1 - k)
+
+    for k in (0, 1, 7, 2**52 - 1, 2**52, 2**53 - 2, 2**53 - 1):  # the extreme cells and those at 1/2
+        exact = quantile(k)
+        assert abs(normal_quantile_(torch.tensor([k * 2.0**-53], dtype=F64)).item() - exact) <= 4 * EPS * abs(exact)
+    sample = torch.tensor([quantile(int(k)) for k in (u.flatten()[:5000] * 2.0**53).tolist()], dtype=F64)
+    assert bool(((z.flatten()[:5000] - sample).abs() <= 4 * EPS * sample.abs()).all())
+    # Consecutive draws come from consecutive uniforms: uncorrelated, and so are their squares.
+    flat = z.flatten()
+    for a, b in ((flat[:-1], flat[1:]), (flat[:-1] ** 2, flat[1:] ** 2)):
+        assert abs(torch.corrcoef(torch.stack((a, b)))[0, 1].item()) < 5 / math.sqrt(2 * n)
     f32 = standard_normal((3, 5000), torch.Generator().manual_seed(7), torch.float32, torch.device("cpu"))
     assert torch.equal(f32, torch.randn((3, 5000), generator=torch.Generator().manual_seed(7), dtype=torch.float32))
 

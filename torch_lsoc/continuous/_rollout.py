@@ -15,15 +15,14 @@ from torch import Tensor
 from torch._C._functorch import is_functorch_wrapped_tensor
 from torch.autograd import forward_ad
 
-from .._scratch import scratch
 from ._dynamics import ControlAffineSDE
 from ._noise import ControlNoise
 
 Proposal = Tensor | Callable[[Tensor, float], Tensor] | None
 
-# Below this many draws the vectorised transform's few extra operations cost more than they save
-# (break-even measured near 4096 draws on 2 threads and 5000 on 1).
-BOX_MULLER_MIN = 8192
+# Below this many draws the inverse CDF's four operations cost more than torch.randn's scalar loop
+# (break-even measured between 512 and 1024 draws on 2 threads: 8.4 against 7.9 µs at 512).
+INVERSE_CDF_MIN = 1024
 
 
 @dataclass(frozen=True)
@@ -133,27 +132,27 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
                     device: torch.device) -> Tensor:
     """Independent ``N(0, 1)`` draws of ``shape`` from ``generator``.
 
-    On CPU in float64, ``torch.randn`` turns its uniforms into normals one pair at a time in scalar
-    code, on one thread; here the same Box–Muller transform ``√(−2 log(1 − u₁)) (cos 2πu₂, sin 2πu₂)``
-    runs as vectorised tensor operations on torch's uniforms (``u ∈ [0, 1)``, so the logarithm is
-    finite): exact normals, in 0.56 of ``torch.randn``'s time for 20 × 512 × 6 draws on 2 threads
-    (1.07 against 1.91 ms on the idle machine) and 0.73 on 1 thread. Elsewhere (fewer draws;
-    float32, whose ``randn`` is vectorised on CPU; CUDA) it is ``torch.randn``.
+    On CPU in float64, ``torch.randn`` turns its uniforms into normals by the Box–Muller transform
+    in scalar code, on one thread; here each of torch's uniforms ``u = k 2⁻⁵³`` gives one normal by
+    the inverse CDF, ``√2 erfinv(2u − 1 + 2⁻⁵³)``: the quantile of the midpoint ``(k + ½) 2⁻⁵³`` of
+    the uniform's cell, so the draws are symmetric about 0, finite (at most 8.29 in magnitude) and
+    within 1.2 roundings of the exact quantile (checked against a 40-digit ``erfinv`` at 22 400
+    cells, the extreme ones included). One vectorised pass that runs on every thread, where the
+    Box–Muller transform as tensor operations took six passes of half the size, each below torch's
+    grain for a second thread: 20 × 512 × 6 draws took 312 µs against 639 µs for that transform and
+    795 µs for ``torch.randn`` (2 threads, interleaved in one process), 10.8 against 14.4 µs for
+    ``torch.randn`` at 1024 draws. Elsewhere (fewer draws; float32, whose ``randn`` is vectorised on
+    CPU; CUDA) it is ``torch.randn``.
     """
-    n = math.prod(shape)
-    if device.type != "cpu" or dtype != torch.float64 or n < BOX_MULLER_MIN:
+    if device.type != "cpu" or dtype != torch.float64 or math.prod(shape) < INVERSE_CDF_MIN:
         return torch.randn(shape, generator=generator, dtype=dtype, device=device)
-    half = (n + 1) // 2
-    # The uniforms are a kept buffer (torch_lsoc._scratch), the radius computed in it in place: fresh
-    # temporaries here were part of the control update's page faults.
-    u = torch.rand(2, half, generator=generator, dtype=dtype, out=scratch("normal.uniforms", (2, half), dtype, device))
-    radius = u[0].neg_().log1p_().mul_(-2.0).sqrt_()
-    angle = u[1].mul_(2.0 * math.pi)
-    out = torch.empty(2, half, dtype=dtype)
-    torch.cos(angle, out=out[0])
-    torch.sin(angle, out=out[1])
-    out.mul_(radius)  # both halves in one pass
-    return out.view(-1)[:n].view(shape)
+    return normal_quantile_(torch.rand(shape, generator=generator, dtype=dtype))
+
+
+def normal_quantile_(u: Tensor) -> Tensor:
+    """``u = k 2⁻⁵³`` (float64 uniforms in ``[0, 1)``) -> ``Φ⁻¹((k + ½) 2⁻⁵³)``, in place."""
+    # 2u − (1 − 2⁻⁵³) = (2k + 1 − 2⁵³) 2⁻⁵³: exact (an odd integer below 2⁵³ times a power of 2), never ±1.
+    return u.mul_(2.0).sub_(1.0 - 2.0**-53).erfinv_().mul_(math.sqrt(2.0))
 
 
 def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None, in_place: bool = False) -> Tensor:
