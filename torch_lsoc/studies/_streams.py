@@ -14,8 +14,9 @@ with, so their numbers reproduce; two purposes can meet on one seed, which
   composites and the replays under the fresh disturbance: episode 0's disturbance (and, with
   three tasks, episode 1's) comes from the uniforms that component 2's (3's) controller drew its
   first step's rollout noise from: in float32 on CPU the first numbers are equal; in float64 on
-  CPU the rollouts' Box–Muller normals (:func:`~torch_lsoc.continuous._rollout.standard_normal`)
-  share their radii with them.
+  CPU the rollouts' normals (:func:`~torch_lsoc.continuous._rollout.standard_normal`, the
+  inverse CDF of each uniform) come from the uniforms that ``torch.randn`` turns into the
+  disturbance (by the Box–Muller transform, in blocks of 16).
 """
 
 from __future__ import annotations
