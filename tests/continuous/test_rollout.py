@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torch_lsoc.continuous import ControlNoise, LinearSDE, TeamDynamics, sample_rollouts
-from torch_lsoc.continuous._rollout import INVERSE_CDF_MIN, normal_quantile_, standard_normal
+from torch_lsoc.continuous._rollout import INVERSE_CDF_MIN, centred_uniforms, normal_quantile_, standard_normal
 from torch_lsoc.models import Unicycle
 
 from .oracles import F64
@@ -145,9 +145,11 @@ def test_standard_normal_is_the_quantile_of_each_uniform_and_float32_is_torch_ra
     def quantile(k: int) -> float:  # of the midpoint (k + ½) 2⁻⁵³, which float64 holds exactly below ½
         return NormalDist().inv_cdf((k + 0.5) * 2.0**-53) if k < 2**52 else -quantile(2**53 - 1 - k)
 
+    # The generator's uniforms u = k 2⁻⁵³, centred exactly: 2u − 1 + 2⁻⁵³ = (2k + 1 − 2⁵³) 2⁻⁵³.
+    assert torch.equal(centred_uniforms((2, n), torch.Generator().manual_seed(6)), u * 2.0 - (1.0 - 2.0**-53))
     for k in (0, 1, 7, 2**52 - 1, 2**52, 2**53 - 2, 2**53 - 1):  # the extreme cells and those at 1/2
         exact = quantile(k)
-        assert abs(normal_quantile_(torch.tensor([k * 2.0**-53], dtype=F64)).item() - exact) <= 4 * EPS * abs(exact)
+        assert abs(normal_quantile_(torch.tensor([(2 * k + 1 - 2**53) * 2.0**-53], dtype=F64)).item() - exact) <= 4 * EPS * abs(exact)
     sample = torch.tensor([quantile(int(k)) for k in (u.flatten()[:5000] * 2.0**53).tolist()], dtype=F64)
     assert bool(((z.flatten()[:5000] - sample).abs() <= 4 * EPS * sample.abs()).all())
     # Consecutive draws come from consecutive uniforms: uncorrelated, and so are their squares.

@@ -146,13 +146,24 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     """
     if device.type != "cpu" or dtype != torch.float64 or math.prod(shape) < INVERSE_CDF_MIN:
         return torch.randn(shape, generator=generator, dtype=dtype, device=device)
-    return normal_quantile_(torch.rand(shape, generator=generator, dtype=dtype))
+    return normal_quantile_(centred_uniforms(shape, generator))
 
 
-def normal_quantile_(u: Tensor) -> Tensor:
-    """``u = k 2⁻⁵³`` (float64 uniforms in ``[0, 1)``) -> ``Φ⁻¹((k + ½) 2⁻⁵³)``, in place."""
-    # 2u − (1 − 2⁻⁵³) = (2k + 1 − 2⁵³) 2⁻⁵³: exact (an odd integer below 2⁵³ times a power of 2), never ±1.
-    return u.mul_(2.0).sub_(1.0 - 2.0**-53).erfinv_().mul_(math.sqrt(2.0))
+def centred_uniforms(shape: tuple[int, ...], generator: torch.Generator | None) -> Tensor:
+    """``2u − 1 + 2⁻⁵³`` for torch's float64 uniforms ``u = k 2⁻⁵³``, i.e. ``(2k + 1 − 2⁵³) 2⁻⁵³``:
+    the midpoints of the uniforms' cells mapped to ``(−1, 1)``, symmetric about 0, never ±1.
+
+    In the generator's own pass: ``uniform_(a, b)`` returns ``u (b − a) + a``, and with
+    ``a = −1 + 2⁻⁵³``, ``b = 1`` the width ``b − a`` rounds to 2, so every value is exact (an odd
+    integer below 2⁵³ times 2⁻⁵³); two more passes over the draws (``2u``, ``− (1 − 2⁻⁵³)``) cost
+    50–60 µs of a 1.5 ms control update (20 × 512 × 6 draws, 2 threads).
+    """
+    return torch.empty(shape, dtype=torch.float64).uniform_(-1.0 + 2.0**-53, 1.0, generator=generator)
+
+
+def normal_quantile_(y: Tensor) -> Tensor:
+    """``√2 erfinv(y)`` in place: the standard normal quantile of ``(1 + y) / 2``."""
+    return y.erfinv_().mul_(math.sqrt(2.0))
 
 
 def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | None = None, in_place: bool = False) -> Tensor:
