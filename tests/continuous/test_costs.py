@@ -16,7 +16,7 @@ from torch_lsoc.continuous import (
     SumCost,
     TargetDistanceFinalCost,
 )
-from torch_lsoc.continuous._costs import planar_norm
+from torch_lsoc.continuous._costs import planar_distance, planar_norm
 from torch_lsoc.continuous._gradient import task_gradients
 
 from .oracles import F64
@@ -85,6 +85,31 @@ def test_planar_norm_is_the_norm_and_keeps_its_gradient_at_zero():
     at_zero = torch.zeros(2, 2, dtype=F64, requires_grad=True)
     planar_norm(at_zero).sum().backward()
     assert torch.equal(at_zero.grad, torch.zeros(2, 2, dtype=F64))  # the root of a sum of squares would give NaN here
+
+
+def test_planar_distance_is_the_norm_of_the_difference_and_keeps_its_gradient():
+    g = torch.Generator().manual_seed(1)
+    p = torch.randn(20, 64, 12, generator=g, dtype=F64).unflatten(-1, (3, 4))[..., :2]  # strided, as read from a state
+    q = torch.randn(8, 1, 1, 3, 2, generator=g, dtype=F64)
+    assert torch.equal(planar_distance(p, q), planar_norm(p - q))  # the same numbers, not only close
+    torch.testing.assert_close(planar_distance(p, q), torch.linalg.vector_norm(p - q, dim=-1), rtol=1e-15, atol=0)
+    a = torch.tensor([[4.0, 5.0], [1.0, 1.0]], dtype=F64, requires_grad=True)
+    planar_distance(a, torch.tensor([1.0, 1.0], dtype=F64)).sum().backward()
+    assert torch.allclose(a.grad, torch.tensor([[0.6, 0.8], [0.0, 0.0]], dtype=F64), rtol=1e-15, atol=0)  # 0 on the point itself
+
+
+def test_distance_final_cost_without_offset_or_bonus_and_with_their_gradient():
+    targets = torch.tensor([[[35.0, 28.0]] * 3, [[35.0, 14.0]] * 3], dtype=F64)
+    x = X.expand(5, 12)
+    scale = torch.tensor([2.0, 4.0], dtype=F64)
+    plain = DistanceFinalCost(targets, scale=scale)
+    p = X[0].reshape(3, 4)[:, :2]
+    for f in range(2):
+        assert torch.allclose(plain(x)[f], (scale[f] / 2 * (p - targets[f]).norm(dim=-1)).sum().expand(5), rtol=1e-15, atol=0)
+    # Zero offsets and bonuses that want their gradient are still subtracted and added: d h / d c = -d/2 per member, d h / d α = 1.
+    offset, bonus = torch.zeros(2, dtype=F64, requires_grad=True), torch.zeros(2, dtype=F64, requires_grad=True)
+    offset_grad, bonus_grad = torch.autograd.grad(DistanceFinalCost(targets, scale=scale, offset=offset, bonus=bonus)(X).sum(), (offset, bonus))
+    assert torch.equal(offset_grad, -1.5 * scale) and torch.equal(bonus_grad, torch.full((2,), 3.0, dtype=F64))
 
 
 def test_distance_final_cost_per_task_and_member():

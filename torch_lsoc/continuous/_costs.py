@@ -42,6 +42,21 @@ def planar_norm(d: Tensor) -> Tensor:
     return ((d * d) @ d.new_ones(2)).sqrt_()
 
 
+def planar_distance(p: Tensor, q: Tensor) -> Tensor:
+    """``‖p − q‖`` over a trailing axis of 2 (broadcast): ``(..., 2), (..., 2) -> (...)``.
+
+    From the x and y columns apart, ``√(dx² + dy²)``: the differences of positions read from a
+    stacked state (stride 4) over a trailing axis of 2 are the slow kind of CPU loop. The same
+    numbers as :func:`planar_norm` of ``p − q`` (its matmul with ones adds the two squares); on
+    the 8-task final cost of 512 states of 3 unicycles 143 against 173 µs. Under autograd it is
+    :func:`planar_norm`'s ``vector_norm``.
+    """
+    if p.requires_grad or q.requires_grad:
+        return planar_norm(p - q)
+    dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
+    return torch.add(dx * dx, dy * dy).sqrt_()
+
+
 def position_slice(position_dims: tuple[int, int], nx_member: int) -> slice:
     """The slice of a member's planar position: ``position_dims`` must be two adjacent indices below ``nx_member``."""
     lo, hi = position_dims
@@ -132,7 +147,7 @@ class GoalDistanceCost(_PositionCost):
         self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        return self._shifted(planar_norm(self._positions(x, self._members) - self.goals) @ self.weights)
+        return self._shifted(planar_distance(self._positions(x, self._members), self.goals) @ self.weights)
 
 
 class PairDistanceCost(_PositionCost):
@@ -158,7 +173,7 @@ class PairDistanceCost(_PositionCost):
         self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
-        return self._shifted(planar_norm(self._positions(x, self._first) - self._positions(x, self._second)) @ self.weights)
+        return self._shifted(planar_distance(self._positions(x, self._first), self._positions(x, self._second)) @ self.weights)
 
 
 class QuadraticCost(TensorHolder):

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .._compose import check_log_weights, compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
-from ._costs import member_positions, planar_norm, position_slice
+from ._costs import member_positions, planar_distance, planar_norm, position_slice
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -129,14 +129,20 @@ class DistanceFinalCost(TensorHolder):
         self.scale = _per_task("scale", scale, self.n_tasks, self.targets)
         self.offset = _per_task("offset", offset, self.n_tasks, self.targets)
         self.bonus = _per_task("bonus", bonus, self.n_tasks, self.targets)
+        # Settled once: with every offset and bonus 0 (and no gradient wanted of them) a call
+        # subtracts and adds nothing, the same numbers.
+        shifts = (self.offset, self.bonus)
+        self._offset_or_bonus = any(t.requires_grad for t in shifts) or any(bool((t != 0).any()) for t in shifts)
 
     def __call__(self, x: Tensor) -> Tensor:
         lead = x.ndim - 1
         p = member_positions(x, self.n_members, self.nx_member, self.position_dims).unsqueeze(0)
         shape = (self.n_tasks,) + (1,) * lead
-        distance = planar_norm(p - self.targets.reshape(*shape, self.n_members, 2))
-        per_member = 0.5 * self.scale.reshape(*shape, 1) * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)
-        return per_member.sum(-1)
+        distance = planar_distance(p, self.targets.reshape(*shape, self.n_members, 2))
+        half_scale = 0.5 * self.scale.reshape(*shape, 1)
+        if not self._offset_or_bonus:
+            return (half_scale * distance).sum(-1)
+        return (half_scale * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)).sum(-1)
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``h (F, *B)`` and ``∇h (F, *B, nx)`` in closed form (``0`` on a target, as autograd gives)."""
