@@ -99,7 +99,9 @@ class Unicycle(ControlAffineSDE):
         drive[1:] = controls.movedim(-1, 1)
         speed_heading = torch.mm(prefix, drive.view(T + 1, -1), out=scratch("unicycle.speed_heading", (T + 1, drive[0].numel()), *like))
         speed_heading = speed_heading.view(T + 1, 2, *batch)
-        turn = scratch("unicycle.turn", (T + 1, 2, *batch), *like)  # the position at 0, then (v cos φ, v sin φ) of each step
+        # The position at 0, then (v cos φ, v sin φ) of each step, in the drive's buffer (read only by
+        # the first product): one cache-sized buffer fewer for a call that follows other work.
+        turn = drive
         turn[0] = x0[..., :2].movedim(-1, 0)
         torch.cos(speed_heading[:T, 1], out=turn[1:, 0])
         torch.sin(speed_heading[:T, 1], out=turn[1:, 1])
