@@ -14,6 +14,8 @@ import numbers
 
 import torch
 from torch import Tensor
+from torch._C._functorch import is_functorch_wrapped_tensor
+from torch.autograd import forward_ad
 
 FLOATS = (torch.float32, torch.float64)
 # Named tolerances, keyed by dtype: what each bounds is said where it is used.
@@ -218,3 +220,10 @@ def as_vector(name: str, value, n: int, like: Tensor, what: str) -> Tensor:
     check_finite(name, out)
     return out
 
+
+def untracked(*tensors: Tensor | None) -> bool:
+    """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
+    (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
+    autograd refuses or, for a saved tensor, finds changed at backward."""
+    return not any(t is not None and (t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
+                   for t in tensors)

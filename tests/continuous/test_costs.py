@@ -4,6 +4,8 @@ import math
 
 import pytest
 import torch
+from torch.autograd import forward_ad
+from torch.func import jvp
 
 from torch_lsoc._compose import compose_final_cost
 from torch_lsoc.continuous import (
@@ -87,6 +89,26 @@ def test_planar_norm_is_the_norm_and_keeps_its_gradient_at_zero():
     assert torch.equal(at_zero.grad, torch.zeros(2, 2, dtype=F64))  # the root of a sum of squares would give NaN here
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")  # raised inside torch.func.jvp
+def test_zero_shifts_keep_their_forward_mode_derivatives():
+    # Inside torch.func.jvp and with forward-AD duals a tracked tensor reports requires_grad=False:
+    # zero offsets and bonuses are still shifts there. d/dα of Σ_f Σ_m α_f along 1 is F·M; d/dc_g of
+    # Σ_g w_g (d_g − c_g) along 1 is −Σ w_g per state.
+    x = torch.randn(12, generator=torch.Generator().manual_seed(2), dtype=F64)
+    targets, scale, zeros, ones = torch.randn(4, 3, 2, dtype=F64), torch.ones(4, dtype=F64), torch.zeros(4, dtype=F64), torch.ones(4, dtype=F64)
+    _, bonus_tangent = jvp(lambda b: DistanceFinalCost(targets, scale, bonus=b)(x).sum(), (zeros,), (ones,))
+    _, offset_tangent = jvp(lambda c: DistanceFinalCost(targets, scale, offset=c)(x).sum(), (zeros,), (ones,))
+    assert bonus_tangent.item() == 12.0 and offset_tangent.item() == -6.0  # 3 members × −½ scale × 4 tasks
+    with forward_ad.dual_level():
+        dual = DistanceFinalCost(targets, scale, bonus=forward_ad.make_dual(zeros, ones))(x)
+        assert torch.equal(forward_ad.unpack_dual(dual).tangent, torch.full((4,), 3.0, dtype=F64))
+    _, tangent = jvp(lambda c: GoalDistanceCost(3, [0, 1], [[1.0, 2.0], [3.0, 4.0]], [0.5, 1.5], c, dtype=F64)(x).sum(),
+                     (torch.zeros(2, dtype=F64),), (torch.ones(2, dtype=F64),))
+    assert tangent.item() == -2.0
+    _, tangent = jvp(lambda c: PairDistanceCost(3, [[0, 1]], 1.5, c, dtype=F64)(x).sum(), (torch.zeros(1, dtype=F64),), (torch.ones(1, dtype=F64),))
+    assert tangent.item() == -1.5
+
+
 def test_planar_distance_is_the_norm_of_the_difference_and_keeps_its_gradient():
     g = torch.Generator().manual_seed(1)
     p = torch.randn(20, 64, 12, generator=g, dtype=F64).unflatten(-1, (3, 4))[..., :2]  # strided, as read from a state
@@ -96,6 +118,8 @@ def test_planar_distance_is_the_norm_of_the_difference_and_keeps_its_gradient():
     a = torch.tensor([[4.0, 5.0], [1.0, 1.0]], dtype=F64, requires_grad=True)
     planar_distance(a, torch.tensor([1.0, 1.0], dtype=F64)).sum().backward()
     assert torch.allclose(a.grad, torch.tensor([[0.6, 0.8], [0.0, 0.0]], dtype=F64), rtol=1e-15, atol=0)  # 0 on the point itself
+    with pytest.raises(ValueError, match=r"needs points \(\.\.\., 2\)"):
+        planar_distance(torch.zeros(4, 3, dtype=F64), torch.zeros(3, dtype=F64))
 
 
 def test_distance_final_cost_without_offset_or_bonus_and_with_their_gradient():

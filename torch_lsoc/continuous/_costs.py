@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._validate import TensorHolder, as_float, as_vector, check_finite, check_shape
+from .._validate import TensorHolder, as_float, as_vector, check_finite, check_shape, untracked
 
 
 def check_running_cost(name: str, running_cost, probe: Tensor) -> None:
@@ -51,6 +51,8 @@ def planar_distance(p: Tensor, q: Tensor) -> Tensor:
     the 8-task final cost of 512 states of 3 unicycles 143 against 173 µs. Under autograd it is
     :func:`planar_norm`'s ``vector_norm``.
     """
+    if p.shape[-1] != 2 or q.shape[-1] != 2:
+        raise ValueError(f"planar_distance needs points (..., 2), got {tuple(p.shape)} and {tuple(q.shape)}")
     if p.requires_grad or q.requires_grad:
         return planar_norm(p - q)
     dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
@@ -91,11 +93,12 @@ class _PositionCost(TensorHolder):
         return positions[..., members, :] if isinstance(members, slice) else positions.index_select(-2, members)
 
 
-def _has_offsets(offsets: Tensor) -> bool:
-    """Whether a cost's offsets are subtracted: unless every one is 0 and none needs its gradient
-    (settled once, no sync per call). Not whether their weighted sum is 0: that sum can cancel
-    while the weights' gradient still needs the offsets (weights (1, 1), offsets (2, -2))."""
-    return offsets.requires_grad or bool((offsets != 0).any())
+def has_shifts(*shifts: Tensor) -> bool:
+    """Whether a cost's constant shifts (offsets, bonuses) are subtracted and added: unless every one
+    is 0 and no autograd tracks them, reverse or forward mode (settled once, no sync per call). Not
+    whether their weighted sum is 0: that sum can cancel while the weights' gradient still needs
+    the offsets (weights (1, 1), offsets (2, -2))."""
+    return not untracked(*shifts) or any(bool((t != 0).any()) for t in shifts)
 
 
 def member_slice(members: Tensor) -> Tensor | slice:
@@ -143,7 +146,7 @@ class GoalDistanceCost(_PositionCost):
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
         self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = _has_offsets(self.offsets)
+        self._has_offsets = has_shifts(self.offsets)
         self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
@@ -169,7 +172,7 @@ class PairDistanceCost(_PositionCost):
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
         self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
         self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = _has_offsets(self.offsets)
+        self._has_offsets = has_shifts(self.offsets)
         self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:

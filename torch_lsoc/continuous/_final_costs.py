@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .._compose import check_log_weights, compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
-from ._costs import member_positions, planar_distance, planar_norm, position_slice
+from ._costs import has_shifts, member_positions, planar_distance, planar_norm, position_slice
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -129,10 +129,9 @@ class DistanceFinalCost(TensorHolder):
         self.scale = _per_task("scale", scale, self.n_tasks, self.targets)
         self.offset = _per_task("offset", offset, self.n_tasks, self.targets)
         self.bonus = _per_task("bonus", bonus, self.n_tasks, self.targets)
-        # Settled once: with every offset and bonus 0 (and no gradient wanted of them) a call
+        # Settled once: with every offset and bonus 0 (and no derivative wanted of them) a call
         # subtracts and adds nothing, the same numbers.
-        shifts = (self.offset, self.bonus)
-        self._offset_or_bonus = any(t.requires_grad for t in shifts) or any(bool((t != 0).any()) for t in shifts)
+        self._offset_or_bonus = has_shifts(self.offset, self.bonus)
 
     def __call__(self, x: Tensor) -> Tensor:
         lead = x.ndim - 1

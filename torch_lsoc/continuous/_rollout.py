@@ -12,9 +12,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch._C._functorch import is_functorch_wrapped_tensor
-from torch.autograd import forward_ad
 
+from .._validate import untracked
 from ._dynamics import ControlAffineSDE
 from ._noise import ControlNoise
 
@@ -112,7 +111,7 @@ def sample_rollouts(
             girsanov = 0.5 * dt * ((u_hat @ noise.control_weight) * u_hat).sum((0, -1)) + math.sqrt(dt) * _noise_term(drive, z)
             # z is done with once the noise term has it, so the controls may take its memory, unless
             # autograd saved z for the drive's gradient (the noise term's matmul does).
-            controls = _noise_velocity(noise, z, dt, plus=u_hat, in_place=_untracked(drive))
+            controls = _noise_velocity(noise, z, dt, plus=u_hat, in_place=untracked(drive))
         # Open loop: the whole horizon at once (a model with a closed form takes a few passes, not T steps).
         states = dynamics.integrate(x, controls, t0, dt)
     if running_cost is None:
@@ -158,7 +157,7 @@ def centred_uniforms(shape: tuple[int, ...], generator: torch.Generator | None) 
     integer below 2⁵³ times 2⁻⁵³); two more passes over the draws (``2u``, ``− (1 − 2⁻⁵³)``) cost
     50–60 µs of a 1.5 ms control update (20 × 512 × 6 draws, 2 threads).
     """
-    return torch.empty(shape, dtype=torch.float64).uniform_(-1.0 + 2.0**-53, 1.0, generator=generator)
+    return torch.empty(shape, dtype=torch.float64, device="cpu").uniform_(-1.0 + 2.0**-53, 1.0, generator=generator)
 
 
 def normal_quantile_(y: Tensor) -> Tensor:
@@ -174,16 +173,8 @@ def _noise_velocity(noise: ControlNoise, z: Tensor, dt: float, plus: Tensor | No
         out = z @ (noise.sigma.T / math.sqrt(dt))
         return out if plus is None else out.add_(plus)
     scale = noise.sigma_diagonal / math.sqrt(dt)
-    out = z if in_place and _untracked(z, scale, plus) else None
+    out = z if in_place and untracked(z, scale, plus) else None
     return torch.mul(z, scale, out=out) if plus is None else torch.addcmul(plus, z, scale, out=out)
-
-
-def _untracked(*tensors: Tensor | None) -> bool:
-    """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
-    (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
-    autograd refuses or, for a saved tensor, finds changed at backward."""
-    return not any(t is not None and (t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
-                   for t in tensors)
 
 
 def _noise_term(drive: Tensor, z: Tensor) -> Tensor:
