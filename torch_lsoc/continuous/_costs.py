@@ -55,8 +55,9 @@ def planar_distance(p: Tensor, q: Tensor) -> Tensor:
         raise ValueError(f"planar_distance needs points (..., 2), got {tuple(p.shape)} and {tuple(q.shape)}")
     if p.requires_grad or q.requires_grad:
         return planar_norm(p - q)
+    # In place on the two differences (fresh tensors): two temporaries, not five.
     dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
-    return torch.add(dx * dx, dy * dy).sqrt_()
+    return torch.add(dx.mul_(dx), dy.mul_(dy), out=dx).sqrt_()
 
 
 def position_slice(position_dims: tuple[int, int], nx_member: int) -> slice:
