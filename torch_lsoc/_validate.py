@@ -225,5 +225,11 @@ def untracked(*tensors: Tensor | None) -> bool:
     """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
     (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
     autograd refuses or, for a saved tensor, finds changed at backward."""
-    return not any(t is not None and (t.requires_grad or is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
-                   for t in tensors)
+    return not any(t is not None and t.requires_grad for t in tensors) and not forward_tracked(*tensors)
+
+
+def forward_tracked(*tensors: Tensor | None) -> bool:
+    """Whether a forward-mode dual or a ``torch.func`` transform carries any of ``tensors``: those
+    report ``requires_grad=False`` but refuse ``out=`` writes all the same."""
+    return any(t is not None and (is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
+               for t in tensors)

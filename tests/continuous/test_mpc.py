@@ -89,12 +89,21 @@ def test_composed_policy_mixes_any_desirability_model():
 
 def test_final_time_shrinks_the_window_to_end_there():
     controller = controllers(TARGETS[:1], seed=0, horizon=8, final_time=1.0)[2]
-    assert [controller.window(t) for t in (0.0, 0.2, 0.5, 0.9, 1.0)] == [8, 8, 5, 1, 1]
+    assert [controller.window(t) for t in (0.0, 0.2, 0.5, 0.9, 0.96)] == [8, 8, 5, 1, 1]  # 0.4 of a step left: one
     for n, t in enumerate((0.0, 0.1, 0.2, 0.3, 0.4, 0.5)):
         step = controller.act(X2, t)
         assert step.components.control_sequence.shape == (1, min(8, 10 - n), 6)
     # The warm start keeps the executed plan's tail: the shrinking window drops the zero padding.
     assert controller.plan.shape == (5, 6)
+
+
+@pytest.mark.parametrize("t", [1.0, 1.05, 3.0])
+def test_a_step_at_or_past_the_final_time_is_refused_not_planned_past_it(t):
+    controller = controllers(TARGETS[:1], seed=0, horizon=8, final_time=1.0)[2]
+    with pytest.raises(ValueError, match=f"t = {t} is at or past the task's final_time 1.0"):
+        controller.act(X2, t)
+    with pytest.raises(ValueError, match="at or past the task's final_time"):
+        controller.window(t)
 
 
 def test_log_weights_of_nan_or_plus_infinity_are_refused_when_the_policy_is_built():

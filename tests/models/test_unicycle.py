@@ -49,3 +49,34 @@ def test_the_closed_forms_states_are_its_own_after_another_call():
     kept = first.clone()
     second = Unicycle().integrate(x0, torch.randn(20, 64, 3, 2, generator=gen, dtype=F64), 0.0, 0.1)
     assert torch.equal(first, kept) and not torch.equal(first, second)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")  # raised inside torch.func.jvp
+@pytest.mark.parametrize("team", [False, True])
+@pytest.mark.parametrize("mode", ["forward_ad", "func_jvp"])
+def test_forward_mode_derivatives_of_the_horizon_are_finite_differences(team, mode):
+    # Forward-mode tangents report requires_grad=False, yet refuse the closed form's out= writes:
+    # they take the step loop, as reverse mode does.
+    from torch.autograd import forward_ad
+
+    from torch_lsoc.continuous import TeamDynamics
+
+    model = TeamDynamics.replicate(Unicycle(), 3) if team else Unicycle()
+    gen = torch.Generator().manual_seed(2)
+    x0 = torch.randn(5, model.nx, generator=gen, dtype=F64)
+    controls = torch.randn(6, 5, model.nu, generator=gen, dtype=F64)
+    dx, dc = torch.randn_like(x0), torch.randn_like(controls)
+
+    def f(x, c):
+        return model.integrate(x, c, 0.0, 0.1)
+
+    eps = 1e-6
+    finite_difference = (f(x0 + eps * dx, controls + eps * dc) - f(x0 - eps * dx, controls - eps * dc)) / (2 * eps)
+    if mode == "forward_ad":
+        with forward_ad.dual_level():
+            primal, tangent = forward_ad.unpack_dual(f(forward_ad.make_dual(x0, dx), forward_ad.make_dual(controls, dc)))
+    else:
+        primal, tangent = torch.func.jvp(f, (x0, controls), (dx, dc))
+    torch.testing.assert_close(primal, f(x0, controls), rtol=1e-13, atol=1e-13)  # the step loop: the closed form to rounding
+    # Central differences: truncation ~eps²|f'''| and rounding ~1e-16·|x|/eps (|x| < 10 here) stay below 1e-7.
+    torch.testing.assert_close(tangent, finite_difference, rtol=0, atol=1e-7)

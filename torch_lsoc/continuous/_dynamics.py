@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._validate import TensorHolder, as_float, check_finite, check_shape
+from .._validate import TensorHolder, as_float, check_finite, check_shape, untracked
 
 
 class ControlAffineSDE(TensorHolder):
@@ -54,9 +54,9 @@ class ControlAffineSDE(TensorHolder):
         T = controls.shape[0]
         x = x0.expand(*controls.shape[1:-1], self.nx)
         velocity = self.velocity(x, t0, controls[0]) if T else None
-        if velocity is not None and velocity.requires_grad:
-            # The first step has a graph (to x0, the controls or the model's parameters): out= is not
-            # differentiable, so the steps are collected and stacked.
+        if velocity is not None and not untracked(velocity):
+            # The first step has a graph (to x0, the controls or the model's parameters) or a
+            # forward-mode tangent: out= is not differentiable, so the steps are collected and stacked.
             path = [x, torch.add(x, velocity, alpha=dt)]
             for n in range(1, T):
                 path.append(torch.add(path[n], self.velocity(path[n], t0 + n * dt, controls[n]), alpha=dt))

@@ -92,9 +92,13 @@ class RecedingHorizonController:
         self.plan = None
 
     def window(self, t: float) -> int:
-        """Steps of the rollouts at time ``t``: ``T``, or fewer when ``final_time`` is closer."""
+        """Steps of the rollouts at time ``t``: ``T``, or fewer when ``final_time`` is closer (the
+        steps left, rounded, at least one). ``ValueError`` at or past ``final_time``: the task is
+        over there, and a window past it would charge the final cost at another time."""
         if self.final_time is None:
             return self.horizon
+        if t >= self.final_time:
+            raise ValueError(f"t = {t} is at or past the task's final_time {self.final_time}: no step of the task is left (reset the episode)")
         left = round((self.final_time - t) / self.estimator.dt)
         return max(1, min(self.horizon, left))
 

@@ -14,6 +14,7 @@ import torch.nn.functional as nnf
 from torch import Tensor
 
 from .._scratch import scratch
+from .._validate import forward_tracked
 from ..continuous import ControlAffineSDE
 
 # On CPU the closed form wins where a step is small (measured against the step loop: 1.55× in
@@ -80,9 +81,10 @@ class Unicycle(ControlAffineSDE):
         differently).
         """
         T, batch = controls.shape[0], controls.shape[1:-1]
-        differentiable = torch.is_grad_enabled() and (x0.requires_grad or controls.requires_grad)
-        # Under autograd the step loop, whose graph backward can take: the closed form writes its
-        # cos and sin with out=, which autograd refuses.
+        differentiable = (torch.is_grad_enabled() and (x0.requires_grad or controls.requires_grad)) or forward_tracked(x0, controls)
+        # Under autograd (reverse or forward mode, torch.func's transforms included) the step loop,
+        # which autograd can differentiate: the closed form writes its cos and sin with out=, which
+        # autograd refuses.
         if differentiable or (controls.device.type == "cpu" and math.prod(batch) > CLOSED_FORM_MAX_ROWS):
             return super().integrate(x0, controls, t0, dt)
         prefix = _prefix_sum_matrix(T, float(dt), controls.dtype, controls.device)
