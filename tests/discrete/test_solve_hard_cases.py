@@ -97,7 +97,7 @@ def test_a_row_sum_past_the_tolerance_is_shown_with_the_digits_that_say_so():
         solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(2, dtype=torch.float64))
 
 
-@pytest.mark.parametrize("tracked", ["P", "q", "h"])
+@pytest.mark.parametrize("tracked", ["P", "q", "h", "init"])
 def test_an_input_that_requires_grad_is_refused_by_name(tracked):
     # The sweeps write into reused buffers: autograd refused them deep inside, with
     # "mm(): functions with out=... arguments don't support automatic differentiation".
@@ -105,10 +105,11 @@ def test_an_input_that_requires_grad_is_refused_by_name(tracked):
         "P": torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64),
         "q": torch.ones(2, dtype=torch.float64),
         "h": torch.zeros(2, dtype=torch.float64),
+        "init": torch.tensor([-1.0, 0.0], dtype=torch.float64),
     }
     inputs[tracked].requires_grad_()
     with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
-        solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"])
+        solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"], init=inputs["init"])
 
 
 def test_batched_fixed_point_judges_each_task_at_its_own_contraction():

@@ -80,7 +80,7 @@ def test_joint_path_applies_small_stencils_blockwise(monkeypatch, dtype):
     ref = _dense_reference(log_v.to(dtype).double(), K)
     assert torch.equal(torch.isfinite(ref), torch.isfinite(out))
     # float64: round-off of a few operations on |log v| <= 30; float32: a few ulps of the shifted
-    # logs, which reach about 110 with the 80-nat headroom (ulp 7.6e-6).
+    # logs, up to about 110 in magnitude where the products shift 80 nats below the max (ulp 7.6e-6).
     atol = {torch.float64: 1e-13, torch.float32: 3e-5}[dtype]
     finite = torch.isfinite(ref)
     torch.testing.assert_close(out.double()[finite], ref[finite], rtol=1e-13, atol=atol)

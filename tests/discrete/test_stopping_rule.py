@@ -70,3 +70,56 @@ def test_every_converged_solve_is_within_its_tol_of_the_direct_solve():
     # The test can tell: most problems are compared (all 150 here); with the estimate Δ alone,
     # no 1/(1-ρ̂), 70 of them said converged off by more than their tol.
     assert compared >= 100
+
+
+def _error(sol, exact):
+    return float(((sol.log_z.double() - exact).abs() / (1 + exact.abs())).max())
+
+
+def test_a_rate_read_from_changes_of_a_few_roundings_does_not_stop_the_run_early():
+    # Changes of ~50 roundings alternate between ratios of 1 and (k-1)/k: three of the latter in a
+    # row read 0.9878 for a true 0.9910 and stopped the run 1.25e-12 off at tol 1e-12.
+    P = torch.tensor([[0.5775874249497744, 0.0, 0.4224125750502255, 0.0], [0.0, 0.825508888196492, 0.17449111180350793, 0.0],
+                      [0.020586667628572433, 0.24790373382214537, 0.4080551511744097, 0.32345444737487256],
+                      [0.0, 0.0, 0.49999395951983977, 0.5000060404801603]], dtype=F64)
+    q = torch.tensor([0.023376861463304185, 0.0024765370998830805, 0.0007345166291724492, 0.0048018331660404315], dtype=F64)
+    boundary = torch.tensor([True, False, False, False])
+    h = torch.tensor([[47.297598790855275, 32.35980480267131, 4.300852450424419, 26.598159204233717]], dtype=F64)
+    sol = solve(P, q, boundary, h, 1.0, method="fixed_point")
+    assert sol.converged and _error(sol, direct_log_z(P, q, boundary, h, 1.0)) <= 1e-12
+
+
+def test_a_float32_task_near_round_off_keeps_the_rate_it_contracts_at():
+    # F = 2 in float32: both tasks' changes fell below 16 roundings while still contracting at
+    # 0.88 per sweep; each was then read as settled at round-off, "converged" 1.38e-5 off at tol 1e-5.
+    P = torch.tensor([[0.0, 0.3953801989555359, 0.13543333113193512, 0.30582547187805176, 0.16336098313331604],
+                      [0.4000001847743988, 0.10222650319337845, 0.0, 0.49777331948280334, 0.0],
+                      [0.5018913745880127, 0.17130419611930847, 0.0, 0.0, 0.32680442929267883],
+                      [0.0, 0.37267670035362244, 0.15442098677158356, 0.0, 0.4729023277759552],
+                      [0.0, 0.0, 0.3284015655517578, 0.0, 0.6715984344482422]], dtype=torch.float32)
+    q = torch.tensor([0.0016990600852295756, 0.0, 0.006133887451142073, 0.006019984371960163, 0.003813078859820962])
+    boundary = torch.tensor([False, True, False, False, False])
+    h = torch.tensor([[38.123966217041016, 38.90037155151367, 36.72684097290039, 33.03586196899414, 42.54435348510742],
+                      [21.51593780517578, 17.0163516998291, 44.78057861328125, 4.28780460357666, 48.45559310913086]])
+    exact = direct_log_z(P.double(), q.double(), boundary, h.double(), 0.5)
+    for method in ("fixed_point", "auto"):
+        for init in (None, "above"):
+            sol = solve(P, q, boundary, h, 0.5, method=method, init=init)
+            # The inputs are float32 numbers, so the float64 solve of them is exact to 1e-13 here.
+            assert not sol.converged or _error(sol, exact) <= 1e-5, (method, init, sol.describe(), _error(sol, exact))
+
+
+def test_float32_products_near_zero_round_as_float32_does():
+    # A shift 80 below the max made every sum e^80 and its log round to ulp(80) = 7.6e-6: 36 roundings
+    # of values near -0.06, and a Newton-Krylov solve "converged" 1.42e-5 off at tol 1e-5.
+    from torch_lsoc.discrete import KroneckerPassive
+    from torch_lsoc.discrete._operator import log_passive_apply
+
+    g = torch.Generator().manual_seed(0)
+    M = torch.rand(6, 6, generator=g, dtype=F64)
+    P = (M / M.sum(1, keepdim=True)).float()
+    log_v = -0.1 * torch.rand(1, 6, generator=g, dtype=F64).float()
+    out = log_passive_apply(log_v, KroneckerPassive([P]))
+    exact = torch.logsumexp(P.double().log() + log_v.double()[0], dim=1)
+    # exp, a sum of 6 terms and log, each rounded once in float32: a few roundings of |log| < 0.1.
+    assert float((out.double()[0] - exact).abs().max()) <= 4 * torch.finfo(torch.float32).eps

@@ -20,6 +20,8 @@ from ._support import successor_in
 
 # Successive-change ratios kept to estimate the contraction rate ρ (their max: conservative).
 RATE_WINDOW = 3
+# Ratios whose geometric mean also bounds the rate (see _rate).
+RATE_LAG = 8
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
 # Changes above this many roundings of the dtype measure contraction, not round-off.
@@ -100,6 +102,77 @@ def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
         )
 
 
+def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 0.0) -> float:
+    """The rounding of one sweep relative to ``1 + |log_z|``, the solvers' measure: ``ε``, or more
+    where the products' shift (each task's max, ``below_max`` lower) is far from a state's value:
+    their arguments ``log_z - shift`` and logs round to ``ε |log_z - shift|``, which near
+    ``log_z = 0`` is many ``ε`` (float32's 80-nat headroom: 36-55 measured). Taken over the finite
+    interior states; skipped, at ``ε``, where no shift lies above 0 (costs ≥ 0: ``|log_z - shift| ≤ |log_z|``)."""
+    eps = torch.finfo(log_z.dtype).eps
+    top = log_z.flatten(1).amax(1)
+    if not below_max and not bool((top > 0).any()):
+        return eps
+    shift = torch.nan_to_num(top, neginf=0.0).sub_(below_max).reshape((-1,) + (1,) * (log_z.ndim - 1))
+    finite = problem.interior & torch.isfinite(log_z)
+    ratio = ((log_z - shift).abs_() / (1 + log_z.abs())).masked_fill_(~finite, 0.0)
+    return eps * max(1.0, float(ratio.amax())) if ratio.numel() else eps
+
+
+def measures_contraction(a: float, b: float, eps: float) -> bool:
+    """Whether the ratio ``b/a`` of two successive changes measures the contraction, not their
+    rounding: each change is a multiple of about ``ε`` (relative to ``1 + |log_z|``), so the ratio is
+    off by up to about ``2ε/b``, which must be a hundredth of its distance from 1 at most (the
+    estimate's ``1/(1 - ρ̂)`` then moves by 1 % at most). Changes of a few dozen ``ε`` alternate
+    between ratios of 1 and ``(k-1)/k`` (measured: 0.9875 for a true 0.991, which stopped a run at
+    1.4× its tol)."""
+    return b > 0 and 200 * eps <= b * abs(1 - b / a)
+
+
+def _add_ratio(ratios: list[float], trusted: list[float], a: float, b: float, eps: float) -> None:
+    ratios.append(b / a)
+    if measures_contraction(a, b, eps):
+        trusted.append(b / a)
+
+
+def _trusted_rate(trusted: list[float]) -> float:
+    """The max of the last few ratios that measure contraction; NaN with fewer than 2."""
+    return max(trusted[-RATE_WINDOW:]) if len(trusted) >= 2 else math.nan
+
+
+def _rate(ratios: list[float], trusted: list[float]) -> float:
+    """The larger of :func:`_trusted_rate` and the geometric mean of the last :data:`RATE_LAG`
+    ratios: trusted ratios can all come from larger changes, before the slowest mode dominates,
+    and over several sweeps the changes' rounding averages out (float32 from ``"above"``: 0.8
+    trusted, 0.93 at the end, 1.35× tol off). Where fewer than 2 ratios are trusted, the max of the
+    last few ``ratios``; NaN with fewer than 2 ratios."""
+    rho = _trusted_rate(trusted)
+    if math.isnan(rho):
+        return max(ratios[-RATE_WINDOW:]) if len(ratios) >= 2 else rho
+    if len(ratios) >= RATE_LAG:
+        rho = max(rho, math.prod(ratios[-RATE_LAG:]) ** (1 / RATE_LAG))
+    return rho
+
+
+def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, floor: float) -> float:
+    """``(Δ + floor) ρ̂/(1 - ρ̂)`` of one series of changes (see :attr:`FixedPointRun.error_estimate`).
+
+    A change at round-off (a few ``floor``) whose ratios flicker there (at or above 1) takes the
+    rate measured above it: the series' own, else ``batch_rate`` (the batch's, e.g. for a task of
+    ``F > 1`` that settled at once); with no ratio at all (a start at the solution), 0.
+    """
+    own = _trusted_rate(trusted)
+    # No ratio measures contraction yet: those at hand are the changes' rounding (float32 with a
+    # true rate 1 - 1e-4 read 0.63 from two of them and stopped 7e-4 off): the rate is not known.
+    rho = math.nan if math.isnan(own) else _rate(ratios, trusted)
+    if delta <= ROUND_OFF_CHANGES * floor and not rho < 1:
+        rho = batch_rate if math.isnan(own) else own
+        if math.isnan(rho):
+            return 0.0 if len(ratios) < 2 else math.inf  # nothing measured (a start at the solution): exact
+    if math.isnan(rho):
+        return math.inf
+    return math.inf if rho >= 1 else (delta + floor) * rho / (1 - rho)
+
+
 class FixedPointRun:
     """Iterates ``T`` and keeps the bookkeeping (history, rate estimate, error estimate)."""
 
@@ -119,57 +192,43 @@ class FixedPointRun:
         self.linear = LinearSweeps.start(problem, self.log_z, self.buffers, self.any_neg_inf)
         self.history: list[float] = []
         self.ratios: list[float] = []
+        self.trusted_ratios: list[float] = []  # those of ``ratios`` that measure contraction
         # Per task, where F > 1: the tasks contract at their own rates, and the ratio of the largest
         # changes is the fast task's while the slow one's smaller change is what remains (F = 3:
         # "converged" at tol 5e-6 on the rate 0.32 of the task with the largest change, 6.3e-6
         # off in a task contracting at 0.59).
         self.task_changes: list[float] = []  # the last sweep's
         self.task_ratios: list[list[float]] = []  # per task, as ``ratios``
+        self.task_trusted: list[list[float]] = []  # per task, as ``trusted_ratios``
         self.settled = False  # the set of finite states has stopped growing
         self.best, self.since_best = math.inf, 0
 
     @property
     def rate(self) -> float:
-        """Estimated contraction rate ρ̂ of the change (max of the last few ratios)."""
-        return max(self.ratios[-RATE_WINDOW:]) if len(self.ratios) >= 2 else math.nan
+        """Estimated contraction rate ρ̂ of the change: the max of its last few ratios that measure
+        contraction (:func:`measures_contraction`), or of its last few ratios where none does yet."""
+        return _rate(self.ratios, self.trusted_ratios)
 
     @property
     def error_estimate(self) -> float:
-        """``Δ ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂
-        (with ``F > 1`` tasks, each task's own, and the largest of them).
+        """``(Δ + ε) ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂
+        (with ``F > 1`` tasks, each task's own change at its own rate, and the largest of them).
 
-        Where the change is exactly 0 the iterate is a fixed point of the rounded sweep, which can
-        lie a rounding ``ε`` of the dtype per sweep, accumulated at the contraction measured above
-        round-off, from the true one: ``ε ρ̃/(1 - ρ̃)`` (float32 with ρ̃ ≈ 1 - 1e-4: 1.3e-4 off with
-        the change 0). With no such contraction measured (e.g. from the solution itself) it is 0.
+        The change is computed to about a rounding ``ε`` of the dtype (hence ``+ ε``): there, and
+        where it is exactly 0, the iterate is a fixed point of the rounded sweep, which can lie ``ε`` per sweep,
+        accumulated at the contraction measured above round-off, from the true one (float32 with
+        ρ̃ ≈ 1 - 1e-4: 1.3e-4 off with the change 0). A product whose logs round beyond the dtype's
+        own (float32's headroom) adds its rounding per sweep. With no contraction measured and the
+        change 0 (e.g. from the solution itself) it is 0.
         """
         if not self.settled or not self.history:
             return math.inf
+        floor = shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max)
+        batch = _trusted_rate(self.trusted_ratios)  # what a change at round-off falls back on
         if self.task_changes:
-            # A task whose change is at round-off flickers (ratios at or above 1 there) while the
-            # others still contract: it reads as settled at the dtype's rounding.
-            noise = ROUND_OFF_CHANGES * torch.finfo(self.log_z.dtype).eps
-            return max(self._estimate(0.0 if delta <= noise else delta, ratios[-RATE_WINDOW:])
-                       for delta, ratios in zip(self.task_changes, self.task_ratios, strict=True))
-        return self._estimate(self.history[-1], self.ratios[-RATE_WINDOW:])
-
-    def _estimate(self, delta: float, ratios: list[float]) -> float:
-        """``Δ ρ̂/(1 - ρ̂)`` of one series of changes, ``ρ̂`` the max of its last few ratios."""
-        if delta == 0:
-            return self._rounding_error()
-        rho = max(ratios) if len(ratios) >= 2 else math.nan
-        if math.isnan(rho) or rho >= 1:
-            return math.inf
-        return delta * rho / (1 - rho)
-
-    def _rounding_error(self) -> float:
-        eps = torch.finfo(self.log_z.dtype).eps
-        above = ROUND_OFF_CHANGES * eps
-        ratios = [b / a for a, b in zip(self.history, self.history[1:], strict=False) if above < a <= 1 and b > above]
-        if len(ratios) < 2:
-            return 0.0
-        rho = max(ratios[-RATE_WINDOW:])
-        return math.inf if rho >= 1 else eps * rho / (1 - rho)
+            return max(_estimate(delta, ratios, trusted, batch, floor)
+                       for delta, ratios, trusted in zip(self.task_changes, self.task_ratios, self.task_trusted, strict=True))
+        return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, floor)
 
     @property
     def stagnated(self) -> bool:
@@ -201,15 +260,16 @@ class FixedPointRun:
         # A ratio measures contraction only once the change is below 1 (every state within 1 + |log_z|
         # of its last value): the first ratio after a start far below, e.g. 0.93 / 3415, made a rate
         # of 3e-4 that stopped a float32 run 6e-4 off after 3 sweeps.
+        eps = torch.finfo(new.dtype).eps
         if self.settled and self.history and 0 < self.history[-1] <= 1:
-            self.ratios.append(delta / self.history[-1])
+            _add_ratio(self.ratios, self.trusted_ratios, self.history[-1], delta, eps)
         if changes is not None:
             if not self.task_changes:
-                self.task_ratios = [[] for _ in changes]
+                self.task_ratios, self.task_trusted = [[] for _ in changes], [[] for _ in changes]
             elif self.settled:
-                for ratios, a, b in zip(self.task_ratios, self.task_changes, changes, strict=True):
+                for ratios, trusted, a, b in zip(self.task_ratios, self.task_trusted, self.task_changes, changes, strict=True):
                     if 0 < a <= 1:
-                        ratios.append(b / a)
+                        _add_ratio(ratios, trusted, a, b, eps)
             self.task_changes = changes
         self.history.append(delta)
         if delta < self.best:

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from ._expectation import evaluation_operator, signed_policy_expectation
-from ._fixed_point import bellman_update
+from ._fixed_point import bellman_update, shift_rounding
 from ._gmres import gmres
 from ._operator import Buffers
 from ._problem import FirstExitProblem
@@ -96,8 +96,10 @@ class KrylovRun:
         (no operator application), else solved for by GMRES in at most ``max_matvecs`` applications
         (counted in ``matvecs``); where GMRES does not get there within them, the floor from the
         bound (``inf`` where some interior ``q`` is 0)."""
+        # The residual's roundings: a few of the dtype's, and those of a shift far from the values (shift_rounding).
         eps = torch.finfo(self.log_z.dtype).eps
-        bounded = ROUND_OFF_RESIDUAL * eps * self._exit_time_bound()
+        per_residual = ROUND_OFF_RESIDUAL * eps + shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max) - eps
+        bounded = per_residual * self._exit_time_bound()
         if bounded <= tol:
             return bounded
         active = self._active()
@@ -109,7 +111,7 @@ class KrylovRun:
             return bounded
         # A GMRES residual r leaves t short by about r ‖t‖ at most: 1/(1 - r) covers it.
         worst = float(exit_time.abs().max()) if exit_time.numel() else 0.0
-        return min(bounded, ROUND_OFF_RESIDUAL * eps * worst / (1 - r))
+        return min(bounded, per_residual * worst / (1 - r))
 
     def _exit_time_bound(self) -> float:
         """An upper bound of the expected steps to exit under the policy of the solution, from

@@ -75,10 +75,13 @@ POOL_SIZE = 4
 # After m failures in a row the joint path is skipped for 2^m - 1 calls (at most JOINT_MAX_SKIP).
 JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
 JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
-# The joint shift sits this far below each task's max: the largest term is then e^80 (float32's
-# largest is e^88.7, and a product with stochastic factors never exceeds its largest term), so
-# float32 trusts sums down to e^-138 of the max instead of e^-58. float64 needs no headroom.
-JOINT_HEADROOM = {torch.float32: 80.0, torch.float64: 0.0}
+# Where float32's joint path cannot hold a spread at the max, its shift moves this far below each
+# task's max: the largest term is then e^80 (float32's largest is e^88.7, and a product with
+# stochastic factors never exceeds its largest term), so it trusts sums down to e^-138 of the max
+# instead of e^-58. Only then: the shifted arguments and logs near 80 round to its ulp (7.6e-6,
+# 36-55 roundings of a log_z near 0 measured per product), which the solvers' error floors count.
+# float64 needs no headroom.
+JOINT_HEADROOM = 80.0
 JOINT_MAX_SKIP = 63
 
 
@@ -95,6 +98,12 @@ class Buffers:
         self.joint_misses = 0  # consecutive failures of the joint fast path
         self.joint_skip = 0  # calls left that go straight to the per-mode path
         self.go_wide = False  # float32 only: the joint path runs in float64
+        self.headroom = 0.0  # float32 only: JOINT_HEADROOM once the shift at the max has failed
+
+    @property
+    def shift_below_max(self) -> float:
+        """How far below each task's max the joint products shift: float32's headroom while they use it, else 0."""
+        return 0.0 if self.go_wide else self.headroom
 
     def take(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         dtype = like.dtype if dtype is None else dtype
@@ -275,13 +284,14 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
     return e
 
 
-def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
-    """The fast path with one shift per leading index for the whole joint product; ``None``
-    where some sum is too small to trust (the caller then takes the per-mode path)."""
+def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers, headroom: float = 0.0) -> Tensor | None:
+    """The fast path with one shift per leading index for the whole joint product, ``headroom``
+    below its max; ``None`` where some sum is too small to trust (the caller then takes the
+    per-mode path)."""
     lead = log_v.ndim - len(passive.factors)
     shift = torch.nan_to_num_(log_v.amax(tuple(range(lead, log_v.ndim)), keepdim=True), neginf=0.0)
-    if JOINT_HEADROOM[log_v.dtype]:
-        shift.sub_(JOINT_HEADROOM[log_v.dtype])
+    if headroom:
+        shift.sub_(headroom)
     e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
@@ -327,8 +337,12 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     """
     buffers = Buffers() if buffers is None else buffers
     if buffers.joint_skip == 0:
-        # Once float32's range has failed, the values only spread further: float64 from then on.
-        out = None if buffers.go_wide else _joint_apply(log_v, passive, buffers)
+        # Once float32's range has failed, the values only spread further: the headroom, then
+        # float64, from then on.
+        out = None if buffers.go_wide else _joint_apply(log_v, passive, buffers, buffers.headroom)
+        if out is None and log_v.dtype == torch.float32 and not buffers.go_wide and not buffers.headroom:
+            buffers.headroom = JOINT_HEADROOM
+            out = _joint_apply(log_v, passive, buffers, buffers.headroom)
         if out is None and log_v.dtype == torch.float32:
             buffers.go_wide = True
             out = _wide_joint_apply(log_v, passive, buffers)
