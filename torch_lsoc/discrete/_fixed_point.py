@@ -102,30 +102,44 @@ def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
         )
 
 
-def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 0.0) -> float:
+def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 0.0, change: float = 0.0) -> float:
     """The rounding of one sweep relative to ``1 + |log_z|``, the solvers' measure: ``ε``, or more
-    where the products' shift (each task's max, ``below_max`` lower) is far from a state's value:
-    their arguments ``log_z - shift`` and logs round to ``ε |log_z - shift|``, which near
-    ``log_z = 0`` is many ``ε`` (float32's 80-nat headroom: 36-55 measured). Taken over the finite
-    interior states; skipped, at ``ε``, where no shift lies above 0 (costs ≥ 0: ``|log_z - shift| ≤ |log_z|``)."""
+    where the products' shift ``s`` (each task's max, ``below_max`` lower) is far from the values:
+    their arguments ``log_z - s`` and logs round to ``ε |log_z - s|``, which near ``log_z = 0`` is
+    many ``ε`` (float32's 80-nat headroom: 36-55 measured). Over a task's finite interior states,
+    ``|log_z - s| / (1 + |log_z|)`` peaks at the values nearest 0 on either side.
+
+    A task's max is its largest boundary value (the iterates stay below it), so where no shift lies
+    above 0 (costs ≥ 0) nothing is read: ``|log_z - s| ≤ |log_z|`` there. Nor where the bound
+    ``ε (1 + |s|)`` is below a hundredth of the sweep's ``change``, which it then barely moves.
+    """
     eps = torch.finfo(log_z.dtype).eps
-    top = log_z.flatten(1).amax(1)
-    if not below_max and not bool((top > 0).any()):
+    tops = problem.largest_boundary_log_z.tolist()
+    shifts = [top - below_max for top in tops]
+    if not below_max and max(tops) <= 0:
         return eps
-    shift = torch.nan_to_num(top, neginf=0.0).sub_(below_max).reshape((-1,) + (1,) * (log_z.ndim - 1))
+    bound = eps * (1 + max(abs(s) for s in shifts))
+    if bound <= 0.01 * change:
+        return bound
     finite = problem.interior & torch.isfinite(log_z)
-    ratio = ((log_z - shift).abs_() / (1 + log_z.abs())).masked_fill_(~finite, 0.0)
-    return eps * max(1.0, float(ratio.amax())) if ratio.numel() else eps
+    values = log_z.masked_fill(~finite, -math.inf).flatten(1)
+    below = values.masked_fill(values > 0, -math.inf).amax(1).tolist()  # the largest value <= 0
+    above = values.masked_fill(values < 0, math.inf).amin(1).tolist() if max(tops) > 0 else [math.inf] * len(tops)
+    worst = 1.0
+    for f, s in enumerate(shifts):
+        for x in (below[f], above[f]):
+            if math.isfinite(x):
+                worst = max(worst, abs(x - s) / (1 + abs(x)))
+    return eps * worst
 
 
 def measures_contraction(a: float, b: float, eps: float) -> bool:
     """Whether the ratio ``b/a`` of two successive changes measures the contraction, not their
     rounding: each change is a multiple of about ``ε`` (relative to ``1 + |log_z|``), so the ratio is
-    off by up to about ``2ε/b``, which must be a hundredth of its distance from 1 at most (the
-    estimate's ``1/(1 - ρ̂)`` then moves by 1 % at most). Changes of a few dozen ``ε`` alternate
-    between ratios of 1 and ``(k-1)/k`` (measured: 0.9875 for a true 0.991, which stopped a run at
-    1.4× its tol)."""
-    return b > 0 and 200 * eps <= b * abs(1 - b / a)
+    off by up to about ``2ε/b`` of itself, which moves the estimate ``Δ ρ̂/(1 - ρ̂)`` by
+    ``2ε / (b (1 - ρ̂))`` of itself: a tenth at most. Changes of a few dozen ``ε`` alternate between
+    ratios of 1 and ``(k-1)/k`` (measured: 0.9875 for a true 0.991, which stopped a run at 1.4× its tol)."""
+    return b > 0 and 20 * eps <= b * abs(1 - b / a)
 
 
 def _add_ratio(ratios: list[float], trusted: list[float], a: float, b: float, eps: float) -> None:
@@ -202,6 +216,7 @@ class FixedPointRun:
         self.task_trusted: list[list[float]] = []  # per task, as ``trusted_ratios``
         self.settled = False  # the set of finite states has stopped growing
         self.best, self.since_best = math.inf, 0
+        self._floor = (-1, math.nan)  # (sweeps, shift_rounding) of the last estimate
 
     @property
     def rate(self) -> float:
@@ -223,7 +238,10 @@ class FixedPointRun:
         """
         if not self.settled or not self.history:
             return math.inf
-        floor = shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max)
+        if self._floor[0] != len(self.history):  # once per sweep: it may read the whole iterate
+            floor = shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max, self.history[-1])
+            self._floor = (len(self.history), floor)
+        floor = self._floor[1]
         batch = _trusted_rate(self.trusted_ratios)  # what a change at round-off falls back on
         if self.task_changes:
             return max(_estimate(delta, ratios, trusted, batch, floor)
