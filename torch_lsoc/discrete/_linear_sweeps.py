@@ -19,7 +19,7 @@ path's floor does; elsewhere it is a product of two normal numbers. The sums' ch
 are the joint path's. The first sweep whose sums fail it is redone in log space from the run's last
 iterate, and the run stays in log space from then on.
 
-float32 always sweeps in log space: its shift sits 80 below the max (sums up to ``e^80``), so
+float32 always sweeps in log space: once its shift sits 80 below the max (sums up to ``e^80``),
 ``e^{-q/λ}`` underflows (``q/λ > 87``) where the product it should give is still far above the
 floor, and the floor would then lower a term instead of raising it (a wrong fixed point, with no
 check to see it). Its ``exp`` is cheap anyway: on 4 agents × 7×7 the linear sweeps took as long.

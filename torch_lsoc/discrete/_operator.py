@@ -1,7 +1,7 @@
 """Applying the joint passive operator in log space: ``log G[Z](x̄) = log Σ_x̄' p̄(x̄'|x̄) Z(x̄')``.
 
-Joint fast path first: shift ``log_v`` once per task (its max; in float32 80 below it, so the
-largest term is ``e^80``), ``exp`` (floored at ``e^-650``; f32 ``e^-78``), apply every member's
+Joint fast path first: shift ``log_v`` once per task (its max; in float32, once a shift at the max
+has failed, 80 below it, so the largest term is ``e^80``), ``exp`` (floored at ``e^-650``; f32 ``e^-78``), apply every member's
 factor in linear space (a dense matmul, a gathered sum, or for a :class:`GridStencil` on large
 tensors 5 shifted multiply-adds), ``log``, unshift: one exp and one log per state and product (a
 float64 fixed-point run whose iterate has no ``-inf`` keeps the linear product and skips the exp:
