@@ -123,8 +123,11 @@ def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 
         return bound
     finite = problem.interior & torch.isfinite(log_z)
     values = log_z.masked_fill(~finite, -math.inf).flatten(1)
-    below = values.masked_fill(values > 0, -math.inf).amax(1).tolist()  # the largest value <= 0
-    above = values.masked_fill(values < 0, math.inf).amin(1).tolist() if max(tops) > 0 else [math.inf] * len(tops)
+    above = [math.inf] * len(tops)  # the least value >= 0: none where no boundary value is above 0
+    if max(tops) > 0:
+        above = values.masked_fill(values < 0, math.inf).amin(1).tolist()
+        values.masked_fill_(values > 0, -math.inf)
+    below = values.amax(1).tolist()  # the largest value <= 0
     worst = 1.0
     for f, s in enumerate(shifts):
         for x in (below[f], above[f]):
