@@ -20,8 +20,6 @@ from ._support import successor_in
 
 # Successive-change ratios kept to estimate the contraction rate ρ (their max: conservative).
 RATE_WINDOW = 3
-# Ratios whose geometric mean also bounds the rate (see _rate).
-RATE_LAG = 8
 # Iterations without a decrease of the change after which the iteration has stagnated at round-off.
 STAGNATION = 20
 # Changes above this many roundings of the dtype measure contraction, not round-off.
@@ -151,43 +149,44 @@ def _add_ratio(ratios: list[float], trusted: list[float], a: float, b: float, ep
         trusted.append(b / a)
 
 
-def _trusted_rate(trusted: list[float]) -> float:
-    """The max of the last few ratios that measure contraction; NaN with fewer than 2."""
-    return max(trusted[-RATE_WINDOW:]) if len(trusted) >= 2 else math.nan
+def _trusted_rate(trusted: list[float], least: int = 2) -> float:
+    """The max of the last few ratios that measure contraction; NaN with fewer than ``least``."""
+    return max(trusted[-RATE_WINDOW:]) if len(trusted) >= max(1, least) else math.nan
 
 
 def _rate(ratios: list[float], trusted: list[float]) -> float:
-    """The larger of :func:`_trusted_rate` and the geometric mean of the last :data:`RATE_LAG`
-    ratios: trusted ratios can all come from larger changes, before the slowest mode dominates,
-    and over several sweeps the changes' rounding averages out (float32 from ``"above"``: 0.8
-    trusted, 0.93 at the end, 1.35× tol off). Where fewer than 2 ratios are trusted, the max of the
-    last few ``ratios``; NaN with fewer than 2 ratios."""
+    """The larger of :func:`_trusted_rate` and the last few ``ratios`` below 1: the recent ratios
+    can be larger than every trusted one (float32, whose changes near its tol are a few dozen
+    roundings: trusted 0.27-0.40 from larger changes, the last three 0.56-0.68), and trusted ones
+    from earlier sweeps larger than the recent (changes of a few dozen roundings alternate between
+    1, which says nothing there, and ``(k-1)/k``). NaN until 2 ratios are trusted: before that the
+    ratios at hand can be the changes' rounding (float32 with a true rate 1 - 1e-4 read 0.63 from
+    two of them and stopped 7e-4 off), or a start's first drop."""
     rho = _trusted_rate(trusted)
-    if math.isnan(rho):
-        return max(ratios[-RATE_WINDOW:]) if len(ratios) >= 2 else rho
-    if len(ratios) >= RATE_LAG:
-        rho = max(rho, math.prod(ratios[-RATE_LAG:]) ** (1 / RATE_LAG))
-    return rho
+    return rho if math.isnan(rho) else max([rho, *(r for r in ratios[-RATE_WINDOW:] if r < 1)])
 
 
-def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, floor: float) -> float:
+def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, quiet_rate: float,
+              floor: float) -> float:
     """``(Δ + floor) ρ̂/(1 - ρ̂)`` of one series of changes (see :attr:`FixedPointRun.error_estimate`).
 
-    A change at round-off (a few ``floor``) whose ratios flicker there (at or above 1) takes the
-    rate measured above it: the series' own, else ``batch_rate`` (the batch's, e.g. for a task of
-    ``F > 1`` that settled at once); with no ratio at all (a start at the solution), 0.
+    A change at round-off (a few ``floor``), whose ratios flicker there, takes the rate measured
+    above it: the larger of the series' own trusted ratios (else ``batch_rate``, the
+    batch's: a task of ``F > 1`` that settled at once) and ``quiet_rate``, the batch's last ratios of
+    changes above round-off (trusted ratios can all date from a fast start: float32 with a true rate
+    1 - 1e-4 kept 0.87 from its first sweeps and read 1.5e-4 off as converged). Where neither was
+    measured a change of exactly 0 is exact (a start at the solution), any other has no known rate.
     """
-    own = _trusted_rate(trusted)
-    # No ratio measures contraction yet: those at hand are the changes' rounding (float32 with a
-    # true rate 1 - 1e-4 read 0.63 from two of them and stopped 7e-4 off): the rate is not known.
-    rho = math.nan if math.isnan(own) else _rate(ratios, trusted)
-    if delta <= ROUND_OFF_CHANGES * floor and not rho < 1:
-        rho = batch_rate if math.isnan(own) else own
-        if math.isnan(rho):
-            return 0.0 if len(ratios) < 2 else math.inf  # nothing measured (a start at the solution): exact
-    if math.isnan(rho):
+    rho = _rate(ratios, trusted)
+    if delta <= ROUND_OFF_CHANGES * floor:  # its own ratios are rounding there, above 1 or below
+        own = _trusted_rate(trusted, least=1)  # one will do here: a run can settle after a single one (0.5, 0.33, 0)
+        measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate) if not math.isnan(r)]
+        if not measured:
+            return 0.0 if delta == 0 else math.inf
+        rho = max(measured)
+    if math.isnan(rho) or rho >= 1:
         return math.inf
-    return math.inf if rho >= 1 else (delta + floor) * rho / (1 - rho)
+    return (delta + floor) * rho / (1 - rho)
 
 
 class FixedPointRun:
@@ -223,9 +222,11 @@ class FixedPointRun:
 
     @property
     def rate(self) -> float:
-        """Estimated contraction rate ρ̂ of the change: the max of its last few ratios that measure
-        contraction (:func:`measures_contraction`), or of its last few ratios where none does yet."""
-        return _rate(self.ratios, self.trusted_ratios)
+        """Estimated contraction rate ρ̂ of the change (:func:`_rate`), or where fewer than 2 ratios
+        measure contraction yet the max of its last few ratios: what ``auto`` predicts the sweeps
+        left from (a slow float32 run whose ratios are never trusted still hands over to Newton)."""
+        rho = _rate(self.ratios, self.trusted_ratios)
+        return max(self.ratios[-RATE_WINDOW:]) if math.isnan(rho) and len(self.ratios) >= 2 else rho
 
     @property
     def error_estimate(self) -> float:
@@ -245,11 +246,19 @@ class FixedPointRun:
             floor = shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max, self.history[-1])
             self._floor = (len(self.history), floor)
         floor = self._floor[1]
-        batch = _trusted_rate(self.trusted_ratios)  # what a change at round-off falls back on
+        batch = _trusted_rate(self.trusted_ratios, least=1)  # what a change at round-off falls back on
+        quiet = self._quiet_rate(floor)
         if self.task_changes:
-            return max(_estimate(delta, ratios, trusted, batch, floor)
+            return max(_estimate(delta, ratios, trusted, batch, quiet, floor)
                        for delta, ratios, trusted in zip(self.task_changes, self.task_ratios, self.task_trusted, strict=True))
-        return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, floor)
+        return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, quiet, floor)
+
+    def _quiet_rate(self, floor: float) -> float:
+        """The max of the last few ratios of the changes above round-off (``ROUND_OFF_CHANGES``
+        floors, and at most 1); NaN with fewer than 2."""
+        above = ROUND_OFF_CHANGES * floor
+        kept = [b / a for a, b in zip(self.history, self.history[1:], strict=False) if above < a <= 1 and b > above]
+        return max(kept[-RATE_WINDOW:]) if len(kept) >= 2 else math.nan
 
     @property
     def stagnated(self) -> bool:
