@@ -175,14 +175,14 @@ def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rat
     batch's: a task of ``F > 1`` that settled at once) and ``quiet_rate``, the batch's last ratios of
     changes above round-off (trusted ratios can all date from a fast start: float32 with a true rate
     1 - 1e-4 kept 0.87 from its first sweeps and read 1.5e-4 off as converged). Where neither was
-    measured a change of exactly 0 is exact (a start at the solution), any other has no known rate.
+    measured (a start within round-off of the solution) the estimate is the change itself, 0 for 0.
     """
     rho = _rate(ratios, trusted)
     if delta <= ROUND_OFF_CHANGES * floor:  # its own ratios are rounding there, above 1 or below
         own = _trusted_rate(trusted, least=1)  # one will do here: a run can settle after a single one (0.5, 0.33, 0)
         measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate) if not math.isnan(r)]
-        if not measured:
-            return 0.0 if delta == 0 else math.inf
+        if not measured:  # a start within round-off of the solution: at least the change itself
+            return 0.0 if delta == 0 else delta + floor
         rho = max(measured)
     if math.isnan(rho) or rho >= 1:
         return math.inf
