@@ -6,6 +6,7 @@ problems of both kinds (random sparse chains and lazy walks between two exits, s
 almost everywhere), every solve that says it converged is within its tol of the direct solve.
 """
 
+import pytest
 import torch
 
 from torch_lsoc.discrete import solve
@@ -123,3 +124,14 @@ def test_float32_products_near_zero_round_as_float32_does():
     exact = torch.logsumexp(P.double().log() + log_v.double()[0], dim=1)
     # exp, a sum of 6 terms and log, each rounded once in float32: a few roundings of |log| < 0.1.
     assert float((out.double()[0] - exact).abs().max()) <= 4 * torch.finfo(torch.float32).eps
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("method", ["fixed_point", "auto", "krylov"])
+def test_a_run_that_reaches_its_solution_after_one_trusted_ratio_converges(dtype, method):
+    # 0 -> 1 -> exit at q = 1: the changes go 0.5, 0.33, 0 and the iterate is the solution. With
+    # one trusted ratio and zeros after it, the estimate stayed inf: "unconverged" after 23 sweeps.
+    P = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=dtype)
+    sol = solve(P, torch.ones(3, dtype=dtype), torch.tensor([False, False, True]), torch.zeros(1, 3, dtype=dtype), method=method)
+    assert sol.converged and sol.iterations <= 3, sol.describe()
+    torch.testing.assert_close(sol.log_z, torch.tensor([[-2.0, -1.0, 0.0]], dtype=dtype), rtol=0, atol=0)
