@@ -8,6 +8,7 @@ Convergence is judged per state in log space.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -112,26 +113,22 @@ def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 
     ``ε (1 + |s|)`` is below a hundredth of the sweep's ``change``, which it then barely moves.
     """
     eps = torch.finfo(log_z.dtype).eps
+    shift = problem.largest_boundary_log_z.reshape(-1).to(log_z.dtype) - below_max
     tops = problem.largest_boundary_log_z.tolist()
-    shifts = [top - below_max for top in tops]
     if not below_max and max(tops) <= 0:
         return eps
-    bound = eps * (1 + max(abs(s) for s in shifts))
+    bound = eps * (1 + float(shift.abs().amax()))
     if bound <= 0.01 * change:
         return bound
     finite = problem.interior & torch.isfinite(log_z)
     values = log_z.masked_fill(~finite, -math.inf).flatten(1)
-    above = [math.inf] * len(tops)  # the least value >= 0: none where no boundary value is above 0
+    above = torch.full_like(shift, math.inf)  # the least value >= 0: none where no boundary value is above 0
     if max(tops) > 0:
-        above = values.masked_fill(values < 0, math.inf).amin(1).tolist()
+        above = values.masked_fill(values < 0, math.inf).amin(1)
         values.masked_fill_(values > 0, -math.inf)
-    below = values.amax(1).tolist()  # the largest value <= 0
-    worst = 1.0
-    for f, s in enumerate(shifts):
-        for x in (below[f], above[f]):
-            if math.isfinite(x):
-                worst = max(worst, abs(x - s) / (1 + abs(x)))
-    return eps * worst
+    nearest = torch.stack((values.amax(1), above))  # (2, F): the largest value <= 0, the least >= 0
+    ratio = (nearest - shift).abs_().div_(nearest.abs().add_(1)).nan_to_num_(nan=0.0)  # no such value: inf/inf
+    return eps * max(1.0, float(ratio.amax()))
 
 
 def measures_contraction(a: float, b: float, eps: float) -> bool:
@@ -150,8 +147,8 @@ def _add_ratio(ratios: list[float], trusted: list[float], a: float, b: float, ep
 
 
 def _trusted_rate(trusted: list[float], least: int = 2) -> float:
-    """The max of the last few ratios that measure contraction; NaN with fewer than ``least``."""
-    return max(trusted[-RATE_WINDOW:]) if len(trusted) >= max(1, least) else math.nan
+    """The max of the last few ratios that measure contraction; NaN with fewer than ``least`` (≥ 1)."""
+    return max(trusted[-RATE_WINDOW:]) if len(trusted) >= least else math.nan
 
 
 def _rate(ratios: list[float], trusted: list[float]) -> float:
@@ -166,13 +163,12 @@ def _rate(ratios: list[float], trusted: list[float]) -> float:
     return rho if math.isnan(rho) else max([rho, *(r for r in ratios[-RATE_WINDOW:] if r < 1)])
 
 
-def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, quiet_rate: float,
-              floor: float) -> float:
+def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, quiet_rate, floor: float) -> float:
     """``(Δ + floor) ρ̂/(1 - ρ̂)`` of one series of changes (see :attr:`FixedPointRun.error_estimate`).
 
     A change at round-off (a few ``floor``), whose ratios flicker there, takes the rate measured
     above it: the larger of the series' own trusted ratios (else ``batch_rate``, the
-    batch's: a task of ``F > 1`` that settled at once) and ``quiet_rate``, the batch's last ratios of
+    batch's: a task of ``F > 1`` that settled at once) and ``quiet_rate()``, the batch's last ratios of
     changes above round-off (trusted ratios can all date from a fast start: float32 with a true rate
     1 - 1e-4 kept 0.87 from its first sweeps and read 1.5e-4 off as converged). Where neither was
     measured (a start within round-off of the solution) the estimate is the change itself, 0 for 0.
@@ -180,7 +176,7 @@ def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rat
     rho = _rate(ratios, trusted)
     if delta <= ROUND_OFF_CHANGES * floor:  # its own ratios are rounding there, above 1 or below
         own = _trusted_rate(trusted, least=1)  # one will do here: a run can settle after a single one (0.5, 0.33, 0)
-        measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate) if not math.isnan(r)]
+        measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate()) if not math.isnan(r)]
         if not measured:  # a start within round-off of the solution: at least the change itself
             return 0.0 if delta == 0 else delta + floor
         rho = max(measured)
@@ -247,7 +243,7 @@ class FixedPointRun:
             self._floor = (len(self.history), floor)
         floor = self._floor[1]
         batch = _trusted_rate(self.trusted_ratios, least=1)  # what a change at round-off falls back on
-        quiet = self._quiet_rate(floor)
+        quiet = functools.partial(self._quiet_rate, floor)  # read only for a change at round-off
         if self.task_changes:
             return max(_estimate(delta, ratios, trusted, batch, quiet, floor)
                        for delta, ratios, trusted in zip(self.task_changes, self.task_ratios, self.task_trusted, strict=True))
@@ -256,9 +252,14 @@ class FixedPointRun:
     def _quiet_rate(self, floor: float) -> float:
         """The max of the last few ratios of the changes above round-off (``ROUND_OFF_CHANGES``
         floors, and at most 1); NaN with fewer than 2."""
-        above = ROUND_OFF_CHANGES * floor
-        kept = [b / a for a, b in zip(self.history, self.history[1:], strict=False) if above < a <= 1 and b > above]
-        return max(kept[-RATE_WINDOW:]) if len(kept) >= 2 else math.nan
+        above, kept = ROUND_OFF_CHANGES * floor, []
+        for n in range(len(self.history) - 1, 0, -1):  # from the latest back: a long run reads only as far as it needs
+            a, b = self.history[n - 1], self.history[n]
+            if above < a <= 1 and b > above:
+                kept.append(b / a)
+                if len(kept) == RATE_WINDOW:
+                    break
+        return max(kept) if len(kept) >= 2 else math.nan
 
     @property
     def stagnated(self) -> bool:
