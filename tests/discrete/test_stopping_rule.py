@@ -126,6 +126,34 @@ def test_float32_products_near_zero_round_as_float32_does():
     assert float((out.double()[0] - exact).abs().max()) <= 4 * torch.finfo(torch.float32).eps
 
 
+def test_float32_headroom_is_taken_only_by_the_task_that_needs_it():
+    # Task 1 spreads 70 nats along a chain (sums at its max of e^-70 < e^-58 with finite successors),
+    # so its shift moves 80 below its max; task 0, near 0, keeps its shift at the max and its
+    # few roundings (a batch-wide headroom rounded it to ulp(80), 36 roundings).
+    from torch_lsoc.discrete import KroneckerPassive
+    from torch_lsoc.discrete._operator import Buffers, log_passive_apply
+
+    n = 6
+    g = torch.Generator().manual_seed(1)
+    P = torch.zeros(n, n, dtype=F64)
+    idx = torch.arange(n)
+    stay = 0.3 + 0.4 * torch.rand(n, generator=g, dtype=F64)
+    P[idx, idx] = stay
+    P[idx[:-1], idx[:-1] + 1] = 1 - stay[:-1]
+    P[-1, -1] = 1.0
+    P = P.float()
+    log_v = torch.stack((-0.1 * torch.rand(n, generator=g, dtype=F64), torch.tensor([0.0] + [-70.0] * (n - 1), dtype=F64))).float()
+    buffers = Buffers()
+    out = log_passive_apply(log_v, KroneckerPassive([P]), buffers)
+    exact = torch.logsumexp(P.double().log() + log_v.double()[:, None, :], dim=-1)
+    eps = torch.finfo(torch.float32).eps
+    assert buffers.shift_below_max.tolist() == [0.0, 80.0]
+    # Task 0: exp, a sum of 2 terms and log, each rounded once: a few roundings of |log| < 0.1.
+    assert float((out.double()[0] - exact[0]).abs().max()) <= 4 * eps
+    # Task 1: its arguments near 80 and its logs round to ulp(80) = 64 eps a few times, relative to 1 + |log_z|.
+    assert float(((out.double()[1] - exact[1]).abs() / (1 + exact[1].abs())).max()) <= 4 * 64 * eps
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("method", ["fixed_point", "auto", "krylov"])
 def test_a_run_that_reaches_its_solution_after_one_trusted_ratio_converges(dtype, method):

@@ -101,9 +101,10 @@ def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
         )
 
 
-def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 0.0, change: float = 0.0) -> float:
+def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: Tensor | float = 0.0, change: float = 0.0) -> float:
     """The rounding of one sweep relative to ``1 + |log_z|``, the solvers' measure: ``ε``, or more
-    where the products' shift ``s`` (each task's max, ``below_max`` lower) is far from the values:
+    where the products' shift ``s`` (each task's max, ``below_max`` lower: a number or one per
+    task) is far from the values:
     their arguments ``log_z - s`` and logs round to ``ε |log_z - s|``, which near ``log_z = 0`` is
     many ``ε`` (float32's 80-nat headroom: 36-55 measured). Over a task's finite interior states,
     ``|log_z - s| / (1 + |log_z|)`` peaks at the values nearest 0 on either side.
@@ -115,7 +116,7 @@ def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: float = 
     eps = torch.finfo(log_z.dtype).eps
     shift = problem.largest_boundary_log_z.reshape(-1).to(log_z.dtype) - below_max
     tops = problem.largest_boundary_log_z.tolist()
-    if not below_max and max(tops) <= 0:
+    if not bool(torch.as_tensor(below_max).any()) and max(tops) <= 0:
         return eps
     bound = eps * (1 + float(shift.abs().amax()))
     if bound <= 0.01 * change:

@@ -75,12 +75,12 @@ POOL_SIZE = 4
 # After m failures in a row the joint path is skipped for 2^m - 1 calls (at most JOINT_MAX_SKIP).
 JOINT_EXP_FLOOR = {torch.float32: -78.0, torch.float64: -650.0}
 JOINT_SAFE_LOG_SUM = {torch.float32: -58.0, torch.float64: -550.0}
-# Where float32's joint path cannot hold a spread at the max, its shift moves this far below each
-# task's max: the largest term is then e^80 (float32's largest is e^88.7, and a product with
+# Where float32's joint path cannot hold a task's spread at its max, that task's shift moves this far
+# below its max: the largest term is then e^80 (float32's largest is e^88.7, and a product with
 # stochastic factors never exceeds its largest term), so it trusts sums down to e^-138 of the max
-# instead of e^-58. Only then: the shifted arguments and logs near 80 round to its ulp (7.6e-6,
-# 36-55 roundings of a log_z near 0 measured per product), which the solvers' error floors count.
-# float64 needs no headroom.
+# instead of e^-58. Only then, and only for that task: the shifted arguments and logs near 80 round
+# to its ulp (7.6e-6, 36-55 roundings of a log_z near 0 measured per product), which the solvers'
+# error floors count. float64 needs no headroom.
 JOINT_HEADROOM = 80.0
 JOINT_MAX_SKIP = 63
 
@@ -98,12 +98,15 @@ class Buffers:
         self.joint_misses = 0  # consecutive failures of the joint fast path
         self.joint_skip = 0  # calls left that go straight to the per-mode path
         self.go_wide = False  # float32 only: the joint path runs in float64
-        self.headroom = 0.0  # float32 only: JOINT_HEADROOM once the shift at the max has failed
+        # float32 only: JOINT_HEADROOM for each leading index (shaped like its max) whose shift at
+        # the max has failed, 0 for the others; 0.0 while none has.
+        self.headroom: Tensor | float = 0.0
 
     @property
-    def shift_below_max(self) -> float:
-        """How far below each task's max the joint products shift: float32's headroom while they use it, else 0."""
-        return 0.0 if self.go_wide else self.headroom
+    def shift_below_max(self) -> Tensor | float:
+        """How far below each task's max the joint products shift, flat over the leading indices:
+        float32's headroom where they use it, else 0."""
+        return 0.0 if self.go_wide or not isinstance(self.headroom, Tensor) else self.headroom.reshape(-1)
 
     def take(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         dtype = like.dtype if dtype is None else dtype
@@ -284,26 +287,47 @@ def _joint_linear(e: Tensor, passive: KroneckerPassive, lead: int, buffers: Buff
     return e
 
 
-def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers, headroom: float = 0.0) -> Tensor | None:
+def _joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers, headroom: Tensor | float = 0.0):
     """The fast path with one shift per leading index for the whole joint product, ``headroom``
-    below its max; ``None`` where some sum is too small to trust (the caller then takes the
-    per-mode path)."""
+    below its max (a number, or one per leading index shaped like the max): ``(product, None)``, or
+    ``(None, failed)`` where some sum is too small to trust, ``failed`` marking the leading indices
+    (shaped like the max) that have one (the caller then takes the per-mode path)."""
     lead = log_v.ndim - len(passive.factors)
     shift = torch.nan_to_num_(log_v.amax(tuple(range(lead, log_v.ndim)), keepdim=True), neginf=0.0)
-    if headroom:
+    if isinstance(headroom, Tensor) or headroom:
         shift.sub_(headroom)
     e = exp_(torch.sub(log_v, shift, out=buffers.take(log_v)).clamp_min_(JOINT_EXP_FLOOR[log_v.dtype]))
     linear_sum = _joint_linear(e, passive, lead, buffers)
     safe_sum = math.exp(JOINT_SAFE_LOG_SUM[log_v.dtype])
     if not linear_sum.amin().item() < safe_sum:
-        return log_(linear_sum).add_(shift)
+        return log_(linear_sum).add_(shift), None
     # A small sum is exact where no joint successor is finite (-inf, e.g. not yet reached from
     # a start at -inf): only the others need the per-mode path.
     unsafe = linear_sum < safe_sum
-    if bool((unsafe & successor_in(finite(log_v), passive)).any()):
+    failed = (unsafe & successor_in(finite(log_v), passive)).flatten(lead).any(-1).view(shift.shape)
+    if bool(failed.any()):
         buffers.give(linear_sum)
+        return None, failed
+    return log_(linear_sum).add_(shift).masked_fill_(unsafe, -math.inf), None
+
+
+def _narrow_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
+    """:func:`_joint_apply` in ``log_v``'s dtype; ``None`` as there. In float32 a leading index
+    whose sums at its max cannot be trusted is shifted :data:`JOINT_HEADROOM` below it from then on
+    (its values only spread further), and the product is retried once; the others keep their shift
+    at the max, and its rounding. ``None`` where an index with the headroom fails too."""
+    headroom = buffers.headroom
+    lead_shape = log_v.shape[: log_v.ndim - len(passive.factors)] + (1,) * len(passive.factors)
+    if isinstance(headroom, Tensor) and headroom.shape != lead_shape:  # another batch on the same pool
+        headroom = 0.0
+    out, failed = _joint_apply(log_v, passive, buffers, headroom)
+    if out is not None or log_v.dtype != torch.float32:
+        return out
+    had = headroom > 0 if isinstance(headroom, Tensor) else torch.zeros_like(failed)
+    if bool((failed & had).any()):
         return None
-    return log_(linear_sum).add_(shift).masked_fill_(unsafe, -math.inf)
+    buffers.headroom = (failed | had).to(log_v.dtype).mul_(JOINT_HEADROOM)
+    return _joint_apply(log_v, passive, buffers, buffers.headroom)[0]
 
 
 def _wide_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers) -> Tensor | None:
@@ -319,7 +343,7 @@ def _wide_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     if wide.__dict__.get("source") is not passive:  # the float64 factors, built once per solve
         wide.source, wide.passive = passive, passive.to(dtype=torch.float64)
     v = wide.take(log_v, dtype=torch.float64).copy_(log_v)
-    out = _joint_apply(v, wide.passive, wide)
+    out = _joint_apply(v, wide.passive, wide)[0]
     wide.give(v)
     if out is None:
         return None
@@ -339,10 +363,7 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
     if buffers.joint_skip == 0:
         # Once float32's range has failed, the values only spread further: the headroom, then
         # float64, from then on.
-        out = None if buffers.go_wide else _joint_apply(log_v, passive, buffers, buffers.headroom)
-        if out is None and log_v.dtype == torch.float32 and not buffers.go_wide and not buffers.headroom:
-            buffers.headroom = JOINT_HEADROOM
-            out = _joint_apply(log_v, passive, buffers, buffers.headroom)
+        out = None if buffers.go_wide else _narrow_joint_apply(log_v, passive, buffers)
         if out is None and log_v.dtype == torch.float32:
             buffers.go_wide = True
             out = _wide_joint_apply(log_v, passive, buffers)
