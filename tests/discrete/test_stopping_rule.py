@@ -90,6 +90,20 @@ def test_a_rate_read_from_changes_of_a_few_roundings_does_not_stop_the_run_early
     assert sol.converged and _error(sol, direct_log_z(P, q, boundary, h, 1.0)) <= 1e-12
 
 
+def test_a_slow_state_behind_a_fast_one_is_seen_before_the_run_stops():
+    # A start off by 1e-3 at a fast state (policy stay 0.27 a sweep) and a slow one (0.89): the fast
+    # state's change leads for two ratios of 0.27, which stopped the run 6.5× its tol off; the third
+    # ratio shows the slow state's.
+    P = torch.tensor([[1.0, 0.0, 0.0], [0.7, 0.3, 0.0], [0.1, 0.0, 0.9]], dtype=F64)
+    q = torch.tensor([0.0, 0.1, 0.01], dtype=F64)
+    boundary = torch.tensor([True, False, False])
+    h = torch.zeros(1, 3, dtype=F64)
+    exact = direct_log_z(P, q, boundary, h)
+    init = exact - torch.tensor([0.0, 1e-3, 1e-3], dtype=F64)
+    sol = solve(P, q, boundary, h, tol=1e-4, init=init, method="fixed_point")
+    assert sol.converged and _error(sol, exact) <= 1e-4
+
+
 def test_a_float32_task_near_round_off_keeps_the_rate_it_contracts_at():
     # F = 2 in float32: both tasks' changes fell below 16 roundings while still contracting at
     # 0.88 per sweep; each was then read as settled at round-off, "converged" 1.38e-5 off at tol 1e-5.

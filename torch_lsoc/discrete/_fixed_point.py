@@ -147,7 +147,7 @@ def _add_ratio(ratios: list[float], trusted: list[float], a: float, b: float, ep
         trusted.append(b / a)
 
 
-def _trusted_rate(trusted: list[float], least: int = 2) -> float:
+def _trusted_rate(trusted: list[float], least: int = 3) -> float:
     """The max of the last few ratios that measure contraction; NaN with fewer than ``least`` (≥ 1)."""
     return max(trusted[-RATE_WINDOW:]) if len(trusted) >= least else math.nan
 
@@ -157,9 +157,14 @@ def _rate(ratios: list[float], trusted: list[float]) -> float:
     can be larger than every trusted one (float32, whose changes near its tol are a few dozen
     roundings: trusted 0.27-0.40 from larger changes, the last three 0.56-0.68), and trusted ones
     from earlier sweeps larger than the recent (changes of a few dozen roundings alternate between
-    1, which says nothing there, and ``(k-1)/k``). NaN until 2 ratios are trusted: before that the
+    1, which says nothing there, and ``(k-1)/k``). NaN until 3 ratios are trusted: before that the
     ratios at hand can be the changes' rounding (float32 with a true rate 1 - 1e-4 read 0.63 from
-    two of them and stopped 7e-4 off), or a start's first drop."""
+    two of them and stopped 7e-4 off), a start's first drop, or a fast state's decay in front of a
+    slow state's smaller change (two ratios of 0.27 stopped a run 6.5× its tol off, where the third
+    showed the slow state's 0.89; 3 instead of 2 took 0.02 % more sweeps over 1 907 random float64
+    solves and 0.2 % over 1 643 float32 ones, and cut the float32 ones that stopped above their tol
+    from 25 to 21). More ratios do not rule it out: a slow state that stays hidden longer is not seen.
+    """
     rho = _trusted_rate(trusted)
     return rho if math.isnan(rho) else max([rho, *(r for r in ratios[-RATE_WINDOW:] if r < 1)])
 
@@ -219,7 +224,7 @@ class FixedPointRun:
 
     @property
     def rate(self) -> float:
-        """Estimated contraction rate ρ̂ of the change (:func:`_rate`), or where fewer than 2 ratios
+        """Estimated contraction rate ρ̂ of the change (:func:`_rate`), or where fewer than 3 ratios
         measure contraction yet the max of its last few ratios: what ``auto`` predicts the sweeps
         left from (a slow float32 run whose ratios are never trusted still hands over to Newton)."""
         rho = _rate(self.ratios, self.trusted_ratios)
