@@ -318,8 +318,8 @@ def _narrow_joint_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffe
     at the max, and its rounding. ``None`` where an index with the headroom fails too."""
     headroom = buffers.headroom
     lead_shape = log_v.shape[: log_v.ndim - len(passive.factors)] + (1,) * len(passive.factors)
-    if isinstance(headroom, Tensor) and headroom.shape != lead_shape:  # another batch on the same pool
-        headroom = 0.0
+    if isinstance(headroom, Tensor) and headroom.shape != lead_shape:  # another batch on the same pool: not its tasks'
+        headroom = buffers.headroom = 0.0
     out, failed = _joint_apply(log_v, passive, buffers, headroom)
     if out is not None or log_v.dtype != torch.float32:
         return out
