@@ -104,6 +104,27 @@ def test_a_slow_state_behind_a_fast_one_is_seen_before_the_run_stops():
     assert sol.converged and _error(sol, exact) <= 1e-4
 
 
+def test_a_float32_rate_that_still_rises_does_not_stop_the_run_early():
+    # A lazy walk on 8 states with exits at both ends, started near the solution: its trusted ratios
+    # rose 0.37, 0.43, 0.49, 0.56 (heading for 0.95), and their max stopped the run 3.4× its tol off.
+    n, move = 8, 0.2261163592338562
+    P = torch.diag(torch.full((n - 1,), move, dtype=F64), 1) + torch.diag(torch.full((n - 1,), move, dtype=F64), -1)
+    P += torch.diag(1 - P.sum(1))
+    q = torch.tensor([0.006981889717280865, 0.006711842957884073, 0.007250726688653231, 0.006165561266243458,
+                      0.0022600842639803886, 0.0015741751994937658, 0.0021065217442810535, 0.007971994578838348], dtype=F64)
+    boundary = torch.tensor([True] + [False] * (n - 2) + [True])
+    h = torch.tensor([[0.7947479486465454, 0.31350401043891907, 0.6669449210166931, 0.28421351313591003,
+                       0.5743783116340637, 0.6934155225753784, 0.6493437886238098, 0.7296939492225647]], dtype=F64)
+    init = torch.tensor([[-0.7947479486465454, -0.8531078100204468, -0.8853754997253418, -0.8788362145423889,
+                          -0.8567752242088318, -0.8265008926391602, -0.7656610012054443, -0.7296939492225647]])
+    P32, q32, h32 = P.float(), q.float(), h.float()
+    tol = 2.343e-4
+    sol = solve(P32, q32, boundary, h32, tol=tol, init=init, method="fixed_point")
+    # The inputs are float32 numbers, so the float64 solve of them is exact to 1e-13 here.
+    exact = direct_log_z(P32.double(), q32.double(), boundary, h32.double())
+    assert sol.converged and _error(sol, exact) <= tol
+
+
 def test_a_float32_task_near_round_off_keeps_the_rate_it_contracts_at():
     # F = 2 in float32: both tasks' changes fell below 16 roundings while still contracting at
     # 0.88 per sweep; each was then read as settled at round-off, "converged" 1.38e-5 off at tol 1e-5.

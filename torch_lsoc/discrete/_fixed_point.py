@@ -169,7 +169,24 @@ def _rate(ratios: list[float], trusted: list[float]) -> float:
     return rho if math.isnan(rho) else max([rho, *(r for r in ratios[-RATE_WINDOW:] if r < 1)])
 
 
-def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, quiet_rate, floor: float) -> float:
+def _rising_rate(trusted: list[float], rho: float) -> float:
+    """``rho``, or more where the last 3 trusted ratios still rise: a slower mode taking over, whose
+    ratios approach its rate with a gap that shrinks geometrically (by the ratio of the two modes'
+    rates a sweep, for two modes), so Aitken's extrapolation ``r₃ + (r₃ - r₂) θ/(1 - θ)``,
+    ``θ = (r₃ - r₂)/(r₂ - r₁)``, reads the rate they are heading for; NaN (not known yet) where the
+    gap does not shrink (``θ ≥ 1``). A float32 chain whose ratios rose 0.37, 0.43, 0.49, 0.56 stopped
+    3.4× its tol off at the max of them; they were heading for 0.95."""
+    last = trusted[-RATE_WINDOW:]
+    if math.isnan(rho) or len(last) < 3 or not last[0] < last[1] < last[2]:
+        return rho
+    theta = (last[2] - last[1]) / (last[1] - last[0])
+    if theta >= 1:
+        return math.nan
+    return max(rho, min(1.0, last[2] + (last[2] - last[1]) * theta / (1 - theta)))
+
+
+def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rate: float, quiet_rate, floor: float,
+              rising: bool = True) -> float:
     """``(Δ + floor) ρ̂/(1 - ρ̂)`` of one series of changes (see :attr:`FixedPointRun.error_estimate`).
 
     A change at round-off (a few ``floor``), whose ratios flicker there, takes the rate measured
@@ -178,8 +195,10 @@ def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rat
     changes above round-off (trusted ratios can all date from a fast start: float32 with a true rate
     1 - 1e-4 kept 0.87 from its first sweeps and read 1.5e-4 off as converged). Where neither was
     measured (a start within round-off of the solution) the estimate is the change itself, 0 for 0.
+    ``rising``: with :func:`_rising_rate` above round-off.
     """
     rho = _rate(ratios, trusted)
+    rho = _rising_rate(trusted, rho) if rising else rho
     if delta <= ROUND_OFF_CHANGES * floor:  # its own ratios are rounding there, above 1 or below
         own = _trusted_rate(trusted, least=1)  # one will do here: a run can settle after a single one (0.5, 0.33, 0)
         measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate()) if not math.isnan(r)]
@@ -232,6 +251,10 @@ class FixedPointRun:
 
     @property
     def error_estimate(self) -> float:
+        """:meth:`estimate`: the one the run stops on."""
+        return self.estimate()
+
+    def estimate(self, rising: bool = True) -> float:
         """``(Δ + ε) ρ̂/(1 - ρ̂)``: the distance to the fixed point if the change keeps contracting at ρ̂
         (with ``F > 1`` tasks, each task's own change at its own rate, and the largest of them).
 
@@ -240,7 +263,9 @@ class FixedPointRun:
         accumulated at the contraction measured above round-off, from the true one (float32 with
         ρ̃ ≈ 1 - 1e-4: 1.3e-4 off with the change 0). A product whose logs round beyond the dtype's
         own (float32's headroom) adds its rounding per sweep. With no contraction measured and the
-        change 0 (e.g. from the solution itself) it is 0.
+        change 0 (e.g. from the solution itself) it is 0. ``rising=False``: without
+        :func:`_rising_rate`, which ``auto`` predicts the sweeps left from (a rate not known yet would
+        hand every such run to Newton, whose float32 floor then kept 31 of them from converging).
         """
         if not self.settled or not self.history:
             return math.inf
@@ -251,9 +276,9 @@ class FixedPointRun:
         batch = _trusted_rate(self.trusted_ratios, least=1)  # what a change at round-off falls back on
         quiet = functools.partial(self._quiet_rate, floor)  # read only for a change at round-off
         if self.task_changes:
-            return max(_estimate(delta, ratios, trusted, batch, quiet, floor)
+            return max(_estimate(delta, ratios, trusted, batch, quiet, floor, rising)
                        for delta, ratios, trusted in zip(self.task_changes, self.task_ratios, self.task_trusted, strict=True))
-        return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, quiet, floor)
+        return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, quiet, floor, rising)
 
     def _quiet_rate(self, floor: float) -> float:
         """The max of the last few ratios of the changes above round-off (``ROUND_OFF_CHANGES``

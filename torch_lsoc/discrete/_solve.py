@@ -268,7 +268,7 @@ def predicted_iterations(run: FixedPointRun, tol: float) -> float:
     rho = run.rate
     if not run.settled or math.isnan(rho):
         return 0.0
-    estimate = run.error_estimate
+    estimate = run.estimate(rising=False)
     if rho >= 1 or math.isinf(estimate):  # with F > 1 the estimate is per task, the rate the batch's
         return math.inf
     if estimate <= tol:
