@@ -197,14 +197,15 @@ def _estimate(delta: float, ratios: list[float], trusted: list[float], batch_rat
     measured (a start within round-off of the solution) the estimate is the change itself, 0 for 0.
     ``rising``: with :func:`_rising_rate` above round-off.
     """
-    rho = _rate(ratios, trusted)
-    rho = _rising_rate(trusted, rho) if rising else rho
     if delta <= ROUND_OFF_CHANGES * floor:  # its own ratios are rounding there, above 1 or below
         own = _trusted_rate(trusted, least=1)  # one will do here: a run can settle after a single one (0.5, 0.33, 0)
         measured = [r for r in (batch_rate if math.isnan(own) else own, quiet_rate()) if not math.isnan(r)]
         if not measured:  # a start within round-off of the solution: at least the change itself
             return 0.0 if delta == 0 else delta + floor
         rho = max(measured)
+    else:
+        rho = _rate(ratios, trusted)
+        rho = _rising_rate(trusted, rho) if rising else rho
     if math.isnan(rho) or rho >= 1:
         return math.inf
     return (delta + floor) * rho / (1 - rho)
