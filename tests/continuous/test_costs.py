@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 from torch.autograd import forward_ad
-from torch.func import jvp
+from torch.func import jvp, vmap
 
 from torch_lsoc._compose import compose_final_cost
 from torch_lsoc.continuous import (
@@ -58,10 +58,10 @@ def test_position_costs_without_offsets_are_the_weighted_distances():
     position = lambda m: x[..., 4 * m : 4 * m + 2]  # noqa: E731
     goal = GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, dtype=F64)
     pair = PairDistanceCost(3, [[0, 2]], 1.5, dtype=F64)
-    assert not goal._has_offsets and not pair._has_offsets
+    assert goal.constant is None and pair.constant is None
     torch.testing.assert_close(goal(x), 0.9 * (position(1) - torch.tensor([35.0, 20.0], dtype=F64)).norm(dim=-1), rtol=1e-14, atol=0)
     torch.testing.assert_close(pair(x), 1.5 * (position(0) - position(2)).norm(dim=-1), rtol=1e-14, atol=0)
-    assert GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, 2.0, dtype=F64)._has_offsets
+    assert GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, 2.0, dtype=F64).constant == 1.8
 
 
 def test_offsets_that_cancel_in_the_weighted_sum_keep_the_weights_and_offsets_gradients():
@@ -134,6 +134,66 @@ def test_distance_final_cost_without_offset_or_bonus_and_with_their_gradient():
     offset, bonus = torch.zeros(2, dtype=F64, requires_grad=True), torch.zeros(2, dtype=F64, requires_grad=True)
     offset_grad, bonus_grad = torch.autograd.grad(DistanceFinalCost(targets, scale=scale, offset=offset, bonus=bonus)(X).sum(), (offset, bonus))
     assert torch.equal(offset_grad, -1.5 * scale) and torch.equal(bonus_grad, torch.full((2,), 3.0, dtype=F64))
+
+
+def _distance_costs():
+    """A goal, a pair and a final distance cost on 2 members, with offsets and without."""
+    return {"goal": GoalDistanceCost(2, [0, 1], [[1.0, 2.0], [0.0, -1.0]], 0.9, 0.5, dtype=F64),
+            "pair": PairDistanceCost(2, [[0, 1]], 1.5, 0.3, dtype=F64),
+            "final": DistanceFinalCost([[[1.0, 2.0], [0.0, -1.0]]], 2.0, dtype=F64)}
+
+
+@pytest.mark.parametrize("name", ["goal", "pair", "final"])
+def test_distance_costs_under_forward_mode_and_vmap_match_reverse_mode_and_the_batched_call(name):
+    # Forward-mode duals and torch.func's transforms report requires_grad=False, yet refuse the
+    # distances' out= fast path; a state on the goal (distance 0) has derivative 0 there, not NaN.
+    cost = _distance_costs()[name]
+    g = torch.Generator().manual_seed(0)
+    x, dx = torch.randn(5, 8, generator=g, dtype=F64), torch.randn(5, 8, generator=g, dtype=F64)
+    x[0, :2] = torch.tensor([1.0, 2.0], dtype=F64)  # member 0 on its goal
+    x[0, 4:6] = torch.tensor([0.0, -1.0], dtype=F64)  # member 1 on its goal
+    reverse = torch.autograd.functional.jvp(cost, x, dx)[1]
+    assert torch.isfinite(reverse).all()
+    torch.testing.assert_close(jvp(cost, (x,), (dx,))[1], reverse, rtol=1e-14, atol=1e-14)
+    with forward_ad.dual_level():
+        tangent = forward_ad.unpack_dual(cost(forward_ad.make_dual(x, dx))).tangent
+    torch.testing.assert_close(tangent, reverse, rtol=1e-14, atol=1e-14)
+    batched = vmap(cost)(x)
+    torch.testing.assert_close(batched if name != "final" else batched.T, cost(x), rtol=1e-15, atol=0)
+
+
+def test_shifts_changed_after_construction_count_from_then_on():
+    # A shift written in place, reassigned, or made to require grad after the cost is built is the
+    # one a call uses, in the value and in its closed-form gradient alike.
+    x = torch.tensor([[0.0, 0.0, 0.1, 0.2], [3.0, 4.0, 0.0, 0.0]], dtype=F64)
+    bonus = torch.zeros(1, dtype=F64)
+    h = DistanceFinalCost([[[0.0, 0.0]]], 2.0, offset=0.0, bonus=bonus, dtype=F64)
+    assert h(x).tolist() == [[0.0, 5.0]]
+    bonus.fill_(10.0)
+    assert h(x).tolist() == h.value_and_grad(x)[0].tolist() == [[10.0, 15.0]]
+    h.offset = torch.ones(1, dtype=F64)
+    assert h(x).tolist() == h.value_and_grad(x)[0].tolist() == [[9.0, 14.0]]
+    offset = torch.zeros(1, dtype=F64)
+    h = DistanceFinalCost([[[0.0, 0.0]]], 2.0, offset=offset, dtype=F64)
+    h(x)
+    offset.requires_grad_()
+    (grad,) = torch.autograd.grad(h(x).sum(), offset)
+    assert grad.tolist() == [-2.0]  # -(d/2) per state
+    goal = GoalDistanceCost(1, [0], [[0.0, 0.0]], 0.5, dtype=F64)
+    assert goal(x).tolist() == [0.0, 2.5]
+    goal.offsets.fill_(1.0)
+    assert goal(x).tolist() == [-0.5, 2.0]
+
+
+def test_offsets_that_require_grad_take_a_gradient_on_every_call():
+    # The weighted offsets' sum is taken on each call under autograd: a graph built once at
+    # construction could be walked back only once.
+    offsets = torch.tensor([2.0], dtype=F64, requires_grad=True)
+    goal = GoalDistanceCost(3, [1], [[35.0, 20.0]], 0.9, offsets, dtype=F64)
+    x = torch.randn(5, 12, generator=torch.Generator().manual_seed(1), dtype=F64)
+    for _ in range(2):
+        (grad,) = torch.autograd.grad(goal(x).sum(), offsets)
+        assert grad.tolist() == [-4.5]  # -weight per state
 
 
 def test_distance_final_cost_per_task_and_member():

@@ -34,10 +34,11 @@ def planar_norm(d: Tensor) -> Tensor:
     """``‖d‖`` over a trailing axis of 2: ``(..., 2) -> (...)``.
 
     As the root of a matmul with ones: on CPU a reduction over a short trailing axis is the slow
-    kind (``vector_norm`` measured 2.5× slower on ``(20, 512, 1, 2)``). Under autograd it is
-    ``vector_norm``, whose gradient at 0 is 0 (the root's is not).
+    kind (``vector_norm`` measured 2.5× slower on ``(20, 512, 1, 2)``). Under autograd, reverse or
+    forward mode (``torch.func``'s transforms included), it is ``vector_norm``, whose derivative at
+    0 is 0 (the root's is not: forward mode's tangent there was NaN).
     """
-    if d.requires_grad:
+    if not untracked(d):
         return torch.linalg.vector_norm(d, dim=-1)
     return ((d * d) @ d.new_ones(2)).sqrt_()
 
@@ -48,12 +49,13 @@ def planar_distance(p: Tensor, q: Tensor) -> Tensor:
     From the x and y columns apart, ``√(dx² + dy²)``: the differences of positions read from a
     stacked state (stride 4) over a trailing axis of 2 are the slow kind of CPU loop. The same
     numbers as :func:`planar_norm` of ``p − q`` (its matmul with ones adds the two squares); on
-    the 8-task final cost of 512 states of 3 unicycles 143 against 173 µs. Under autograd it is
+    the 8-task final cost of 512 states of 3 unicycles 143 against 173 µs. Under autograd (reverse
+    or forward mode, ``torch.func``'s transforms included: they refuse its ``out=``) it is
     :func:`planar_norm`'s ``vector_norm``.
     """
     if p.shape[-1] != 2 or q.shape[-1] != 2:
         raise ValueError(f"planar_distance needs points (..., 2), got {tuple(p.shape)} and {tuple(q.shape)}")
-    if p.requires_grad or q.requires_grad:
+    if not untracked(p, q):
         return planar_norm(p - q)
     # In place on the two differences (fresh tensors): two temporaries, not five.
     dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
@@ -78,7 +80,13 @@ class _PositionCost(TensorHolder):
 
     def _shifted(self, weighted: Tensor) -> Tensor:
         """``weighted − constant``, the weighted offsets' sum: no pass without offsets, the same numbers."""
-        return weighted - self.constant if self._has_offsets else weighted
+        constant = self.constant
+        return weighted if constant is None else weighted - constant
+
+    @property
+    def constant(self) -> Tensor | None:
+        """``Σ weight·offset``, or ``None`` where every offset is 0 and untracked (:func:`has_shifts`)."""
+        return self._constant.get(self.weights, self.offsets)
 
     def _positions(self, x: Tensor, members: Tensor | slice) -> Tensor:
         """``(*B, M*nx_a) -> (*B, len(members), 2)``: the positions of ``members`` (a tensor of
@@ -100,6 +108,35 @@ def has_shifts(*shifts: Tensor) -> bool:
     whether their weighted sum is 0: that sum can cancel while the weights' gradient still needs
     the offsets (weights (1, 1), offsets (2, -2))."""
     return not untracked(*shifts) or any(bool((t != 0).any()) for t in shifts)
+
+
+class SettledShifts:
+    """What ``compute`` derives from a cost's shift tensors (offsets, bonuses, their weights): taken
+    once and again only where one of them has been replaced, written in place (its version
+    counter) or is tracked by autograd, so that a call pays no sync and no stale value is used
+    (an offset set after construction, or made to require grad there, counts from then on; under
+    autograd every call builds its own graph, which a second backward needs)."""
+
+    def __init__(self, compute):
+        self.compute = compute
+        self.tensors: tuple[Tensor, ...] = ()  # held, so that their ids cannot be reused
+        self.versions: tuple[int, ...] | None = None
+        self.value = None
+
+    def get(self, *tensors: Tensor):
+        # Inference tensors have no version counter: theirs are derived on every call.
+        if not untracked(*tensors) or any(t.is_inference() for t in tensors):
+            return self.compute(*tensors)
+        versions = tuple(t._version for t in tensors)
+        same = len(tensors) == len(self.tensors) and all(a is b for a, b in zip(tensors, self.tensors, strict=True))
+        if not same or versions != self.versions:
+            self.tensors, self.versions, self.value = tensors, versions, self.compute(*tensors)
+        return self.value
+
+
+def _weighted_offsets(weights: Tensor, offsets: Tensor) -> Tensor | None:
+    """``Σ weight·offset`` where the offsets shift the cost (:func:`has_shifts`), else ``None``."""
+    return (weights * offsets).sum() if has_shifts(offsets) else None
 
 
 def member_slice(members: Tensor) -> Tensor | slice:
@@ -146,8 +183,7 @@ class GoalDistanceCost(_PositionCost):
             raise ValueError(f"members must be in 0..{self.n_members - 1}, got {self.members.tolist()}")
         self.weights = _term_vector("weights", weights, n, self.goals)
         self.offsets = _term_vector("offsets", offsets, n, self.goals)
-        self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = has_shifts(self.offsets)
+        self._constant = SettledShifts(_weighted_offsets)
         self._members = member_slice(self.members)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:
@@ -172,8 +208,7 @@ class PairDistanceCost(_PositionCost):
         self.weights = _term_vector("weights", like, self.pairs.shape[0], like)
         self.offsets = _term_vector("offsets", offsets, self.pairs.shape[0], like)
         self.first, self.second = self.pairs[:, 0].contiguous(), self.pairs[:, 1].contiguous()
-        self.constant = (self.weights * self.offsets).sum()
-        self._has_offsets = has_shifts(self.offsets)
+        self._constant = SettledShifts(_weighted_offsets)
         self._first, self._second = member_slice(self.first), member_slice(self.second)
 
     def __call__(self, x: Tensor, t: float = 0.0) -> Tensor:

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .._compose import check_log_weights, compose_final_cost
 from .._validate import TensorHolder, as_float, as_vector, check_finite, check_positive_float, check_shape
-from ._costs import has_shifts, member_positions, planar_distance, planar_norm, position_slice
+from ._costs import SettledShifts, has_shifts, member_positions, planar_distance, planar_norm, position_slice
 
 
 def _per_task(name: str, value, n: int, like: Tensor) -> Tensor:
@@ -129,9 +129,9 @@ class DistanceFinalCost(TensorHolder):
         self.scale = _per_task("scale", scale, self.n_tasks, self.targets)
         self.offset = _per_task("offset", offset, self.n_tasks, self.targets)
         self.bonus = _per_task("bonus", bonus, self.n_tasks, self.targets)
-        # Settled once: with every offset and bonus 0 (and no derivative wanted of them) a call
-        # subtracts and adds nothing, the same numbers.
-        self._offset_or_bonus = has_shifts(self.offset, self.bonus)
+        # With every offset and bonus 0 (and no derivative wanted of them) a call subtracts and adds
+        # nothing, the same numbers; settled until one of them changes.
+        self._offset_or_bonus = SettledShifts(has_shifts)
 
     def __call__(self, x: Tensor) -> Tensor:
         lead = x.ndim - 1
@@ -139,7 +139,7 @@ class DistanceFinalCost(TensorHolder):
         shape = (self.n_tasks,) + (1,) * lead
         distance = planar_distance(p, self.targets.reshape(*shape, self.n_members, 2))
         half_scale = 0.5 * self.scale.reshape(*shape, 1)
-        if not self._offset_or_bonus:
+        if not self._offset_or_bonus.get(self.offset, self.bonus):
             return (half_scale * distance).sum(-1)
         return (half_scale * (distance - self.offset.reshape(*shape, 1)) + self.bonus.reshape(*shape, 1)).sum(-1)
 
