@@ -5,8 +5,8 @@ glibc's ``malloc`` gives the top of its heap back to the system once more than i
 control update that allocates and frees a few MB of temporaries on every call then pays a page
 fault per 4 kB page on every call, in the kernel: on the 2-core development machine the paper's
 3-unicycle update (K = 512, 20 steps, float64) took 470–850 faults and 2.1–2.6 ms a call, and
-1.3–1.4 ms with no fault once its closed-form integration (and the uniforms of the normals it drew
-then) took their buffers from here. :func:`~torch_lsoc.keep_freed_memory` does the same for a whole process; this does it for the
+1.3–1.4 ms with no fault once its closed-form integration's temporaries (and the uniforms of its
+normals, drawn by the Box–Muller transform in that measurement) took their buffers from here. :func:`~torch_lsoc.keep_freed_memory` does the same for a whole process; this does it for the
 library's own temporaries, without changing how anything else allocates.
 
 The rule for a caller: a buffer is valid until the next request for the same ``site`` on the same

@@ -135,8 +135,8 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, d
     in scalar code, on one thread; here each of torch's uniforms ``u = k 2⁻⁵³`` gives one normal by
     the inverse CDF, ``√2 erfinv(2u − 1 + 2⁻⁵³)``: the quantile of the midpoint ``(k + ½) 2⁻⁵³`` of
     the uniform's cell, so the draws are symmetric about 0, finite (at most 8.29 in magnitude) and
-    within 1.2 roundings of the exact quantile (checked against a 40-digit ``erfinv`` at 22 400
-    cells, the extreme ones included). One vectorised pass that runs on every thread, where the
+    within 1.8 ulp of the exact quantile (checked against a 40-digit ``erfinv`` at 20 404 cells,
+    20 000 random ones and 404 spaced towards ±1: at most 1.73 ulp). One vectorised pass that runs on every thread, where the
     Box–Muller transform as tensor operations took six passes of half the size, each below torch's
     grain for a second thread: 20 × 512 × 6 draws took 312 µs against 639 µs for that transform and
     795 µs for ``torch.randn`` (2 threads, interleaved in one process), 10.8 against 14.4 µs for
