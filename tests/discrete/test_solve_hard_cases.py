@@ -8,7 +8,7 @@ import torch
 
 from torch_lsoc.discrete import GridStencil, KroneckerPassive, boundary_basis_costs, solve, solve_basis
 
-from .oracles import direct_log_z, random_problem
+from .oracles import direct_log_z, random_problem, reflecting_walk
 
 
 def _exact_single_exit(P, q, boundary, h, exit_state, lam=1.0):
@@ -87,6 +87,32 @@ def test_newton_stall_from_above_restarts_from_below_with_the_budget_left():
     assert seen == list(range(1, len(sol.history) + 1))
     limited = solve(P, q, boundary, h, method="krylov", init="above", max_iter=33)
     assert limited.iterations <= 33 and not limited.converged
+
+
+# float32 Newton is left out: from -inf too, its error estimate (2.2e-4, from its floor: a shift 50
+# nats from the values at float32's rounding) stays above tol 1e-5 on this walk.
+@pytest.mark.parametrize(("dtype", "method"), [(torch.float64, "auto"), (torch.float64, "fixed_point"), (torch.float64, "krylov"),
+                                               (torch.float32, "auto"), (torch.float32, "fixed_point")])
+def test_a_start_above_an_exit_reward_that_the_sweeps_leave_slowly_starts_again_from_below(dtype, method):
+    # A walk of 30 states, q = λ = 1 (so the default start is "above"), a reward of 50 at one exit:
+    # from 50 the iterates fall about 1 a sweep, and their change relative to 1 + |log_z| grows
+    # while they do, which had stopped every method after 24 sweeps, not converged and 24 off.
+    n = 30
+    P, q = reflecting_walk(n), torch.ones(n, dtype=torch.float64)
+    boundary = torch.zeros(n, dtype=torch.bool)
+    boundary[[0, -1]] = True
+    h = torch.zeros(n, dtype=torch.float64)
+    h[0] = -50.0
+    exact = direct_log_z(P, q, boundary, (h + 50.0)[None])[0] + 50.0  # e^50 scaled out of the direct solve
+    seen = []
+    sol = solve(P.to(dtype), q.to(dtype), boundary, h.to(dtype), method=method, callback=lambda it, change: seen.append(it))
+    assert sol.converged and sol.iterations < 200
+    assert seen == list(range(1, len(sol.history) + 1))  # both runs, numbered on
+    # float64: the estimate's tol plus a tenth; float32: its tol plus the float32 inputs' own error.
+    bound = 1.1 * sol.tol if dtype == torch.float64 else 2 * sol.tol
+    assert _relative_error(sol.log_z[0].double(), exact) <= bound
+    limited = solve(P.to(dtype), q.to(dtype), boundary, h.to(dtype), method=method, max_iter=30)
+    assert limited.iterations <= 30 and not limited.converged
 
 
 def test_a_row_sum_past_the_tolerance_is_shown_with_the_digits_that_say_so():

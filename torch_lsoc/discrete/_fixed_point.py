@@ -298,6 +298,17 @@ class FixedPointRun:
         return self.since_best >= STAGNATION
 
     @property
+    def stuck_above_round_off(self) -> bool:
+        """Stagnated with its change above round-off (``ROUND_OFF_CHANGES`` floors): no rounding
+        plateau, but a start that the change relative to ``1 + |log_z|`` leaves without a new
+        best, e.g. from ``"above"`` with an exit of reward ``R`` (``-h/λ = R``): the iterates fall
+        about ``q/λ`` a sweep towards values near 0, and the relative change grows while they do."""
+        if not self.stagnated:
+            return False
+        self.estimate()  # settles this sweep's floor (a stagnated run has settled)
+        return self.history[-1] > ROUND_OFF_CHANGES * self._floor[1]
+
+    @property
     def change_options(self) -> tuple[bool, bool]:
         """:func:`relative_change`'s ``may_fall`` and ``any_neg_inf`` for this run's iterates (and so for ``T`` of its last one)."""
         return self.may_fall, self.any_neg_inf

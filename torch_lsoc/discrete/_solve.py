@@ -172,7 +172,8 @@ def solve(
     arithmetic: far above the solution the policy's weight on the exits can underflow, and a
     Newton step is then singular to the dtype. So no Newton iterate is let above ``"above"``'s bound, and where
     Newton stalls from a start other than ``-inf``, the run starts again from ``-inf`` with the
-    budget left (``iterations`` and ``history`` count both runs).
+    budget left (``iterations`` and ``history`` count both runs); so does a fixed point from such a
+    start that stagnates with its change above round-off (:attr:`FixedPointRun.stuck_above_round_off`).
 
     Returns:
         a :class:`Solution`; computed on the inputs' device and dtype. It is returned whether or
@@ -194,6 +195,12 @@ def solve(
         switch = _fixed_point_until(run, method, tol, max_iter - used, notify, len(history))
         history += run.history
         used += len(run.history)
+        if not switch and not from_below and used < max_iter and run.error_estimate > tol and run.stuck_above_round_off:
+            # A start above the solution that the stopping rule cannot follow down (an exit of
+            # reward 30 from "above", the default there: 23 sweeps, 5.3 off, not converged; from
+            # -inf 59 sweeps, 7e-13): the run starts again from -inf with the budget left.
+            run, from_below = FixedPointRun(problem, True), True
+            continue
         if not switch:
             return _finish(run.log_z, problem, used, run.error_estimate, tol, "fixed_point", history, run.change_options)
         krylov = _newton(problem, run.log_z, tol, max_iter - used, history, notify, stop_on_stall=not from_below)
