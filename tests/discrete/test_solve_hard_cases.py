@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch.autograd import forward_ad
 
 from torch_lsoc.discrete import GridStencil, KroneckerPassive, boundary_basis_costs, solve, solve_basis
 
@@ -136,6 +137,22 @@ def test_an_input_that_requires_grad_is_refused_by_name(tracked):
     inputs[tracked].requires_grad_()
     with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
         solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"], init=inputs["init"])
+
+
+@pytest.mark.parametrize("tracked", ["P", "q", "h", "init"])
+def test_an_input_with_a_forward_mode_tangent_is_refused_by_name(tracked):
+    # A forward-mode dual reports requires_grad=False, and the sweeps' out= writes refused it deep
+    # inside ("Trying to use forward AD with sub_out that does not support it").
+    inputs = {
+        "P": torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64),
+        "q": torch.ones(2, dtype=torch.float64),
+        "h": torch.zeros(2, dtype=torch.float64),
+        "init": torch.tensor([-1.0, 0.0], dtype=torch.float64),
+    }
+    with forward_ad.dual_level():
+        inputs[tracked] = forward_ad.make_dual(inputs[tracked], torch.ones_like(inputs[tracked]))
+        with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
+            solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"], init=inputs["init"])
 
 
 def test_batched_fixed_point_judges_each_task_at_its_own_contraction():

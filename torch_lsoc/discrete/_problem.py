@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._validate import check_dtype, check_like
+from .._validate import check_dtype, check_like, untracked
 from ._passive import KroneckerPassive, as_passive
 
 
@@ -113,9 +113,9 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     lam = check_lam(lam)
     q = check_state_tensor(q, "q", shape)
     check_like(q, "q", dtype, device)
-    # The sweeps write into reused buffers (out=), which autograd refuses deep inside with a message
-    # that names none of these inputs.
-    grads = {"P": any(f.log_p.requires_grad for f in passive.factors), "q": q.requires_grad, "h": isinstance(h, Tensor) and h.requires_grad}
+    # The sweeps write into reused buffers (out=), which autograd, reverse or forward mode
+    # (torch.func's transforms included), refuses deep inside with a message that names none of these inputs.
+    grads = {"P": not untracked(*(f.log_p for f in passive.factors)), "q": not untracked(q), "h": isinstance(h, Tensor) and not untracked(h)}
     for name, tracked in grads.items():
         if tracked:
             raise ValueError(f"{name} requires grad, but the discrete solvers do not differentiate their inputs: detach {name} (its tensors)")
