@@ -225,11 +225,18 @@ def untracked(*tensors: Tensor | None) -> bool:
     """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
     (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
     autograd refuses or, for a saved tensor, finds changed at backward."""
-    return not any(t is not None and t.requires_grad for t in tensors) and not forward_tracked(*tensors)
+    for t in tensors:  # a plain loop: the hot paths ask this a dozen times a control update
+        if t is not None and t.requires_grad:
+            return False
+    return not forward_tracked(*tensors)
 
 
 def forward_tracked(*tensors: Tensor | None) -> bool:
     """Whether a forward-mode dual or a ``torch.func`` transform carries any of ``tensors``: those
-    report ``requires_grad=False`` but refuse ``out=`` writes all the same."""
-    return any(t is not None and (is_functorch_wrapped_tensor(t) or forward_ad.unpack_dual(t).tangent is not None)
-               for t in tensors)
+    report ``requires_grad=False`` but refuse ``out=`` writes all the same. A dual exists only
+    inside a ``forward_ad.dual_level``, so outside one no tangent is looked up."""
+    dual = forward_ad._current_level >= 0
+    for t in tensors:
+        if t is not None and (is_functorch_wrapped_tensor(t) or (dual and forward_ad.unpack_dual(t).tangent is not None)):
+            return True
+    return False
