@@ -124,16 +124,21 @@ def test_a_row_sum_past_the_tolerance_is_shown_with_the_digits_that_say_so():
         solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(2, dtype=torch.float64))
 
 
-@pytest.mark.parametrize("tracked", ["P", "q", "h", "init"])
-def test_an_input_that_requires_grad_is_refused_by_name(tracked):
-    # The sweeps write into reused buffers: autograd refused them deep inside, with
-    # "mm(): functions with out=... arguments don't support automatic differentiation".
-    inputs = {
+def _two_state_inputs() -> dict:
+    """P, q, h and init of a 2-state chain whose state 1 is the exit."""
+    return {
         "P": torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64),
         "q": torch.ones(2, dtype=torch.float64),
         "h": torch.zeros(2, dtype=torch.float64),
         "init": torch.tensor([-1.0, 0.0], dtype=torch.float64),
     }
+
+
+@pytest.mark.parametrize("tracked", ["P", "q", "h", "init"])
+def test_an_input_that_requires_grad_is_refused_by_name(tracked):
+    # The sweeps write into reused buffers: autograd refused them deep inside, with
+    # "mm(): functions with out=... arguments don't support automatic differentiation".
+    inputs = _two_state_inputs()
     inputs[tracked].requires_grad_()
     with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
         solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"], init=inputs["init"])
@@ -143,12 +148,7 @@ def test_an_input_that_requires_grad_is_refused_by_name(tracked):
 def test_an_input_with_a_forward_mode_tangent_is_refused_by_name(tracked):
     # A forward-mode dual reports requires_grad=False, and the sweeps' out= writes refused it deep
     # inside ("Trying to use forward AD with sub_out that does not support it").
-    inputs = {
-        "P": torch.tensor([[0.5, 0.5], [0.0, 1.0]], dtype=torch.float64),
-        "q": torch.ones(2, dtype=torch.float64),
-        "h": torch.zeros(2, dtype=torch.float64),
-        "init": torch.tensor([-1.0, 0.0], dtype=torch.float64),
-    }
+    inputs = _two_state_inputs()
     with forward_ad.dual_level():
         inputs[tracked] = forward_ad.make_dual(inputs[tracked], torch.ones_like(inputs[tracked]))
         with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
