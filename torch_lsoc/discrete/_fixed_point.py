@@ -270,16 +270,20 @@ class FixedPointRun:
         """
         if not self.settled or not self.history:
             return math.inf
-        if self._floor[0] != len(self.history):  # once per sweep: it may read the whole iterate
-            floor = shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max, self.history[-1])
-            self._floor = (len(self.history), floor)
-        floor = self._floor[1]
+        floor = self.floor
         batch = _trusted_rate(self.trusted_ratios, least=1)  # what a change at round-off falls back on
         quiet = functools.partial(self._quiet_rate, floor)  # read only for a change at round-off
         if self.task_changes:
             return max(_estimate(delta, ratios, trusted, batch, quiet, floor, rising)
                        for delta, ratios, trusted in zip(self.task_changes, self.task_ratios, self.task_trusted, strict=True))
         return _estimate(self.history[-1], self.ratios, self.trusted_ratios, batch, quiet, floor, rising)
+
+    @property
+    def floor(self) -> float:
+        """:func:`shift_rounding` of the last sweep, taken once per sweep (it may read the whole iterate)."""
+        if self._floor[0] != len(self.history):
+            self._floor = (len(self.history), shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max, self.history[-1]))
+        return self._floor[1]
 
     def _quiet_rate(self, floor: float) -> float:
         """The max of the last few ratios of the changes above round-off (``ROUND_OFF_CHANGES``
@@ -303,10 +307,7 @@ class FixedPointRun:
         plateau, but a start that the change relative to ``1 + |log_z|`` leaves without a new
         best, e.g. from ``"above"`` with an exit of reward ``R`` (``-h/λ = R``): the iterates fall
         about ``q/λ`` a sweep towards values near 0, and the relative change grows while they do."""
-        if not self.stagnated:
-            return False
-        self.estimate()  # settles this sweep's floor (a stagnated run has settled)
-        return self.history[-1] > ROUND_OFF_CHANGES * self._floor[1]
+        return self.stagnated and self.history[-1] > ROUND_OFF_CHANGES * self.floor
 
     @property
     def change_options(self) -> tuple[bool, bool]:
