@@ -250,3 +250,74 @@ def test_one_unreachable_state_is_named_without_a_count_of_more():
     P = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)  # state 0 never leaves
     with pytest.raises(ValueError, match=r"^interior state 0 of task 0 cannot reach"):
         solve(P, torch.ones(2, dtype=torch.float64), torch.tensor([False, True]), torch.zeros(1, 2, dtype=torch.float64))
+
+
+
+def _chain_with_a_far_reward(step_back: float, reward: float, first_cost: float = 0.5) -> tuple:
+    """States 0..7, exits 0 (``h = -reward``) and 7 (``h = 0``); each interior state steps back with
+    probability ``step_back``, stays with 0.3, else steps on: ``log_z`` falls about 69 nats a state
+    from the reward at ``step_back = 1e-30``, to values near 0. State 1 costs ``first_cost``, the
+    others 0.5."""
+    n = 8
+    P = torch.zeros(n, n, dtype=torch.float64)
+    P[0, 0] = P[-1, -1] = 1.0
+    for i in range(1, n - 1):
+        P[i, i - 1], P[i, i], P[i, i + 1] = step_back, 0.3, 0.7 - step_back
+    boundary = torch.zeros(n, dtype=torch.bool)
+    boundary[0] = boundary[-1] = True
+    q = torch.full((n,), 0.5, dtype=torch.float64)
+    q[1] = first_cost
+    h = torch.zeros(1, n, dtype=torch.float64)
+    h[0, 0] = -reward
+    return P, q, boundary, h
+
+
+@pytest.mark.parametrize("method", ["auto", "fixed_point", "krylov"])
+@pytest.mark.parametrize("case", ["wide", "per_mode", "cancelled"])
+def test_float32_floor_charges_the_roundings_its_products_made(method, case):
+    # The error floor charged ε|log_z - s| at values near 0 for a shift s at a boundary value far
+    # above them, also where no product trusted a sum that far from its shift: float32 products
+    # gone to float64 ("wide", values from -1.3 to 231 below a reward of 300: 182 ε) or recomputed
+    # from each state's own successors (an exit of reward 1000 that the interior cannot reach: 616
+    # ε). Those runs ended unconverged 5e-8 off. What it must still charge: a state whose cost
+    # takes a product near 300 down to 0.3 ("cancelled") rounds to ε of 300 (1.1e-6 off at tol
+    # 1e-6 with a floor of ε, which said converged).
+    tol = 1e-6 if case == "cancelled" else None
+    if case == "per_mode":
+        P = torch.tensor([[1.0, 0, 0, 0], [0, 0.3, 0.5, 0.2], [0, 0.4, 0.2, 0.4], [0, 0, 0, 1]], dtype=torch.float64)
+        q, boundary = torch.full((4,), 0.5, dtype=torch.float64), torch.tensor([True, False, False, True])
+        h = torch.tensor([[-1000.0, 0, 0, 0]], dtype=torch.float64)
+        exact = direct_log_z(P, q, boundary, h.clamp_min(0))  # exit 0 is unreachable
+    else:
+        P, q, boundary, h = _chain_with_a_far_reward(1e-30, 300.0, 299.0 if case == "cancelled" else 0.5)
+        if case == "cancelled":
+            P[1, 0], P[1, 1], P[1, 2] = 0.5, 0.2, 0.3
+        exact = direct_log_z(P, q, boundary, h)
+    sol = solve(P.float(), q.float(), boundary, h.float(), method=method, tol=tol)
+    error = _relative_error(sol.log_z.double()[:, ~boundary], exact[:, ~boundary])
+    assert (sol.converged or case == "cancelled") and (not sol.converged or error <= sol.tol), (sol.describe(), error)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_a_run_from_below_whose_changes_rise_towards_a_reward_does_not_stop_as_stagnated(dtype):
+    # A corridor of 100 states drifting (0.9) towards an exit of reward 80: once every state is
+    # finite, its changes rise 7.3, 7.4, ... 27 while the reward's value travels back along it,
+    # and 20 sweeps without a smaller change stopped the run as a rounding plateau, 71 off.
+    n = 100
+    P = torch.zeros(n, n, dtype=torch.float64)
+    P[0, 0] = P[-1, -1] = 1.0
+    idx = torch.arange(1, n - 1)
+    P[idx, idx + 1], P[idx, idx - 1] = 0.9, 0.1
+    boundary = torch.zeros(n, dtype=torch.bool)
+    boundary[0] = boundary[-1] = True
+    q = torch.ones(n, dtype=torch.float64)
+    h = torch.zeros(1, n, dtype=torch.float64)
+    h[0, -1] = -80.0
+    exact = direct_log_z(P, q, boundary, h)
+    sol = solve(P.to(dtype), q.to(dtype), boundary, h.to(dtype), method="fixed_point")
+    error = _relative_error(sol.log_z.double(), exact)
+    # float64 converges within its tol; float32's own rounding, carried along the corridor, leaves
+    # it about 1.3e-5 off, near its tol 1e-5, which its estimate need not resolve.
+    if dtype == torch.float64:
+        assert sol.converged and error <= sol.tol, (sol.describe(), error)
+    assert error <= 3e-5, (sol.describe(), error)

@@ -182,14 +182,14 @@ def test_float32_headroom_is_taken_only_by_the_task_that_needs_it():
     out = log_passive_apply(log_v, KroneckerPassive([P]), buffers)
     exact = torch.logsumexp(P.double().log() + log_v.double()[:, None, :], dim=-1)
     eps = torch.finfo(torch.float32).eps
-    assert buffers.shift_below_max.tolist() == [0.0, 80.0]
+    assert buffers.rounding.below_max.tolist() == [0.0, 80.0] and buffers.rounding.reach == 80.0
     # Task 0: exp, a sum of 2 terms and log, each rounded once: a few roundings of |log| < 0.1.
     assert float((out.double()[0] - exact[0]).abs().max()) <= 4 * eps
     # Task 1: its arguments near 80 and its logs round to ulp(80) = 64 eps a few times, relative to 1 + |log_z|.
     assert float(((out.double()[1] - exact[1]).abs() / (1 + exact[1].abs())).max()) <= 4 * 64 * eps
     # The same pool on another batch: the headroom was the other batch's tasks', not this one's.
     log_passive_apply(torch.zeros(3, n), KroneckerPassive([P]), buffers)
-    assert buffers.shift_below_max == 0.0
+    assert buffers.rounding.below_max == 0.0 and buffers.rounding.reach == 58.0
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

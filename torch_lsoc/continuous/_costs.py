@@ -115,7 +115,9 @@ class SettledShifts:
     once and again only where one of them has been replaced, written in place (its version
     counter) or is tracked by autograd, so that a call pays no sync and no stale value is used
     (an offset set after construction, or made to require grad there, counts from then on; under
-    autograd every call builds its own graph, which a second backward needs)."""
+    autograd every call builds its own graph, which a second backward needs). A write through
+    ``.data`` bypasses the version counter, as it bypasses autograd's own checks, and is not seen:
+    write in place under ``torch.no_grad()`` instead."""
 
     def __init__(self, compute):
         self.compute = compute

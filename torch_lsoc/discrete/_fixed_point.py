@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ._linear_sweeps import LinearSweeps
-from ._operator import JOINT_STENCIL_BLOCK, Buffers, log_passive_apply
+from ._operator import JOINT_STENCIL_BLOCK, Buffers, ProductRounding, log_passive_apply
 from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
 
@@ -27,6 +27,8 @@ STAGNATION = 20
 ROUND_OFF_CHANGES = 16
 # Elements of one block of the change's passes on CPU: cache-sized, as the joint stencil products'.
 CHANGE_BLOCK = JOINT_STENCIL_BLOCK
+# Before any log-space product: a shift's rounding unbounded by any reach.
+NO_PRODUCT = ProductRounding()
 
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
@@ -101,35 +103,53 @@ def raise_if_stuck(problem: FirstExitProblem, stuck: Tensor) -> None:
         )
 
 
-def shift_rounding(problem: FirstExitProblem, log_z: Tensor, below_max: Tensor | float = 0.0, change: float = 0.0) -> float:
+def shift_rounding(problem: FirstExitProblem, log_z: Tensor, rounding: ProductRounding = NO_PRODUCT,
+                   change: float = 0.0) -> float:
     """The rounding of one sweep relative to ``1 + |log_z|``, the solvers' measure: ``ε``, or more
-    where the products' shift ``s`` (each task's max, ``below_max`` lower: a number or one per
-    task) is far from the values:
-    their arguments ``log_z - s`` and logs round to ``ε |log_z - s|``, which near ``log_z = 0`` is
-    many ``ε`` (float32's 80-nat headroom: 36-55 measured). Over a task's finite interior states,
-    ``|log_z - s| / (1 + |log_z|)`` peaks at the values nearest 0 on either side.
+    where some of a task's values lie far above 0 or the products' shift far from the values.
 
-    A task's max is its largest boundary value (the iterates stay below it), so where no shift lies
-    above 0 (costs ≥ 0) nothing is read: ``|log_z - s| ≤ |log_z|`` there. Nor where the bound
-    ``ε (1 + |s|)`` is below a hundredth of the sweep's ``change``, which it then barely moves.
+    - Every state's product ``o = log_z + q/λ`` rounds to ``ε |o|`` (and its value to ``ε |log_z|``),
+      and these roundings reach every state whose optimal paths pass through it: near ``log_z = 0``,
+      many ``ε`` of ``1 + |log_z|`` where a task's values rise far above 0 towards an exit reward.
+      Charged as the task's largest ``o`` over ``1 + |log_z|`` (a 200-state corridor towards a
+      reward of 100: 4.0e-5 off where only each product's own roundings were charged, which said
+      converged at tol 1e-5).
+    - The products' arguments ``log_z - s`` and logs round to ``ε_p |log_z - s|`` for their shift
+      ``s`` (each task's max, ``rounding.below_max`` lower; ``ε_p`` the products' rounding unit),
+      which near 0 is many ``ε`` (float32's 80-nat headroom: 36-55 measured), but never more than
+      ``ε_p`` times the product's reach: a sum further from its shift is not trusted but
+      recomputed from its own successors (a float32 chain whose best exit at ``-h/λ = 1000`` is
+      unreachable: 616 ``ε`` charged at values near 0 that no product shifted by 1000, and the run
+      ended unconverged 3.1e-8 off).
+
+    Both peak over a task's finite interior states at the values nearest 0 on either side. A
+    task's max is its largest boundary value (the iterates stay below it, and so do their products),
+    so where no shift lies above 0 (costs ≥ 0) nothing is read: ``|log_z - s| ≤ |log_z|``, and a
+    state's optimal paths pass through values nearer 0 than its own. Nor where the bound
+    ``max(ε max(1, s), ε_p min(1 + |s|, reach))`` is below a hundredth of the sweep's ``change``,
+    which it then barely moves.
     """
     eps = torch.finfo(log_z.dtype).eps
-    shift = problem.largest_boundary_log_z.reshape(-1).to(log_z.dtype) - below_max
+    eps_products = eps if rounding.eps is None else rounding.eps
+    shift = problem.largest_boundary_log_z.reshape(-1).to(log_z.dtype) - rounding.below_max
     tops = problem.largest_boundary_log_z.tolist()
-    if not bool(torch.as_tensor(below_max).any()) and max(tops) <= 0:
+    if not bool(torch.as_tensor(rounding.below_max).any()) and max(tops) <= 0:
         return eps
-    bound = eps * (1 + float(shift.abs().amax()))
+    bound = max(eps * max(1.0, *tops), eps_products * min(1 + float(shift.abs().amax()), rounding.reach))
     if bound <= 0.01 * change:
         return bound
     finite = problem.interior & torch.isfinite(log_z)
+    products = log_z.sub(problem.neg_q_over_lam).masked_fill_(~finite, -math.inf).flatten(1).amax(1).clamp_min_(0)
     values = log_z.masked_fill(~finite, -math.inf).flatten(1)
     above = torch.full_like(shift, math.inf)  # the least value >= 0: none where no boundary value is above 0
     if max(tops) > 0:
         above = values.masked_fill(values < 0, math.inf).amin(1)
         values.masked_fill_(values > 0, -math.inf)
     nearest = torch.stack((values.amax(1), above))  # (2, F): the largest value <= 0, the least >= 0
-    ratio = (nearest - shift).abs_().div_(nearest.abs().add_(1)).nan_to_num_(nan=0.0)  # no such value: inf/inf
-    return eps * max(1.0, float(ratio.amax()))
+    scale = nearest.abs().add_(1)
+    inherited = products.div(scale)  # no such value: 0
+    shifted = (nearest - shift).abs_().clamp_max_(rounding.reach).div_(scale).nan_to_num_(nan=0.0)  # none: inf/inf
+    return max(eps * max(1.0, float(inherited.amax())), eps_products * float(shifted.amax()))
 
 
 def measures_contraction(a: float, b: float, eps: float) -> bool:
@@ -225,6 +245,7 @@ class FixedPointRun:
         # (``init_may_fall``: known already, e.g. from the warm start).
         self.may_fall = init is not None and (may_fall(problem, init) if init_may_fall is None else init_may_fall)
         self.any_neg_inf = init is None or self.may_fall or bool(torch.isneginf(init).any())
+        self.from_below = init is None  # from -inf: the iterates only rise
         self.buffers = Buffers()
         # Sweeps in linear space where they are exact (see _linear_sweeps), until they cannot be trusted.
         self.linear = LinearSweeps.start(problem, self.log_z, self.buffers, self.any_neg_inf)
@@ -263,7 +284,8 @@ class FixedPointRun:
         where it is exactly 0, the iterate is a fixed point of the rounded sweep, which can lie ``ε`` per sweep,
         accumulated at the contraction measured above round-off, from the true one (float32 with
         ρ̃ ≈ 1 - 1e-4: 1.3e-4 off with the change 0). A product whose logs round beyond the dtype's
-        own (float32's headroom) adds its rounding per sweep. With no contraction measured and the
+        own (float32's headroom), or a task whose values rise far above 0, adds its rounding per
+        sweep (:func:`shift_rounding`). With no contraction measured and the
         change 0 (e.g. from the solution itself) it is 0. ``rising=False``: without
         :func:`_rising_rate`, which ``auto`` predicts the sweeps left from (a rate not known yet would
         hand every such run to Newton, whose float32 floor then kept 31 of them from converging).
@@ -282,7 +304,7 @@ class FixedPointRun:
     def floor(self) -> float:
         """:func:`shift_rounding` of the last sweep, taken once per sweep (it may read the whole iterate)."""
         if self._floor[0] != len(self.history):
-            self._floor = (len(self.history), shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max, self.history[-1]))
+            self._floor = (len(self.history), shift_rounding(self.problem, self.log_z, self.buffers.rounding, self.history[-1]))
         return self._floor[1]
 
     def _quiet_rate(self, floor: float) -> float:
@@ -349,6 +371,10 @@ class FixedPointRun:
         self.history.append(delta)
         if delta < self.best:
             self.best, self.since_best = delta, 0
-        elif math.isfinite(delta):  # not while states still turn finite: that takes as many sweeps as the longest path to an exit
+        elif math.isfinite(delta) and (not self.from_below or delta <= math.sqrt(eps) or delta <= ROUND_OFF_CHANGES * self.floor):
+            # Not while states still turn finite: that takes as many sweeps as the longest path to
+            # an exit. Nor, from -inf, where the iterates only rise, while the change is far above round-off:
+            # no rounding plateau, but an exit's reward still on its way (a corridor of 100 states
+            # from -inf: changes 7.3, 7.4, ... 27, "stagnated" after 70 sweeps 71 off).
             self.since_best += 1
         return delta

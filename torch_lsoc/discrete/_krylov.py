@@ -22,7 +22,7 @@ from torch import Tensor
 from ._expectation import evaluation_operator, signed_policy_expectation
 from ._fixed_point import bellman_update, shift_rounding
 from ._gmres import gmres
-from ._operator import Buffers
+from ._operator import Buffers, ProductRounding
 from ._problem import FirstExitProblem
 
 # Roundings of the dtype in one residual ``T(L) - L`` relative to ``1 + |L|`` (its log, sums,
@@ -56,6 +56,8 @@ class KrylovRun:
         self.history: list[float] = []
         self.error_estimate = math.inf
         self.buffers = Buffers()
+        # How the last residual's product rounded: GMRES's products share the pool, on other inputs.
+        self.residual_rounding = ProductRounding()
         self.above = problem.largest_boundary_log_z.reshape((-1,) + (1,) * len(problem.state_shape))
 
     def step(self, rtol: float, max_matvecs: int) -> float:
@@ -63,6 +65,7 @@ class KrylovRun:
         problem, log_z = self.problem, self.log_z
         active = self._active()
         residual = torch.where(active, (bellman_update(problem, log_z, self.buffers) - log_z).reshape(active.shape), 0)
+        self.residual_rounding = self.buffers.rounding
         delta, used, linear_residual = gmres(
             self._evaluation(active),
             residual,
@@ -98,7 +101,7 @@ class KrylovRun:
         bound (``inf`` where some interior ``q`` is 0)."""
         # The residual's roundings: a few of the dtype's, and those of a shift far from the values (shift_rounding).
         eps = torch.finfo(self.log_z.dtype).eps
-        per_residual = ROUND_OFF_RESIDUAL * eps + shift_rounding(self.problem, self.log_z, self.buffers.shift_below_max) - eps
+        per_residual = ROUND_OFF_RESIDUAL * eps + shift_rounding(self.problem, self.log_z, self.residual_rounding) - eps
         bounded = per_residual * self._exit_time_bound()
         if bounded <= tol:
             return bounded

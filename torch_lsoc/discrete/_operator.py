@@ -28,6 +28,7 @@ multi-MB tensor per mode costs page faults on every sweep).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -85,6 +86,23 @@ JOINT_HEADROOM = 80.0
 JOINT_MAX_SKIP = 63
 
 
+class ProductRounding(NamedTuple):
+    """How far the last product's roundings can reach beyond the dtype's own (read by the solvers'
+    error floor, ``shift_rounding``): its arguments ``log_v - s`` and logs round to ``eps |log - s|``
+    for the shift ``s``, and a sum is trusted only within ``reach`` nats of it.
+
+    ``below_max``: how far below each task's max the shift lay (a number, or one per task);
+    ``reach``: the most ``|log - s|`` of a trusted sum, summed over the mode products where the
+    product went mode by mode (each below its own fibre's max), ``inf`` before any product;
+    ``eps``: the rounding unit of the products' arithmetic (float64's where float32 went wide;
+    ``None``: the dtype's).
+    """
+
+    below_max: Tensor | float = 0.0
+    reach: float = math.inf
+    eps: float | None = None
+
+
 class Buffers:
     """A pool of full-size scratch tensors, reused across mode products and sweeps.
 
@@ -101,12 +119,7 @@ class Buffers:
         # float32 only: JOINT_HEADROOM for each leading index (shaped like its max) whose shift at
         # the max has failed, 0 for the others; 0.0 while none has.
         self.headroom: Tensor | float = 0.0
-
-    @property
-    def shift_below_max(self) -> Tensor | float:
-        """How far below each task's max the joint products shift, flat over the leading indices:
-        float32's headroom where they use it, else 0."""
-        return 0.0 if self.go_wide or not isinstance(self.headroom, Tensor) else self.headroom.reshape(-1)
+        self.rounding = ProductRounding()  # the last product's
 
     def take(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         dtype = like.dtype if dtype is None else dtype
@@ -364,9 +377,15 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
         # Once float32's range has failed, the values only spread further: the headroom, then
         # float64, from then on.
         out = None if buffers.go_wide else _narrow_joint_apply(log_v, passive, buffers)
-        if out is None and log_v.dtype == torch.float32:
+        if out is not None:
+            headroom = buffers.headroom if isinstance(buffers.headroom, Tensor) else None
+            reach = max(-JOINT_SAFE_LOG_SUM[log_v.dtype], 0.0 if headroom is None else JOINT_HEADROOM)
+            buffers.rounding = ProductRounding(0.0 if headroom is None else headroom.reshape(-1), reach)
+        elif log_v.dtype == torch.float32:
             buffers.go_wide = True
             out = _wide_joint_apply(log_v, passive, buffers)
+            wide = torch.float64
+            buffers.rounding = ProductRounding(0.0, -JOINT_SAFE_LOG_SUM[wide], torch.finfo(wide).eps)
         if out is not None:
             buffers.joint_misses = 0
             return out
@@ -376,6 +395,7 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
         buffers.joint_skip -= 1
     k = len(passive.factors)
     lead = log_v.ndim - k
+    buffers.rounding = ProductRounding(0.0, -k * SAFE_LOG_SUM[log_v.dtype])
     owned = None
     for a, factor in enumerate(passive.factors):
         if isinstance(factor, GridStencil) and factor.n_states > DENSE_MAX_STATES:
