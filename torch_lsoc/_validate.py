@@ -240,3 +240,19 @@ def forward_tracked(*tensors: Tensor | None) -> bool:
         if t is not None and (is_functorch_wrapped_tensor(t) or (dual and forward_ad.unpack_dual(t).tangent is not None)):
             return True
     return False
+
+
+def refuse_tracked(name: str, *tensors: Tensor | None) -> None:
+    """Raise, naming ``name``, where autograd or a ``torch.func`` transform carries ``tensors``
+    (see :func:`untracked`), for inputs that the discrete solvers take as plain numbers: what
+    carries them, and what to pass instead."""
+    if untracked(*tensors):
+        return
+    if any(t is not None and is_functorch_wrapped_tensor(t) for t in tensors):
+        raise ValueError(f"{name} is under a torch.func transform (vmap, grad, jvp), which the discrete solvers do not "
+                         "support: they take a batch of tasks as h of shape (F, *state_shape), and do not "
+                         "differentiate their inputs")
+    if any(t is not None and t.requires_grad for t in tensors):
+        raise ValueError(f"{name} requires grad, but the discrete solvers do not differentiate their inputs: detach {name} (its tensors)")
+    raise ValueError(f"{name} carries a forward-mode tangent, but the discrete solvers do not differentiate their inputs: "
+                     f"pass its primal (forward_ad.unpack_dual({name}).primal)")

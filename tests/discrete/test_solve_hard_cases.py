@@ -151,8 +151,20 @@ def test_an_input_with_a_forward_mode_tangent_is_refused_by_name(tracked):
     inputs = _two_state_inputs()
     with forward_ad.dual_level():
         inputs[tracked] = forward_ad.make_dual(inputs[tracked], torch.ones_like(inputs[tracked]))
-        with pytest.raises(ValueError, match=f"^{tracked} requires grad, but the discrete solvers do not differentiate their inputs"):
+        with pytest.raises(ValueError, match=rf"^{tracked} carries a forward-mode tangent, .* pass its primal \(forward_ad.unpack_dual\({tracked}\).primal\)"):
             solve(inputs["P"], inputs["q"], torch.tensor([False, True]), inputs["h"], init=inputs["init"])
+
+
+@pytest.mark.parametrize("tracked", ["q", "h", "init"])
+def test_an_input_under_vmap_is_refused_with_the_batch_the_solvers_take(tracked):
+    # vmap's batched tensors were refused as if they required grad, with advice to detach them.
+    inputs = _two_state_inputs()
+
+    def solve_one(value):
+        return solve(**{**inputs, tracked: value, "boundary": torch.tensor([False, True])}).log_z
+
+    with pytest.raises(ValueError, match=rf"^{tracked} is under a torch.func transform .* h of shape \(F, \*state_shape\)"):
+        torch.vmap(solve_one)(torch.stack([inputs[tracked]] * 3))
 
 
 def test_batched_fixed_point_judges_each_task_at_its_own_contraction():

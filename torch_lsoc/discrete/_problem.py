@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._validate import check_dtype, check_like, untracked
+from .._validate import check_dtype, check_like, refuse_tracked
 from ._passive import KroneckerPassive, as_passive
 
 
@@ -115,10 +115,9 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     check_like(q, "q", dtype, device)
     # The sweeps write into reused buffers (out=), which autograd, reverse or forward mode
     # (torch.func's transforms included), refuses deep inside with a message that names none of these inputs.
-    grads = {"P": not untracked(*(f.log_p for f in passive.factors)), "q": not untracked(q), "h": isinstance(h, Tensor) and not untracked(h)}
-    for name, tracked in grads.items():
-        if tracked:
-            raise ValueError(f"{name} requires grad, but the discrete solvers do not differentiate their inputs: detach {name} (its tensors)")
+    refuse_tracked("P", *(f.log_p for f in passive.factors))
+    refuse_tracked("q", q)
+    refuse_tracked("h", h if isinstance(h, Tensor) else None)
     least, most = torch.aminmax(q)  # one pass for the usual case; NaN propagates into both
     if not (bool(least >= 0) and bool(most < math.inf)):
         if not bool(torch.isfinite(q).all()):

@@ -15,7 +15,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._validate import check_like, untracked
+from .._validate import check_like, refuse_tracked
 from ._fixed_point import raise_if_stuck
 from ._problem import FirstExitProblem, format_state
 from ._support import leading_to, primitive
@@ -88,8 +88,7 @@ def check_init(problem: FirstExitProblem, init) -> None:
     if not isinstance(init, Tensor):
         raise TypeError(f"init must be a torch.Tensor, got {type(init).__name__}")
     check_like(init, "init", problem.q.dtype, problem.q.device)
-    if not untracked(init):  # as for P, q and h: the sweeps' out= writes would refuse it deep inside, naming nothing
-        raise ValueError("init requires grad, but the discrete solvers do not differentiate their inputs: detach init")
+    refuse_tracked("init", init)  # as for P, q and h: the sweeps' out= writes would refuse it deep inside, naming nothing
     full = init.unsqueeze(0) if tuple(init.shape) == shape else init
     if tuple(full.shape[1:]) != shape or full.shape[0] not in (1, problem.n_tasks):
         raise ValueError(f"init must be ({problem.n_tasks}, *{shape}) or {shape}, got {tuple(init.shape)}")
