@@ -103,6 +103,11 @@ class ProductRounding(NamedTuple):
     eps: float | None = None
 
 
+# The joint products' roundings at each task's max, and in float64 for float32 (see ProductRounding).
+_JOINT_AT_MAX = {dtype: ProductRounding(0.0, -safe) for dtype, safe in JOINT_SAFE_LOG_SUM.items()}
+_WIDE = ProductRounding(0.0, -JOINT_SAFE_LOG_SUM[torch.float64], torch.finfo(torch.float64).eps)
+
+
 class Buffers:
     """A pool of full-size scratch tensors, reused across mode products and sweeps.
 
@@ -378,14 +383,13 @@ def log_passive_apply(log_v: Tensor, passive: KroneckerPassive, buffers: Buffers
         # float64, from then on.
         out = None if buffers.go_wide else _narrow_joint_apply(log_v, passive, buffers)
         if out is not None:
-            headroom = buffers.headroom if isinstance(buffers.headroom, Tensor) else None
-            reach = max(-JOINT_SAFE_LOG_SUM[log_v.dtype], 0.0 if headroom is None else JOINT_HEADROOM)
-            buffers.rounding = ProductRounding(0.0 if headroom is None else headroom.reshape(-1), reach)
+            headroom = buffers.headroom
+            buffers.rounding = (ProductRounding(headroom.reshape(-1), max(-JOINT_SAFE_LOG_SUM[log_v.dtype], JOINT_HEADROOM))
+                                if isinstance(headroom, Tensor) else _JOINT_AT_MAX[log_v.dtype])
         elif log_v.dtype == torch.float32:
             buffers.go_wide = True
             out = _wide_joint_apply(log_v, passive, buffers)
-            wide = torch.float64
-            buffers.rounding = ProductRounding(0.0, -JOINT_SAFE_LOG_SUM[wide], torch.finfo(wide).eps)
+            buffers.rounding = _WIDE
         if out is not None:
             buffers.joint_misses = 0
             return out
