@@ -371,10 +371,14 @@ class FixedPointRun:
         self.history.append(delta)
         if delta < self.best:
             self.best, self.since_best = delta, 0
-        elif math.isfinite(delta) and (not self.from_below or delta <= math.sqrt(eps) or delta <= ROUND_OFF_CHANGES * self.floor):
+        elif math.isfinite(delta) and (delta <= 1 or not self.from_below):
             # Not while states still turn finite: that takes as many sweeps as the longest path to
-            # an exit. Nor, from -inf, where the iterates only rise, while the change is far above round-off:
-            # no rounding plateau, but an exit's reward still on its way (a corridor of 100 states
-            # from -inf: changes 7.3, 7.4, ... 27, "stagnated" after 70 sweeps 71 off).
+            # an exit. Nor, from -inf, where the iterates only rise, while some state still moves by
+            # more than 1 + |log_z|: no rounding plateau, but an exit's reward on its way (a corridor
+            # of 100 states: changes 7.3, 7.4, ... 27, "stagnated" after 70 sweeps 71 off). Below
+            # that, 20 sweeps without a smaller change stop it: a float32 corridor of 252 states
+            # whose changes wandered between 0.2 and 0.35 went on to a change of 0 after 1 238
+            # sweeps and said converged 3.3× its tol off (its rounding carried along paths of
+            # about 1 000 steps, against 1/(1 - ρ̂) = 38).
             self.since_best += 1
         return delta
