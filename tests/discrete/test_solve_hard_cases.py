@@ -333,3 +333,18 @@ def test_a_run_from_below_whose_changes_rise_towards_a_reward_does_not_stop_as_s
     if dtype == torch.float64:
         assert sol.converged and error <= sol.tol, (sol.describe(), error)
     assert error <= 3e-5, (sol.describe(), error)
+
+
+@pytest.mark.parametrize("tracked", ["q", "h"])
+@pytest.mark.parametrize("transform", ["grad", "jvp"])
+def test_an_input_under_grad_or_jvp_is_refused_by_its_own_name(tracked, transform):
+    # Inside a transform of h or q the factors built from P are wrapped too: P was named.
+    inputs = _two_state_inputs()
+
+    def solve_one(value):
+        return solve(inputs["P"], **{"q": inputs["q"], "h": inputs["h"], tracked: value}, boundary=torch.tensor([False, True])).log_z.sum()
+
+    value = inputs[tracked]
+    run = (lambda: torch.func.grad(solve_one)(value)) if transform == "grad" else (lambda: torch.func.jvp(solve_one, (value,), (value,)))
+    with pytest.raises(ValueError, match=f"^{tracked} is under a torch.func transform"):
+        run()

@@ -115,9 +115,10 @@ def make_problem(P, q: Tensor, boundary: Tensor, h: Tensor, lam: float = 1.0) ->
     check_like(q, "q", dtype, device)
     # The sweeps write into reused buffers (out=), which autograd, reverse or forward mode
     # (torch.func's transforms included), refuses deep inside with a message that names none of these inputs.
-    refuse_tracked("P", *(f.log_p for f in passive.factors))
-    refuse_tracked("q", q)
+    # h and q first: inside a torch.func transform of either, the factors built from P are wrapped too.
     refuse_tracked("h", h if isinstance(h, Tensor) else None)
+    refuse_tracked("q", q)
+    refuse_tracked("P", *(f.log_p for f in passive.factors))
     least, most = torch.aminmax(q)  # one pass for the usual case; NaN propagates into both
     if not (bool(least >= 0) and bool(most < math.inf)):
         if not bool(torch.isfinite(q).all()):
