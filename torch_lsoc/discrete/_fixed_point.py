@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ._linear_sweeps import LinearSweeps
-from ._operator import JOINT_STENCIL_BLOCK, Buffers, ProductRounding, log_passive_apply
+from ._operator import JOINT_STENCIL_BLOCK, NO_PRODUCT, Buffers, ProductRounding, log_passive_apply
 from ._problem import FirstExitProblem, format_state
 from ._support import successor_in
 
@@ -27,8 +27,6 @@ STAGNATION = 20
 ROUND_OFF_CHANGES = 16
 # Elements of one block of the change's passes on CPU: cache-sized, as the joint stencil products'.
 CHANGE_BLOCK = JOINT_STENCIL_BLOCK
-# Before any log-space product: a shift's rounding unbounded by any reach.
-NO_PRODUCT = ProductRounding()
 
 
 def bellman_update(problem: FirstExitProblem, log_z: Tensor, buffers: Buffers | None = None) -> Tensor:
@@ -139,8 +137,8 @@ def shift_rounding(problem: FirstExitProblem, log_z: Tensor, rounding: ProductRo
     if bound <= 0.01 * change:
         return bound
     finite = problem.interior & torch.isfinite(log_z)
-    products = log_z.sub(problem.neg_q_over_lam).masked_fill_(~finite, -math.inf).flatten(1).amax(1).clamp_min_(0)
     values = log_z.masked_fill(~finite, -math.inf).flatten(1)
+    products = values.sub(problem.neg_q_over_lam.reshape(-1)).amax(1).clamp_min_(0)
     above = torch.full_like(shift, math.inf)  # the least value >= 0: none where no boundary value is above 0
     if max(tops) > 0:
         above = values.masked_fill(values < 0, math.inf).amin(1)

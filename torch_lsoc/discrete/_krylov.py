@@ -22,7 +22,7 @@ from torch import Tensor
 from ._expectation import evaluation_operator, signed_policy_expectation
 from ._fixed_point import bellman_update, shift_rounding
 from ._gmres import gmres
-from ._operator import Buffers, ProductRounding
+from ._operator import NO_PRODUCT, Buffers
 from ._problem import FirstExitProblem
 
 # Roundings of the dtype in one residual ``T(L) - L`` relative to ``1 + |L|`` (its log, sums,
@@ -57,7 +57,7 @@ class KrylovRun:
         self.error_estimate = math.inf
         self.buffers = Buffers()
         # How the last residual's product rounded: GMRES's products share the pool, on other inputs.
-        self.residual_rounding = ProductRounding()
+        self.residual_rounding = NO_PRODUCT
         self.above = problem.largest_boundary_log_z.reshape((-1,) + (1,) * len(problem.state_shape))
 
     def step(self, rtol: float, max_matvecs: int) -> float:

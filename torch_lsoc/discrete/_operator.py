@@ -103,6 +103,8 @@ class ProductRounding(NamedTuple):
     eps: float | None = None
 
 
+# Before any log-space product: a shift's rounding unbounded by any reach.
+NO_PRODUCT = ProductRounding()
 # The joint products' roundings at each task's max, and in float64 for float32 (see ProductRounding).
 _JOINT_AT_MAX = {dtype: ProductRounding(0.0, -safe) for dtype, safe in JOINT_SAFE_LOG_SUM.items()}
 _WIDE = ProductRounding(0.0, -JOINT_SAFE_LOG_SUM[torch.float64], torch.finfo(torch.float64).eps)
@@ -124,7 +126,7 @@ class Buffers:
         # float32 only: JOINT_HEADROOM for each leading index (shaped like its max) whose shift at
         # the max has failed, 0 for the others; 0.0 while none has.
         self.headroom: Tensor | float = 0.0
-        self.rounding = ProductRounding()  # the last product's
+        self.rounding = NO_PRODUCT  # the last product's
 
     def take(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         dtype = like.dtype if dtype is None else dtype
