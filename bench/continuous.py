@@ -18,6 +18,9 @@ the closed-loop cost is positive, so its ratio means something.
 Running costs: pytorch-mppi charges ``q`` of the state after each step, the library of the state
 before it (the left-point rule its closed-loop cost is scored with), so the two plans differ (the
 first control by 14 % on the same rollouts) while the closed-loop cost ratio moved by 0.2 % at most.
+``_compiled``: (a) and (b) with ``PathIntegralEstimator(compile=True)``, timed in the same rounds
+    (after their first call, which compiles: ``compile_first_call_s``; the F = 8 one, compiled second,
+    reuses what torch's compile cache kept of the first).
 ``consecutive_calls``: (a) and (b) again with 5 updates of each side in a row per round, as a
     control loop calls them (warm caches); in (a) and (b) every call follows the other side's.
 (a'), (b') the same two update timings at train/continuous.py's default controller (K = 64, the
@@ -86,9 +89,9 @@ class Workload:
         return self.paper.final_costs(target[None])[2]
 
     # ours
-    def ours(self, final_cost, generator):
+    def ours(self, final_cost, generator, compile=False):
         est = PathIntegralEstimator(self.team, self.noise, final_cost, horizon=self.T, dt=self.dt,
-                                    n_rollouts=self.K, running_cost=self.q, generator=generator)
+                                    n_rollouts=self.K, running_cost=self.q, generator=generator, compile=compile)
         return RecedingHorizonController(est)
 
     # theirs
@@ -157,25 +160,41 @@ def update_times(w: Workload, repeats: int, consecutive: int = 1) -> dict:
     1.9 ms in rounds of the two F = 1 updates alone.
     """
     ours1 = w.ours(w.h1, torch.Generator().manual_seed(0))
+    compiled1 = w.ours(w.h1, torch.Generator().manual_seed(0), compile=True)
     theirs1 = w.theirs(w.h1)
-    f1 = median_times({"ours1": lambda: ours1.act(START, 0.0), "theirs1": lambda: theirs1.command(START)}, repeats,
-                      consecutive=consecutive)
+    first = {"f1_compile_first_call_s": timed_once(lambda: compiled1.act(START, 0.0))}
+    f1 = median_times({"ours1": lambda: ours1.act(START, 0.0), "ours1_compiled": lambda: compiled1.act(START, 0.0),
+                       "theirs1": lambda: theirs1.command(START)}, repeats, consecutive=consecutive)
     ours8 = w.ours(w.h8, torch.Generator().manual_seed(0)).estimator
+    compiled8 = w.ours(w.h8, torch.Generator().manual_seed(0), compile=True).estimator
     plan = torch.zeros(w.T, 6, dtype=F64)
     theirs8 = [w.theirs(w.single_task(target)) for target in w.targets8]
     batched = w.theirs_batched()
     start8 = START.expand(8, 12)
-    return f1 | median_times({
+    first["f8_compile_first_call_s"] = timed_once(lambda: compiled8.estimate(START, 0.0, proposal=plan))
+    return first | f1 | median_times({
         "ours8": lambda: ours8.estimate(START, 0.0, proposal=plan),
+        "ours8_compiled": lambda: compiled8.estimate(START, 0.0, proposal=plan),
         "theirs8_separate": lambda: [c.command(START) for c in theirs8],
         "theirs8_batched": lambda: batched.command(start8),
     }, repeats, consecutive=consecutive)
 
 
+def timed_once(fn) -> float:
+    """Seconds of one call (a compiled update's first: its compile)."""
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
 def update_ratios(t: dict) -> dict:
-    """F = 1 and F = 8 ratios theirs/ours of :func:`update_times`' medians (F = 8 against the faster of theirs)."""
+    """F = 1 and F = 8 ratios theirs/ours of :func:`update_times`' medians (F = 8 against the faster
+    of theirs), for the default update and for ``compile=True``'s."""
+    theirs8 = min(t["theirs8_separate"], t["theirs8_batched"])
     return {"f1_ratio_theirs_over_ours": t["theirs1"] / t["ours1"],
-            "f8_ratio_theirs_over_ours": min(t["theirs8_separate"], t["theirs8_batched"]) / t["ours8"]}
+            "f8_ratio_theirs_over_ours": theirs8 / t["ours8"],
+            "f1_ratio_theirs_over_ours_compiled": t["theirs1"] / t["ours1_compiled"],
+            "f8_ratio_theirs_over_ours_compiled": theirs8 / t["ours8_compiled"]}
 
 
 def episode(w, act, n_steps: int, seed: int) -> float:
@@ -284,8 +303,10 @@ def main():
         "bench": "continuous", "quick": quick, "dtype": "float64", "threads": torch.get_num_threads(), "keep_freed_memory": kept,
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "workload": {"subsystem": [1, 2, 3], "nx": 12, "nu": 6, "K": w.K, "horizon": w.T, "dt": w.dt, "lam": w.lam},
-        "f1_update_s": {"ours": t_ours1, "theirs": t_theirs1},
-        "f8_update_s": {"ours": t_ours8, "theirs_8_controllers": t_theirs8_separate, "theirs_mppi_batched": t_theirs8_batched},
+        "f1_update_s": {"ours": t_ours1, "ours_compiled": t["ours1_compiled"], "theirs": t_theirs1},
+        "f8_update_s": {"ours": t_ours8, "ours_compiled": t["ours8_compiled"], "theirs_8_controllers": t_theirs8_separate,
+                        "theirs_mppi_batched": t_theirs8_batched},
+        "compile_first_call_s": {"f1": t["f1_compile_first_call_s"], "f8": t["f8_compile_first_call_s"]},
         **update_ratios(t),
         "consecutive_calls": {"calls_in_a_row": CONSECUTIVE, "update_s": tc, **update_ratios(tc)},
         "experiment_defaults": {

@@ -224,7 +224,13 @@ def as_vector(name: str, value, n: int, like: Tensor, what: str) -> Tensor:
 def untracked(*tensors: Tensor | None) -> bool:
     """No autograd tracks ``tensors`` (``None`` entries skipped), in reverse or forward mode
     (``torch.func``'s transforms included): only then may an ``out=`` take their memory, which
-    autograd refuses or, for a saved tensor, finds changed at backward."""
+    autograd refuses or, for a saved tensor, finds changed at backward.
+
+    ``False`` inside a ``torch.compile`` trace: there the hot paths take the plain functional forms
+    they take under autograd (no ``out=`` into views, no kept buffers, no host syncs for settled
+    shifts), which the compiler fuses and plans memory for itself."""
+    if torch.compiler.is_compiling():
+        return False
     for t in tensors:  # a plain loop: the hot paths ask this a dozen times a control update
         if t is not None and t.requires_grad:
             return False
@@ -234,7 +240,10 @@ def untracked(*tensors: Tensor | None) -> bool:
 def forward_tracked(*tensors: Tensor | None) -> bool:
     """Whether a forward-mode dual or a ``torch.func`` transform carries any of ``tensors``: those
     report ``requires_grad=False`` but refuse ``out=`` writes all the same. A dual exists only
-    inside a ``forward_ad.dual_level``, so outside one no tangent is looked up."""
+    inside a ``forward_ad.dual_level``, so outside one no tangent is looked up. ``True`` inside a
+    ``torch.compile`` trace, for the reason :func:`untracked` is ``False`` there."""
+    if torch.compiler.is_compiling():
+        return True
     dual = forward_ad._current_level >= 0
     for t in tensors:
         if t is not None and (is_functorch_wrapped_tensor(t) or (dual and forward_ad.unpack_dual(t).tangent is not None)):
@@ -246,7 +255,9 @@ def refuse_tracked(name: str, *tensors: Tensor | None) -> None:
     """Raise, naming ``name``, where autograd or a ``torch.func`` transform carries ``tensors``
     (see :func:`untracked`), for inputs that the discrete solvers take as plain numbers: what
     carries them, and what to pass instead."""
-    if untracked(*tensors):
+    if torch.compiler.is_compiling():  # untracked() says False for every tensor of a trace: ask only for grad
+        tensors = tuple(t for t in tensors if t is not None and t.requires_grad)
+    if untracked(*tensors) or not tensors:
         return
     if any(t is not None and is_functorch_wrapped_tensor(t) for t in tensors):
         raise ValueError(f"{name} is under a torch.func transform (vmap, grad, jvp), which the discrete solvers do not "

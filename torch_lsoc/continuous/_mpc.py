@@ -186,7 +186,7 @@ class BlendedPolicy(ComposedPolicy):
 def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noise_sigma, lam: float = 1.0, *,
                           horizon: int, dt: float, n_rollouts: int, log_weights=None, task: int = 0,
                           final_time: float | None = None, warm_start: bool = True,
-                          generator: torch.Generator | None = None) -> dict[int, RecedingHorizonController]:
+                          generator: torch.Generator | None = None, compile: bool = False) -> dict[int, RecedingHorizonController]:
     """One :class:`RecedingHorizonController` per agent ``j`` of ``graph``, on its subsystem's joint model.
 
     Args:
@@ -198,6 +198,8 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         log_weights: ``{agent j: (F,)}`` to execute each subsystem's composite online, or ``None``.
         final_time: the tasks' fixed final time (see :class:`RecedingHorizonController`), or ``None``.
         warm_start: see :class:`RecedingHorizonController`.
+        compile: see :class:`~torch_lsoc.continuous._path_integral.PathIntegralEstimator` (one fixed
+            window, without ``final_time``, is where it pays off).
     """
     for name, given in (("final_costs", final_costs), ("log_weights", log_weights)):
         missing = [a for a in graph.agents if given is not None and a not in given]
@@ -216,7 +218,7 @@ def subsystem_controllers(graph, agent_dynamics, running_costs, final_costs, noi
         noise = ControlNoise(sigma.repeat(len(members)), lam)
         estimator = PathIntegralEstimator(
             TeamDynamics.replicate(agent_dynamics, len(members)), noise, final_costs[agent], horizon=horizon, dt=dt,
-            n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator,
+            n_rollouts=n_rollouts, running_cost=running_costs.get(agent), generator=generator, compile=compile,
         )
         controllers[agent] = RecedingHorizonController(
             estimator, None if log_weights is None else log_weights[agent], task, final_time, warm_start)

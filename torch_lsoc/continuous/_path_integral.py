@@ -9,6 +9,7 @@ Shapes: ``F`` tasks, ``B`` start states, ``K`` rollouts, ``T`` steps.
 from __future__ import annotations
 
 import math
+import types
 
 import torch
 from torch import Tensor
@@ -26,7 +27,7 @@ from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
 from ._final_costs import ComposedFinalCost
 from ._noise import ControlNoise
-from ._rollout import Proposal, Rollouts, sample_rollouts
+from ._rollout import Proposal, Rollouts, rollouts_from_noise, sample_rollouts, standard_normal
 
 
 def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> DesirabilityEstimate:
@@ -66,6 +67,14 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
     )
 
 
+def _estimate_from_noise(dynamics: ControlAffineSDE, noise: ControlNoise, final_cost, running_cost, x: Tensor, z: Tensor,
+                         dt: float, t0: float, proposal: Tensor | None) -> tuple[Tensor, ...]:
+    """The estimate's fields from the rollouts of draws ``z``: what ``compile=True`` compiles."""
+    rollouts = rollouts_from_noise(dynamics, noise, x, z, dt=dt, t0=t0, proposal=proposal, running_cost=running_cost)
+    e = path_integral_estimate(rollouts, final_cost, noise.lam)
+    return e.log_z, e.control, e.ess, e.control_sequence, e.log_sample_weights
+
+
 def _weighted_controls(weights: Tensor, controls: Tensor) -> Tensor:
     """``Σ_k w^f_k v_{k,t}``: ``weights (F, *B, K)``, ``controls (T, *B, K, nu)`` -> ``(F, T, *B, nu)``.
 
@@ -95,6 +104,14 @@ class PathIntegralEstimator:
         allow_unreachable: accept states from which every rollout has infinite cost
             (``log Ẑ = -inf``) instead of raising; :func:`path_integral_estimate` says what the
             estimate is there.
+        compile: run :meth:`estimate` (and so a controller's update) after the noise is drawn as
+            one ``torch.compile``d function: the rollouts, costs and weights fused into a few
+            loops (the same estimate to rounding). It compiles at the first call for each horizon,
+            batch shape and number of tasks (seconds to tens of seconds; needs a C++ compiler on
+            CPU), so it pays off over many updates of one fixed window, not a window that shrinks
+            every step towards a ``final_time``; past torch's limit of compiled variants per
+            function (``torch._dynamo.config.recompile_limit``) torch runs the rest eagerly.
+            Feedback proposals and :meth:`sample` always run eagerly.
 
     Raises:
         ValueError / TypeError: on a non-positive horizon, dt or ``K``, mismatched dimensions, or
@@ -103,7 +120,7 @@ class PathIntegralEstimator:
 
     def __init__(self, dynamics: ControlAffineSDE, noise: ControlNoise, final_cost, *, horizon: int, dt: float,
                  n_rollouts: int, running_cost=None, generator: torch.Generator | None = None,
-                 allow_unreachable: bool = False):
+                 allow_unreachable: bool = False, compile: bool = False):
         self.horizon = check_positive_int("horizon", horizon)
         self.dt = check_positive_float("dt", dt)
         self.n_rollouts = check_positive_int("n_rollouts", n_rollouts)
@@ -119,6 +136,8 @@ class PathIntegralEstimator:
         self.dynamics, self.noise, self.final_cost, self.running_cost = dynamics, noise, final_cost, running_cost
         self.generator = generator
         self.allow_unreachable = bool(allow_unreachable)
+        self.compile = bool(compile)
+        self._compiled = None  # built at the first compiled estimate: nothing compiles on construction or import
         self.nx, self.nu = dynamics.nx, dynamics.nu
         self._check_cost_shapes()
 
@@ -207,10 +226,33 @@ class PathIntegralEstimator:
     def _estimate(self, x: Tensor, t: float, proposal: Proposal, horizon: int | None, check_proposal: bool) -> DesirabilityEstimate:
         """:meth:`estimate`; ``check_proposal=False`` for a plan the caller made from this estimator's
         own estimates (a receding-horizon controller's warm start: its shape and finiteness hold)."""
-        rollouts = self._sample(x, t, proposal, False, horizon, check_proposal)
-        estimate = path_integral_estimate(rollouts, self.final_cost, self.noise.lam)
+        if self.compile and not callable(proposal):
+            estimate = self._compiled_estimate(x, t, proposal, horizon, check_proposal)
+        else:
+            rollouts = self._sample(x, t, proposal, False, horizon, check_proposal)
+            estimate = path_integral_estimate(rollouts, self.final_cost, self.noise.lam)
         self._check_log_z(estimate.log_z)
         return estimate
+
+    def _compiled_estimate(self, x: Tensor, t: float, proposal: Tensor | None, horizon: int | None,
+                           check_proposal: bool) -> DesirabilityEstimate:
+        """:meth:`_estimate` with the noise drawn here and the rest compiled (``compile=True``)."""
+        horizon, t = self.check_horizon(horizon), self.check_time(t)
+        self.check_state(x)
+        if check_proposal:
+            self.check_proposal(x, proposal, horizon)
+        z = standard_normal((horizon, *x.shape[:-1], self.n_rollouts, self.nu), self.generator, x.dtype, x.device)
+        if self._compiled is None:
+            # A copy of the function with a code object of its own: torch keeps its compiled variants
+            # (and its limit on them) per code object, so estimators of other shapes neither share
+            # the limit nor turn each other's shapes dynamic (which compiled slower code: 2.3
+            # against 1.5 ms). The first call compiles for static shapes and time; the next at
+            # another time once more, with the time as a symbol.
+            own = types.FunctionType(_estimate_from_noise.__code__.replace(), _estimate_from_noise.__globals__,
+                                     _estimate_from_noise.__name__)
+            self._compiled = torch.compile(own)
+        fields = self._compiled(self.dynamics, self.noise, self.final_cost, self.running_cost, x, z, self.dt, t, proposal)
+        return DesirabilityEstimate(*fields)
 
     def _check_log_z(self, log_z: Tensor) -> None:
         """``log_z (F, *B)``: NaN and ``+inf`` are errors; ``-inf`` one unless ``allow_unreachable``."""

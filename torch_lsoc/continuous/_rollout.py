@@ -93,10 +93,20 @@ def sample_rollouts(
     a feedback one step by step; either way every step's states ``(T+1, *B, K, nx)`` are held
     while the rollouts run (the memory of ``store_states``, which only decides whether they are returned).
     """
-    batch = x0.shape[:-1]
-    T, K, nu = horizon, n_rollouts, noise.nu
     # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt.
-    z = standard_normal((T, *batch, K, nu), generator, x0.dtype, x0.device)
+    z = standard_normal((horizon, *x0.shape[:-1], n_rollouts, noise.nu), generator, x0.dtype, x0.device)
+    return rollouts_from_noise(dynamics, noise, x0, z, dt=float(dt), t0=float(t0), proposal=proposal,
+                               running_cost=running_cost, store_states=store_states)
+
+
+def rollouts_from_noise(dynamics: ControlAffineSDE, noise: ControlNoise, x0: Tensor, z: Tensor, *, dt: float,
+                        t0: float = 0.0, proposal: Proposal = None, running_cost: Callable[[Tensor, float], Tensor] | None = None,
+                        store_states: bool = False) -> Rollouts:
+    """:func:`sample_rollouts` from given draws ``z (T, *B, K, nu)`` of ``N(0, 1)``: everything after
+    the generator, so that it can run under ``torch.compile`` (a generator cannot). ``t0`` and
+    ``dt`` are kept as given (floats): ``float()`` of a traced time would compile anew for every time."""
+    batch = x0.shape[:-1]
+    T, K, nu = z.shape[0], z.shape[-2], noise.nu
     x = x0.unsqueeze(-2).expand(*batch, K, x0.shape[-1])
     if callable(proposal):
         states, controls, girsanov = _feedback_rollouts(dynamics, noise, x, z, _noise_velocity(noise, z, dt), proposal, t0, dt)
@@ -124,7 +134,7 @@ def sample_rollouts(
             cost.add_(running_cost(states[i], t0 + i * dt))
     x = states[T]
     states = states if store_states else None
-    return Rollouts(x, cost * dt, girsanov, controls, states, float(t0), float(dt), noise.lam)
+    return Rollouts(x, cost * dt, girsanov, controls, states, t0, dt, noise.lam)
 
 
 def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype,

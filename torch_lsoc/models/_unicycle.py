@@ -81,6 +81,8 @@ class Unicycle(ControlAffineSDE):
         differently).
         """
         T, batch = controls.shape[0], controls.shape[1:-1]
+        if torch.compiler.is_compiling():
+            return _closed_form(x0.expand(*batch, 4), controls, dt)
         differentiable = (torch.is_grad_enabled() and (x0.requires_grad or controls.requires_grad)) or forward_tracked(x0, controls)
         # Under autograd (reverse or forward mode, torch.func's transforms included) the step loop,
         # which autograd can differentiate: the closed form writes its cos and sin with out=, which
@@ -116,3 +118,20 @@ class Unicycle(ControlAffineSDE):
 
     def __repr__(self) -> str:
         return "Unicycle()"
+
+
+def _closed_form(x0: Tensor, controls: Tensor, dt: float) -> Tensor:
+    """:meth:`Unicycle.integrate`'s closed form in plain functional operations, for a
+    ``torch.compile`` trace (which fuses them; the eager form's ``out=`` writes and kept buffers are
+    for op-at-a-time execution): ``(*B, 4), (T, *B, 2) -> (T+1, *B, 4)``, the same sums. Planar, as
+    the eager form, so that the compiled ``cos`` and ``sin`` run vectorised over contiguous rows
+    (interleaved, the compiler called the scalar ``std::cos``: 1.8 against 1.1 ms an update)."""
+    T, batch = controls.shape[0], controls.shape[1:-1]
+    prefix = torch.tril(torch.full((T + 1, T + 1), dt, dtype=controls.dtype, device=controls.device))
+    prefix[:, 0] = 1.0
+    drive = torch.cat((x0[..., 2:].movedim(-1, 0).unsqueeze(0), controls.movedim(-1, 1)))  # (T+1, 2, *B)
+    speed_heading = (prefix @ drive.flatten(1)).view(T + 1, 2, *batch)
+    speed, heading = speed_heading[:T, 0], speed_heading[:T, 1]
+    turn = torch.cat((x0[..., :2].movedim(-1, 0).unsqueeze(0), torch.stack((speed * torch.cos(heading), speed * torch.sin(heading)), 1)))
+    positions = (prefix @ turn.flatten(1)).view(T + 1, 2, *batch)
+    return torch.cat((positions, speed_heading), dim=1).movedim(1, -1)
