@@ -123,3 +123,14 @@ def test_a_compiled_linear_quadratic_estimate_equals_the_eager_one():
                                              generator=torch.Generator().manual_seed(3), compile=c) for c in (False, True))
     x = torch.tensor([[1.0, 0.0], [0.5, -0.3]], dtype=F64)  # a batch of two start states
     assert_close_estimates(compiled.estimate(x, 0.0), eager.estimate(x, 0.0))
+
+
+def test_windows_shorter_than_the_horizon_run_eagerly():
+    """Towards a final time the window shrinks every step: those updates run the eager code (the
+    same numbers exactly), not a compile per window length."""
+    eager, compiled = (RecedingHorizonController(e, final_time=1.0) for e in unicycle_estimators())
+    x = STARTS.reshape(-1)
+    for n in range(4, 10):  # t = 0.4 … 0.9: windows of 6 down to 1 steps (the horizon is 8)
+        a, b = compiled.act(x, 0.1 * n), eager.act(x, 0.1 * n)
+        assert torch.equal(a.control, b.control), n
+        assert torch.equal(a.log_z, b.log_z), n

@@ -106,12 +106,11 @@ class PathIntegralEstimator:
             estimate is there.
         compile: run :meth:`estimate` (and so a controller's update) after the noise is drawn as
             one ``torch.compile``d function: the rollouts, costs and weights fused into a few
-            loops (the same estimate to rounding). It compiles at the first call for each horizon,
-            batch shape and number of tasks (seconds to tens of seconds; needs a C++ compiler on
-            CPU), so it pays off over many updates of one fixed window, not a window that shrinks
-            every step towards a ``final_time``; past torch's limit of compiled variants per
-            function (``torch._dynamo.config.recompile_limit``) torch runs the rest eagerly.
-            Feedback proposals and :meth:`sample` always run eagerly.
+            loops (the same estimate to rounding). It compiles at the first call for each batch
+            shape of ``x`` (seconds; a C++ compiler is needed on CPU), so it pays off over many
+            updates. Shorter horizons than the estimator's (a window that shrinks towards a
+            ``final_time``), feedback proposals and :meth:`sample` run eagerly; past torch's limit
+            of compiled variants (``torch._dynamo.config.recompile_limit``, per estimator) so does the rest.
 
     Raises:
         ValueError / TypeError: on a non-positive horizon, dt or ``K``, mismatched dimensions, or
@@ -226,7 +225,9 @@ class PathIntegralEstimator:
     def _estimate(self, x: Tensor, t: float, proposal: Proposal, horizon: int | None, check_proposal: bool) -> DesirabilityEstimate:
         """:meth:`estimate`; ``check_proposal=False`` for a plan the caller made from this estimator's
         own estimates (a receding-horizon controller's warm start: its shape and finiteness hold)."""
-        if self.compile and not callable(proposal):
+        # Only the estimator's own horizon compiles: a window shrinking towards a final time would
+        # compile anew at every step.
+        if self.compile and not callable(proposal) and (horizon is None or horizon == self.horizon):
             estimate = self._compiled_estimate(x, t, proposal, horizon, check_proposal)
         else:
             rollouts = self._sample(x, t, proposal, False, horizon, check_proposal)
