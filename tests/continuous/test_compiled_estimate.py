@@ -92,9 +92,9 @@ def test_a_cost_changed_in_place_reaches_the_compiled_estimate(unicycles):
     assert float((after.log_z - before.log_z).abs().min()) > 1.0  # the offsets moved log Ẑ: the check can fail
 
 
-def test_a_compiled_controller_acts_as_the_eager_one():
+def test_a_compiled_controller_acts_as_the_eager_one(unicycles):
     """Warm-started plans carried over three updates: the controls agree at every step."""
-    eager, compiled = (RecedingHorizonController(e, task=1) for e in unicycle_estimators())
+    eager, compiled = (RecedingHorizonController(e, task=1) for e in unicycles)
     x = STARTS.reshape(-1)
     for n in range(3):
         a, b = compiled.act(x, 0.1 * n), eager.act(x, 0.1 * n)

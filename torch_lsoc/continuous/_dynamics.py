@@ -120,7 +120,9 @@ class LinearSDE(ControlAffineSDE):
         """The horizon in one matmul: ``x_n = Mⁿ x_0 + Σ_{s<n} M^{n-1-s} B v_s dt`` with ``M = I + A dt``
         (the step loop's states to rounding); the step loop where ``(T+1)·nx`` is large."""
         T = controls.shape[0]
-        if (T + 1) * self.nx > LINEAR_CLOSED_FORM_MAX_STATES:
+        # In a torch.compile trace, the step loop: the compiler fuses its steps, where tracing the
+        # transfer matrix's block-by-block construction took most of a minute to compile.
+        if (T + 1) * self.nx > LINEAR_CLOSED_FORM_MAX_STATES or torch.compiler.is_compiling():
             return super().integrate(x0, controls, t0, dt)
         transfer = self._transfer(T, float(dt))  # ((T+1)·nx, nx + T·nu)
         batch = controls.shape[1:-1]
