@@ -6,10 +6,12 @@ Compiling on CPU needs a C++ compiler: without one these tests are skipped.
 """
 
 import os
+import pickle
 import shutil
 
 import pytest
 import torch
+from torch.autograd import forward_ad
 
 from torch_lsoc.continuous import (
     ControlNoise,
@@ -134,3 +136,48 @@ def test_windows_shorter_than_the_horizon_run_eagerly():
         a, b = compiled.act(x, 0.1 * n), eager.act(x, 0.1 * n)
         assert torch.equal(a.control, b.control), n
         assert torch.equal(a.log_z, b.log_z), n
+
+
+def test_forward_mode_duals_run_eagerly_under_compile(unicycles):
+    """A compiled graph would drop a dual's tangent: the estimate of a dual state runs the eager code."""
+    eager, compiled = unicycles
+    x = STARTS.reshape(-1)
+    with forward_ad.dual_level():
+        a = forward_ad.unpack_dual(compiled.estimate(forward_ad.make_dual(x, torch.ones_like(x)), 0.0).log_z)
+        b = forward_ad.unpack_dual(eager.estimate(forward_ad.make_dual(x, torch.ones_like(x)), 0.0).log_z)
+    assert a.tangent is not None and torch.equal(a.tangent, b.tangent)
+    assert torch.equal(a.primal, b.primal)
+
+
+def test_a_compiled_estimator_pickles_and_its_copy_estimates_alike(unicycles):
+    eager, compiled = unicycles
+    x = STARTS.reshape(-1)
+    compiled.estimate(x, 0.0), eager.estimate(x, 0.0)  # compiled by now; the generators stay in step
+    copy = pickle.loads(pickle.dumps(compiled))  # its generator a copy of the original's state
+    assert_close_estimates(copy.estimate(x, 0.2), compiled.estimate(x, 0.2))
+    eager.estimate(x, 0.2)
+
+
+def linear_estimator(lam):
+    sde = LinearSDE(torch.tensor([[0.0, 1.0], [0.0, -0.2]], dtype=F64), torch.tensor([[0.0], [1.0]], dtype=F64))
+    h = QuadraticFinalCost(torch.zeros(1, 2, dtype=F64), diagonal=torch.tensor([10.0, 1.0], dtype=F64))
+    return PathIntegralEstimator(sde, ControlNoise(torch.tensor([1.0], dtype=F64), lam), h, horizon=4, dt=0.05,
+                                 n_rollouts=16, generator=torch.Generator().manual_seed(0), compile=True)
+
+
+def test_estimators_compile_apart():
+    """What torch saw vary in one estimator (its batch sizes, its λ) does not make another's first
+    compile dynamic, and λ never splits the compiled graph: the new estimator compiles for its own
+    static shape, and once more at another batch size."""
+    counters = torch._dynamo.utils.counters
+    breaks = sum(counters["graph_break"].values())
+    other = linear_estimator(1.0)
+    for n in (4, 5):
+        other.estimate(torch.ones(n, 2, dtype=F64), 0.0)
+    linear_estimator(2.0).estimate(torch.ones(4, 2, dtype=F64), 0.0)
+    fresh = linear_estimator(3.0)
+    graphs = counters["stats"]["unique_graphs"]
+    fresh.estimate(torch.ones(3, 2, dtype=F64), 0.0)
+    fresh.estimate(torch.ones(6, 2, dtype=F64), 0.0)
+    assert counters["stats"]["unique_graphs"] - graphs == 2
+    assert sum(counters["graph_break"].values()) == breaks

@@ -8,11 +8,13 @@ Shapes: ``F`` tasks, ``B`` start states, ``K`` rollouts, ``T`` steps.
 
 from __future__ import annotations
 
+import itertools
 import math
 import types
 
 import torch
 from torch import Tensor
+from torch.autograd import forward_ad
 
 from .._validate import (
     check_compatible,
@@ -28,6 +30,8 @@ from ._estimate import DesirabilityEstimate
 from ._final_costs import ComposedFinalCost
 from ._noise import ControlNoise
 from ._rollout import Proposal, Rollouts, rollouts_from_noise, sample_rollouts, standard_normal
+
+_COMPILED_COPIES = itertools.count()  # names the compiled copies of _estimate_from_noise, one per estimator
 
 
 def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> DesirabilityEstimate:
@@ -48,6 +52,12 @@ def path_integral_estimate(rollouts: Rollouts, final_cost, lam: float) -> Desira
         # R = λ(σσᵀ)⁻¹ in the Girsanov term and the weights e^{-S/λ} belong to one λ: at another,
         # the estimate is of no LSOC problem (and wrong by the likelihood ratio under a proposal).
         raise ValueError(f"lam = {lam} but the rollouts were drawn with noise of lam = {rollouts.lam}: estimate at the noise's lam")
+    return _weighted_estimate(rollouts, final_cost, lam)
+
+
+def _weighted_estimate(rollouts: Rollouts, final_cost, lam: float) -> DesirabilityEstimate:
+    """:func:`path_integral_estimate` past its checks of ``lam``: what a compile trace runs, where a
+    check of a float that has become a symbol would split the compiled graph."""
     # -(S)/λ as S/(-λ) in place (the same numbers: negation is exact).
     log_w = torch.add(rollouts.running_cost + rollouts.girsanov_cost, final_cost(rollouts.final_states)).div_(-lam)
     K = log_w.shape[-1]
@@ -71,7 +81,7 @@ def _estimate_from_noise(dynamics: ControlAffineSDE, noise: ControlNoise, final_
                          dt: float, t0: float, proposal: Tensor | None) -> tuple[Tensor, ...]:
     """The estimate's fields from the rollouts of draws ``z``: what ``compile=True`` compiles."""
     rollouts = rollouts_from_noise(dynamics, noise, x, z, dt=dt, t0=t0, proposal=proposal, running_cost=running_cost)
-    e = path_integral_estimate(rollouts, final_cost, noise.lam)
+    e = _weighted_estimate(rollouts, final_cost, noise.lam)  # the rollouts' own λ: checked at construction
     return e.log_z, e.control, e.ess, e.control_sequence, e.log_sample_weights
 
 
@@ -109,8 +119,10 @@ class PathIntegralEstimator:
             loops (the same estimate to rounding). It compiles at the first call for each batch
             shape of ``x`` (seconds; a C++ compiler is needed on CPU), so it pays off over many
             updates. Shorter horizons than the estimator's (a window that shrinks towards a
-            ``final_time``), feedback proposals and :meth:`sample` run eagerly; past torch's limit
-            of compiled variants (``torch._dynamo.config.recompile_limit``, per estimator) so does the rest.
+            ``final_time``), feedback proposals, forward-mode duals and :meth:`sample` run eagerly;
+            past torch's limit of compiled variants (``torch._dynamo.config.recompile_limit``, per
+            estimator) so does the rest. A cost that turns the time into a Python number (an index
+            into a table of references) compiles once per time until that limit.
 
     Raises:
         ValueError / TypeError: on a non-positive horizon, dt or ``K``, mismatched dimensions, or
@@ -227,7 +239,9 @@ class PathIntegralEstimator:
         own estimates (a receding-horizon controller's warm start: its shape and finiteness hold)."""
         # Only the estimator's own horizon compiles: a window shrinking towards a final time would
         # compile anew at every step.
-        if self.compile and not callable(proposal) and (horizon is None or horizon == self.horizon):
+        # Forward mode runs eagerly: a compiled graph drops the duals' tangents.
+        if (self.compile and not callable(proposal) and (horizon is None or horizon == self.horizon)
+                and forward_ad._current_level < 0):
             estimate = self._compiled_estimate(x, t, proposal, horizon, check_proposal)
         else:
             rollouts = self._sample(x, t, proposal, False, horizon, check_proposal)
@@ -242,18 +256,24 @@ class PathIntegralEstimator:
         self.check_state(x)
         if check_proposal:
             self.check_proposal(x, proposal, horizon)
+        check_positive_float("lam", self.noise.lam)  # eagerly: the trace takes λ as given
         z = standard_normal((horizon, *x.shape[:-1], self.n_rollouts, self.nu), self.generator, x.dtype, x.device)
         if self._compiled is None:
-            # A copy of the function with a code object of its own: torch keeps its compiled variants
-            # (and its limit on them) per code object, so estimators of other shapes neither share
-            # the limit nor turn each other's shapes dynamic (which compiled slower code: 2.3
-            # against 1.5 ms). The first call compiles for static shapes and time; the next at
-            # another time once more, with the time as a symbol.
-            own = types.FunctionType(_estimate_from_noise.__code__.replace(), _estimate_from_noise.__globals__,
-                                     _estimate_from_noise.__name__)
-            self._compiled = torch.compile(own)
+            # A copy of the function with a code object and a name of its own: torch keeps its
+            # compiled variants (and its limit on them) per code object, and what it has seen vary
+            # (the shapes and floats it then compiles as symbols) per file, line and name, so
+            # estimators of other shapes or λ neither share the limit nor turn each other's shapes
+            # dynamic (which compiled slower code: 2.3 against 1.5 ms). The first call compiles for
+            # static shapes and time; the next at another time once more, with the time as a symbol.
+            name = f"{_estimate_from_noise.__name__}_{next(_COMPILED_COPIES)}"
+            code = _estimate_from_noise.__code__.replace(co_name=name, co_qualname=name)
+            self._compiled = torch.compile(types.FunctionType(code, _estimate_from_noise.__globals__, name))
         fields = self._compiled(self.dynamics, self.noise, self.final_cost, self.running_cost, x, z, self.dt, t, proposal)
         return DesirabilityEstimate(*fields)
+
+    def __getstate__(self) -> dict:
+        """Without the compiled function (which does not pickle): a copy compiles again at its first estimate."""
+        return {**self.__dict__, "_compiled": None}
 
     def _check_log_z(self, log_z: Tensor) -> None:
         """``log_z (F, *B)``: NaN and ``+inf`` are errors; ``-inf`` one unless ``allow_unreachable``."""
