@@ -181,3 +181,15 @@ def test_estimators_compile_apart():
     fresh.estimate(torch.ones(6, 2, dtype=F64), 0.0)
     assert counters["stats"]["unique_graphs"] - graphs == 2
     assert sum(counters["graph_break"].values()) == breaks
+
+
+def test_reverse_mode_gradients_flow_through_the_compiled_estimate():
+    eager, compiled = linear_estimator(1.0), linear_estimator(1.0)
+    eager.compile = False
+    grads = []
+    for estimator in (compiled, eager):
+        x = torch.tensor([[1.0, 0.0], [0.5, -0.3]], dtype=F64, requires_grad=True)
+        estimator.estimate(x, 0.0).log_z.sum().backward()
+        grads.append(x.grad)
+    assert float((grads[0] - grads[1]).abs().max()) <= TOL * (1 + float(grads[1].abs().max()))
+    assert float(grads[1].abs().min()) > 0.01  # non-zero: agreeing is not trivial
