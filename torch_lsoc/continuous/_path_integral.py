@@ -29,7 +29,7 @@ from ._dynamics import ControlAffineSDE
 from ._estimate import DesirabilityEstimate
 from ._final_costs import ComposedFinalCost
 from ._noise import ControlNoise
-from ._rollout import Proposal, Rollouts, rollouts_from_noise, sample_rollouts, standard_normal
+from ._rollout import Proposal, Rollouts, rollout_draws, rollouts_from_noise, sample_rollouts
 
 _COMPILED_COPIES = itertools.count()  # names the compiled copies of _estimate_from_noise, one per estimator
 
@@ -215,15 +215,20 @@ class PathIntegralEstimator:
 
     def _sample(self, x: Tensor, t: float, proposal: Proposal, store_states: bool, horizon: int | None,
                 check_proposal: bool) -> Rollouts:  # fmt: skip
-        horizon, t = self.check_horizon(horizon), self.check_time(t)
-        self.check_state(x)
-        if check_proposal:
-            self.check_proposal(x, proposal, horizon)
+        horizon, t = self._checked(x, t, proposal, horizon, check_proposal)
         return sample_rollouts(
             self.dynamics, self.noise, x, dt=self.dt, horizon=horizon, n_rollouts=self.n_rollouts,
             t0=t, proposal=proposal, running_cost=self.running_cost, generator=self.generator,
             store_states=store_states,
         )
+
+    def _checked(self, x: Tensor, t: float, proposal: Proposal, horizon: int | None, check_proposal: bool) -> tuple[int, float]:
+        """The window's horizon and start time, once ``x`` (and the proposal, if asked) are checked."""
+        horizon, t = self.check_horizon(horizon), self.check_time(t)
+        self.check_state(x)
+        if check_proposal:
+            self.check_proposal(x, proposal, horizon)
+        return horizon, t
 
     def estimate(self, x: Tensor, t: float = 0.0, proposal: Proposal = None, horizon: int | None = None) -> DesirabilityEstimate:
         """All ``F`` tasks' ``log Ẑ``, ``u``, ESS and plan at ``x (*B, nx)``, from one shared batch of rollouts.
@@ -252,12 +257,9 @@ class PathIntegralEstimator:
     def _compiled_estimate(self, x: Tensor, t: float, proposal: Tensor | None, horizon: int | None,
                            check_proposal: bool) -> DesirabilityEstimate:
         """:meth:`_estimate` with the noise drawn here and the rest compiled (``compile=True``)."""
-        horizon, t = self.check_horizon(horizon), self.check_time(t)
-        self.check_state(x)
-        if check_proposal:
-            self.check_proposal(x, proposal, horizon)
+        horizon, t = self._checked(x, t, proposal, horizon, check_proposal)
         check_positive_float("lam", self.noise.lam)  # eagerly: the trace takes λ as given
-        z = standard_normal((horizon, *x.shape[:-1], self.n_rollouts, self.nu), self.generator, x.dtype, x.device)
+        z = rollout_draws(x, horizon, self.n_rollouts, self.nu, self.generator)
         if self._compiled is None:
             # A copy of the function with a code object and a name of its own: torch keeps its
             # compiled variants (and its limit on them) per code object, and what it has seen vary

@@ -93,8 +93,7 @@ def sample_rollouts(
     a feedback one step by step; either way every step's states ``(T+1, *B, K, nx)`` are held
     while the rollouts run (the memory of ``store_states``, which only decides whether they are returned).
     """
-    # z ~ N(0, I): Δw = √dt z, and the noise velocity σΔw/dt = σ z/√dt.
-    z = standard_normal((horizon, *x0.shape[:-1], n_rollouts, noise.nu), generator, x0.dtype, x0.device)
+    z = rollout_draws(x0, horizon, n_rollouts, noise.nu, generator)
     return rollouts_from_noise(dynamics, noise, x0, z, dt=float(dt), t0=float(t0), proposal=proposal,
                                running_cost=running_cost, store_states=store_states)
 
@@ -135,6 +134,12 @@ def rollouts_from_noise(dynamics: ControlAffineSDE, noise: ControlNoise, x0: Ten
     x = states[T]
     states = states if store_states else None
     return Rollouts(x, cost * dt, girsanov, controls, states, t0, dt, noise.lam)
+
+
+def rollout_draws(x0: Tensor, horizon: int, n_rollouts: int, nu: int, generator: torch.Generator | None) -> Tensor:
+    """The draws ``z (T, *B, K, nu)`` of ``N(0, I)`` for ``K`` rollouts from each of ``x0 (*B, nx)``:
+    ``Δw = √dt z``, and the noise velocity ``σΔw/dt = σ z/√dt``."""
+    return standard_normal((horizon, *x0.shape[:-1], n_rollouts, nu), generator, x0.dtype, x0.device)
 
 
 def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype,

@@ -26,12 +26,15 @@ from ..continuous import ControlAffineSDE
 CLOSED_FORM_MAX_ROWS = 2048
 
 
-@functools.lru_cache(maxsize=16)
-def _prefix_sum_matrix(T: int, dt: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+def _prefix_sums(T: int, dt: float, dtype: torch.dtype, device: torch.device) -> Tensor:
     """``(T+1, T+1)``: ``M @ (x_0, v_0, …, v_{T-1})`` is ``(x_0, x_0 + dt v_0, x_0 + dt (v_0 + v_1), …)``."""
     out = torch.tril(torch.full((T + 1, T + 1), dt, dtype=dtype, device=device))
     out[:, 0] = 1.0
     return out
+
+
+# Cached for the eager closed form; a compile trace calls the uncached one (it would skip the cache, with a warning).
+_prefix_sum_matrix = functools.lru_cache(maxsize=16)(_prefix_sums)
 
 
 class Unicycle(ControlAffineSDE):
@@ -127,8 +130,7 @@ def _closed_form(x0: Tensor, controls: Tensor, dt: float) -> Tensor:
     the eager form, so that the compiled ``cos`` and ``sin`` run vectorised over contiguous rows
     (interleaved, the compiler called the scalar ``std::cos``: 1.8 against 1.1 ms an update)."""
     T, batch = controls.shape[0], controls.shape[1:-1]
-    prefix = torch.tril(torch.full((T + 1, T + 1), dt, dtype=controls.dtype, device=controls.device))
-    prefix[:, 0] = 1.0
+    prefix = _prefix_sums(T, dt, controls.dtype, controls.device)
     drive = torch.cat((x0[..., 2:].movedim(-1, 0).unsqueeze(0), controls.movedim(-1, 1)))  # (T+1, 2, *B)
     speed_heading = (prefix @ drive.flatten(1)).view(T + 1, 2, *batch)
     speed, heading = speed_heading[:T, 0], speed_heading[:T, 1]
